@@ -1,0 +1,1 @@
+"""Measurements to events and parameters: snap detection, kink speed, lmfit model fits."""

@@ -1,0 +1,5 @@
+import sys
+
+from slowkinks.cli import main
+
+sys.exit(main())
