@@ -1,43 +1,331 @@
 """The ``slowkinks`` command line.
 
-Each subcommand lives in a small ``_cmd_*`` function; bad input raises ``InputError`` (or a
-library ``ValueError`` subclass listed in ``_INPUT_ERRORS``) and becomes exit status 2 with one
-line on stderr.
+Each subcommand lives in a small ``_cmd_*`` function. Exit status (DESIGN section 5): 0 done;
+2 bad input (``InputError`` or one of the library input errors listed in ``_input_errors``),
+with one line on stderr; 1 a bug (traceback on stderr); 130 interrupted. Heavy modules are
+imported inside the commands so that ``--help`` answers at once.
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
+import traceback
+from pathlib import Path
 
 from slowkinks import __version__
 from slowkinks.errors import InputError
 
-_INPUT_ERRORS: tuple[type[BaseException], ...] = (InputError,)
+log = logging.getLogger("slowkinks")
+
+EXIT_OK, EXIT_BUG, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+
+def _input_errors() -> tuple[type[BaseException], ...]:
+    """The exceptions that mean bad input, never a blanket ``ValueError``.
+
+    ``SceneError`` is an ``InputError``; the others are the libraries' own ``ValueError``
+    subclasses for a missing or unreadable video, markers not found, dots miscounted.
+    """
+    from tracking.aruco import MarkerError
+    from tracking.dots import DotError
+    from tracking.frames import FrameSourceError
+
+    return (InputError, FrameSourceError, MarkerError, DotError)
+
+
+def _progress(args: argparse.Namespace) -> bool:
+    """Progress bars only for a person watching: not with --quiet, not into a pipe or log."""
+    return not args.quiet and sys.stderr.isatty()
+
+
+def _say(args: argparse.Namespace, text: str) -> None:
+    if not args.quiet:
+        print(text, flush=True)
+
+
+def _load_scene(path: str):
+    from slowkinks.scene import load_scene
+
+    return load_scene(path)
+
+
+def _cmd_analyze(args: argparse.Namespace) -> int:
+    from slowkinks import pipeline
+
+    scene = _load_scene(args.scene)
+    report = pipeline.analyze(args.video, scene, Path(args.out), progress=_progress(args))
+    _say(args, pipeline.summary(report, Path(args.out)))
+    return EXIT_OK
+
+
+def _cmd_track(args: argparse.Namespace) -> int:
+    from slowkinks import pipeline
+
+    scene = _load_scene(args.scene)
+    path = pipeline.track(args.video, scene, Path(args.out), progress=_progress(args))
+    _say(args, f"wrote {path}")
+    return EXIT_OK
+
+
+def _cmd_events(args: argparse.Namespace) -> int:
+    from slowkinks import pipeline
+
+    scene = _load_scene(args.scene)
+    path = pipeline.events(Path(args.dir), scene)
+    _say(args, f"wrote {path}")
+    return EXIT_OK
+
+
+def _cmd_fit(args: argparse.Namespace) -> int:
+    from slowkinks import pipeline
+
+    scene = _load_scene(args.scene)
+    report = pipeline.fit(Path(args.dir), scene, progress=_progress(args))
+    _say(args, pipeline.summary(report, Path(args.dir)))
+    return EXIT_OK
+
+
+def _cmd_render(args: argparse.Namespace) -> int:
+    from slowkinks.render import render
+
+    scene = _load_scene(args.scene)
+    render(scene, Path(args.out), seed=args.seed, progress=_progress(args))
+    _say(args, f"rendered {args.scene} into {args.out}")
+    return EXIT_OK
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from slowkinks import pipeline
+
+    scene_path = pipeline.demo_scene_path()
+    scene = _load_scene(str(scene_path))
+    out = Path(args.out)
+    report = pipeline.analyze(None, scene, out, progress=_progress(args))
+    _say(args, pipeline.summary(report, out))
+    _say(args, f"demo input: {scene_path}\nreport: {out.resolve()}")
+    return EXIT_OK
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from slowkinks.bench import run_benchmarks
+
+    run_benchmarks(
+        Path(args.out),
+        quick=args.quick,
+        only=args.only,
+        progress=_progress(args),
+        echo=None if args.quiet else print,
+    )
+    return EXIT_OK
+
+
+def _board_squares(text: str) -> tuple[int, int]:
+    cols, sep, rows = text.lower().partition("x")
+    if not (sep and cols.isdigit() and rows.isdigit()):
+        raise InputError(f"--board {text}: expected COLSxROWS squares, e.g. 7x5")
+    return int(cols), int(rows)
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from slowkinks.calibrate import BoardSpec, calibrate_charuco, read_views
+    from slowkinks.io import atomic_write
+
+    spec = BoardSpec(
+        _board_squares(args.board),
+        args.square_mm,
+        args.marker_mm,
+        dictionary=args.dictionary,
+        legacy=args.legacy,
+    )
+    spec.board()  # fail on an impossible board before reading any video
+    views = read_views(args.sources, max_views=args.max_views, progress=_progress(args))
+    cal = calibrate_charuco(views, spec, source=", ".join(args.sources), fix_k3=not args.k3)
+    text = cal.to_toml()
+    if args.out:
+        with atomic_write(args.out) as fh:
+            fh.write(text)
+    print(text, end="")
+    return EXIT_OK
+
+
+_EXAMPLES = {
+    "analyze": "slowkinks analyze clip.mp4 --scene strip12.toml --out results/clip",
+    "track": "slowkinks track clip.mp4 --scene strip12.toml --out results/clip",
+    "events": "slowkinks events results/clip --scene strip12.toml",
+    "fit": "slowkinks fit results/clip --scene strip12.toml",
+    "render": "slowkinks render planned.toml --out synthetic/ --seed 3",
+    "demo": "slowkinks demo            # report in ./slowkinks-demo/",
+    "bench": "slowkinks bench --quick --out bench-results/",
+    "calibrate": "slowkinks calibrate board.mp4 --board 7x5 --square-mm 30 --marker-mm 22 "
+    "--dictionary DICT_5X5_100 >> scene.toml",
+}
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The argument parser: one subcommand per stage, each with an example in its --help."""
+    common = argparse.ArgumentParser(add_help=False)
+    # SUPPRESS: a subcommand's own default must not overwrite the value given before it
+    common.add_argument(
+        "-q", "--quiet", action="store_true", default=argparse.SUPPRESS,
+        help="no progress bars, no summary; errors only",
+    )
+    common.add_argument(
+        "-v", "--verbose", action="count", default=argparse.SUPPRESS,
+        help="more detail on stderr (-vv for debug)",
+    )
     parser = argparse.ArgumentParser(
         prog="slowkinks",
         description="Test-bench videos of viscoelastic kirigami to panel angles, strains, "
         "snap events, kink speeds and fitted truss/chain models.",
+        epilog="examples:\n" + "\n".join(f"  {e}" for e in _EXAMPLES.values())
+        + "\n\nexit status: 0 done, 2 bad input (one line on stderr), 1 a bug, 130 interrupted",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"slowkinks {__version__}")
-    parser.add_subparsers(dest="command", metavar="COMMAND")
+    parser.add_argument("-q", "--quiet", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("-v", "--verbose", action="count", default=0, help=argparse.SUPPRESS)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    def command(name: str, help_: str, description: str) -> argparse.ArgumentParser:
+        return sub.add_parser(
+            name,
+            help=help_,
+            description=description,
+            epilog=f"example:\n  {_EXAMPLES[name]}",
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+            parents=[common],
+        )
+
+    video_help = "the video (a file or a folder of images); default: the scene's `video`"
+    p = command(
+        "analyze",
+        "track, detect snaps and fit: video to report",
+        "Track the video, detect the snaps and fit the models, writing tracks.csv, events.csv, "
+        "fit.json and the plots into DIR, then print a summary.",
+    )
+    p.add_argument("video", nargs="?", metavar="VIDEO", help=video_help)
+    p.add_argument("--scene", required=True, help="the scene file (TOML) describing the video")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.set_defaults(func=_cmd_analyze)
+
+    p = command("track", "stage 1: video to DIR/tracks.csv", "Track the video into DIR/tracks.csv.")
+    p.add_argument("video", nargs="?", metavar="VIDEO", help=video_help)
+    p.add_argument("--scene", required=True, help="the scene file (TOML)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.set_defaults(func=_cmd_track)
+
+    p = command(
+        "events",
+        "stage 2: DIR/tracks.csv to DIR/events.csv",
+        "Detect the snap of each cell or pair in DIR/tracks.csv; write DIR/events.csv.",
+    )
+    p.add_argument("dir", metavar="DIR", help="folder holding tracks.csv")
+    p.add_argument("--scene", required=True, help="the scene file (TOML)")
+    p.set_defaults(func=_cmd_events)
+
+    p = command(
+        "fit",
+        "stage 3: DIR/tracks.csv + events.csv to fit.json and plots",
+        "Fit the kink and the chain (strip) or the truss (cell); write DIR/fit.json and the "
+        "plots, then print a summary.",
+    )
+    p.add_argument("dir", metavar="DIR", help="folder holding tracks.csv and events.csv")
+    p.add_argument("--scene", required=True, help="the scene file (TOML)")
+    p.set_defaults(func=_cmd_fit)
+
+    p = command(
+        "render",
+        "render a synthetic clip of a scene with its ground truth",
+        "Render the clip a scene's [simulate] section describes, with truth.json and "
+        "truth_tracks.csv, into DIR.",
+    )
+    p.add_argument("scene", metavar="SCENE", help="the scene file (TOML) with a [simulate] part")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    p.set_defaults(func=_cmd_render)
+
+    p = command(
+        "demo",
+        "analyze the shipped 12-cell strip clip",
+        "Run analyze on the 12-cell strip clip shipped with slowkinks and say where the report is.",
+    )
+    p.add_argument("--out", default="slowkinks-demo", metavar="DIR",
+                   help="output folder (default ./slowkinks-demo)")
+    p.set_defaults(func=_cmd_demo)
+
+    p = command(
+        "bench",
+        "speed-against-error tables of the models, tracking and fitting",
+        "Run the models, tracking and fitting benchmarks; print their tables and write them as "
+        "CSV into DIR.",
+    )
+    p.add_argument("--out", default="bench-results", metavar="DIR",
+                   help="folder for the CSV tables (default ./bench-results)")
+    p.add_argument("--quick", action="store_true", help="small sizes: a minute or two")
+    p.add_argument("--only", action="append", choices=("models", "tracking", "fitting"),
+                   help="run only this benchmark (repeatable)")
+    p.set_defaults(func=_cmd_bench)
+
+    p = command(
+        "calibrate",
+        "camera intrinsics from a ChArUco board, as a [camera] section",
+        "Detect a ChArUco board in images or a video, calibrate the camera and print the "
+        "[camera] section to paste into a scene. Film the board from many angles, filling "
+        "the frame, at the focus and zoom of the experiment.",
+    )
+    p.add_argument("sources", nargs="+", metavar="IMAGES_OR_VIDEO",
+                   help="image files, folders of images or videos of the board")
+    p.add_argument("--board", required=True, metavar="COLSxROWS",
+                   help="number of chessboard squares, e.g. 7x5")
+    p.add_argument("--square-mm", type=float, required=True, help="side of a square (mm)")
+    p.add_argument("--marker-mm", type=float, required=True, help="side of a marker (mm)")
+    p.add_argument("--dictionary", default="DICT_5X5_100",
+                   help="OpenCV ArUco dictionary (default DICT_5X5_100)")
+    p.add_argument("--legacy", action="store_true",
+                   help="boards from OpenCV < 4.6 or calib.io with an even number of rows")
+    p.add_argument("--k3", action="store_true",
+                   help="also fit the third radial term (wide-angle lenses)")
+    p.add_argument("--max-views", type=int, default=40,
+                   help="use at most this many frames, evenly spread (default 40)")
+    p.add_argument("--out", metavar="FILE", help="also write the section to FILE")
+    p.set_defaults(func=_cmd_calibrate)
     return parser
 
 
+def _configure_logging(verbose: int, quiet: bool) -> None:
+    levels = {0: logging.WARNING, 1: logging.INFO}
+    level = logging.WARNING if quiet else levels.get(verbose, logging.DEBUG)
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("slowkinks: %(message)s"))
+    log.handlers[:] = [handler]
+    log.setLevel(level)
+    log.propagate = False
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run the command line; returns the exit status (0, 1, 2 or 130)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "func", None) is None:
         parser.print_help()
-        return 0
+        return EXIT_OK
+    _configure_logging(args.verbose, args.quiet)
+    errors = _input_errors()
     try:
-        return int(args.func(args) or 0)
-    except _INPUT_ERRORS as exc:
-        print(f"slowkinks: error: {exc}", file=sys.stderr)
-        return 2
+        return int(args.func(args) or EXIT_OK)
+    except KeyboardInterrupt:
+        print("slowkinks: interrupted; no partial output was left behind", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Exception as exc:
+        if isinstance(exc, errors):
+            message = " ".join(str(exc).split())  # one line, whatever the library wrote
+            print(f"slowkinks: error: {message}", file=sys.stderr)
+            return EXIT_INPUT
+        traceback.print_exc()
+        print(f"slowkinks: internal error (a bug, please report it): {exc!r}", file=sys.stderr)
+        return EXIT_BUG
 
 
 if __name__ == "__main__":
