@@ -1,0 +1,289 @@
+"""Snap times of measured series (DESIGN.md section 4).
+
+A strip cell snaps when its |lateral strain| first reaches the snap threshold after the reference
+frame; a unit cell snaps when psi crosses zero. The snap is slow against the frame rate, so the
+two frames around a raw crossing of a noisy series are several frames off. Here the crossing is
+found with hysteresis on a lightly smoothed copy of the series (so noise cannot fake or hide a
+crossing), and its time is then estimated from a least-squares polynomial fitted to the raw
+samples over a window chosen from the series' own rise: the samples whose smoothed value lies
+within a fixed fraction of the step on either side of the level. The crossing's standard error
+comes from the fit's covariance (residual-based noise level) divided by the local slope.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._stats import lag1_autocorrelation, nan_moving_mean, noise_sigma
+
+# Fraction of the full step (plateau to plateau) that the fit window spans on each side of the
+# level, and the fraction of the distance to the nearer plateau it may use at most. Tens to
+# hundreds of frames for a slow snap, where a cubic follows the curve well inside the noise.
+_BAND_OF_STEP = 0.3
+_BAND_OF_PLATEAU = 0.6
+# Hysteresis: a crossing counts once the smoothed series is this many of its own noise levels
+# past the level, and does not come back this far below within the confirmation span.
+_HYSTERESIS_SIGMAS = 4.0
+_SMOOTH_WIDTH = 7
+_MIN_SAMPLES = 8
+
+
+@dataclass(frozen=True)
+class SnapEvent:
+    """One series' snap.
+
+    `t_snap` and `stderr` are in seconds (NaN when the series never snapped, or for `stderr`
+    when it cannot be estimated); `index` is the position in the input arrays of the sample
+    nearest the snap; `slope` is dy/dt at the crossing in series units per second; `window` is
+    the time span (s) of the local fit, `n_fit` its sample count and `degree` its polynomial
+    degree; `sign` is +1 when the series rises through the level, -1 when it falls.
+    """
+
+    t_snap: float
+    stderr: float
+    snapped: bool
+    message: str
+    index: int | None = None
+    slope: float = math.nan
+    window: tuple[float, float] | None = None
+    n_fit: int = 0
+    degree: int = 0
+    sign: int = 0
+
+
+def _not_snapped(message: str) -> SnapEvent:
+    return SnapEvent(t_snap=math.nan, stderr=math.nan, snapped=False, message=message)
+
+
+def _first_crossing(z_s: np.ndarray, hysteresis: float, confirm: int) -> int | None:
+    """Index of the last sample at or below 0 before the first lasting rise of `z_s` past
+    +hysteresis, or None. A rise that falls back below -hysteresis within `confirm` samples is
+    noise or a tracking glitch, not a snap, and the search goes on after it."""
+    finite = np.isfinite(z_s)
+    above = np.flatnonzero(finite & (z_s > hysteresis))
+    start = 0
+    while True:
+        above = above[above >= start]
+        if above.size == 0:
+            return None
+        j = int(above[0])
+        ahead = z_s[j : j + confirm]
+        fell = np.flatnonzero(np.isfinite(ahead) & (ahead < -hysteresis))
+        if fell.size:
+            start = j + int(fell[0]) + 1
+            continue
+        below = np.flatnonzero(finite[:j] & (z_s[:j] <= 0.0))
+        if below.size == 0:
+            return None  # beyond the level from the first sample: no crossing after the reference
+        return int(below[-1])
+
+
+def _fit_window(z_s: np.ndarray, i0: int, band_lo: float, band_hi: float) -> tuple[int, int]:
+    """Inclusive index span around the crossing at i0 where -band_lo < z_s < band_hi (NaN
+    samples do not end the span)."""
+    n = z_s.size
+    left = i0
+    while left > 0 and not (z_s[left - 1] <= -band_lo):
+        left -= 1
+    right = i0 + 1 if i0 + 1 < n else i0
+    while right < n - 1 and not (z_s[right + 1] >= band_hi):
+        right += 1
+    return left, right
+
+
+def _local_crossing(
+    t: np.ndarray, z: np.ndarray, t_guess: float, sigma: float
+) -> tuple[float, float, float, int] | None:
+    """Zero of a least-squares polynomial through (t, z): (time, stderr, dz/dt, degree)."""
+    n = t.size
+    degree = 3 if n >= 16 else 2 if n >= 8 else 1
+    t_c = 0.5 * (t[0] + t[-1])
+    scale = max(0.5 * (t[-1] - t[0]), 1e-12)
+    x = (t - t_c) / scale
+    x_guess = (t_guess - t_c) / scale
+    while degree >= 1:
+        design = np.vander(x, degree + 1, increasing=True)
+        coef, *_ = np.linalg.lstsq(design, z, rcond=None)
+        resid = z - design @ coef
+        dof = n - (degree + 1)
+        # With a handful of samples the residual variance is itself too noisy to trust.
+        s2 = float(resid @ resid) / dof if dof >= 5 else sigma**2
+        if not np.isfinite(s2) or s2 <= 0.0:
+            s2 = sigma**2 if np.isfinite(sigma) and sigma > 0 else 0.0
+        roots = np.polynomial.polynomial.polyroots(coef)
+        deriv = np.polynomial.polynomial.polyder(coef)
+        real = roots[np.abs(roots.imag) < 1e-9].real
+        real = real[(real >= x[0] - 1e-9) & (real <= x[-1] + 1e-9)]
+        rising = real[np.polynomial.polynomial.polyval(real, deriv) > 0]
+        if rising.size:
+            x0 = float(rising[np.argmin(np.abs(rising - x_guess))])
+            slope = float(np.polynomial.polynomial.polyval(x0, deriv))
+            gram_inv = np.linalg.pinv(design.T @ design)
+            jac = x0 ** np.arange(degree + 1)
+            var_z = s2 * float(jac @ gram_inv @ jac)
+            rho = lag1_autocorrelation(resid)
+            # Correlated residuals carry less information than white ones (AR(1) inflation).
+            if rho > 0.0:
+                var_z *= (1.0 + rho) / (1.0 - rho)
+            stderr = math.sqrt(max(var_z, 0.0)) / slope * scale
+            return t_c + x0 * scale, stderr, slope / scale, degree
+        degree -= 1
+    return None
+
+
+def _oriented_snap(
+    t: np.ndarray, z: np.ndarray, sigma: float, orientation: int, offset: int
+) -> SnapEvent:
+    """Snap of the series z (rising through 0) with samples t; indices shifted by `offset`."""
+    z_s = nan_moving_mean(z, _SMOOTH_WIDTH)
+    sigma_s = sigma / math.sqrt(_SMOOTH_WIDTH)
+    hysteresis = _HYSTERESIS_SIGMAS * sigma_s
+    i0 = _first_crossing(z_s, hysteresis, confirm=3 * _SMOOTH_WIDTH)
+    if i0 is None:
+        return _not_snapped("never crossed (with hysteresis against noise)")
+    z_lo = float(np.nanpercentile(z_s, 1.0))
+    z_hi = float(np.nanpercentile(z_s, 99.0))
+    d_lo, d_hi = max(-z_lo, 0.0), max(z_hi, 0.0)
+    band_lo = max(min(_BAND_OF_STEP * (d_lo + d_hi), _BAND_OF_PLATEAU * d_lo), 2.0 * sigma_s)
+    band_hi = max(min(_BAND_OF_STEP * (d_lo + d_hi), _BAND_OF_PLATEAU * d_hi), 2.0 * sigma_s)
+    left, right = _fit_window(z_s, i0, band_lo, band_hi)
+    keep = np.arange(left, right + 1)
+    keep = keep[np.isfinite(z[keep])]
+    if keep.size < 4:
+        # A fast snap: the two finite samples on each side of the crossing.
+        finite = np.flatnonzero(np.isfinite(z))
+        k = int(np.searchsorted(finite, i0, side="right"))
+        keep = finite[max(k - 2, 0) : k + 2]
+    # First guess: where the smoothed series passes 0 between i0 and the next finite sample.
+    nxt = i0 + 1
+    while nxt < z_s.size - 1 and not np.isfinite(z_s[nxt]):
+        nxt += 1
+    a, b = z_s[i0], z_s[nxt] if nxt < z_s.size else np.nan
+    frac = a / (a - b) if np.isfinite(b) and b != a else 0.0
+    t_guess = t[i0] + float(np.clip(frac, 0.0, 1.0)) * (t[min(nxt, t.size - 1)] - t[i0])
+    local = _local_crossing(t[keep], z[keep], t_guess, sigma)
+    if local is None:
+        return SnapEvent(
+            t_snap=t_guess,
+            stderr=math.nan,
+            snapped=True,
+            message="crossing from the smoothed series; the local fit found no rising root",
+            index=offset + i0,
+            window=(float(t[keep[0]]), float(t[keep[-1]])),
+            n_fit=int(keep.size),
+            sign=orientation,
+        )
+    t_snap, stderr, slope, degree = local
+    nearest = int(np.argmin(np.abs(t - t_snap)))
+    return SnapEvent(
+        t_snap=float(t_snap),
+        stderr=float(stderr),
+        snapped=True,
+        message="ok",
+        index=offset + nearest,
+        slope=float(orientation * slope),
+        window=(float(t[keep[0]]), float(t[keep[-1]])),
+        n_fit=int(keep.size),
+        degree=degree,
+        sign=orientation,
+    )
+
+
+def detect_snap(
+    t: np.ndarray,
+    y: np.ndarray,
+    *,
+    threshold: float | None = None,
+    level: float | None = None,
+    reference_index: int = 0,
+    sigma: float | None = None,
+) -> SnapEvent:
+    """Snap time of one series.
+
+    t: sample times in seconds, shape (n,), increasing (NaN times drop their samples).
+    y: the series, shape (n,); NaN gaps are tolerated.
+    threshold: strip mode, the |y| (strain) that counts as a snap, reached from either side.
+    level: cell mode, the value whose crossing is the snap (0.0 for psi); it wins over
+      `threshold` when both are given. The crossing's direction is read from the series' start.
+    reference_index: samples before it are ignored (the strain's reference frame).
+    sigma: the series' noise level; estimated from second differences when omitted.
+    Never raises on data: a series that never snaps (or has too few samples) gives
+    `snapped=False` with the reason in `.message`.
+    """
+    t = np.asarray(t, dtype=float)
+    y = np.asarray(y, dtype=float)
+    if t.ndim != 1 or t.shape != y.shape:
+        raise ValueError(f"t and y must be 1-D of equal length, got {t.shape} and {y.shape}")
+    if threshold is None and level is None:
+        raise ValueError("detect_snap needs a threshold (strip) or a level (cell)")
+    start = max(int(reference_index), 0)
+    tt, yy = t[start:], y[start:].copy()
+    yy[~np.isfinite(tt)] = np.nan
+    good = np.isfinite(yy)
+    if np.count_nonzero(good) < _MIN_SAMPLES:
+        return _not_snapped(f"only {np.count_nonzero(good)} finite samples after the reference")
+    if np.any(np.diff(tt[np.isfinite(tt)]) <= 0):
+        raise ValueError("sample times must increase")
+    # Interpolate NaN times from their neighbours so that index and time stay aligned.
+    if not np.all(np.isfinite(tt)):
+        idx = np.arange(tt.size)
+        ok = np.isfinite(tt)
+        tt = np.interp(idx, idx[ok], tt[ok])
+    noise = float(sigma) if sigma is not None else noise_sigma(yy)
+    if not np.isfinite(noise) or noise <= 0.0:
+        noise = 1e-12 * max(float(np.nanmax(np.abs(yy))), 1.0)
+
+    if level is not None:
+        z = yy - float(level)
+        head = z[good][:_SMOOTH_WIDTH]
+        tail = z[good][-_SMOOTH_WIDTH:]
+        margin = _HYSTERESIS_SIGMAS * noise / math.sqrt(_SMOOTH_WIDTH)
+        start_side = np.median(head)
+        if abs(start_side) > margin:
+            orientation = -1 if start_side > 0 else 1
+        elif abs(np.median(tail)) > margin:
+            orientation = 1 if np.median(tail) > 0 else -1
+        else:
+            return _not_snapped(f"never leaves the level {level:g} beyond the noise")
+        return _oriented_snap(tt, orientation * z, noise, orientation, start)
+
+    thr = float(threshold)
+    if not thr > 0:
+        raise ValueError(f"threshold must be positive, got {threshold}")
+    found = [_oriented_snap(tt, s * yy - thr, noise, s, start) for s in (1, -1)]
+    snapped = [ev for ev in found if ev.snapped]
+    if not snapped:
+        return _not_snapped(f"|y| never reached the threshold {thr:g}")
+    return min(snapped, key=lambda ev: ev.t_snap)
+
+
+def detect_snaps(
+    t: np.ndarray,
+    Y: np.ndarray,
+    *,
+    threshold: float | None = None,
+    level: float | None = None,
+    reference_index: int = 0,
+    sigma: float | np.ndarray | None = None,
+) -> list[SnapEvent]:
+    """`detect_snap` for each column of Y (n_t, n_series); sigma scalar or one per column."""
+    Y = np.asarray(Y, dtype=float)
+    if Y.ndim != 2:
+        raise ValueError(f"Y must be (n_t, n_series), got shape {Y.shape}")
+    sigmas = np.broadcast_to(
+        np.asarray(np.nan if sigma is None else sigma, dtype=float), (Y.shape[1],)
+    )
+    return [
+        detect_snap(
+            t,
+            Y[:, j],
+            threshold=threshold,
+            level=level,
+            reference_index=reference_index,
+            sigma=None if not np.isfinite(sigmas[j]) else float(sigmas[j]),
+        )
+        for j in range(Y.shape[1])
+    ]
