@@ -1,0 +1,214 @@
+"""Frame sources: timestamps from the container, seeks, decode failures, folders and arrays.
+
+Every test frame carries its own number as a binary code of white blocks, so a test can tell
+which frame it was handed without trusting the reader under test.
+"""
+
+from __future__ import annotations
+
+import io
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from tracking.frames import FrameSourceError, open_frames
+
+H, W, BITS = 64, 128, 7
+
+
+def coded(i: int, rng: np.random.Generator | None = None) -> np.ndarray:
+    image = np.zeros((H, W, 3), np.uint8)
+    if rng is not None:  # texture makes JPEG payloads large enough to corrupt one safely
+        image[40:] = rng.integers(0, 256, (H - 40, W, 3), dtype=np.uint8)
+    for b in range(BITS):
+        if (i >> b) & 1:
+            image[:32, b * 16:(b + 1) * 16] = 255
+    return image
+
+
+def code_of(image: np.ndarray) -> int:
+    grey = image if image.ndim == 2 else image.mean(axis=2)
+    return sum(int(grey[:32, b * 16:(b + 1) * 16].mean() > 128) << b for b in range(BITS))
+
+
+def ffmpeg() -> str:
+    imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg")
+    return imageio_ffmpeg.get_ffmpeg_exe()
+
+
+@pytest.fixture(scope="module")
+def vfr_clips(tmp_path_factory) -> dict:
+    """Variable-frame-rate H.264 (B-frames, short GOP) in mp4, mkv and MPEG-TS.
+
+    Drawn at 60 fps, then thinned: every frame up to 19, every 2nd to 50, every 3rd after, so
+    source frame n is at n / 60 s and the frame intervals are 1/60, 1/30 and 1/20 s.
+    """
+    exe = ffmpeg()
+    tmp = tmp_path_factory.mktemp("vfr")
+    raw = b"".join(coded(i).tobytes() for i in range(80))
+    keep = "lt(n,20)+between(n,20,50)*not(mod(n,2))+gt(n,50)*not(mod(n,3))"
+    mp4 = tmp / "vfr.mp4"
+    subprocess.run([exe, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "bgr24",
+                    "-s", f"{W}x{H}", "-r", "60", "-i", "-", "-vf", f"select='{keep}'",
+                    "-fps_mode", "vfr", "-c:v", "libx264", "-pix_fmt", "yuv420p", "-bf", "2",
+                    "-g", "12", str(mp4)], input=raw, check=True)
+    clips = {"mp4": mp4}
+    # a container whose first timestamp is not zero, and one whose seeks are poor
+    for ext, extra in (("mkv", ["-output_ts_offset", "10"]), ("ts", [])):
+        clips[ext] = tmp / f"vfr.{ext}"
+        subprocess.run([exe, "-y", "-loglevel", "error", "-i", str(mp4), "-c", "copy", *extra,
+                        str(clips[ext])], check=True)
+    kept = [n for n in range(80) if n < 20 or (n <= 50 and n % 2 == 0) or (n > 50 and n % 3 == 0)]
+    clips["codes"] = kept
+    return clips
+
+
+@pytest.mark.parametrize("ext", ["mp4", "mkv", "ts"])
+def test_vfr_times_are_the_containers(vfr_clips, ext):
+    source = open_frames(vfr_clips[ext])
+    codes = vfr_clips["codes"]
+    frames = list(source)
+    assert len(source) == len(codes) == len(frames)
+    assert [f.index for f in frames] == list(range(len(codes)))
+    assert [code_of(f.image) for f in frames] == codes
+    t = np.array([f.t_s for f in frames])
+    truth = np.array(codes) / 60.0
+    # mkv stores milliseconds
+    np.testing.assert_allclose(t, truth, atol=1e-3 if ext == "mkv" else 1e-6)
+    assert t[0] == 0.0
+    assert source.skipped == []
+
+
+@pytest.mark.parametrize("ext", ["mp4", "ts"])
+def test_seeks_give_the_asked_frame_and_its_time(vfr_clips, ext):
+    source = open_frames(vfr_clips[ext])
+    codes = vfr_clips["codes"]
+    for k in (0, 5, 17, 30, len(codes) - 1):
+        frame = source.read(k)
+        assert frame.index == k and code_of(frame.image) == codes[k]
+        assert frame.t_s == pytest.approx(codes[k] / 60.0, abs=1e-6)
+    frames = list(source.iter_range(30, 33))
+    assert [code_of(f.image) for f in frames] == codes[30:33]
+    assert [f.index for f in frames] == [30, 31, 32]
+    with pytest.raises(FrameSourceError, match="out of range"):
+        source.read(len(codes))
+
+
+def test_fps_overrides_container_times(vfr_clips):
+    source = open_frames(vfr_clips["mp4"], fps=25.0)
+    t = np.array([f.t_s for f in source])
+    np.testing.assert_allclose(t, np.arange(len(t)) / 25.0)
+    assert source.fps == 25.0
+
+
+@pytest.fixture(scope="module")
+def broken_avi(tmp_path_factory):
+    """MJPG AVI of 30 frames at 25 fps whose frame 12 has its JPEG data wiped."""
+    tmp = tmp_path_factory.mktemp("avi")
+    path = tmp / "broken.avi"
+    rng = np.random.default_rng(1)
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 25, (W, H))
+    for i in range(30):
+        writer.write(coded(i, rng))
+    writer.release()
+    data = bytearray(path.read_bytes())
+    starts = [i for i in range(len(data) - 3) if data[i:i + 3] == b"\xff\xd8\xff"]
+    assert len(starts) == 30
+    assert starts[13] - starts[12] > 1000  # the wipe stays inside frame 12's payload
+    data[starts[12]:starts[12] + 600] = bytes(600)
+    path.write_bytes(bytes(data))
+    return path
+
+
+def test_frame_that_fails_to_decode_is_skipped_and_named(broken_avi):
+    source = open_frames(broken_avi)
+    frames = list(source)
+    assert len(source) == 30
+    assert source.skipped == [12]
+    assert [f.index for f in frames] == [i for i in range(30) if i != 12]
+    assert all(code_of(f.image) == f.index for f in frames)
+    np.testing.assert_allclose([f.t_s for f in frames], [f.index / 25 for f in frames])
+    with pytest.raises(FrameSourceError, match="frame 12"):
+        source.read(12)
+    assert code_of(source.read(13).image) == 13
+
+
+def test_missing_and_unreadable_sources_name_the_file(tmp_path):
+    with pytest.raises(FrameSourceError, match="nothere.mp4"):
+        open_frames(tmp_path / "nothere.mp4")
+    junk = tmp_path / "junk.mp4"
+    junk.write_bytes(b"this is not a video" * 100)
+    with pytest.raises(FrameSourceError, match="junk.mp4"):
+        open_frames(junk)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (empty / "notes.txt").write_text("no images here")
+    with pytest.raises(FrameSourceError, match="empty"):
+        open_frames(empty)
+    bad_png = tmp_path / "bad.png"
+    bad_png.write_bytes(b"not a png")
+    with pytest.raises(FrameSourceError, match="bad.png"):
+        open_frames(bad_png)
+    with pytest.raises(ValueError):
+        open_frames(np.zeros((3, 8, 8), np.float64))
+    with pytest.raises(FrameSourceError, match="fps"):
+        open_frames(np.zeros((3, 8, 8), np.uint8), fps=0)
+
+
+def test_image_folder_natural_order_depths_and_broken_files(tmp_path):
+    for i in (0, 1, 2, 3, 10, 11):
+        image = coded(i)
+        if i == 3:
+            grey16 = (image[..., 0].astype(np.uint16) * 257)
+            cv2.imwrite(str(tmp_path / f"frame_{i}.tif"), grey16)
+        elif i == 10:
+            (tmp_path / f"frame_{i}.JPG").write_bytes(b"broken")
+        else:
+            cv2.imwrite(str(tmp_path / f"frame_{i}.png"), image)
+    (tmp_path / "readme.txt").write_text("ignored")
+    source = open_frames(tmp_path)
+    frames = list(source)
+    assert len(source) == 6
+    assert [f.index for f in frames] == [0, 1, 2, 3, 5]
+    assert [code_of(f.image) for f in frames] == [0, 1, 2, 3, 11]
+    assert source.skipped == [4]
+    tif = frames[3].image
+    assert tif.dtype == np.uint8 and tif.ndim == 2 and tif.max() == 255
+    assert all(np.isnan(f.t_s) for f in frames)  # images carry no clock
+    timed = open_frames(tmp_path, fps=10.0)
+    np.testing.assert_allclose([f.t_s for f in timed], [0.0, 0.1, 0.2, 0.3, 0.5])
+
+
+def test_numpy_frames_grey_and_colour():
+    grey = np.stack([coded(i)[..., 0] for i in range(5)])
+    source = open_frames(grey, fps=50.0)
+    frames = list(source)
+    assert len(source) == 5 and [code_of(f.image) for f in frames] == list(range(5))
+    assert frames[4].t_s == pytest.approx(0.08)
+    colour = np.stack([coded(i) for i in range(3)])
+    assert [code_of(f.image) for f in open_frames(colour)] == [0, 1, 2]
+
+
+def test_progress_bar_only_on_a_terminal(monkeypatch):
+    frames = np.zeros((4, 8, 8), np.uint8)
+
+    class Terminal(io.StringIO):
+        def __init__(self, tty: bool):
+            super().__init__()
+            self.tty = tty
+
+        def isatty(self) -> bool:
+            return self.tty
+
+    for tty, expect in ((True, True), (False, False)):
+        err = Terminal(tty)
+        monkeypatch.setattr(sys, "stderr", err)
+        assert len(list(open_frames(frames, progress=True))) == 4
+        assert ("/4 " in err.getvalue()) is expect
+    err = Terminal(True)
+    monkeypatch.setattr(sys, "stderr", err)
+    list(open_frames(frames, progress=False))
+    assert err.getvalue() == ""

@@ -1,0 +1,271 @@
+"""Frame sources: video files, folders of images and numpy arrays behind one iterator.
+
+Every source yields :class:`Frame` objects numbered from 0 with a time ``t_s`` in seconds
+(DESIGN section 4): for a video the frame's presentation timestamp from the container, the first
+frame at 0; ``index / fps`` when the caller gives ``fps``; NaN for images and arrays without
+``fps`` (they carry no clock).
+
+Video timestamps. OpenCV's ``CAP_PROP_POS_MSEC`` is a property of the decoder's position, not of
+the frame, and differs between OpenCV builds and containers (older builds repeat the first
+frame's stamp; seeks land on a nearby key frame, not on the requested one). So the container's
+timestamps are read once, from the demuxer alone (OpenCV's raw-packet mode, no decoding), sorted
+into presentation order; each decoded frame is then matched to that list by its reported stamp,
+which only has to be near the right one. The same matching numbers the frames that fail to
+decode (``FrameSource.skipped``) and makes seeks exact.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import sys
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+__all__ = ["Frame", "FrameSource", "FrameSourceError", "open_frames", "IMAGE_SUFFIXES"]
+
+IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".jpg", ".jpeg")
+
+
+class FrameSourceError(ValueError):
+    """A missing or unreadable frame source; the message names the file or folder."""
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One frame: ``index`` from 0, ``t_s`` in seconds, ``image`` BGR (h, w, 3) or grey (h, w)
+    uint8."""
+
+    index: int
+    t_s: float
+    image: np.ndarray
+
+
+def _natural_key(name: str) -> list:
+    return [int(tok) if tok.isdigit() else tok.lower() for tok in re.split(r"(\d+)", name)]
+
+
+def _progress(iterable, *, total: int | None, enabled: bool, desc: str):
+    """Wrap ``iterable`` in tqdm when asked for and stderr is a terminal."""
+    if not (enabled and sys.stderr.isatty()):
+        return iterable
+    from tqdm import tqdm
+
+    return tqdm(iterable, total=total, desc=desc, unit="frame", leave=False)
+
+
+class FrameSource:
+    """Iterable over the frames of one source; iterate as often as you like.
+
+    ``len()`` is the number of frames in the source (decodable or not), ``skipped`` the numbers
+    of the frames that failed to decode in the latest iteration, ``fps`` the nominal rate (the
+    caller's, else the container's, else None), ``times_s`` the time of every frame (n,).
+    """
+
+    def __init__(self, name: str, n_frames: int, times_s: np.ndarray, fps: float | None,
+                 progress: bool):
+        self.name = name
+        self.fps = fps
+        self.times_s = times_s
+        self.skipped: list[int] = []
+        self._n = n_frames
+        self._progress = progress
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __iter__(self) -> Iterator[Frame]:
+        return self.iter_range()
+
+    def iter_range(self, start: int = 0, stop: int | None = None) -> Iterator[Frame]:
+        """Frames ``start <= index < stop`` (all to the end when ``stop`` is None)."""
+        stop = self._n if stop is None else min(stop, self._n)
+        start = max(0, start)
+        self.skipped = []
+        frames = self._frames(start, stop)
+        seen = start
+        for frame in _progress(frames, total=stop - start, enabled=self._progress,
+                               desc=Path(self.name).name):
+            self.skipped.extend(range(seen, frame.index))
+            seen = frame.index + 1
+            yield frame
+        self.skipped.extend(range(seen, stop))
+
+    def read(self, index: int) -> Frame:
+        """The one frame ``index``; FrameSourceError when it is out of range or undecodable."""
+        if not 0 <= index < self._n:
+            raise FrameSourceError(f"{self.name}: frame {index} out of range 0..{self._n - 1}")
+        for frame in self._frames(index, index + 1):
+            return frame
+        raise FrameSourceError(f"{self.name}: frame {index} could not be decoded")
+
+    def _frames(self, start: int, stop: int) -> Iterator[Frame]:
+        raise NotImplementedError
+
+
+class _ArrayFrames(FrameSource):
+    def __init__(self, array: np.ndarray, fps: float | None, progress: bool):
+        if array.dtype != np.uint8:
+            raise FrameSourceError(f"array of frames: dtype must be uint8, got {array.dtype}")
+        if array.ndim not in (3, 4) or (array.ndim == 4 and array.shape[3] != 3):
+            raise FrameSourceError(
+                f"array of frames: shape must be (n, h, w) or (n, h, w, 3), got {array.shape}")
+        if len(array) == 0:
+            raise FrameSourceError("array of frames: no frames")
+        n = len(array)
+        super().__init__("array", n, _clock(n, fps), fps, progress)
+        self._array = array
+
+    def _frames(self, start: int, stop: int) -> Iterator[Frame]:
+        for i in range(start, stop):
+            yield Frame(i, float(self.times_s[i]), self._array[i])
+
+
+class _ImageFrames(FrameSource):
+    def __init__(self, name: str, files: list[Path], fps: float | None, progress: bool):
+        super().__init__(name, len(files), _clock(len(files), fps), fps, progress)
+        self.files = files
+
+    def _frames(self, start: int, stop: int) -> Iterator[Frame]:
+        for i in range(start, stop):
+            # ANYCOLOR keeps grey images grey and scales 16-bit images to 8 bits
+            image = cv2.imread(str(self.files[i]), cv2.IMREAD_ANYCOLOR)
+            if image is None:
+                continue
+            if image.ndim == 3 and image.shape[2] == 4:
+                image = cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
+            yield Frame(i, float(self.times_s[i]), image)
+
+
+class _VideoFrames(FrameSource):
+    def __init__(self, path: Path, fps: float | None, progress: bool):
+        pts_ms = _packet_times_ms(path)
+        if pts_ms.size == 0:
+            raise FrameSourceError(f"{path}: no video frames could be read")
+        self._pts_ms = pts_ms
+        cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
+        container_fps = cap.get(cv2.CAP_PROP_FPS) if cap.isOpened() else 0.0
+        cap.release()
+        n = pts_ms.size
+        times = _clock(n, fps) if fps is not None else (pts_ms - pts_ms[0]) / 1000.0
+        nominal = fps if fps is not None else (container_fps if container_fps > 0 else None)
+        super().__init__(str(path), n, times, nominal, progress)
+        # a reported stamp identifies a frame when it is nearer to it than to its neighbours
+        gaps = np.diff(pts_ms)
+        half = np.full(n, np.inf)
+        if n > 1:
+            half[:-1] = gaps / 2
+            half[1:] = np.minimum(half[1:], gaps / 2)
+        self._tol_ms = np.maximum(half, 0.5)
+
+    def _match(self, msec: float, after: int) -> int:
+        """Frame number of a decoded frame whose decoder reports ``msec``; ``after`` + 1 when
+        the stamp identifies no frame beyond ``after`` (an unreliable stamp)."""
+        j = int(np.searchsorted(self._pts_ms, msec))
+        for k in (j - 1, j):
+            if after < k < self._n and abs(self._pts_ms[k] - msec) <= self._tol_ms[k]:
+                return k
+        return after + 1
+
+    def _open(self) -> cv2.VideoCapture:
+        cap = cv2.VideoCapture(str(self.name), cv2.CAP_FFMPEG)
+        if not cap.isOpened():
+            raise FrameSourceError(f"{self.name}: cannot be opened as a video")
+        return cap
+
+    def _seek(self, start: int) -> tuple[cv2.VideoCapture, int, np.ndarray | None]:
+        """A capture positioned at or before ``start``, the last frame number it read (-1 when
+        none) and, if that is ``start``, its image."""
+        cap = self._open()
+        target = start
+        while target > 0:
+            cap.set(cv2.CAP_PROP_POS_MSEC, float(self._pts_ms[target]))
+            ok, image = cap.read()
+            if ok:
+                k = self._match(cap.get(cv2.CAP_PROP_POS_MSEC), -1)
+                if k <= start:
+                    return cap, k, image if k == start else None
+            # landed past the frame (or on nothing): seek further back
+            target = max(0, target - max(1, start - target + 1) * 2)
+        # seeking towards the start is unreliable in some containers (MPEG-TS): reopen
+        cap.release()
+        return self._open(), -1, None
+
+    def _frames(self, start: int, stop: int) -> Iterator[Frame]:
+        cap, last, image = self._seek(start) if start > 0 else (self._open(), -1, None)
+        try:
+            if image is not None:
+                yield Frame(last, float(self.times_s[last]), image)
+            # a failed read consumes one frame; the end is near when reads fail past the count
+            failures = 0
+            while last < stop - 1 and failures <= self._n - last:
+                ok, image = cap.read()
+                if not ok:
+                    failures += 1
+                    continue
+                failures = 0
+                k = self._match(cap.get(cv2.CAP_PROP_POS_MSEC), last)
+                if k >= self._n:
+                    break
+                last = k
+                if start <= k < stop:
+                    yield Frame(k, float(self.times_s[k]), image)
+        finally:
+            cap.release()
+
+
+def _packet_times_ms(path: Path) -> np.ndarray:
+    """Presentation times (ms) of every video packet, sorted, read by demuxing alone."""
+    cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG, [cv2.CAP_PROP_FORMAT, -1])
+    if not cap.isOpened():
+        raise FrameSourceError(f"{path}: cannot be opened as a video")
+    try:
+        stamps = []
+        while cap.grab():
+            stamps.append(cap.get(cv2.CAP_PROP_POS_MSEC))
+    finally:
+        cap.release()
+    return np.unique(np.asarray(stamps, dtype=float))
+
+
+def _clock(n: int, fps: float | None) -> np.ndarray:
+    if fps is None:
+        return np.full(n, np.nan)
+    return np.arange(n) / float(fps)
+
+
+def open_frames(source: str | os.PathLike | np.ndarray, *, fps: float | None = None,
+                progress: bool = False) -> FrameSource:
+    """Open a video file, a folder of images (PNG, TIFF, JPEG, natural order) or an array.
+
+    source: path of a video or an image, a folder, or a uint8 array (n, h, w) or (n, h, w, 3).
+    fps: frames per second; when given ``t_s = index / fps`` instead of the container's times.
+    progress: show a tqdm bar over the frames when stderr is a terminal.
+    Raises FrameSourceError (a ValueError) naming the source when it is missing or unreadable.
+    """
+    if fps is not None and not (np.isfinite(fps) and fps > 0):
+        raise FrameSourceError(f"fps must be a positive number, got {fps!r}")
+    if isinstance(source, np.ndarray):
+        return _ArrayFrames(source, fps, progress)
+    path = Path(source)
+    if not path.exists():
+        raise FrameSourceError(f"{path}: no such file or folder")
+    if path.is_dir():
+        files = sorted((p for p in path.iterdir()
+                        if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES),
+                       key=lambda p: _natural_key(p.name))
+        if not files:
+            raise FrameSourceError(
+                f"{path}: folder holds no images ({', '.join(IMAGE_SUFFIXES)})")
+        return _ImageFrames(str(path), files, fps, progress)
+    if path.suffix.lower() in IMAGE_SUFFIXES:
+        if cv2.imread(str(path), cv2.IMREAD_ANYCOLOR) is None:
+            raise FrameSourceError(f"{path}: unreadable image")
+        return _ImageFrames(str(path), [path], fps, progress)
+    if not os.access(path, os.R_OK):
+        raise FrameSourceError(f"{path}: not readable")
+    return _VideoFrames(path, fps, progress)
