@@ -1,0 +1,333 @@
+"""The 1D chain of viscoelastic trusses with free ends (DESIGN section 2).
+
+    dU_i/dt = f(U_i) + L**2 (U_{i+1} - 2 U_i + U_{i-1}) - h_i,   U_0 = U_1, U_{N+1} = U_N
+
+integrated by an implicit (stiff) method with the exact tridiagonal Jacobian, sampled at the
+requested times, with the per-cell snap times (first downward crossing of a level) found by root
+finding on the integrator's own dense output of each step, not from the nearest sample.
+
+Methods (``method=``), all scipy solvers driven step by step here with the exact Jacobian:
+
+- ``"LSODA"`` (default): ODEPACK's variable-order BDF/Adams with automatic stiffness switching;
+  the steps and the banded (tridiagonal) LU run in Fortran, so the Python cost per step is one
+  right-hand side and a few array operations. Fastest in ``benchmarks/models.py`` for short and
+  long chains alike at the same front-speed error, and linear in ``n_cells``.
+- ``"BDF"``: scipy's Python BDF (orders 1-5) with a dense Jacobian for short chains and a
+  ``scipy.sparse`` tridiagonal one otherwise (sparse LU, linear in ``n_cells``).
+- ``"Radau"``: implicit Runge-Kutta of order 5, same Jacobians; most work per step, useful as an
+  independent check at tight tolerances.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import ArrayLike, NDArray
+from scipy.integrate import BDF, LSODA, Radau
+from scipy.integrate._ivp.bdf import BdfDenseOutput
+from scipy.integrate._ivp.lsoda import LsodaDenseOutput
+from scipy.integrate._ivp.radau import RadauDenseOutput
+
+from models.truss import check_beta, roots
+
+METHODS = {"LSODA": LSODA, "BDF": BDF, "Radau": Radau}
+DEFAULT_METHOD = "LSODA"
+_DENSE_JAC_MAX_CELLS = 100
+
+
+@dataclass
+class ChainSolution:
+    """Result of :func:`simulate_chain` (dimensionless time and displacement).
+
+    ``t`` (n_t,) sample times; ``u`` (n_t, n_cells) the state at them; ``crossing_times``
+    (n_cells,) first downward crossing of ``level`` per cell, NaN where the cell never crossed;
+    ``success`` / ``message`` from the integrator; ``nfev``, ``njev``, ``nlu`` its work counts.
+    """
+
+    t: NDArray[np.float64]
+    u: NDArray[np.float64]
+    crossing_times: NDArray[np.float64]
+    level: float
+    success: bool
+    message: str
+    nfev: int
+    njev: int
+    nlu: int
+    n_steps: int
+
+
+def _laplacian_coefficients(n: int) -> tuple[NDArray, NDArray]:
+    """(diagonal, off-diagonal) of the free-end discrete Laplacian."""
+    diag = np.full(n, -2.0)
+    diag[0] = diag[-1] = -1.0
+    if n == 1:
+        diag[0] = 0.0
+    return diag, np.ones(max(n - 1, 0))
+
+
+def chain_rhs(beta: float, L: float, bias: NDArray[np.float64]) -> Callable:
+    """``rhs(t, u)`` of the chain with per-cell bias ``bias`` (n_cells,)."""
+    c = float(L) ** 2
+    n = bias.shape[0]
+    shift = bias + 1.0
+    if n <= _DENSE_JAC_MAX_CELLS:
+        # short chains: one small matrix-vector product beats several slicing operations
+        lap_d, lap_o = _laplacian_coefficients(n)
+        a = c * (np.diag(lap_d) + np.diag(lap_o, 1) + np.diag(lap_o, -1)) + np.eye(n)
+
+        def rhs_small(_t: float, u: NDArray) -> NDArray:
+            return a @ u - beta * u * u * u - shift
+
+        return rhs_small
+
+    def rhs(_t: float, u: NDArray) -> NDArray:
+        d = np.diff(u)
+        d *= c
+        out = u - shift
+        out -= beta * u * u * u
+        out[:-1] += d
+        out[1:] -= d
+        return out
+
+    return rhs
+
+
+def chain_jacobian(beta: float, L: float, n: int, *, form: str) -> Callable:
+    """``jac(t, u)``: the tridiagonal Jacobian as ``form`` = "dense" (n, n), "sparse" (CSC) or
+    "banded" (3, n) with ``jac[i - j + 1, j] = df_i/du_j`` (LSODA's packed format)."""
+    c = float(L) ** 2
+    lap_d, lap_o = _laplacian_coefficients(n)
+    if form == "banded":
+        base = np.empty((3, n))
+        base[0], base[1], base[2] = c, c * lap_d, c
+
+        def jac_banded(_t: float, u: NDArray) -> NDArray:
+            m = base.copy()
+            m[1] += 1.0 - 3.0 * beta * u * u
+            return m
+
+        return jac_banded
+    if form == "dense":
+        base = c * (np.diag(lap_d) + np.diag(lap_o, 1) + np.diag(lap_o, -1))
+        idx = np.arange(n)
+
+        def jac_dense(_t: float, u: NDArray) -> NDArray:
+            m = base.copy()
+            m[idx, idx] += 1.0 - 3.0 * beta * u * u
+            return m
+
+        return jac_dense
+    if form != "sparse":
+        raise ValueError(f"chain_jacobian: form must be dense, sparse or banded, got {form!r}")
+    # CSC with a fixed pattern (column j holds rows j-1, j, j+1); only the diagonal changes.
+    rows, cols = [], []
+    for off in (-1, 0, 1):
+        j = np.arange(max(0, -off), n - max(0, off))
+        rows.append(j + off)
+        cols.append(j)
+    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    order = np.lexsort((rows, cols))
+    rows, cols = rows[order], cols[order]
+    base = np.where(rows == cols, c * lap_d[cols], c)
+    diag_pos = np.flatnonzero(rows == cols)
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=n))])
+
+    def jac_sparse(_t: float, u: NDArray) -> sp.csc_matrix:
+        data = base.copy()
+        data[diag_pos] += 1.0 - 3.0 * beta * u**2
+        return sp.csc_matrix((data, rows, indptr), shape=(n, n))
+
+    return jac_sparse
+
+
+def _component_evaluator(dense: object, idx: NDArray[np.intp]) -> Callable[[NDArray], NDArray]:
+    """``g(t)`` -> values of components ``idx[k]`` at times ``t[k]`` of one step's dense output.
+
+    Evaluates only the requested components (a long chain has thousands of cells but only a few
+    cross in one step). Reads the interpolants' polynomial coefficients (scipy's BDF and Radau
+    dense outputs); any other dense output falls back to evaluating every component.
+    """
+    if isinstance(dense, BdfDenseOutput):
+        d = dense.D[:, idx]
+        shift = dense.t_shift[:, None]
+        denom = dense.denom[:, None]
+
+        def bdf(t: NDArray) -> NDArray:
+            p = np.cumprod((t[None, :] - shift) / denom, axis=0)
+            return d[0] + np.sum(d[1:] * p, axis=0)
+
+        return bdf
+    if isinstance(dense, LsodaDenseOutput):
+        yh = dense.yh[idx]
+
+        def lsoda(t: NDArray) -> NDArray:
+            x = ((t - dense.t) / dense.h)[:, None] ** dense.p[None, :]
+            return np.sum(yh * x, axis=1)
+
+        return lsoda
+    if isinstance(dense, RadauDenseOutput):
+        q = dense.Q[idx]
+        y_old = dense.y_old[idx]
+        order = q.shape[1]
+
+        def radau(t: NDArray) -> NDArray:
+            x = (t - dense.t_old) / dense.h
+            p = np.cumprod(np.repeat(x[None, :], order, axis=0), axis=0)
+            return y_old + np.sum(q.T * p, axis=0)
+
+        return radau
+
+    def generic(t: NDArray) -> NDArray:  # pragma: no cover - only for other scipy solvers
+        return np.array([dense(tk)[i] for tk, i in zip(t, idx, strict=True)])
+
+    return generic
+
+
+def _crossing_in_step(
+    g: Callable[[NDArray], NDArray], t0: float, t1: float, y0: NDArray, y1: NDArray, level: float
+) -> NDArray[np.float64]:
+    """Times in [t0, t1] where each component's interpolant meets ``level`` (Illinois method).
+
+    ``y0 > level >= y1`` for every component; regula falsi with the Illinois modification keeps
+    the bracket and converges superlinearly; the tolerance is the rounding level of ``t``.
+    """
+    m = y0.shape[0]
+    a, b = np.full(m, t0), np.full(m, t1)
+    fa, fb = y0 - level, y1 - level
+    tol = 4e-16 * max(abs(t0), abs(t1), 1.0)
+    x = b.copy()
+    for _ in range(100):
+        with np.errstate(invalid="ignore", divide="ignore"):
+            x = np.where(fa != fb, b - fb * (b - a) / (fb - fa), 0.5 * (a + b))
+        x = np.clip(x, np.minimum(a, b), np.maximum(a, b))
+        fx = g(x) - level
+        keep_a = np.sign(fx) == np.sign(fb)
+        # x and b on one side: keep a and halve its value (Illinois), else b becomes the new a
+        a, fa = np.where(keep_a, a, b), np.where(keep_a, 0.5 * fa, fb)
+        b, fb = x, fx
+        if np.all((np.abs(b - a) <= tol) | (fx == 0.0)):
+            break
+    return x
+
+
+def simulate_chain(
+    beta: float,
+    L: float,
+    n_cells: int,
+    t_eval: ArrayLike,
+    *,
+    h: float | ArrayLike = 0.0,
+    touched: Sequence[int] | int = (1,),
+    u0: ArrayLike | None = None,
+    level: float | None = None,
+    rtol: float = 1e-8,
+    atol: float = 1e-10,
+    method: str | None = None,
+    max_step: float = np.inf,
+    progress: bool = False,
+) -> ChainSolution:
+    """Integrate the free-end chain and return samples and per-cell crossing times.
+
+    beta: in (0, 4/27). L: coupling (its square multiplies the Laplacian). n_cells: N >= 1.
+    t_eval: dimensionless sample times, ascending, >= 0 (the integration starts at 0).
+    h: bias on the touched cells (scalar, or one value per touched cell), subtracted from their
+    dU/dt. touched: 1-based cell numbers. u0: start state (n_cells,), default every cell at
+    ``u_up``. level: crossing level, default ``u_mid``; crossing times are the first downward
+    crossings of ``level`` (from above to at-or-below) per cell, root-found on the dense output.
+    rtol, atol: integrator tolerances. method: ``"LSODA"`` (default), ``"BDF"`` or ``"Radau"``
+(see the module docstring). progress: show a tqdm bar over simulated time.
+    """
+    beta = check_beta(beta)
+    n = int(n_cells)
+    if n < 1:
+        raise ValueError(f"simulate_chain: n_cells must be >= 1, got {n_cells!r}")
+    if not np.isfinite(L) or L < 0:
+        raise ValueError(f"simulate_chain: L must be finite and >= 0, got {L!r}")
+    name = DEFAULT_METHOD if method is None else method
+    if name not in METHODS:
+        raise ValueError(f"simulate_chain: method must be one of {sorted(METHODS)}, got {method!r}")
+    t_eval = np.atleast_1d(np.asarray(t_eval, dtype=float))
+    if t_eval.ndim != 1 or t_eval.size == 0 or not np.all(np.isfinite(t_eval)):
+        raise ValueError("simulate_chain: t_eval must be a non-empty 1D array of finite times")
+    if t_eval[0] < 0 or np.any(np.diff(t_eval) < 0):
+        raise ValueError("simulate_chain: t_eval must be ascending and start at or after 0")
+
+    touched_arr = np.atleast_1d(np.asarray(touched, dtype=int))
+    if touched_arr.size and (touched_arr.min() < 1 or touched_arr.max() > n):
+        raise ValueError(f"simulate_chain: touched cells must lie in 1..{n}, got {touched!r}")
+    bias = np.zeros(n)
+    np.add.at(bias, touched_arr - 1, np.broadcast_to(np.asarray(h, dtype=float),
+                                                      touched_arr.shape))
+
+    u_down, u_mid, u_up = roots(beta)
+    lev = u_mid if level is None else float(level)
+    y0 = np.full(n, u_up) if u0 is None else np.array(u0, dtype=float).reshape(-1)
+    if y0.shape != (n,) or not np.all(np.isfinite(y0)):
+        raise ValueError(f"simulate_chain: u0 must hold {n} finite values")
+
+    rhs = chain_rhs(beta, L, bias)
+    options: dict = {}
+    if name == "LSODA":
+        jac = chain_jacobian(beta, L, n, form="banded")
+        options = {"lband": 1, "uband": 1}
+    else:
+        jac = chain_jacobian(beta, L, n, form="sparse" if n > _DENSE_JAC_MAX_CELLS else "dense")
+    u_out = np.empty((t_eval.size, n))
+    crossing = np.full(n, np.nan)
+    above = y0 > lev
+    t_end = float(t_eval[-1])
+
+    k = int(np.searchsorted(t_eval, 0.0, side="right"))
+    u_out[:k] = y0
+    if t_end <= 0.0:
+        return ChainSolution(t_eval, u_out, crossing, lev, True, "no integration needed",
+                             0, 0, 0, 0)
+
+    solver = METHODS[name](rhs, 0.0, y0, t_end, rtol=rtol, atol=atol, jac=jac,
+                           max_step=max_step, **options)
+    bar = _progress_bar(progress, t_end)
+    n_steps = 0
+    message = "reached the last sample time"
+    y_prev = y0
+    while solver.status == "running":
+        t_prev = solver.t
+        msg = solver.step()
+        n_steps += 1
+        if solver.status == "failed":
+            message = f"{name} failed at t = {solver.t:.6g}: {msg}"
+            break
+        t_now, y_now = solver.t, solver.y
+        dense = None
+        j = int(np.searchsorted(t_eval, t_now, side="right"))
+        if j > k:
+            dense = solver.dense_output()
+            u_out[k:j] = dense(t_eval[k:j]).T
+            k = j
+        below = y_now <= lev
+        down = above & below
+        if down.any() and (new := np.flatnonzero(down & np.isnan(crossing))).size:
+            dense = dense or solver.dense_output()
+            g = _component_evaluator(dense, new)
+            crossing[new] = _crossing_in_step(g, t_prev, t_now, y_prev[new], y_now[new], lev)
+        above = ~below
+        y_prev = y_now.copy()
+        if bar is not None:
+            bar.update(t_now - bar.n)
+    if bar is not None:
+        bar.close()
+    success = solver.status == "finished"
+    if not success:
+        u_out[k:] = np.nan
+    return ChainSolution(t_eval, u_out, crossing, lev, success, message,
+                         solver.nfev, solver.njev, solver.nlu, n_steps)
+
+
+def _progress_bar(progress: bool, total: float):
+    if not progress:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc="chain", unit="t", disable=None)
