@@ -20,8 +20,10 @@ import numpy as np
 from ._stats import lag1_autocorrelation, nan_moving_mean, noise_sigma
 
 # Fraction of the full step (plateau to plateau) that the fit window spans on each side of the
-# level, and the fraction of the distance to the nearer plateau it may use at most. Tens to
-# hundreds of frames for a slow snap, where a cubic follows the curve well inside the noise.
+# level, and the fraction of the distance to the nearer plateau it may use at most: hundreds of
+# frames for a slow snap, where a quintic follows the (asymmetric) snap well inside the noise.
+# Measured on chain solutions (tau 6 s, 10 fps, strain noise 0.001): a band of 0.3 with degree 5
+# gives 0.34 frames RMS with a 0.13-frame bias; a cubic needs a band of 0.15 (0.40 frames RMS).
 _BAND_OF_STEP = 0.3
 _BAND_OF_PLATEAU = 0.6
 # Hysteresis: a crossing counts once the smoothed series is this many of its own noise levels
@@ -99,7 +101,7 @@ def _local_crossing(
 ) -> tuple[float, float, float, int] | None:
     """Zero of a least-squares polynomial through (t, z): (time, stderr, dz/dt, degree)."""
     n = t.size
-    degree = 3 if n >= 16 else 2 if n >= 8 else 1
+    degree = 5 if n >= 24 else 3 if n >= 16 else 2 if n >= 8 else 1
     t_c = 0.5 * (t[0] + t[-1])
     scale = max(0.5 * (t[-1] - t[0]), 1e-12)
     x = (t - t_c) / scale

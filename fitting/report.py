@@ -1,0 +1,174 @@
+"""Shared reporting for fits: {"value", "stderr"} dicts, fit warnings, derived stderr, text tables.
+
+Every fit in this package reports its quantities as DESIGN section 5 asks (`{"value": v,
+"stderr": s}`, None where it cannot be estimated) and warns about what a referee would flag:
+a correlation above 0.99 (the parameters are not separately determined), a parameter at a bound
+(its stderr is meaningless), a covariance that could not be estimated, a fit that did not
+converge.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable, Mapping
+
+import lmfit
+import numpy as np
+
+CORRELATION_LIMIT = 0.99
+# A parameter within this fraction of its bounded range (or of its magnitude, for a one-sided
+# bound) from a bound counts as sitting at that bound.
+BOUND_TOLERANCE = 1e-3
+
+
+def _finite_or_none(x: float | None) -> float | None:
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def quantity(value: float | None, stderr: float | None = None) -> dict[str, float | None]:
+    """`{"value": v, "stderr": s}` with NaN, inf and a missing value turned into None."""
+    v = _finite_or_none(value)
+    return {"value": v, "stderr": _finite_or_none(stderr) if v is not None else None}
+
+
+def param_quantities(
+    params: lmfit.Parameters, names: Iterable[str] | None = None
+) -> dict[str, dict[str, float | None]]:
+    """`quantity` of each named lmfit parameter (all when `names` is None); a fixed parameter
+    has stderr None."""
+    names = list(params) if names is None else list(names)
+    out = {}
+    for name in names:
+        p = params[name]
+        out[name] = quantity(p.value, p.stderr if p.vary else None)
+    return out
+
+
+def at_bound(param: lmfit.Parameter, tolerance: float = BOUND_TOLERANCE) -> str | None:
+    """'lower' or 'upper' when a varied parameter sits at that bound, else None."""
+    if not param.vary or param.value is None:
+        return None
+    lo, hi = param.min, param.max
+    span = hi - lo if np.isfinite(lo) and np.isfinite(hi) else None
+    for side, bound in (("lower", lo), ("upper", hi)):
+        if not np.isfinite(bound):
+            continue
+        scale = span if span is not None else max(abs(bound), abs(param.value), 1e-300)
+        if abs(param.value - bound) <= tolerance * scale:
+            return side
+    return None
+
+
+def fit_warnings(
+    result: lmfit.minimizer.MinimizerResult,
+    *,
+    correlation_limit: float = CORRELATION_LIMIT,
+    names: Mapping[str, str] | None = None,
+) -> list[str]:
+    """Warnings for an lmfit result: no convergence, covariance not estimated, parameters at a
+    bound, pairs of parameters correlated beyond `correlation_limit`. `names` maps parameter
+    names to the labels used in the messages (default: the names themselves)."""
+    label = (lambda n: names.get(n, n)) if names else (lambda n: n)
+    warnings: list[str] = []
+    if not result.success:
+        warnings.append(f"fit did not converge: {result.message}")
+    params = result.params
+    varied = [n for n in params if params[n].vary]
+    for n in varied:
+        side = at_bound(params[n])
+        if side is not None:
+            warnings.append(
+                f"{label(n)} = {params[n].value:.6g} sits at its {side} bound; its stderr is "
+                "not meaningful"
+            )
+    if not getattr(result, "errorbars", False) and varied:
+        warnings.append("covariance could not be estimated: stderr unavailable")
+        return warnings
+    done = set()
+    for n in varied:
+        for m, c in (params[n].correl or {}).items():
+            key = tuple(sorted((n, m)))
+            if key in done or c is None or not np.isfinite(c):
+                continue
+            done.add(key)
+            if abs(c) > correlation_limit:
+                warnings.append(
+                    f"corr({label(key[0])}, {label(key[1])}) = {c:+.4f}: these are not "
+                    "separately determined by the data"
+                )
+    return warnings
+
+
+def derived_stderr(
+    func: Callable[[Mapping[str, float]], float],
+    params: lmfit.Parameters,
+    covar: np.ndarray | None,
+    var_names: list[str],
+) -> tuple[float, float | None]:
+    """Value and delta-method stderr of `func(values)` (values: name -> float of `params`).
+
+    `covar` is lmfit's covariance of `var_names`; central differences with steps of 1e-4 of
+    each parameter's stderr (or of its magnitude when stderr is unknown) give the gradient.
+    """
+    values = {n: float(p.value) for n, p in params.items()}
+    f0 = float(func(values))
+    if covar is None or not np.all(np.isfinite(covar)) or not math.isfinite(f0):
+        return f0, None
+    grad = np.zeros(len(var_names))
+    for i, n in enumerate(var_names):
+        sd = math.sqrt(max(covar[i, i], 0.0))
+        h = 1e-4 * sd if sd > 0 else 1e-6 * max(abs(values[n]), 1e-8)
+        up = dict(values, **{n: values[n] + h})
+        dn = dict(values, **{n: values[n] - h})
+        grad[i] = (float(func(up)) - float(func(dn))) / (2.0 * h)
+    if not np.all(np.isfinite(grad)):
+        return f0, None
+    var = float(grad @ covar @ grad)
+    return f0, math.sqrt(var) if var >= 0 else None
+
+
+def information_criteria(chi2: float, n_data: int, n_params: int) -> tuple[float, float]:
+    """(AIC, BIC) in lmfit's convention: n ln(chi2 / n) + 2k and n ln(chi2 / n) + k ln n."""
+    n = max(int(n_data), 1)
+    base = n * math.log(max(chi2, 1e-300) / n)
+    return base + 2.0 * n_params, base + math.log(n) * n_params
+
+
+def format_value(value: float | None, stderr: float | None) -> str:
+    """'v +/- s (r %)' with the stderr's relative size; 'n/a' parts where unknown."""
+    if value is None:
+        return "n/a"
+    if stderr is None:
+        return f"{value:.6g} +/- n/a"
+    rel = f" ({100 * abs(stderr / value):.2g} %)" if value != 0 else ""
+    return f"{value:.6g} +/- {stderr:.2g}{rel}"
+
+
+def format_report(
+    title: str,
+    sections: Mapping[str, Mapping[str, dict[str, float | None] | float | int | str | None]],
+    warnings: Iterable[str],
+) -> str:
+    """A plain-text report: the title, one block per section (`{"value", "stderr"}` dicts or
+    plain entries), then the warnings."""
+    lines = [title, "=" * len(title)]
+    for head, entries in sections.items():
+        if not entries:
+            continue
+        lines.append(f"[{head}]")
+        width = max(len(k) for k in entries)
+        for key, entry in entries.items():
+            if isinstance(entry, dict):
+                text = format_value(entry.get("value"), entry.get("stderr"))
+            elif isinstance(entry, float):
+                text = f"{entry:.6g}"
+            else:
+                text = "n/a" if entry is None else str(entry)
+            lines.append(f"  {key:<{width}}  {text}")
+    warnings = list(warnings)
+    lines.append("[warnings]" if warnings else "[warnings] none")
+    lines.extend(f"  - {w}" for w in warnings)
+    return "\n".join(lines)
