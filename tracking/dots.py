@@ -1,0 +1,572 @@
+"""Dark round dots: detection at their own scale, sub-pixel centres, and the strip tracker.
+
+Detection (`locate_dots`) works on a background-normalised contrast image: the background is a
+morphological closing (the upper envelope of the grey levels, computed at reduced resolution),
+so illumination gradients and flicker divide out. Connected components of the thresholded
+contrast are kept when they look like the dot population: round (second-moment axis ratio),
+solid (area against the moment ellipse), not touching the image border (clamps, cut-off dots),
+of the common size and of comparable contrast. Without a diameter hint the scale comes from a
+first pass with a generous background kernel, then a second pass at the estimated scale.
+
+Sub-pixel centres (`refine_centres`) work on small patches around each dot, for every dot at
+once: a plane fitted robustly to the patch's border ring is the local background, and the
+centre is either the background-subtracted, intensity-weighted centroid under a soft circular
+window that follows the estimate ("centroid"), or a Gauss-Newton fit of a blurred disc on a
+plane ("fit"), or Parthasarathy's radial-symmetry centre ("radial"). Each returns a per-dot
+standard error from the image noise (measured on the border rings) propagated through the
+estimator. `benchmarks/tracking.py` compares them.
+
+`track_strip` runs the whole chain over a video: full-frame detection in the first frame, then
+windows around the predicted positions (tracking.link), with a full-frame search whenever a dot
+is lost.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import cv2
+import numpy as np
+import pandas as pd
+from scipy.special import erfc
+
+__all__ = [
+    "DotError",
+    "Centres",
+    "locate_dots",
+    "refine_centres",
+    "to_gray",
+    "track_strip",
+]
+
+METHODS = ("centroid", "fit", "radial")
+
+
+class DotError(ValueError):
+    """The dots of a frame do not match what the strip needs (message names the frame)."""
+
+
+def to_gray(image: np.ndarray) -> np.ndarray:
+    """Grey uint8 (h, w) view of a grey or BGR(A) frame."""
+    if image.ndim == 2:
+        return image if image.dtype == np.uint8 else np.clip(image, 0, 255).astype(np.uint8)
+    if image.ndim == 3 and image.shape[2] == 1:
+        return to_gray(image[:, :, 0])
+    code = cv2.COLOR_BGRA2GRAY if image.shape[2] == 4 else cv2.COLOR_BGR2GRAY
+    return cv2.cvtColor(np.ascontiguousarray(image, dtype=np.uint8), code)
+
+
+# ----------------------------------------------------------------------------------------------
+# detection
+
+
+def _background(gray: np.ndarray, kernel_px: float) -> np.ndarray:
+    """Upper envelope of the grey levels on the scale of ``kernel_px`` (float32, like gray)."""
+    h, w = gray.shape
+    # Closing with a disc several dots wide removes dots; at reduced resolution it is cheap.
+    f = max(1, int(kernel_px // 12))
+    small = gray if f == 1 else cv2.resize(gray, (max(1, w // f), max(1, h // f)),
+                                           interpolation=cv2.INTER_AREA)
+    k = max(3, int(round(kernel_px / f)) | 1)
+    se = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
+    bg = cv2.morphologyEx(small, cv2.MORPH_CLOSE, se).astype(np.float32)
+    bg = cv2.GaussianBlur(bg, (0, 0), k / 4)
+    if f > 1:
+        bg = cv2.resize(bg, (w, h), interpolation=cv2.INTER_LINEAR)
+    return bg
+
+
+def _contrast(gray: np.ndarray, kernel_px: float, smooth_px: float) -> np.ndarray:
+    """Relative darkness (bg - I) / bg, smoothed by a Gaussian of ``smooth_px``."""
+    bg = _background(gray, kernel_px)
+    c = (bg - gray.astype(np.float32)) / np.maximum(bg, 1.0)
+    return cv2.GaussianBlur(c, (0, 0), smooth_px)
+
+
+@dataclass
+class _Candidates:
+    x: np.ndarray  # pixel-level centres of the half-peak regions
+    y: np.ndarray
+    size: np.ndarray  # equivalent diameter of the half-peak region, px
+    peak: np.ndarray  # peak relative contrast (smoothed)
+    axis_ratio: np.ndarray
+    fill: np.ndarray  # area / area of the moment ellipse (1 for a filled ellipse)
+    border: np.ndarray  # touches the image border
+
+
+def _candidates(c: np.ndarray, min_contrast: float) -> _Candidates:
+    """Connected dark regions of the contrast image and their shape statistics."""
+    sub = c[::4, ::4]
+    med = float(np.median(sub))
+    noise = 1.4826 * float(np.median(np.abs(sub - med)))
+    thr = max(med + 5.0 * noise, min_contrast)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats((c > thr).astype(np.uint8), 8,
+                                                           cv2.CV_32S)
+    empty = np.zeros(0)
+    if n <= 1:
+        return _Candidates(empty, empty, empty, empty, empty, empty, empty.astype(bool))
+    yy, xx = np.nonzero(labels)
+    lab = labels[yy, xx]
+    cv = c[yy, xx]
+    peak = np.zeros(n)
+    np.maximum.at(peak, lab, cv)
+    # The half-peak region has the dot's own size whatever the threshold and the blur.
+    keep = cv > 0.5 * peak[lab]
+    yy, xx, lab = yy[keep].astype(float), xx[keep].astype(float), lab[keep]
+    area = np.bincount(lab, minlength=n).astype(float)
+    ok = area >= 3
+    a = np.where(ok, area, 1.0)
+    mx = np.bincount(lab, xx, n) / a
+    my = np.bincount(lab, yy, n) / a
+    # +1/12: a pixel is a unit square, not a point
+    sxx = np.bincount(lab, xx * xx, n) / a - mx**2 + 1 / 12
+    syy = np.bincount(lab, yy * yy, n) / a - my**2 + 1 / 12
+    sxy = np.bincount(lab, xx * yy, n) / a - mx * my
+    tr, det = sxx + syy, np.maximum(sxx * syy - sxy**2, 1e-12)
+    disc = np.sqrt(np.maximum(tr**2 / 4 - det, 0.0))
+    l1, l2 = tr / 2 + disc, np.maximum(tr / 2 - disc, 1e-6)
+    fill = area / (4 * np.pi * np.sqrt(det))
+    x0, y0, bw, bh = (stats[:, i] for i in range(4))
+    h, w = c.shape
+    border = (x0 == 0) | (y0 == 0) | (x0 + bw >= w) | (y0 + bh >= h)
+    sel = np.flatnonzero(ok)
+    sel = sel[sel > 0]
+    return _Candidates(mx[sel], my[sel], 2 * np.sqrt(area[sel] / np.pi), peak[sel],
+                       np.sqrt(l1[sel] / l2[sel]), fill[sel], border[sel])
+
+
+def _select(cand: _Candidates, diameter_px: float | None, max_axis_ratio: float,
+            min_fill: float) -> tuple[np.ndarray, float]:
+    """Indices of the candidates that are dots, and the dots' common diameter."""
+    shape_ok = (cand.axis_ratio <= max_axis_ratio) & (cand.fill >= min_fill) & ~cand.border
+    shape_ok &= cand.size >= 2.5
+    idx = np.flatnonzero(shape_ok)
+    if idx.size == 0:
+        return idx, float(diameter_px or np.nan)
+    if diameter_px is None:
+        # Contrast-weighted median: dots outweigh specks of texture or dust.
+        s, wgt = cand.size[idx], cand.peak[idx] * cand.size[idx] ** 2
+        o = np.argsort(s)
+        cw = np.cumsum(wgt[o])
+        d = float(s[o][np.searchsorted(cw, 0.5 * cw[-1])])
+    else:
+        d = float(diameter_px)
+    idx = idx[(cand.size[idx] > 0.6 * d) & (cand.size[idx] < 1.6 * d)]
+    if idx.size:
+        idx = idx[cand.peak[idx] >= 0.35 * np.median(cand.peak[idx])]
+    if diameter_px is None and idx.size:
+        d = float(np.median(cand.size[idx]))
+    return idx, d
+
+
+def _detect(gray: np.ndarray, diameter_px: float | None, *, min_contrast: float,
+            max_axis_ratio: float, min_fill: float) -> tuple[_Candidates, np.ndarray, float]:
+    if diameter_px is None:
+        # First pass at a generous scale only to learn the dots' diameter.
+        kernel = max(24.0, min(gray.shape) / 6)
+        cand = _candidates(_contrast(gray, kernel, 1.0), min_contrast)
+        _, d = _select(cand, None, max_axis_ratio, min_fill)
+        if not np.isfinite(d):
+            return cand, np.zeros(0, int), d
+    else:
+        d = float(diameter_px)
+    cand = _candidates(_contrast(gray, 4.0 * d + 4.0, max(0.8, d / 10)), min_contrast)
+    idx, d2 = _select(cand, d, max_axis_ratio, min_fill)
+    return cand, idx, (d if diameter_px is not None else d2)
+
+
+def locate_dots(image: np.ndarray, *, diameter_px: float | None = None,
+                method: str = "centroid", min_contrast: float = 0.04,
+                max_axis_ratio: float = 2.2, min_fill: float = 0.8) -> pd.DataFrame:
+    """Find the dark round dots of one frame.
+
+    image: grey or BGR uint8 (h, w[, 3]). diameter_px: optional hint of the dots' diameter
+    (otherwise estimated from the frame). method: sub-pixel centre estimator, one of
+    "centroid", "fit", "radial". min_contrast: least relative darkness (bg - I) / bg of a dot;
+    max_axis_ratio and min_fill: shape limits (slits are long, clamps and blots are irregular).
+
+    Returns one row per dot: x, y (px, pixel centres at integers), x_err, y_err (px, standard
+    errors), mass (integrated darkness, grey levels px^2), size (diameter px at half darkness),
+    contrast (peak relative darkness), axis_ratio, fill. The frame attribute
+    ``attrs["diameter_px"]`` holds the estimated common diameter.
+    """
+    _check_method(method)
+    gray = to_gray(image)
+    cand, idx, d = _detect(gray, diameter_px, min_contrast=min_contrast,
+                           max_axis_ratio=max_axis_ratio, min_fill=min_fill)
+    cols = ["x", "y", "x_err", "y_err", "mass", "size", "contrast", "axis_ratio", "fill"]
+    if idx.size == 0:
+        out = pd.DataFrame({k: np.zeros(0) for k in cols})
+        out.attrs["diameter_px"] = d
+        return out
+    cen = refine_centres(gray, np.column_stack([cand.x[idx], cand.y[idx]]), d, method=method)
+    out = pd.DataFrame({
+        "x": cen.x, "y": cen.y, "x_err": cen.x_err, "y_err": cen.y_err, "mass": cen.mass,
+        "size": cand.size[idx], "contrast": cand.peak[idx],
+        "axis_ratio": cand.axis_ratio[idx], "fill": cand.fill[idx],
+    })
+    out.attrs["diameter_px"] = d
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# sub-pixel centres
+
+
+@dataclass
+class Centres:
+    """Sub-pixel centres of n dots (arrays of shape (n,); px and grey levels)."""
+
+    x: np.ndarray
+    y: np.ndarray
+    x_err: np.ndarray  # standard errors from the image noise
+    y_err: np.ndarray
+    mass: np.ndarray  # integrated darkness inside the window, grey levels px^2
+    contrast: np.ndarray  # mean darkness inside the dot's disc over the local background
+    radius: np.ndarray  # sqrt(2 <r^2>) of the darkness: the disc radius for a sharp disc
+    noise: np.ndarray  # grey-level noise measured on each patch's border ring
+    offset: np.ndarray  # distance of the centre from the patch centre, px
+
+
+def _check_method(method: str) -> None:
+    if method not in METHODS:
+        raise ValueError(f"unknown centre method {method!r}; choose one of {', '.join(METHODS)}")
+
+
+class _Patches:
+    """Square patches of side 2 hw + 1 around integer centres, with their ring background."""
+
+    def __init__(self, gray: np.ndarray, xy: np.ndarray, diameter_px: float):
+        r = 0.5 * float(diameter_px)
+        self.r_disc = r
+        self.r_in = 1.25 * r + 2.0  # the window holds the blurred dot
+        self.hw = hw = int(math.ceil(self.r_in + max(3.0, 0.4 * r)))
+        self.o = o = np.arange(-hw, hw + 1, dtype=np.float64)
+        self.ox, self.oy = o[None, :], o[:, None]
+        h, w = gray.shape
+        self.ix = np.rint(xy[:, 0]).astype(int)
+        self.iy = np.rint(xy[:, 1]).astype(int)
+        rows = np.clip(self.iy[:, None] + np.arange(-hw, hw + 1), 0, h - 1)
+        cols = np.clip(self.ix[:, None] + np.arange(-hw, hw + 1), 0, w - 1)
+        self.img = gray[rows[:, :, None], cols[:, None, :]].astype(np.float64)  # (n, P, P)
+        self.inside = ((self.iy - hw >= 0) & (self.iy + hw < h)
+                       & (self.ix - hw >= 0) & (self.ix + hw < w))
+        self.ring = np.hypot(self.ox, self.oy) >= self.r_in
+        self._fit_background()
+
+    def _fit_background(self) -> None:
+        """Robust plane on the border ring: local background under illumination gradients."""
+        ring = self.ring
+        ox, oy = np.broadcast_to(self.ox, ring.shape)[ring], np.broadcast_to(self.oy,
+                                                                              ring.shape)[ring]
+        A = np.column_stack([np.ones_like(ox), ox, oy])  # (m, 3)
+        AA = (A[:, :, None] * A[:, None, :]).reshape(-1, 9)  # (m, 9) outer products
+        v = self.img[:, ring]  # (n, m)
+        coef = v @ np.linalg.pinv(A).T
+        res = v - coef @ A.T
+        mad = 1.4826 * np.median(np.abs(res), axis=1, keepdims=True) + 1e-3
+        # A neighbouring dot or a slit in the ring is dark: leave it out of the plane.
+        wgt = (np.abs(res) < 3.0 * mad).astype(np.float64)
+        N = (wgt @ AA).reshape(-1, 3, 3) + 1e-9 * np.eye(3)
+        coef = np.linalg.solve(N, ((wgt * v) @ A)[..., None])[..., 0]
+        res = v - coef @ A.T
+        dof = np.maximum(wgt.sum(1) - 3, 1)
+        b0 = np.maximum(coef[:, 0], 1.0)
+        self.coef = coef
+        self.cov_unit = np.linalg.inv(N)  # (n, 3, 3): plane covariance / noise^2
+        bg = (coef[:, 0, None, None] + coef[:, 1, None, None] * self.ox
+              + coef[:, 2, None, None] * self.oy)
+        # Darkness relative to the local light, in grey levels at the patch centre: a dot's
+        # darkness is then even across it under an illumination gradient.
+        scale = b0[:, None, None] / np.maximum(bg, 1.0)
+        self.dark = (bg - self.img) * scale  # (n, P, P), dark dots positive
+        self.noise = np.sqrt((wgt * res**2).sum(1) / dof)  # grey levels
+
+
+def _centroid(p: _Patches, cx: np.ndarray, cy: np.ndarray, iters: int = 3):
+    """Windowed centroid of the background-subtracted darkness.
+
+    Returns cx, cy (offsets from the patch centre), their variances, the mass and the window.
+    """
+    D, o = p.dark, p.o
+    for _ in range(iters):
+        r = np.sqrt((o[None, None, :] - cx[:, None, None]) ** 2
+                    + (o[None, :, None] - cy[:, None, None]) ** 2)
+        m = np.clip(p.r_in + 0.5 - r, 0.0, 1.0)
+        W = m * D
+        col, row = W.sum(1), W.sum(2)  # (n, P): sums over rows, over columns
+        S = col.sum(1)
+        S = np.where(np.abs(S) > 1e-9, S, 1e-9)
+        cx, cy = col @ o / S, row @ o / S
+    dx, dy = o[None, :] - cx[:, None], o[None, :] - cy[:, None]  # (n, P)
+    m2 = m * m
+    s2 = p.noise**2
+    # Pixel noise straight through the weights, plus the error of the fitted plane's slopes.
+    vx = s2 * (m2.sum(1) * dx**2).sum(1) / S**2
+    vy = s2 * (m2.sum(2) * dy**2).sum(1) / S**2
+    gx = (m.sum(1) * dx * o).sum(1) / S
+    gy = (m.sum(2) * dy * o).sum(1) / S
+    vx += s2 * gx**2 * p.cov_unit[:, 1, 1]
+    vy += s2 * gy**2 * p.cov_unit[:, 2, 2]
+    return cx, cy, vx, vy, S, m
+
+
+def _disc_fit(p: _Patches, cx: np.ndarray, cy: np.ndarray, A0: np.ndarray, iters: int = 6):
+    """Gauss-Newton fit of a blurred disc (erfc edge) on a constant to the darkness.
+
+    Returns cx, cy and their variances (from the fit's Jacobian and residuals).
+    """
+    n = cx.size
+    use = np.hypot(p.ox, p.oy) <= p.hw + 0.5
+    ox = np.broadcast_to(p.ox, use.shape)[use]
+    oy = np.broadcast_to(p.oy, use.shape)[use]
+    z = p.dark[:, use]  # (n, m)
+    theta = np.column_stack([cx, cy, np.full(n, p.r_disc), np.maximum(A0, 1.0),
+                             np.full(n, 1.0), np.zeros(n)])  # x, y, R, A, s, c0
+    for _ in range(iters):
+        J, res = _disc_jacobian(theta, ox, oy, z)
+        JTJ = np.einsum("nmi,nmj->nij", J, J)
+        g = np.einsum("nmi,nm->ni", J, res)
+        diag = np.einsum("nii->ni", JTJ)
+        damp = 1e-3 * diag[:, :, None] * np.eye(6) + 1e-9 * np.eye(6)  # Levenberg
+        theta = theta + np.linalg.solve(JTJ + damp, g[..., None])[..., 0]
+        theta[:, 4] = np.clip(theta[:, 4], 0.2, 0.5 * p.hw)
+        theta[:, 2] = np.clip(theta[:, 2], 0.5, p.hw)
+    J, res = _disc_jacobian(theta, ox, oy, z)
+    JTJ = np.einsum("nmi,nmj->nij", J, J)
+    s2 = (res**2).sum(1) / max(z.shape[1] - 6, 1)
+    cov = np.linalg.inv(JTJ + 1e-9 * np.eye(6)) * s2[:, None, None]
+    return theta[:, 0], theta[:, 1], cov[:, 0, 0], cov[:, 1, 1]
+
+
+def _disc_jacobian(theta, ox, oy, z):
+    cx, cy, R, A, s, c0 = (theta[:, i, None] for i in range(6))
+    dx, dy = ox - cx, oy - cy
+    r = np.sqrt(dx**2 + dy**2 + 1e-6)
+    u = (r - R) / (math.sqrt(2.0) * s)
+    phi = 0.5 * erfc(u)
+    g = A * np.exp(-(u**2)) / math.sqrt(math.pi)  # -d model / d u
+    k = g / (math.sqrt(2.0) * s)
+    model = c0 + A * phi
+    J = np.stack([k * dx / r, k * dy / r, k, phi, g * u / s, np.ones_like(r)], axis=-1)
+    return J, z - model
+
+
+def _radial(p: _Patches, cx: np.ndarray, cy: np.ndarray):
+    """Radial-symmetry centre (Parthasarathy 2012) of the background-subtracted darkness."""
+    D = p.dark
+    # Gradients at the pixel corners from the two diagonal differences, then a 3x3 mean.
+    du = D[:, :-1, 1:] - D[:, 1:, :-1]  # along (1, -1)
+    dv = D[:, :-1, :-1] - D[:, 1:, 1:]  # along (-1, -1)
+    gx = _box3((du - dv) / 2)
+    gy = _box3(-(du + dv) / 2)
+    xm, ym = (p.ox[:, :-1] + 0.5)[None], (p.oy[:-1, :] + 0.5)[None]
+    g2 = gx**2 + gy**2
+    g = np.sqrt(np.where(g2 > 0, g2, 1e-24))
+    nx, ny = -gy / g, gx / g  # unit normals of the lines along the gradients
+    dist = np.hypot(xm - cx[:, None, None], ym - cy[:, None, None])
+    # Only the dot's own edge: nothing from the ring, where neighbours and slits may lie.
+    w = g2 / np.maximum(dist, 0.5) * (dist <= p.r_in)
+    a11, a12, a22 = ((w * a * b).sum((1, 2)) for a, b in ((nx, nx), (nx, ny), (ny, ny)))
+    c = nx * xm + ny * ym
+    b1, b2 = (w * nx * c).sum((1, 2)), (w * ny * c).sum((1, 2))
+    det = a11 * a22 - a12**2
+    det = np.where(np.abs(det) > 1e-12, det, 1e-12)
+    return (a22 * b1 - a12 * b2) / det, (a11 * b2 - a12 * b1) / det
+
+
+def _box3(a: np.ndarray) -> np.ndarray:
+    """3x3 mean over the last two axes (edges replicated) of a stack of images."""
+    pad = np.pad(a, ((0, 0), (1, 1), (1, 1)), mode="edge")
+    c = np.pad(pad.cumsum(1).cumsum(2), ((0, 0), (1, 0), (1, 0)))
+    return (c[:, 3:, 3:] - c[:, :-3, 3:] - c[:, 3:, :-3] + c[:, :-3, :-3]) / 9.0
+
+
+def refine_centres(gray: np.ndarray, xy: np.ndarray, diameter_px: float, *,
+                   method: str = "centroid") -> Centres:
+    """Sub-pixel centres of dark dots near ``xy`` (n, 2) px in a grey image.
+
+    Every dot is handled at once on patches of about 2.5 diameters. The background is a
+    robust plane on each patch's border ring; the centre estimator is ``method`` ("centroid",
+    "fit" or "radial", see the module docstring). Standard errors propagate the ring's
+    measured noise through the estimator (for "radial" the centroid's error is reported).
+    """
+    _check_method(method)
+    gray = to_gray(gray)
+    xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+    p = _Patches(gray, xy, diameter_px)
+    fx, fy = xy[:, 0] - p.ix, xy[:, 1] - p.iy
+    cx, cy, vx, vy, S, m = _centroid(p, fx, fy)
+    disc = np.clip(p.r_disc + 0.5 - np.hypot(p.ox - cx[:, None, None],
+                                              p.oy - cy[:, None, None]), 0.0, 1.0)
+    area = disc.sum((1, 2))
+    contrast = (disc * p.dark).sum((1, 2)) / area
+    if method == "fit":
+        cx, cy, vx, vy = _disc_fit(p, cx, cy, contrast)
+    elif method == "radial":
+        # No closed-form error propagation through the smoothed gradients: left unknown.
+        cx, cy = _radial(p, cx, cy)
+        vx = vy = np.full(cx.size, np.nan)
+    W = m * p.dark
+    r2 = ((W * ((p.ox - cx[:, None, None]) ** 2 + (p.oy - cy[:, None, None]) ** 2)).sum((1, 2))
+          / np.where(S > 1e-9, S, np.nan))
+    bad = ~p.inside | ~np.isfinite(cx) | ~np.isfinite(cy)
+    nan = np.where(bad, np.nan, 1.0)
+    return Centres(
+        x=(p.ix + cx) * nan, y=(p.iy + cy) * nan,
+        x_err=np.sqrt(np.maximum(vx, 0)) * nan, y_err=np.sqrt(np.maximum(vy, 0)) * nan,
+        mass=S, contrast=contrast / np.maximum(p.coef[:, 0], 1.0),
+        radius=np.sqrt(2 * np.maximum(r2, 0)), noise=p.noise, offset=np.hypot(cx, cy),
+    )
+
+# ----------------------------------------------------------------------------------------------
+# the strip tracker
+
+
+def _take(c: Centres, keep: np.ndarray, other: Centres, idx: np.ndarray) -> None:
+    """c[idx[keep]] = other[keep] for every field (in place)."""
+    for f in fields(Centres):
+        getattr(c, f.name)[idx[keep]] = getattr(other, f.name)[keep]
+
+
+def _nan_centres(n: int) -> Centres:
+    return Centres(*(np.full(n, np.nan) for _ in fields(Centres)))
+
+
+def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
+                diameter_px: float | None = None, progress: bool = False,
+                method: str = "centroid", window_search: bool = True, downscale: float = 1.0,
+                memory: int = 5, min_relative_contrast: float = 0.6,
+                fps: float | None = None) -> pd.DataFrame:
+    """Lateral strain per cell and frame from the strip's dark dots (DESIGN section 4).
+
+    frames: a FrameSource, an iterable of Frame, or anything tracking.frames.open_frames takes
+    (video path, image folder, array (n, h, w[, 3])). n_cells: cells on the strip, two dots
+    each. reference_frame: frame whose distances are d_ref. diameter_px: optional hint of the
+    dots' diameter (estimated from the first frame otherwise). method: centre estimator
+    ("centroid", "fit", "radial"). window_search: search small windows around the predicted
+    positions (a full-frame search only for lost dots); off, every frame is searched whole.
+    downscale: shrink frames by this factor first (speed against accuracy). memory: frames a
+    lost dot is extrapolated. min_relative_contrast: a dot whose darkness falls below this
+    fraction of its first-frame darkness counts as lost (hidden or partly covered).
+
+    Returns one row per frame and cell: frame, t_s, cell (1-based), strain, strain_stderr,
+    d_px (image px), found (both dots located), full_search (a full-frame search was needed),
+    contrast (the fainter dot's darkness relative to the first frame), noise (grey levels),
+    xa, ya, xb, yb (px). Where a dot is lost, strain, strain_stderr and d_px are NaN.
+    Raises DotError when the first frame does not show 2 n_cells dots in pairs, or a dot is
+    missing in the reference frame.
+    """
+    from tracking.frames import FrameSource, open_frames
+    from tracking.link import DotLinker, PairingError, assign_cells, cell_strain, match_nearest
+
+    _check_method(method)
+    if isinstance(frames, FrameSource) or not (
+            isinstance(frames, np.ndarray | str) or hasattr(frames, "__fspath__")):
+        src = frames
+    else:
+        src = open_frames(frames, fps=fps, progress=progress)
+    n_dots = 2 * n_cells
+    k = float(downscale)
+    rows_xy, rows_err, rows_c, rows_noise, rows_full, idx_f, t_f = [], [], [], [], [], [], []
+    linker = None
+    for fr in src:
+        g = to_gray(fr.image)
+        if k != 1.0:
+            g = cv2.resize(g, None, fx=1 / k, fy=1 / k, interpolation=cv2.INTER_AREA)
+        if linker is None:
+            det = locate_dots(g, diameter_px=None if diameter_px is None else diameter_px / k,
+                              method=method)
+            if len(det) != n_dots:
+                raise DotError(f"frame {fr.index}: found {len(det)} dots, expected {n_dots} "
+                               f"({n_cells} cells x 2)")
+            xy0 = det[["x", "y"]].to_numpy()
+            try:
+                pairs = assign_cells(xy0, n_cells)
+            except PairingError as exc:
+                raise DotError(f"frame {fr.index}: {exc}") from None
+            d = float(det.attrs["diameter_px"])
+            cen = refine_centres(g, xy0[pairs.ravel()], d, method=method)
+            ref_c, ref_r = cen.contrast.copy(), cen.radius.copy()
+            linker = DotLinker(np.column_stack([cen.x, cen.y]), fr.index, memory=memory)
+            full = True
+        else:
+            pred = linker.predict(fr.index)
+            cen = _nan_centres(n_dots)
+            if window_search:
+                cen = refine_centres(g, pred, d, method=method)
+                redo = np.flatnonzero(np.isfinite(cen.x) & (cen.offset > 0.15 * d))
+                if redo.size:  # the dot sits off its window: centre the window on it
+                    c2 = refine_centres(g, np.column_stack([cen.x[redo], cen.y[redo]]), d,
+                                        method=method)
+                    _take(cen, np.ones(redo.size, bool), c2, redo)
+            found = _plausible(cen, ref_c, ref_r, d, min_relative_contrast)
+            full = not found.all()
+            if full:
+                lost = np.flatnonzero(~found)
+                cand, sel, _ = _detect(g, d, min_contrast=0.04, max_axis_ratio=2.2,
+                                       min_fill=0.8)
+                cxy = np.column_stack([cand.x[sel], cand.y[sel]])
+                if found.any() and len(cxy):
+                    near = np.linalg.norm(cxy[:, None] - np.column_stack(
+                        [cen.x[found], cen.y[found]])[None], axis=2).min(1)
+                    cxy = cxy[near > linker.gate]
+                j = match_nearest(pred[lost], cxy, linker.gate)
+                hit = j >= 0
+                if hit.any():
+                    c2 = refine_centres(g, cxy[j[hit]], d, method=method)
+                    ok = _plausible(c2, ref_c[lost[hit]], ref_r[lost[hit]], d,
+                                    min_relative_contrast)
+                    _take(cen, ok, c2, lost[hit])
+                found = _plausible(cen, ref_c, ref_r, d, min_relative_contrast)
+            for f in fields(Centres):
+                getattr(cen, f.name)[~found] = np.nan
+            linker.update(fr.index, np.column_stack([cen.x, cen.y]), found)
+        rows_xy.append(np.column_stack([cen.x, cen.y]) * k)
+        rows_err.append(np.column_stack([cen.x_err, cen.y_err]) * k)
+        rows_c.append(cen.contrast / ref_c)
+        rows_noise.append(np.nanmedian(cen.noise) if np.isfinite(cen.noise).any() else np.nan)
+        rows_full.append(full)
+        idx_f.append(fr.index)
+        t_f.append(fr.t_s)
+    if linker is None:
+        raise DotError("no frame to track: the source is empty")
+    idx_f = np.asarray(idx_f)
+    where = np.flatnonzero(idx_f == reference_frame)
+    if where.size == 0:
+        raise DotError(f"frame {reference_frame}: the reference frame is not in the clip "
+                       f"(frames {idx_f[0]}..{idx_f[-1]} decoded)")
+    ref = int(where[0])
+    xy, err = np.stack(rows_xy), np.stack(rows_err)
+    if not np.isfinite(xy[ref]).all():
+        raise DotError(f"frame {reference_frame}: a dot is missing in the reference frame")
+    d_px, strain, stderr, scale = cell_strain(xy, err, np.arange(n_dots).reshape(n_cells, 2), ref)
+    n_t = len(idx_f)
+    con = np.stack(rows_c).reshape(n_t, n_cells, 2)
+    a, b = xy[:, 0::2], xy[:, 1::2]
+    out = pd.DataFrame({
+        "frame": np.repeat(idx_f, n_cells),
+        "t_s": np.repeat(np.asarray(t_f, float), n_cells),
+        "cell": np.tile(np.arange(1, n_cells + 1), n_t),
+        "strain": strain.ravel(), "strain_stderr": stderr.ravel(), "d_px": d_px.ravel(),
+        "found": np.isfinite(d_px).ravel(),
+        "full_search": np.repeat(np.asarray(rows_full), n_cells),
+        "contrast": np.nanmin(con, axis=2).ravel() if np.isfinite(con).any()
+        else np.full(n_t * n_cells, np.nan),
+        "noise": np.repeat(np.asarray(rows_noise), n_cells),
+        "xa": a[..., 0].ravel(), "ya": a[..., 1].ravel(),
+        "xb": b[..., 0].ravel(), "yb": b[..., 1].ravel(),
+    })
+    out.attrs.update(diameter_px=d * k, stderr_scale=scale, method=method)
+    return out
+
+
+def _plausible(c: Centres, ref_contrast: np.ndarray, ref_radius: np.ndarray, d: float,
+               min_relative_contrast: float) -> np.ndarray:
+    """A located dot is the tracked dot: dark enough, of its size, on its window's centre."""
+    with np.errstate(invalid="ignore"):
+        return (np.isfinite(c.x) & np.isfinite(c.y)
+                & (c.contrast >= min_relative_contrast * ref_contrast)
+                & (c.radius > 0.7 * ref_radius) & (c.radius < 1.4 * ref_radius)
+                & (c.offset <= 0.3 * d))

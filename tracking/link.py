@@ -1,0 +1,171 @@
+"""Dots to cells, frame-to-frame linking and lateral strain (DESIGN section 4).
+
+Cells and pairs come from the dot cloud of one frame: its principal axis is the strip's long
+axis; dots sorted along it pair up two by two, each pair's joining line roughly perpendicular
+to the axis. Cell 1 is the end nearest the image's left edge when the strip runs more
+horizontally than vertically, the end nearest the top edge otherwise; at exactly 45 degrees
+(|axis_x| = |axis_y| within 1e-9) the strip counts as horizontal, so cell 1 is the left end.
+
+Linking keeps one identity per dot for the whole clip (the strip carries a fixed number of
+dots): a constant-velocity prediction from the dot's last two sightings places the search
+window; a dot that is lost keeps its last velocity for up to ``memory`` frames, then stays put
+until it is found again. A detection is assigned to a lost dot only within a gate of 0.4 times
+the smallest distance between dots, so it can never be taken for a neighbour.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.signal import savgol_coeffs, savgol_filter
+
+__all__ = ["PairingError", "DotLinker", "assign_cells", "strip_axis", "cell_strain",
+           "match_nearest", "jitter_scale"]
+
+
+class PairingError(ValueError):
+    """The dot cloud cannot be split into cells of two dots across the strip's axis."""
+
+
+def strip_axis(xy: np.ndarray) -> np.ndarray:
+    """Unit vector (2,) of the dot cloud's principal axis, oriented towards higher cell numbers.
+
+    Horizontal strips (|u_x| >= |u_y|, ties included) point right (+x), vertical ones down (+y,
+    image rows grow downwards), so cell 1 is the left or the top end.
+    """
+    xy = np.asarray(xy, dtype=float)
+    c = xy - xy.mean(0)
+    w, v = np.linalg.eigh(c.T @ c)
+    u = v[:, np.argmax(w)]
+    horizontal = abs(u[1]) <= abs(u[0]) + 1e-9
+    if (horizontal and u[0] < 0) or (not horizontal and u[1] < 0):
+        u = -u
+    return u
+
+
+def assign_cells(xy: np.ndarray, n_cells: int, *, max_tilt_deg: float = 40.0) -> np.ndarray:
+    """Indices (n_cells, 2) into ``xy`` (2 n_cells, 2) of each cell's two dots, cell 1 first.
+
+    Raises PairingError when the count is wrong or a pair's joining line is tilted by more than
+    ``max_tilt_deg`` from the perpendicular of the axis.
+    """
+    xy = np.asarray(xy, dtype=float)
+    if xy.shape != (2 * n_cells, 2):
+        raise PairingError(f"{len(xy)} dots for {n_cells} cells (need {2 * n_cells})")
+    if n_cells == 1:
+        return np.array([[0, 1]])
+    u = strip_axis(xy)
+    s = (xy - xy.mean(0)) @ u
+    p = (xy - xy.mean(0)) @ np.array([-u[1], u[0]])
+    order = np.lexsort((p, s))
+    pairs = order.reshape(n_cells, 2)
+    ds = np.abs(s[pairs[:, 1]] - s[pairs[:, 0]])
+    dp = np.abs(p[pairs[:, 1]] - p[pairs[:, 0]])
+    tilt = np.degrees(np.arctan2(ds, dp))
+    if np.any(tilt > max_tilt_deg):
+        k = int(np.argmax(tilt)) + 1
+        raise PairingError(f"cell {k}: its two dots are joined at {tilt[k - 1]:.0f} deg from "
+                           f"the perpendicular of the strip axis (at most {max_tilt_deg:g})")
+    # Within a pair, the dot on the axis' left (negative p) first: a fixed, documented order.
+    flip = p[pairs[:, 0]] > p[pairs[:, 1]]
+    pairs[flip] = pairs[flip][:, ::-1]
+    return pairs
+
+
+def match_nearest(pred: np.ndarray, cand: np.ndarray, gate: float) -> np.ndarray:
+    """Greedy one-to-one assignment by increasing distance: index into ``cand`` per row of
+    ``pred`` (-1 where nothing lies within ``gate`` px)."""
+    out = np.full(len(pred), -1)
+    if len(pred) == 0 or len(cand) == 0:
+        return out
+    d = np.linalg.norm(pred[:, None, :] - cand[None, :, :], axis=2)
+    i, j = np.nonzero(d <= gate)
+    used_i, used_j = set(), set()
+    for k in np.argsort(d[i, j], kind="stable"):
+        if i[k] not in used_i and j[k] not in used_j:
+            out[i[k]] = j[k]
+            used_i.add(i[k])
+            used_j.add(j[k])
+    return out
+
+
+class DotLinker:
+    """Identity, last sighting and velocity of each of a fixed set of dots.
+
+    xy0: (n, 2) positions in the first frame (all found). memory: frames a lost dot keeps
+    moving at its last velocity.
+    """
+
+    def __init__(self, xy0: np.ndarray, frame0: int, *, memory: int = 5):
+        self.last = np.asarray(xy0, dtype=float).copy()
+        self.seen = np.full(len(self.last), frame0)
+        self.vel = np.zeros_like(self.last)
+        self.memory = memory
+        d = np.linalg.norm(self.last[:, None] - self.last[None], axis=2)
+        d[np.diag_indices_from(d)] = np.inf
+        self.gate = 0.4 * float(d.min()) if len(self.last) > 1 else np.inf
+
+    def predict(self, frame: int) -> np.ndarray:
+        """Predicted positions (n, 2) at ``frame``."""
+        gap = np.minimum(frame - self.seen, self.memory)[:, None]
+        return self.last + self.vel * gap
+
+    def update(self, frame: int, xy: np.ndarray, found: np.ndarray) -> None:
+        """Record the dots ``found`` (bool (n,)) at ``xy`` (n, 2) in ``frame``."""
+        gap = (frame - self.seen[found])[:, None]
+        self.vel[found] = (xy[found] - self.last[found]) / np.maximum(gap, 1)
+        self.last[found] = xy[found]
+        self.seen[found] = frame
+
+
+def jitter_scale(d: np.ndarray, var_d: np.ndarray, window: int = 21) -> float:
+    """Ratio (>= 1) of the observed scatter of d about its local trend to the predicted one.
+
+    d, var_d: (n_t, n_cells) distances and their predicted variances. The strain of a kink
+    moves slowly against the frame rate, so the residual of d about a local quadratic over
+    ``window`` frames (Savitzky-Golay) is noise. Compression (H.264) hides part of the sensor
+    noise from the image, and its inter-frame prediction makes the errors of neighbouring
+    frames alike; this ratio, a robust median over cells, puts what the image does not show
+    back. It never shrinks the prediction.
+    """
+    n_t = d.shape[0]
+    if n_t < 2 * window:
+        return 1.0
+    t = np.arange(n_t)
+    coef = savgol_coeffs(window, 2)
+    ratios = []
+    for j in range(d.shape[1]):
+        ok = np.isfinite(d[:, j])
+        if ok.sum() < 2 * window:
+            continue
+        filled = np.interp(t, t[ok], d[ok, j])  # gaps only bridge the trend, never the output
+        res = (filled - savgol_filter(filled, window, 2, mode="interp"))[ok]
+        obs = 1.4826 * np.median(np.abs(res - np.median(res))) / np.sqrt(1 - coef[window // 2])
+        pred = np.sqrt(np.median(var_d[ok, j]))
+        if pred > 0:
+            ratios.append(obs / pred)
+    return float(max(1.0, np.median(ratios))) if ratios else 1.0
+
+
+def cell_strain(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray, ref: int):
+    """Distances, strains and their standard errors per frame and cell.
+
+    xy, err: (n_t, n_dots, 2) positions and their standard errors (px, NaN where a dot was
+    lost); pairs: (n_cells, 2) dot indices; ref: row of the reference frame.
+    Returns d_px, strain, strain_stderr, each (n_t, n_cells), and the jitter_scale applied to
+    the errors. strain = d / d_ref - 1; its error combines the frame's and the reference
+    frame's centroid errors (exactly 0 in the reference frame, whose strain is 0 by
+    definition).
+    """
+    a, b = xy[:, pairs[:, 0]], xy[:, pairs[:, 1]]
+    sep = b - a
+    d = np.linalg.norm(sep, axis=2)
+    e = sep / d[..., None]
+    # Only the error along the joining line moves d.
+    var_d = ((e**2) * (err[:, pairs[:, 0]] ** 2 + err[:, pairs[:, 1]] ** 2)).sum(2)
+    scale = jitter_scale(d, var_d)
+    var_d *= scale**2
+    d_ref, var_ref = d[ref], var_d[ref]
+    strain = d / d_ref - 1.0
+    var = (var_d + (d / d_ref) ** 2 * var_ref) / d_ref**2
+    var[ref] = 0.0
+    return d, strain, np.sqrt(var), scale
