@@ -1,0 +1,541 @@
+"""Fit a strip's kymograph to the finite discrete chain (DESIGN sections 2, 4 and 5).
+
+Model (DESIGN section 2): every cell starts at ``u_up``, the touched cell carries the bias ``h``,
+
+    dU_i/dt_bar = f(U_i) + L**2 lap(U)_i - h [i == touched],   strain_i(t) = g (U_i(t / tau) - u_up)
+
+with free ends.  The fit is a weighted least-squares fit (lmfit, Levenberg-Marquardt) of every
+finite sample of the kymograph, residuals divided by the strain noise ``sigma``.  Starting values
+come from the data: the jump fixes ``g`` for a given ``beta``; the width of each cell's snap in
+cells (its duration times the measured kink speed) fixes ``L``; the measured kink speed against
+the model's speed fixes ``tau``; the delay of the first snap fixes ``h``.  ``beta`` enters only
+through the discreteness of the chain, the free ends and the onset, so the fit starts from a few
+values of ``beta`` (cheapest first) and keeps the first start whose chi-square is statistically
+acceptable.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import lmfit
+import numpy as np
+
+from models.chain import simulate_chain
+from models.fronts import nucleation_threshold
+from models.truss import roots
+
+from ._stats import nan_moving_mean, noise_sigma
+from .kink import fit_kink
+from .report import derived_stderr, fit_warnings, format_report, param_quantities, quantity
+
+BETA_MAX = 4.0 / 27.0
+_BETA_BOUNDS = (1e-3, BETA_MAX * (1.0 - 1e-4))
+_LEVELS = (0.2, 0.5, 0.8)  # fractions of the jump at which snap times are read off
+_ATANH_06 = math.atanh(0.6)
+_PARAM_NAMES = ("beta", "L", "tau_s", "h", "g")
+_COARSE = (1e-6, 1e-8)  # ODE tolerances for starting values only; the fit itself uses rtol <= 1e-8
+
+
+@dataclass
+class ChainFitResult:
+    """Outcome of :func:`fit_chain`.
+
+    ``params`` is the lmfit ``Parameters`` of the fit (None when the chain was not fitted, the
+    reason is then in ``warnings``).  Speeds are in mm/s, times in seconds, ``sigma`` in strain.
+    """
+
+    params: lmfit.Parameters | None
+    touched_cell: int
+    model_strain: np.ndarray | None
+    sigma: float
+    sigma_estimated: bool
+    kink_speed_mm_s: float | None = None
+    kink_speed_stderr_mm_s: float | None = None
+    measured_kink_speed_mm_s: float | None = None
+    aic: float | None = None
+    bic: float | None = None
+    line_aic: float | None = None
+    line_bic: float | None = None
+    redchi: float | None = None
+    line_redchi: float | None = None
+    preferred: str | None = None
+    explanation: str = ""
+    correlations: dict[tuple[str, str], float] = field(default_factory=dict)
+    success: bool = False
+    nfev: int = 0
+    n_starts: int = 0
+    n_points: int = 0
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def fitted(self) -> bool:
+        return self.params is not None
+
+    def values(self) -> dict[str, dict[str, float | None]]:
+        """``{"beta", "L", "tau_s", "h", "g"}`` each ``{"value", "stderr"}``; {} if not fitted."""
+        return {} if self.params is None else param_quantities(self.params, _PARAM_NAMES)
+
+    def report(self) -> str:
+        """Readable summary: parameters, kink speeds, model comparison, warnings."""
+        noise = f"{self.sigma:.3g}" + (" (estimated)" if self.sigma_estimated else "")
+        fit = {"touched cell": self.touched_cell, "sigma (strain)": noise}
+        if self.params is not None:
+            fit.update({"converged": str(self.success), "model evaluations": self.nfev,
+                        "beta starts": self.n_starts, "samples": self.n_points,
+                        "reduced chi-square": self.redchi})
+        strong = ", ".join(f"{a}-{b} {c:+.3f}" for (a, b), c in self.correlations.items()
+                           if abs(c) > 0.8)
+        speeds = {"fitted chain (mm/s)": quantity(self.kink_speed_mm_s,
+                                                  self.kink_speed_stderr_mm_s),
+                  "measured, half-jump crossings (mm/s)": self.measured_kink_speed_mm_s}
+        compare = {}
+        if self.preferred is not None:
+            compare = {"AIC chain / line": f"{self.aic:.1f} / {self.line_aic:.1f}",
+                       "BIC chain / line": f"{self.bic:.1f} / {self.line_bic:.1f}",
+                       "preferred": self.preferred, "why": self.explanation}
+        sections = {"fit": fit, "parameters": self.values(),
+                    "correlations above 0.8": {"pairs": strong} if strong else {},
+                    "kink speed": speeds, "chain against constant-speed line": compare}
+        return format_report("Chain fit (strip kymograph)", sections, self.warnings)
+
+    def __str__(self) -> str:
+        return self.report()
+
+
+@dataclass
+class _Data:
+    """The kymograph prepared once: samples used, mask, features read off the data."""
+
+    t: np.ndarray            # (n_t,) seconds from the first sample
+    y: np.ndarray            # (n_t, n_cells) strain with NaN
+    idx: np.ndarray          # frames used in the fit (subsampled)
+    mask: np.ndarray         # (len(idx), n_cells) finite samples among them
+    sigma: float
+    jump: float              # strain of the down plateau (sign included)
+    cross: np.ndarray        # (len(_LEVELS), n_cells) crossing times in s, NaN if never
+    touched: int             # 0-based
+    used: np.ndarray         # bool, the interior cells of the steady speed (DESIGN section 4)
+    speed: float | None      # measured kink speed in cells/s
+    width: float | None      # measured 20-80 % width of a snap in cells
+
+
+def fit_chain(
+    t_s: np.ndarray,
+    strain: np.ndarray,
+    *,
+    sigma: float | None = None,
+    touched_cell: int | None = None,
+    pitch_mm: float = 1.0,
+    stride: int = 1,
+    rtol: float = 1e-8,
+    atol: float = 1e-10,
+    beta_grid: tuple[float, ...] = (0.012, 0.025, 0.045, 0.07, 0.1, 0.13),
+    n_refine: int = 2,
+    n_fits: int = 1,
+    max_nfev: int = 400,
+    progress: bool = False,
+) -> ChainFitResult:
+    """Fit the kymograph ``strain`` (n_t, n_cells; NaN = masked) to the discrete chain.
+
+    ``t_s`` (n_t,) are frame times in seconds; the model starts (all cells up, bias on) at
+    ``t_s[0]``.  ``sigma`` is the strain noise per sample (estimated from the frame-to-frame
+    scatter when None, and said so in ``warnings``).  ``touched_cell`` is 1-based (default: the
+    first cell to snap).  ``pitch_mm`` converts cells to mm for the kink speeds.  ``stride`` fits
+    every stride-th frame only (cheaper, less precise); ``rtol`` and ``atol`` are the ODE
+    tolerances (rtol is capped at 1e-8).  ``beta_grid`` are the beta values at which starting values
+    are built; the ``n_refine`` best are refined on the snap times and the ``n_fits`` best of
+    those fitted (the lowest chi-square wins).  Never raises on hard data (nothing
+    snapped, a pinned strip, gaps): the result then says why in ``warnings``.
+    """
+    t_s = np.asarray(t_s, dtype=float)
+    y = np.asarray(strain, dtype=float)
+    if y.ndim != 2 or t_s.ndim != 1 or y.shape[0] != t_s.shape[0]:
+        raise ValueError(f"strain must be (n_t, n_cells) with n_t = len(t_s) = {t_s.shape}, "
+                         f"got {y.shape}")
+    if y.shape[1] < 2:
+        raise ValueError("the chain fit needs at least two cells")
+    if not np.all(np.diff(t_s) > 0):
+        raise ValueError("t_s must be strictly increasing")
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}")
+    rtol = min(rtol, 1e-8)
+    warnings: list[str] = []
+    data = _prepare(t_s, y, sigma, touched_cell, stride, warnings)
+    result = ChainFitResult(params=None, touched_cell=data.touched + 1, model_strain=None,
+                            sigma=data.sigma, sigma_estimated=sigma is None, warnings=warnings)
+    if data.speed is not None:
+        result.measured_kink_speed_mm_s = pitch_mm * data.speed
+    snapped = np.flatnonzero(np.isfinite(data.cross[1]))
+    if data.jump == 0.0 or snapped.size == 0:
+        warnings.append("no cell snapped (no strain jump above the noise): nothing to fit")
+        return result
+    if snapped.size < 3 or data.speed is None or data.width is None:
+        cells = ", ".join(str(c + 1) for c in snapped)
+        warnings.append(f"pinned strip: only cell(s) {cells} snapped, so there is no kink whose "
+                        "speed and width would fix L and tau; chain fit skipped")
+        return result
+
+    # beta is fixed only by the discreteness, the free ends and the onset, and chi-square has
+    # local minima along the valley in beta: rank a grid of starts (each matched to the kink
+    # speed, snap width and onset), refine the best few on the snap times, fit from the best
+    starts = [s for s in (_start_values(data, b) for b in beta_grid) if s is not None]
+    if not starts:
+        warnings.append("no starting values found: a chain with the measured kink speed and "
+                        "snap width does not propagate at any beta of the grid")
+        return result
+    scored = sorted(starts, key=lambda s: _chi2(data, s))[:n_refine]
+    refined = sorted((_prefit(data, s) for s in scored), key=lambda s: _chi2(data, s))
+    best = None
+    for start in refined[:n_fits]:
+        fit = _fit(data, start, rtol, atol, max_nfev)
+        if best is None or fit.chisqr < best.chisqr:
+            best = fit
+    result.n_starts = len(starts)
+    _finish(result, data, best, pitch_mm, rtol, atol, sigma is None)
+    return result
+
+
+# ---------------------------------------------------------------------------------------------
+# data features
+
+
+def first_crossings(t: np.ndarray, frac: np.ndarray, level: float) -> np.ndarray:
+    """First time each column of ``frac`` (n_t, n) reaches ``level``, by linear interpolation.
+
+    NaN for columns that never reach it (or whose neighbouring sample is NaN); a column already
+    at or above the level at the first sample crosses at ``t[0]``.
+    """
+    above = frac >= level
+    j = np.argmax(above, axis=0)
+    cols = np.arange(frac.shape[1])
+    jm = np.maximum(j - 1, 0)
+    f0, f1 = frac[jm, cols], frac[j, cols]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        w = np.where(j > 0, (level - f0) / (f1 - f0), 0.0)
+    out = t[jm] + np.clip(w, 0.0, 1.0) * (t[j] - t[jm])
+    out[~above.any(axis=0)] = np.nan
+    return out
+
+
+def _level_crossings(t: np.ndarray, frac: np.ndarray) -> np.ndarray:
+    """(len(_LEVELS), n) first crossing times of each level of the jump fraction."""
+    return np.array([first_crossings(t, frac, level) for level in _LEVELS])
+
+
+def _kink_speed_width(cross: np.ndarray, n: int) -> tuple[float | None, float | None, np.ndarray]:
+    """Steady speed (cells per time unit of ``cross``), 20-80 % snap width (cells), cells used.
+
+    The speed is fitting.kink's over the interior cells (DESIGN section 4), the width the median
+    over the same cells of the 20-80 % duration times that speed.
+    """
+    kink = fit_kink(np.arange(n, dtype=float), cross[1], n_cells=n)
+    if kink.speed_mm_s is None or not kink.speed_mm_s > 0:
+        return None, None, kink.used
+    widths = (cross[2] - cross[0])[kink.used]
+    widths = widths[np.isfinite(widths)]
+    width = float(np.median(widths)) * kink.speed_mm_s if widths.size else None
+    return float(kink.speed_mm_s), width, kink.used
+
+
+def _prepare(t_s, y, sigma, touched_cell, stride, warnings) -> _Data:
+    t = t_s - t_s[0]
+    n_t, n = y.shape
+    if sigma is None:
+        # one pooled series, NaN between cells so no second difference straddles two cells
+        sigma = noise_sigma(np.vstack([y, np.full((1, n), np.nan)]).T.ravel())
+        warnings.append(f"sigma not given: estimated {sigma:.3g} from the frame-to-frame "
+                        "scatter (median absolute second difference)")
+    if not (np.isfinite(sigma) and sigma > 0):
+        warnings.append("strain noise is zero or could not be estimated; using 1e-6")
+        sigma = 1e-6
+    sigma = float(sigma)
+    idx = np.arange(0, n_t, stride)
+    mask = np.isfinite(y[idx])
+    tail = y[-max(10, n_t // 20):]
+    final = np.zeros(n)
+    seen = np.isfinite(tail).any(axis=0)
+    final[seen] = np.nanmedian(tail[:, seen], axis=0)
+    big = int(np.argmax(np.abs(final)))
+    jump = 0.0
+    if abs(final[big]) > 8.0 * sigma:
+        sign = np.sign(final[big])
+        jump = float(np.median(final[sign * final >= 0.5 * abs(final[big])]))
+    cross = np.full((len(_LEVELS), n), np.nan)
+    if jump != 0.0:
+        # smooth until the fraction's noise is ~0.3 % of the jump: a snap is slow per frame
+        win = int(np.clip(math.ceil((sigma / abs(jump) / 0.003) ** 2), 1, max(1, n_t // 30)))
+        frac = np.column_stack([nan_moving_mean(y[:, j] / jump, win) for j in range(n)])
+        cross = _level_crossings(t, frac)
+    half = cross[1]
+    first = int(np.nanargmin(half)) if np.isfinite(half).any() else None
+    if touched_cell is None:
+        touched = 0 if first is None else first
+    else:
+        if not 1 <= touched_cell <= n:
+            raise ValueError(f"touched_cell must be in 1..{n}, got {touched_cell}")
+        touched = touched_cell - 1
+        if first is not None and first != touched:
+            warnings.append(f"touched cell {touched_cell} is not the first to snap "
+                            f"(cell {first + 1} is)")
+    speed, width, used = _kink_speed_width(cross, n)
+    return _Data(t=t, y=y, idx=idx, mask=mask, sigma=sigma, jump=jump, cross=cross,
+                 touched=touched, used=used, speed=speed, width=width)
+
+
+# ---------------------------------------------------------------------------------------------
+# model
+
+
+def _model_u(beta, L, h, n, touched, t_bar, rtol, atol):
+    """U (len(t_bar), n) of the chain, or None when the solver fails."""
+    t_eval = t_bar if t_bar[0] == 0.0 else np.concatenate(([0.0], t_bar))
+    try:
+        sol = simulate_chain(beta, L, n, t_eval, h=h, touched=(touched + 1,), rtol=rtol, atol=atol)
+    except (ValueError, ArithmeticError):
+        return None
+    if not sol.success or not np.all(np.isfinite(sol.u)):
+        return None
+    return sol.u if t_bar[0] == 0.0 else sol.u[1:]
+
+
+def _model_crossings(beta, L, h, n, touched, t_end, rtol=_COARSE[0], atol=_COARSE[1],
+                     n_out=1500):
+    """Model level crossings (len(_LEVELS), n) in time units, NaN where not before ``t_end``."""
+    u_down, _, u_up = roots(beta)
+    t_bar = np.linspace(0.0, t_end, n_out)
+    u = _model_u(beta, L, h, n, touched, t_bar, rtol, atol)
+    if u is None:
+        return None
+    return _level_crossings(t_bar, (u - u_up) / (u_down - u_up))
+
+
+def _start_values(data: _Data, beta: float) -> dict | None:
+    """Starting values at one beta from the jump, kink speed, snap width and onset.
+
+    g from the jump; L from the snap width in cells (continuum tanh front, then corrected by
+    the discrete model's own width); tau from the model's speed against the measured one; h by
+    bisection on the touched cell's snap time against the measured onset.
+    """
+    n = data.y.shape[1]
+    u_down, u_mid, u_up = roots(beta)
+    g = data.jump / (u_down - u_up)
+    # tanh front: 20-80 % width 2 atanh(0.6) / k in units of L, k = (u+ - u-) sqrt(beta/2) / 2
+    k = (u_up - u_down) * math.sqrt(beta / 2.0) / 2.0
+    L = max(0.2, data.width * k / (2.0 * _ATANH_06))
+    c = 3.0 * math.sqrt(beta / 2.0) * abs(u_mid)
+    nb = 1 if data.touched in (0, n - 1) else 2
+    ugrid = np.linspace(u_down, u_up, 200)
+    fmax = float(np.max(ugrid - beta * ugrid**3 - 1.0))
+    speed = None
+    for _ in range(6):
+        # a bias that surely snaps the touched cell: the interior speed and width, all this
+        # step needs, do not depend on it
+        h_big = fmax + nb * L * L * (u_up - u_down) + 1.0
+        cross = _model_crossings(beta, L, h_big, n, data.touched, 3.0 * n / (L * c) + 20.0)
+        if cross is None:
+            return None
+        speed, width, _ = _kink_speed_width(cross, n)
+        if speed is None or width is None:
+            speed = None
+            L *= 1.6  # pinned or too slow within the window: more coupling
+            continue
+        ratio = data.width / width
+        if abs(ratio - 1.0) < 0.03:
+            break
+        L *= float(np.clip(ratio, 0.5, 2.0))
+    if speed is None:
+        return None
+    tau = speed / data.speed
+    # bias: bisection in log(h - h_c) on the touched cell's half-jump time against the onset
+    t_on = data.cross[1, data.touched] / tau
+    h_c = nucleation_threshold(beta, L, n_cells=n, touched=data.touched + 1, tol=1e-4)
+    lo, hi = math.log(1e-4 * h_c), math.log(max(h_big - h_c, 1e-3 * h_c))
+    for _ in range(10):
+        mid = 0.5 * (lo + hi)
+        cross = _model_crossings(beta, L, h_c + math.exp(mid), n, data.touched, 2.0 * t_on + 2.0,
+                                 n_out=400)
+        if cross is None:
+            return None
+        if np.isfinite(cross[1, data.touched]) and cross[1, data.touched] < t_on:
+            hi = mid
+        else:
+            lo = mid
+    return {"beta": beta, "L": L, "tau_s": tau, "h": h_c + math.exp(hi), "g": g}
+
+
+def _prefit(data: _Data, start: dict) -> dict:
+    """Refine L, tau and h at fixed beta and g on the level-crossing times (a smooth problem)."""
+    n = data.y.shape[1]
+    t_end = data.t[-1]
+    dt = t_end / max(len(data.t) - 1, 1)
+    meas = data.cross
+    seen = np.isfinite(meas)
+
+    def resid(p):
+        v = p.valuesdict()
+        horizon = 1.3 * t_end / v["tau_s"]
+        cross = _model_crossings(start["beta"], v["L"], v["h"], n, data.touched, horizon)
+        if cross is None:
+            return np.full(seen.size, 1e3)
+        model = np.where(np.isfinite(cross), cross * v["tau_s"], 1.3 * t_end)
+        # a cell that never snapped in the data must not snap in the model within the record
+        r = np.where(seen, model - meas, np.maximum(t_end - model, 0.0))
+        return (r / dt).ravel()
+
+    p = lmfit.Parameters()
+    p.add("L", value=start["L"], min=1e-2)
+    p.add("tau_s", value=start["tau_s"], min=1e-6)
+    p.add("h", value=start["h"], min=0.0)
+    fit = lmfit.minimize(resid, p, method="leastsq", epsfcn=1e-6, max_nfev=60)
+    return dict(start, **{k: float(fit.params[k].value) for k in ("L", "tau_s", "h")})
+
+
+def chain_strain(t_s: np.ndarray, *, beta: float, L: float, tau_s: float, h: float, g: float,
+                 n_cells: int, touched_cell: int, rtol: float = 1e-8,
+                 atol: float = 1e-10) -> np.ndarray | None:
+    """The chain's kymograph ``g (U_i(t / tau_s) - u_up)`` at times ``t_s`` (s, from the start,
+    ascending): (n_t, n_cells), touched_cell 1-based; None when the solver fails."""
+    t_bar = np.asarray(t_s, dtype=float) / tau_s
+    u = _model_u(beta, L, h, int(n_cells), int(touched_cell) - 1, t_bar, rtol, atol)
+    return None if u is None else g * (u - roots(beta)[2])
+
+
+def _residual(params, data: _Data, rtol, atol):
+    y = data.y[data.idx]
+    model = chain_strain(data.t[data.idx], **params.valuesdict(), n_cells=y.shape[1],
+                         touched_cell=data.touched + 1, rtol=rtol, atol=atol)
+    if model is None:  # solver failure: a large but finite residual steers the fit away
+        model = np.zeros_like(y)
+    return ((model - y) / data.sigma)[data.mask]
+
+
+def _chi2(data: _Data, start: dict) -> float:
+    return float(np.sum(_residual(_params(start, data), data, *_COARSE) ** 2))
+
+
+def _params(start: dict, data: _Data) -> lmfit.Parameters:
+    # one-sided bounds only (besides beta's bistable range): lmfit maps a two-sided bound through
+    # a sine, whose slope vanishes near the ends, so a wide two-sided range would freeze a value
+    # lying near one end
+    p = lmfit.Parameters()
+    p.add("beta", value=float(np.clip(start["beta"], *_BETA_BOUNDS)), min=_BETA_BOUNDS[0],
+          max=_BETA_BOUNDS[1])
+    p.add("L", value=start["L"], min=0.0)
+    p.add("tau_s", value=start["tau_s"], min=0.0)
+    p.add("h", value=start["h"], min=0.0)
+    p.add("g", value=start["g"])
+    return p
+
+
+def _fit(data: _Data, start: dict, rtol, atol, max_nfev):
+    params = _params(start, data)
+    mini = lmfit.Minimizer(_residual, params, fcn_args=(data, rtol, atol))
+    # finite-difference steps well above the ODE's own error (rtol), else the Jacobian is noise
+    return mini.minimize(method="leastsq", epsfcn=1e-7, max_nfev=max_nfev)
+
+
+def _acceptable(fit, sigma_estimated: bool) -> bool:
+    """Chi-square consistent with the noise: within 5 sd of its expectation (10 if sigma was
+    estimated, which is itself uncertain by a few per cent)."""
+    nu = max(fit.nfree, 1)
+    slack = 10.0 if sigma_estimated else 5.0
+    return bool(fit.redchi <= 1.0 + slack * math.sqrt(2.0 / nu) + (0.05 if sigma_estimated else 0))
+
+
+# ---------------------------------------------------------------------------------------------
+# results
+
+
+def _line_model(params, data: _Data, t):
+    v = params.valuesdict()
+    dist = np.abs(np.arange(data.y.shape[1]) - data.touched)
+    arg = (t[:, None] - v["t0"] - dist[None, :] / v["v"]) / v["w"]
+    return v["J"] / (1.0 + np.exp(-np.clip(arg, -60, 60)))
+
+
+def _fit_line(data: _Data):
+    """Constant-speed kink line: each cell a logistic step at t0 + |cell - touched| / v."""
+    half = data.cross[1]
+    p = lmfit.Parameters()
+    p.add("J", value=data.jump)
+    p.add("t0", value=float(half[data.touched]) if np.isfinite(half[data.touched])
+          else float(np.nanmin(half)))
+    p.add("v", value=data.speed, min=1e-6 * data.speed)
+    p.add("w", value=max(data.width / data.speed / (2 * _ATANH_06), 1e-6), min=1e-9)
+    t = data.t[data.idx]
+    y = data.y[data.idx]
+
+    def resid(params):
+        return ((_line_model(params, data, t) - y) / data.sigma)[data.mask]
+
+    return lmfit.minimize(resid, p, method="leastsq"), resid
+
+
+def _model_speed(v: dict, data: _Data, rtol, atol) -> float:
+    """The model's steady kink speed in cells/s: fitting.kink on its half-jump crossing times,
+    root-found by the solver, over the interior cells (NaN when it has none)."""
+    n = data.y.shape[1]
+    u_down, _, u_up = roots(v["beta"])
+    t_bar = np.array([0.0, 2.0 * data.t[-1] / v["tau_s"]])
+    try:
+        sol = simulate_chain(v["beta"], v["L"], n, t_bar, h=v["h"], touched=(data.touched + 1,),
+                             level=u_up + _LEVELS[1] * (u_down - u_up), rtol=rtol, atol=atol)
+    except (ValueError, ArithmeticError):
+        return float("nan")
+    kink = fit_kink(np.arange(n, dtype=float), sol.crossing_times * v["tau_s"], n_cells=n)
+    return float("nan") if kink.speed_mm_s is None else float(kink.speed_mm_s)
+
+
+def _finish(result: ChainFitResult, data: _Data, fit, pitch_mm, rtol, atol, sigma_estimated):
+    w = result.warnings
+    n = data.y.shape[1]
+    result.params = fit.params
+    result.success = bool(fit.success)
+    result.nfev = int(fit.nfev)
+    result.redchi = float(fit.redchi)
+    result.n_points = int(fit.ndata)
+    result.aic, result.bic = float(fit.aic), float(fit.bic)
+    w.extend(fit_warnings(fit))
+    if not _acceptable(fit, sigma_estimated):
+        w.append(f"reduced chi-square {fit.redchi:.3f}: the chain does not explain the data "
+                 "to the noise level (or sigma is too small)")
+    names = list(fit.var_names)
+    covar = None if fit.covar is None else np.asarray(fit.covar)
+    for i, a in enumerate(names):
+        for b, c in (fit.params[a].correl or {}).items():
+            if names.index(b) > i:
+                result.correlations[(a, b)] = float(c)
+    v = fit.params.valuesdict()
+    result.model_strain = chain_strain(data.t, **v, n_cells=n, touched_cell=data.touched + 1,
+                                       rtol=rtol, atol=atol)
+    speed, stderr = derived_stderr(lambda p: pitch_mm * _model_speed(p, data, rtol, atol),
+                                   fit.params, covar, names)
+    if math.isfinite(speed):
+        result.kink_speed_mm_s, result.kink_speed_stderr_mm_s = speed, stderr
+    else:
+        w.append("the fitted chain has no steady kink over the interior cells: no fitted speed")
+    line, line_resid = _fit_line(data)
+    result.line_aic, result.line_bic = float(line.aic), float(line.bic)
+    result.line_redchi = float(line.redchi)
+    result.preferred = "chain" if result.bic <= result.line_bic else "line"
+    per_cell = np.zeros(n)
+    r = np.zeros(data.mask.shape)
+    r[data.mask] = line_resid(line.params)
+    per_cell = (r**2).sum(axis=0) / np.maximum(data.mask.sum(axis=0), 1)
+    worst = int(np.argmax(per_cell)) + 1
+    d_bic = result.line_bic - result.bic
+    if result.preferred == "chain":
+        result.explanation = (
+            f"BIC favours the chain by {d_bic:.1f}: reduced chi-square {result.redchi:.3f} "
+            f"against {result.line_redchi:.3f} for the constant-speed line, which misfits cell "
+            f"{worst} most (chi-square per sample {per_cell[worst - 1]:.2f}); the chain has the "
+            "creep before the first snap, the snap shape set by the coupling and the speed "
+            "change at the touched cell and the free ends")
+    else:
+        result.explanation = (
+            f"BIC favours the constant-speed line by {-d_bic:.1f} (reduced chi-square "
+            f"{result.line_redchi:.3f} against {result.redchi:.3f} for the chain): the data do "
+            "not resolve what the chain adds, so its parameters are weakly constrained")
+        w.append("the constant-speed kink line explains the data as well as the chain (BIC)")
