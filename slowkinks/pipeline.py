@@ -1,0 +1,472 @@
+"""The pipeline: video -> tracks.csv -> events.csv -> fit.json and plots (DESIGN section 5).
+
+Each stage reads the files of the one before, so a user can re-fit without re-tracking. Every
+file is written atomically (``slowkinks.io``); a stage that writes a new file removes the files
+derived from the old one (events, fit, plots), so a folder never mixes two runs.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from slowkinks.errors import InputError
+from slowkinks.io import atomic_write
+from slowkinks.scene import Scene
+
+log = logging.getLogger("slowkinks")
+
+TRACKS, EVENTS, FIT = "tracks.csv", "events.csv", "fit.json"
+PLOTS = {
+    "strip": ("kymograph.png", "strain.png", "snap_times.png"),
+    "cell": ("psi.png",),
+}
+TRACK_COLUMNS = {
+    "strip": ("frame", "t_s", "cell", "strain"),
+    "cell": ("frame", "t_s", "pair", "psi_deg"),
+}
+EVENT_COLUMNS = {
+    "strip": ("cell", "x_mm", "t_snap_s", "t_snap_stderr_s"),
+    "cell": ("pair", "t_snap_s", "t_snap_stderr_s"),
+}
+# (label column, value column, its stderr column) of each kind's tracks
+_SERIES = {
+    "strip": ("cell", "strain", "strain_stderr"),
+    "cell": ("pair", "psi_deg", "psi_stderr_deg"),
+}
+DEMO_SCENE = "strip12.toml"
+
+
+# --- file handling ----------------------------------------------------------------------------
+
+
+def _write_csv(path: Path, frame: pd.DataFrame) -> None:
+    with atomic_write(path, newline="") as fh:
+        frame.to_csv(fh, index=False, na_rep="", float_format="%.9g")
+
+
+def _remove_derived(out: Path, stage: str, kind: str) -> None:
+    """Remove the outputs computed from the previous version of ``stage``'s file."""
+    derived = {"track": (EVENTS, FIT, *PLOTS[kind]), "events": (FIT, *PLOTS[kind])}[stage]
+    for name in derived:
+        (out / name).unlink(missing_ok=True)
+
+
+def _read_csv(path: Path, columns: Sequence[str], stage: str) -> pd.DataFrame:
+    if not path.is_file():
+        raise InputError(f"{path}: not found (run `slowkinks {stage}` first)")
+    try:
+        frame = pd.read_csv(path)
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: not a readable CSV file ({exc})") from None
+    missing = [c for c in columns if c not in frame.columns]
+    if missing:
+        raise InputError(
+            f"{path}: column {missing[0]!r} missing (expected {', '.join(columns)}; "
+            "was it made with a scene of another kind?)"
+        )
+    for column in columns:
+        if not pd.api.types.is_numeric_dtype(frame[column]):
+            raise InputError(f"{path}: column {column!r} holds non-numbers")
+    return frame
+
+
+@dataclass(frozen=True)
+class Series:
+    """Tracks in wide form: ``t_s`` (n_t,), ``frames`` (n_t,), ``labels`` (n,) cell or pair
+    numbers, ``values`` (n_t, n) strain or psi (NaN where missing), ``stderr`` (n_t, n) or None.
+    """
+
+    t_s: np.ndarray
+    frames: np.ndarray
+    labels: np.ndarray
+    values: np.ndarray
+    stderr: np.ndarray | None
+
+
+def read_tracks(out: Path, scene: Scene) -> Series:
+    """``out/tracks.csv`` in wide form, checked against the scene (kind, cells or pairs)."""
+    path = out / TRACKS
+    label, value, err = _SERIES[scene.kind]
+    tracks = _read_csv(path, TRACK_COLUMNS[scene.kind], "track")
+    if tracks.empty:
+        raise InputError(f"{path}: no rows")
+    expected = (
+        np.arange(1, scene.strip.cells + 1)
+        if scene.kind == "strip"
+        else np.arange(1, len(scene.cell.pairs) + 1)
+    )
+    labels = np.sort(tracks[label].dropna().unique()).astype(int)
+    if not np.array_equal(labels, expected):
+        raise InputError(
+            f"{path}: {label}s {labels.tolist()} do not match the scene {scene.path} "
+            f"({label}s 1..{len(expected)})"
+        )
+    wide = tracks.pivot_table(index="frame", columns=label, values=value, dropna=False)
+    wide = wide.reindex(columns=expected)
+    times = tracks.groupby("frame")["t_s"].first().reindex(wide.index)
+    t_s = times.to_numpy(float)
+    if not np.all(np.isfinite(t_s)):
+        raise InputError(f"{path}: frames without a time t_s (set `fps` in {scene.path})")
+    if np.any(np.diff(t_s) <= 0):
+        bad = int(wide.index[1:][np.diff(t_s) <= 0][0])
+        raise InputError(f"{path}: t_s does not increase at frame {bad}")
+    stderr = None
+    if err in tracks.columns:
+        stderr = tracks.pivot_table(index="frame", columns=label, values=err, dropna=False)
+        stderr = stderr.reindex(index=wide.index, columns=expected).to_numpy(float)
+    return Series(t_s, wide.index.to_numpy(int), expected, wide.to_numpy(float), stderr)
+
+
+def _noise_level(series: Series) -> np.ndarray | None:
+    """Per-series noise from the tracker's own stderr (median over frames), or None."""
+    if series.stderr is None:
+        return None
+    with np.errstate(all="ignore"):
+        level = np.nanmedian(series.stderr, axis=0)
+    return np.where(np.isfinite(level) & (level > 0), level, np.nan)
+
+
+# --- stage 1: track ---------------------------------------------------------------------------
+
+
+def _video_of(video: str | Path | None, scene: Scene) -> Path:
+    if video is not None:
+        return Path(video)
+    if scene.video is None:
+        raise InputError(f"{scene.path}: no video on the command line and no `video` key")
+    return scene.video
+
+
+def track(
+    video: str | Path | None, scene: Scene, out: str | Path, *, progress: bool = False
+) -> Path:
+    """Track ``video`` (default: the scene's) into ``out/tracks.csv``; returns its path.
+
+    Strip: ``frame,t_s,cell,strain`` (+ the tracker's extra columns); cell:
+    ``frame,t_s,pair,psi_deg`` (+ extras). Raises the trackers' input errors with the video named.
+    """
+    from tracking.aruco import MarkerError, pair_psi, track_markers
+    from tracking.dots import DotError, track_strip
+    from tracking.frames import open_frames
+
+    out = Path(out)
+    path = _video_of(video, scene)
+    frames = open_frames(path, fps=scene.fps, progress=progress)
+    try:
+        if scene.kind == "strip":
+            tracks = track_strip(
+                frames,
+                n_cells=scene.strip.cells,
+                reference_frame=scene.strip.reference_frame,
+            )
+        else:
+            ids = sorted({i for pair in scene.cell.pairs for i in pair})
+            poses = track_markers(
+                frames,
+                dictionary=scene.cell.dictionary,
+                marker_mm=scene.cell.marker_mm,
+                camera_matrix=scene.camera.matrix_array,
+                distortion=scene.camera.distortion_array,
+                ids=ids,
+            )
+            tracks = pair_psi(poses, scene.cell.pairs)
+    except (DotError, MarkerError) as exc:
+        message = str(exc)
+        if str(path) not in message and path.name not in message:
+            message = f"{path}: {message}"
+        raise InputError(f"{message} (scene {scene.path})") from exc
+    if frames.skipped:
+        log.warning("%s: %d frames failed to decode (first: %d)", path, len(frames.skipped),
+                    frames.skipped[0])
+    columns = list(TRACK_COLUMNS[scene.kind])
+    tracks = tracks[columns + [c for c in tracks.columns if c not in columns]]
+    target = out / TRACKS
+    _write_csv(target, tracks)
+    _remove_derived(out, "track", scene.kind)
+    log.info("wrote %s", target)
+    return target
+
+
+# --- stage 2: events --------------------------------------------------------------------------
+
+
+def events(out: str | Path, scene: Scene) -> Path:
+    """Snap time of every cell or pair in ``out/tracks.csv`` into ``out/events.csv``."""
+    from fitting.events import detect_snaps
+
+    out = Path(out)
+    series = read_tracks(out, scene)
+    sigma = _noise_level(series)
+    if scene.kind == "strip":
+        ref = np.flatnonzero(series.frames >= scene.strip.reference_frame)
+        if ref.size == 0:
+            raise InputError(
+                f"{scene.path}: strip.reference_frame = {scene.strip.reference_frame} is past "
+                f"the last frame {series.frames[-1]} of {out / TRACKS}"
+            )
+        found = detect_snaps(
+            series.t_s, series.values, threshold=scene.strip.snap_threshold,
+            reference_index=int(ref[0]), sigma=sigma,
+        )
+    else:
+        found = detect_snaps(series.t_s, series.values, level=0.0, sigma=sigma)
+    label = _SERIES[scene.kind][0]
+    table = pd.DataFrame({label: series.labels})
+    if scene.kind == "strip":
+        table["x_mm"] = (series.labels - 1) * scene.strip.pitch_mm
+    table["t_snap_s"] = [e.t_snap if e.snapped else np.nan for e in found]
+    table["t_snap_stderr_s"] = [e.stderr if e.snapped else np.nan for e in found]
+    table["message"] = [e.message for e in found]
+    target = out / EVENTS
+    _write_csv(target, table)
+    _remove_derived(out, "events", scene.kind)
+    log.info("wrote %s", target)
+    return target
+
+
+def read_events(out: Path, scene: Scene) -> pd.DataFrame:
+    """``out/events.csv``, one row per cell or pair of the scene in order."""
+    path = out / EVENTS
+    table = _read_csv(path, EVENT_COLUMNS[scene.kind], "events")
+    label = _SERIES[scene.kind][0]
+    n = scene.strip.cells if scene.kind == "strip" else len(scene.cell.pairs)
+    if sorted(table[label].tolist()) != list(range(1, n + 1)):
+        raise InputError(f"{path}: {label}s do not match the scene {scene.path} (1..{n})")
+    return table.sort_values(label).reset_index(drop=True)
+
+
+# --- stage 3: fit -----------------------------------------------------------------------------
+
+
+def _checked(part: dict, prefix: str, warnings: list[str]) -> dict:
+    """A fit.json part whose quantities are ``{"value", "stderr"}``: each stderr that could not
+    be estimated (None) is explained in ``warnings`` (DESIGN section 5)."""
+    for name, q in part.items():
+        if isinstance(q, dict) and q.get("stderr", 0.0) is None:
+            warnings.append(f"{prefix}.{name}: stderr could not be estimated")
+    return part
+
+
+def _fitted(values: dict, names: Sequence[str]) -> bool:
+    return all(values.get(n, {}).get("value") is not None for n in names)
+
+
+@dataclass
+class _Models:
+    """What the plots draw besides the data."""
+
+    kink: object | None = None  # plots.KinkLine
+    curves: np.ndarray | None = None  # (n_t, n) model of the series
+
+
+def _fit_strip(series: Series, table: pd.DataFrame, scene: Scene, report: dict,
+               progress: bool) -> _Models:
+    from fitting.chain_fit import fit_chain
+    from fitting.kink import fit_kink
+    from slowkinks.plots import KinkLine
+
+    warnings = report["warnings"]
+    models = _Models()
+    x_mm = table["x_mm"].to_numpy(float)
+    t_snap = table["t_snap_s"].to_numpy(float)
+    cells = table["cell"].to_numpy(int)
+    kink = fit_kink(x_mm, t_snap, table["t_snap_stderr_s"].to_numpy(float), cells=cells,
+                    n_cells=scene.strip.cells)
+    warnings.extend(f"kink: {w}" for w in kink.warnings)
+    if kink.speed_mm_s is None:
+        warnings.append("kink: not fitted (no steady speed)")
+    else:
+        part = _checked(kink.values(), "kink", warnings)
+        used = np.asarray(kink.used, bool)
+        part["cells_used"] = cells[used].tolist()
+        if kink.ci95 is not None:
+            part["speed_ci95_mm_s"] = list(kink.ci95)
+        report["kink"] = part
+        x0 = float(x_mm[cells == kink.origin_cell][0])
+        # the plotted line: the fitted slope through the used cells' mean
+        t0 = float(np.mean(t_snap[used] - np.abs(x_mm[used] - x0) / kink.speed_mm_s))
+        models.kink = KinkLine(kink.speed_mm_s, t0, x0, kink.direction, kink.ci95, x_mm[used])
+
+    sigma = _noise_level(series)
+    chain = fit_chain(
+        series.t_s - series.t_s[0],
+        series.values,
+        sigma=None if sigma is None or not np.isfinite(sigma).any() else float(np.nanmedian(sigma)),
+        touched_cell=kink.origin_cell,
+        pitch_mm=scene.strip.pitch_mm,
+        progress=progress,
+    )
+    warnings.extend(f"chain: {w}" for w in chain.warnings)
+    values = chain.values()
+    if not _fitted(values, ("beta", "L", "tau_s", "h")):
+        warnings.append("chain: not fitted")
+        return models
+    part = {name: values[name] for name in ("beta", "L", "tau_s", "h")}
+    part["touched_cell"] = int(chain.touched_cell)
+    part["g"] = values["g"]
+    if chain.kink_speed_mm_s is not None:
+        part["model_kink_speed_mm_s"] = chain.kink_speed_mm_s
+    report["chain"] = _checked(part, "chain", warnings)
+    models.curves = chain.model_strain
+    return models
+
+
+def _fit_cell(series: Series, table: pd.DataFrame, scene: Scene, report: dict) -> _Models:
+    from fitting.truss_fit import fit_truss
+
+    warnings = report["warnings"]
+    models = _Models(curves=np.full_like(series.values, np.nan))
+    snapped = table.loc[np.isfinite(table["t_snap_s"]), "pair"].to_numpy(int)
+    if snapped.size == 0:
+        warnings.append("truss: not fitted (no pair snapped)")
+        return models
+    # pair 1 is the snappy half (DESIGN section 3); the first snapped pair otherwise
+    pair = 1 if 1 in snapped else int(snapped[0])
+    j = pair - 1
+    good = np.isfinite(series.values[:, j])
+    sigma = _noise_level(series)
+    t_fit = series.t_s[good] - series.t_s[0]
+    fit = fit_truss(
+        t_fit,
+        series.values[good, j],
+        sigma=None if sigma is None or not np.isfinite(sigma[j]) else float(sigma[j]),
+    )
+    warnings.extend(f"truss: {w}" for w in fit.warnings)
+    values = fit.values()
+    if not _fitted(values, ("beta", "tau_s", "delta")):
+        warnings.append(f"truss: not fitted (pair {pair}): {fit.verdict}")
+        return models
+    part = {"pair": pair, **{name: values[name] for name in ("beta", "tau_s", "delta")}}
+    report["truss"] = _checked(part, "truss", warnings)
+    models.curves[good, j] = fit.model(t_fit)
+    return models
+
+
+def fit(out: str | Path, scene: Scene, *, progress: bool = False) -> dict:
+    """Fit the kink and chain (strip) or the truss (cell) from ``out``'s tracks and events;
+    write ``out/fit.json`` and the plots; return the report (the content of fit.json)."""
+    out = Path(out)
+    series = read_tracks(out, scene)
+    table = read_events(out, scene)
+    report: dict = {"kind": scene.kind, "warnings": []}
+    if scene.kind == "strip":
+        models = _fit_strip(series, table, scene, report, progress)
+    else:
+        models = _fit_cell(series, table, scene, report)
+    _plot(out, scene, series, table, models)
+    with atomic_write(out / FIT) as fh:
+        json.dump(_json_ready(report), fh, indent=2, allow_nan=False)
+        fh.write("\n")
+    log.info("wrote %s", out / FIT)
+    return report
+
+
+def _json_ready(obj):
+    """Plain Python types for json (numpy scalars become int/float, NaN None)."""
+    if isinstance(obj, dict):
+        return {k: _json_ready(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_ready(v) for v in obj]
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    return obj
+
+
+def _plot(out: Path, scene: Scene, series: Series, table: pd.DataFrame, models: _Models) -> None:
+    from slowkinks import plots
+
+    t_snap = table["t_snap_s"].to_numpy(float)
+    t_err = table["t_snap_stderr_s"].to_numpy(float)
+    name = scene.path.name
+    if scene.kind == "strip":
+        kymo, strain, snaps = PLOTS["strip"]
+        plots.kymograph(
+            out / kymo, series.t_s, series.labels, series.values, t_snap_s=t_snap,
+            t_snap_stderr_s=t_err, kink=models.kink, pitch_mm=scene.strip.pitch_mm,
+            title=f"{name}: lateral strain per cell",
+        )
+        plots.series_with_fit(
+            out / strain, series.t_s, series.labels, series.values, models.curves,
+            t_snap_s=t_snap, model_name="chain fit", title=f"{name}: strain and chain fit",
+        )
+        plots.snap_times(
+            out / snaps, table["x_mm"].to_numpy(float), t_snap, t_err, models.kink,
+            labels=series.labels, title=f"{name}: snap time against position",
+        )
+    else:
+        (psi,) = PLOTS["cell"]
+        plots.series_with_fit(
+            out / psi, series.t_s, series.labels, series.values, models.curves,
+            t_snap_s=t_snap, quantity="psi (deg)", label_name="pair", model_name="truss fit",
+            title=f"{name}: psi per pair and truss fit",
+        )
+
+
+# --- all stages, the summary, the demo ---------------------------------------------------------
+
+
+def analyze(
+    video: str | Path | None, scene: Scene, out: str | Path, *, progress: bool = False
+) -> dict:
+    """track, events and fit in turn; returns the report (fit.json's content)."""
+    out = Path(out)
+    track(video, scene, out, progress=progress)
+    events(out, scene)
+    return fit(out, scene, progress=progress)
+
+
+def _pm(q: dict, fmt: str = ".4g", unit: str = "") -> str:
+    err = "" if q["stderr"] is None else f" +- {q['stderr']:{fmt}}"
+    return f"{q['value']:{fmt}}{err}{unit}"
+
+
+def summary(report: dict, out: Path) -> str:
+    """A few lines for the terminal: kink speed, beta, L, tau, warnings, where the files are."""
+    lines = []
+    if "kink" in report:
+        k = report["kink"]
+        towards = {1: "towards higher cells", -1: "towards lower cells", 0: "both ways"}
+        lines.append(
+            f"kink speed {_pm(k['speed_mm_s'], unit=' mm/s')} {towards[k['direction']]}, "
+            f"from cell {k['origin_cell']} at {_pm(k['onset_s'], unit=' s')}"
+        )
+    if "chain" in report:
+        c = report["chain"]
+        lines.append(
+            f"chain: beta {_pm(c['beta'])}, L {_pm(c['L'])}, tau {_pm(c['tau_s'], unit=' s')}, "
+            f"h {_pm(c['h'])}, touched cell {c['touched_cell']}"
+        )
+    if "truss" in report:
+        c = report["truss"]
+        lines.append(
+            f"truss (pair {c['pair']}): beta {_pm(c['beta'])}, tau {_pm(c['tau_s'], unit=' s')}, "
+            f"delta {_pm(c['delta'], '.3g')}"
+        )
+    lines += [f"warning: {w}" for w in report["warnings"]] or ["no warnings"]
+    lines.append(f"report: {out}/ ({', '.join((FIT, TRACKS, EVENTS, *PLOTS[report['kind']]))})")
+    return "\n".join(lines)
+
+
+def demo_scene_path() -> Path:
+    """The shipped sample strip scene: in the installed package (``slowkinks/samples``, also
+    what a checkout uses), else ``data_samples/`` beside the package in a checkout."""
+    candidates = [
+        Path(str(resources.files("slowkinks") / "samples" / DEMO_SCENE)),
+        Path(__file__).resolve().parent.parent / "data_samples" / DEMO_SCENE,
+    ]
+    for path in candidates:
+        if path.is_file():
+            return path
+    raise InputError(f"the demo sample {DEMO_SCENE} is missing (looked in "
+                     f"{', '.join(str(p.parent) for p in candidates)})")

@@ -1,0 +1,164 @@
+"""The command line in-process: parsing, help, exit statuses, error lines (no video needed)."""
+
+from __future__ import annotations
+
+import textwrap
+
+import pytest
+
+from slowkinks import cli, pipeline
+from slowkinks.cli import main
+
+COMMANDS = ("analyze", "track", "events", "fit", "render", "demo", "bench", "calibrate")
+
+STRIP_SCENE = """\
+kind = "strip"
+[strip]
+cells = 12
+pitch_mm = 13.0
+"""
+
+
+@pytest.fixture
+def scene(tmp_path):
+    path = tmp_path / "strip.toml"
+    path.write_text(STRIP_SCENE)
+    return path
+
+
+def _one_error_line(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert err[0].startswith("slowkinks: error: ")
+    return err[0]
+
+
+def test_every_command_has_help_with_an_example(capsys):
+    with pytest.raises(SystemExit) as stop:
+        main(["--help"])
+    assert stop.value.code == 0
+    top = capsys.readouterr().out
+    for name in COMMANDS:
+        assert name in top
+        with pytest.raises(SystemExit) as stop:
+            main([name, "--help"])
+        assert stop.value.code == 0
+        text = capsys.readouterr().out
+        assert "example:" in text and f"slowkinks {name}" in text.split("example:")[1]
+        assert "--quiet" in text
+
+
+def test_no_command_prints_help(capsys):
+    assert main([]) == 0
+    assert "COMMAND" in capsys.readouterr().out
+
+
+def test_bad_usage_is_exit_2(capsys):
+    with pytest.raises(SystemExit) as stop:
+        main(["analyze", "clip.mp4"])  # --scene and --out missing
+    assert stop.value.code == 2
+    assert "--scene" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("where", ["before", "after"])
+def test_quiet_before_or_after_the_command(where, scene, tmp_path, monkeypatch, capsys):
+    seen = {}
+
+    def fake_analyze(video, scene_, out, *, progress):
+        seen.update(video=video, kind=scene_.kind, out=out, progress=progress)
+        return {"kind": "strip", "warnings": []}
+
+    monkeypatch.setattr(pipeline, "analyze", fake_analyze)
+    argv = ["analyze", "clip.mp4", "--scene", str(scene), "--out", str(tmp_path / "o")]
+    argv = ["--quiet", *argv] if where == "before" else [*argv, "-q"]
+    assert main(argv) == 0
+    assert seen == {"video": "clip.mp4", "kind": "strip", "out": tmp_path / "o",
+                    "progress": False}
+    assert capsys.readouterr().out == ""
+
+
+def test_summary_printed_without_quiet(scene, tmp_path, monkeypatch, capsys):
+    report = {
+        "kind": "strip",
+        "kink": {"speed_mm_s": {"value": 12.5, "stderr": 0.1}, "direction": 1,
+                 "origin_cell": 1, "onset_s": {"value": 3.0, "stderr": None}},
+        "chain": {"beta": {"value": 0.05, "stderr": 0.001}, "L": {"value": 1.0, "stderr": 0.01},
+                  "tau_s": {"value": 6.0, "stderr": 0.05}, "h": {"value": 3.0, "stderr": 0.1},
+                  "touched_cell": 1},
+        "warnings": ["kink.onset_s: stderr could not be estimated"],
+    }
+    monkeypatch.setattr(pipeline, "analyze", lambda *a, **k: report)
+    assert main(["analyze", "x.mp4", "--scene", str(scene), "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "kink speed 12.5 +- 0.1 mm/s towards higher cells, from cell 1 at 3 s" in out
+    assert "beta 0.05 +- 0.001" in out and "L 1 +- 0.01" in out and "tau 6 +- 0.05 s" in out
+    assert "warning: kink.onset_s: stderr could not be estimated" in out
+
+
+@pytest.mark.parametrize(
+    ("raised", "status"),
+    [(RuntimeError("boom"), 1), (ValueError("a plain ValueError is a bug"), 1),
+     (KeyboardInterrupt(), 130)],
+)
+def test_bugs_and_interrupts(raised, status, scene, tmp_path, monkeypatch, capsys):
+    def fake_analyze(*args, **kwargs):
+        raise raised
+
+    monkeypatch.setattr(pipeline, "analyze", fake_analyze)
+    assert main(["analyze", "x.mp4", "--scene", str(scene), "--out", str(tmp_path)]) == status
+    err = capsys.readouterr().err
+    if status == 1:
+        assert "Traceback" in err and "internal error" in err
+    else:
+        assert "interrupted" in err
+
+
+def test_library_input_errors_are_exit_2(scene, tmp_path, monkeypatch, capsys):
+    """Each listed library error is bad input: one line, even if the library wrote two."""
+    for error in cli._input_errors():
+        def fake_analyze(*args, error=error, **kwargs):
+            raise error("clip.mp4: frame 17:\nno dots found")
+
+        monkeypatch.setattr(pipeline, "analyze", fake_analyze)
+        assert main(["analyze", "x.mp4", "--scene", str(scene), "--out", str(tmp_path)]) == 2
+        assert _one_error_line(capsys).endswith("clip.mp4: frame 17: no dots found")
+
+
+def test_scene_with_an_unknown_key_is_exit_2(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(STRIP_SCENE + "colour = 3\n")
+    out = tmp_path / "out"
+    assert main(["analyze", "clip.mp4", "--scene", str(bad), "--out", str(out)]) == 2
+    line = _one_error_line(capsys)
+    assert "bad.toml" in line and "colour" in line
+    assert not out.exists()
+
+
+def test_missing_video_is_exit_2(scene, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["track", str(tmp_path / "nope.mp4"), "--scene", str(scene),
+                 "--out", str(out)]) == 2
+    assert "nope.mp4" in _one_error_line(capsys)
+    assert not (out / "tracks.csv").exists()
+
+
+def test_no_video_anywhere_is_exit_2(scene, tmp_path, capsys):
+    assert main(["analyze", "--scene", str(scene), "--out", str(tmp_path)]) == 2
+    assert "strip.toml" in _one_error_line(capsys)
+
+
+def test_stage_without_its_input_is_exit_2(scene, tmp_path, capsys):
+    assert main(["events", str(tmp_path), "--scene", str(scene)]) == 2
+    line = _one_error_line(capsys)
+    assert "tracks.csv" in line and "slowkinks track" in line
+    assert main(["fit", str(tmp_path), "--scene", str(scene)]) == 2
+    assert "tracks.csv" in _one_error_line(capsys)
+
+
+def test_tracks_of_the_wrong_kind_is_exit_2(scene, tmp_path, capsys):
+    (tmp_path / "tracks.csv").write_text(textwrap.dedent("""\
+        frame,t_s,pair,psi_deg
+        0,0.0,1,12.0
+        """))
+    assert main(["events", str(tmp_path), "--scene", str(scene)]) == 2
+    assert "'cell' missing" in _one_error_line(capsys)
