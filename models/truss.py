@@ -38,7 +38,7 @@ def check_beta(beta: float) -> float:
     except (TypeError, ValueError) as exc:
         raise ValueError(f"beta must be a number in the bistable range (0, 4/27), got {beta!r}") \
             from exc
-    if not (b > 0.0 and Fraction(b) * 27 < 4):
+    if not (0.0 < b < 1.0 and Fraction(b) * 27 < 4):
         raise ValueError(
             f"beta = {b!r} is outside the bistable range (0, 4/27) = (0, {BETA_MAX:.6f}); "
             "f(U) = U - beta U^3 - 1 has three real roots only there"
