@@ -180,24 +180,29 @@ def discrete_front_speed(
 
 
 def _stationary_newton(
-    beta: float, p: float, bias: NDArray, u: NDArray, max_iter: int = 60
+    beta: float, p: float, bias: NDArray, u: NDArray, max_iter: int = 80
 ) -> NDArray | None:
     """A zero of ``f(U) + p Lap U - bias`` (free ends) by damped Newton from ``u``; None if none.
 
-    The banded (tridiagonal) solve keeps each iteration linear in the number of cells.
+    The banded (tridiagonal) solve keeps each iteration linear in the number of cells. Steps are
+    capped at a quarter of the jump ``u_up - u_down`` (the natural scale of U at this beta), and
+    the residual is judged against the size of the terms, so that beta -> 0 (U ~ beta**-0.5)
+    converges as reliably as beta = 0.05.
     """
+    u_down, _, u_up = roots(beta)
+    jump = u_up - u_down
     n = u.shape[0]
     u = u.copy()
     ab = np.zeros((3, n))
     lap_d = np.full(n, -2.0)
     lap_d[0] = lap_d[-1] = -1.0
-    scale = 1.0 + float(np.max(np.abs(bias)))
+    tol = _NEWTON_TOL * (1.0 + float(np.max(np.abs(bias))) + jump * (1.0 + p))
     for _ in range(max_iter):
         lap = lap_d * u
         lap[:-1] += u[1:]
         lap[1:] += u[:-1]
         res = u - beta * u**3 - 1.0 + p * lap - bias
-        if np.max(np.abs(res)) <= _NEWTON_TOL * scale * max(1.0, p):
+        if np.max(np.abs(res)) <= tol:
             return u
         ab[0, 1:] = p
         ab[2, :-1] = p
@@ -209,7 +214,7 @@ def _stationary_newton(
         big = np.max(np.abs(step))
         if not np.isfinite(big):
             return None
-        u += step * min(1.0, 1.0 / big)  # damp steps longer than one unit of U
+        u += step * min(1.0, 0.25 * jump / big)
     return None
 
 
@@ -264,10 +269,13 @@ def pinning_threshold(beta: float, *, tol: float = 1e-10) -> float:
         return u
 
     step = np.where(np.arange(n) < k, u_down, u_up)
+    # weak enough coupling always pins a step; near beta = 4/27 "weak" means very weak, since the
+    # up state is barely metastable there (L_c -> 0)
     p_lo = 1e-3
-    u_lo = solve_at(p_lo, step)
-    if u_lo is None:  # pragma: no cover - a step is stationary for weak coupling at any beta
-        raise RuntimeError(f"pinning_threshold: no pinned front at beta = {b}, L^2 = {p_lo}")
+    while (u_lo := solve_at(p_lo, step)) is None:
+        p_lo *= 0.125
+        if p_lo < 1e-15:  # pragma: no cover - a step is stationary as the coupling vanishes
+            raise RuntimeError(f"pinning_threshold: no pinned front at beta = {b}")
     p_hi = p_lo
     while True:
         p_hi *= 2.0
