@@ -115,7 +115,6 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         Path(args.out),
         quick=args.quick,
         only=args.only,
-        progress=_progress(args),
         echo=None if args.quiet else print,
     )
     return EXIT_OK

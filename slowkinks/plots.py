@@ -175,21 +175,14 @@ def snap_times(
     if have_line:
         ax, ax_res = fig.subplots(2, 1, sharex=True, height_ratios=[2.2, 1.0])
     else:
-        ax, ax_res = fig.add_subplot(), None
+        ax = fig.add_subplot()
     used = np.zeros(len(x_mm), bool) if kink is None else np.isin(x_mm, kink.x_used_mm)
     err = None if t_snap_stderr_s is None else np.nan_to_num(np.asarray(t_snap_stderr_s, float))
-    residual = t_snap_s - kink.times(x_mm) if have_line else None
     for mask, name in ((used, "used in the speed fit"), (~used, "not used")):
         ok = mask & np.isfinite(t_snap_s)
-        if not ok.any():
-            continue
-        style = dict(fmt="o", ms=6, mfc="tab:blue" if mask is used else "white",
-                     mec="tab:blue", ecolor="tab:blue", capsize=2)
-        yerr = None if err is None else err[ok]
-        ax.errorbar(x_mm[ok], t_snap_s[ok], yerr=yerr, label=name, **style)
-        if ax_res is not None:
-            ax_res.errorbar(x_mm[ok], 1e3 * residual[ok],
-                            yerr=None if yerr is None else 1e3 * yerr, **style)
+        if ok.any():
+            ax.errorbar(x_mm[ok], t_snap_s[ok], yerr=None if err is None else err[ok],
+                        label=name, **_marker_style(mask is used))
     if labels is not None:
         for x, t, lab in zip(x_mm, t_snap_s, labels, strict=True):
             if np.isfinite(t):
@@ -197,23 +190,22 @@ def snap_times(
                             fontsize="x-small", color="grey")
     if have_line:
         xs = np.linspace(x_mm.min(), x_mm.max(), 300)
+        line = kink.times(xs)
+        band = None
         text = f"fit: {kink.speed_mm_s:.4g} mm/s"
         if kink.ci95 is not None and all(np.isfinite(kink.ci95)) and min(kink.ci95) > 0:
             lo, hi = kink.ci95
             # pivot the slope about the centroid of the used cells, where the fit is tightest
             xc = np.array([float(np.mean(kink.x_used_mm))])
-            band = [kink.times(xs, speed=v) - kink.times(xc, speed=v) + kink.times(xc)
+            ends = [kink.times(xs, speed=v) - kink.times(xc, speed=v) + kink.times(xc)
                     for v in (lo, hi)]
-            low, high, line = np.fmin(*band), np.fmax(*band), kink.times(xs)
-            ax.fill_between(xs, low, high, color="tab:orange", alpha=0.3,
+            band = np.fmin(*ends), np.fmax(*ends)
+            ax.fill_between(xs, *band, color="tab:orange", alpha=0.3,
                             label="95 % interval of the speed")
-            ax_res.fill_between(xs, 1e3 * (low - line), 1e3 * (high - line),
-                                color="tab:orange", alpha=0.3)
             text += f" (95 %: {lo:.4g} to {hi:.4g})"
-        ax.plot(xs, kink.times(xs), "-", color="tab:orange", lw=1.5, label=text)
-        ax_res.axhline(0.0, color="tab:orange", lw=1.0)
-        ax_res.set_ylabel("snap time - fit (ms)")
-        ax_res.set_xlabel("position along the strip (mm)")
+        ax.plot(xs, line, "-", color="tab:orange", lw=1.5, label=text)
+        _snap_residuals(ax_res, x_mm, t_snap_s - kink.times(x_mm), err, used, xs,
+                        None if band is None else (band[0] - line, band[1] - line))
     else:
         ax.set_xlabel("position along the strip (mm)")
     ax.set_ylabel("snap time (s)")
@@ -223,6 +215,41 @@ def snap_times(
         ax.text(0.5, 0.5, "no cell snapped", transform=ax.transAxes, ha="center")
     ax.set_title(title or "snap time against position")
     _save(fig, path)
+
+
+def _marker_style(filled: bool) -> dict:
+    return dict(fmt="o", ms=6, mfc="tab:blue" if filled else "white", mec="tab:blue",
+                ecolor="tab:blue", capsize=2)
+
+
+def _snap_residuals(ax, x_mm, residual, err, used, xs, band) -> None:
+    """Snap time minus the fitted line, scaled to the cells the fit used; cells far off the
+    line (the touched cell, the free ends) are drawn as arrows at the edge with their value."""
+    err = np.zeros_like(residual) if err is None else err
+    ok = np.isfinite(residual)
+    reach = np.abs(residual[ok & used]) + err[ok & used]
+    if band is not None:
+        reach = np.append(reach, np.abs(np.concatenate(band)))
+    lim = 1.6 * float(reach.max()) if reach.size and reach.max() > 0 else 1.0
+    inside = ok & (np.abs(residual) <= lim)
+    for mask in (used, ~used):
+        sel = inside & mask
+        if sel.any():
+            ax.errorbar(x_mm[sel], residual[sel], yerr=err[sel], **_marker_style(mask is used))
+    mid = 0.5 * (np.nanmin(x_mm) + np.nanmax(x_mm))
+    for x, r in zip(x_mm[ok & ~inside], residual[ok & ~inside], strict=True):
+        edge = 0.92 * lim * np.sign(r)
+        ax.plot(x, edge, "^" if r > 0 else "v", color="tab:blue", mfc="white", ms=8)
+        left = x > mid  # label towards the middle so that it stays inside the axes
+        ax.annotate(f"{r:+.3g} s", (x, edge), textcoords="offset points",
+                    xytext=(-7 if left else 7, -3), ha="right" if left else "left",
+                    fontsize="x-small", color="tab:blue")
+    if band is not None:
+        ax.fill_between(xs, *band, color="tab:orange", alpha=0.3)
+    ax.axhline(0.0, color="tab:orange", lw=1.0)
+    ax.set_ylim(-lim, lim)
+    ax.set_ylabel("snap time - fit (s)")
+    ax.set_xlabel("position along the strip (mm)")
 
 
 def _edges(centres: np.ndarray) -> np.ndarray:
