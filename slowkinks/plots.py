@@ -149,7 +149,7 @@ def series_with_fit(
         res = values - model
         rms = float(np.sqrt(np.nanmean(res**2)))
         ax_res.axhline(0.0, color="grey", lw=0.5)
-        ax_res.set_ylabel("residual")
+        ax_res.set_ylabel("data - fit")
         ax_res.set_title(f"residuals (RMS {rms:.3g})", fontsize="medium")
         ax_res.set_xlabel("time (s)")
     else:

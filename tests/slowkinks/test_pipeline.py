@@ -1,0 +1,113 @@
+"""The events and fit stages on tracks of known truth (no video): contract files and values."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from models.truss import snap_trajectory
+from slowkinks import pipeline
+from slowkinks.errors import InputError
+from slowkinks.scene import load_scene
+
+CELL_SCENE = """\
+kind = "cell"
+fps = 10.0
+[cell]
+dictionary = "DICT_4X4_50"
+marker_mm = 12.0
+pairs = [[0, 1], [2, 3]]
+[camera]
+matrix = [[1400.0, 0.0, 960.0], [0.0, 1400.0, 540.0], [0.0, 0.0, 1.0]]
+"""
+TRUTH = {"beta": 0.05, "tau_s": 10.0, "delta": 1e-3, "A": 13.0, "B": 6.7}
+
+
+@pytest.fixture(scope="module")
+def cell_run(tmp_path_factory):
+    """tracks.csv of a snapping pair 1 (the truss, psi noise 0.2 deg) and a still pair 2."""
+    root = tmp_path_factory.mktemp("cell")
+    (root / "cell.toml").write_text(CELL_SCENE)
+    scene = load_scene(root / "cell.toml")
+    t = np.arange(1500) / 10.0
+    psi = TRUTH["A"] + TRUTH["B"] * snap_trajectory(t / TRUTH["tau_s"], TRUTH["beta"],
+                                                    TRUTH["delta"])
+    rng = np.random.default_rng(1)
+    tables = [
+        pd.DataFrame({"frame": np.arange(t.size), "t_s": t, "pair": pair,
+                      "psi_deg": y + rng.normal(0.0, 0.2, t.size), "psi_stderr_deg": 0.2})
+        for pair, y in ((1, psi), (2, np.full(t.size, -12.0)))
+    ]
+    out = root / "out"
+    out.mkdir()
+    pd.concat(tables).to_csv(out / "tracks.csv", index=False)
+    pipeline.events(out, scene)
+    report = pipeline.fit(out, scene)
+    return scene, out, report, t, psi
+
+
+def test_cell_events_contract(cell_run):
+    _, out, _, t, psi = cell_run
+    events = pd.read_csv(out / "events.csv", keep_default_na=False)
+    assert list(events.columns[:3]) == ["pair", "t_snap_s", "t_snap_stderr_s"]
+    assert events["pair"].tolist() == [1, 2]
+    # pair 1 crosses zero at the truth's crossing, within one frame; pair 2 never: empty field
+    crossing = float(np.interp(0.0, -psi, t))
+    assert float(events.loc[0, "t_snap_s"]) == pytest.approx(crossing, abs=0.1)
+    assert events.loc[1, "t_snap_s"] == "" and events.loc[1, "t_snap_stderr_s"] == ""
+
+
+def test_cell_fit_json_contract_and_values(cell_run):
+    _, out, report, _, _ = cell_run
+    saved = json.loads((out / "fit.json").read_text())
+    assert saved == json.loads(json.dumps(report))
+    assert isinstance(saved["warnings"], list)
+    truss = saved["truss"]
+    assert truss["pair"] == 1 and type(truss["pair"]) is int
+    for name in ("beta", "tau_s", "delta"):
+        assert set(truss[name]) == {"value", "stderr"}
+    assert truss["tau_s"]["value"] == pytest.approx(TRUTH["tau_s"], rel=0.05)
+    for name in ("beta", "tau_s"):
+        q = truss[name]
+        assert q["stderr"] > 0 and abs(q["value"] - TRUTH[name]) < 3 * q["stderr"]
+    assert "kink" not in saved and "chain" not in saved
+    assert (out / "psi.png").stat().st_size > 10_000
+
+
+def test_new_events_remove_the_stale_fit(cell_run, tmp_path):
+    scene, out, _, _, _ = cell_run
+    work = tmp_path / "again"
+    work.mkdir()
+    for name in ("tracks.csv", "events.csv", "fit.json", "psi.png"):
+        (work / name).write_bytes((out / name).read_bytes())
+    pipeline.events(work, scene)
+    assert sorted(p.name for p in work.iterdir()) == ["events.csv", "tracks.csv"]
+
+
+def test_interrupted_fit_leaves_no_partial_file(cell_run, tmp_path, monkeypatch):
+    scene, out, _, _, _ = cell_run
+    work = tmp_path / "interrupted"
+    work.mkdir()
+    for name in ("tracks.csv", "events.csv"):
+        (work / name).write_bytes((out / name).read_bytes())
+
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(json, "dump", interrupt)  # in the middle of writing fit.json
+    with pytest.raises(KeyboardInterrupt):
+        pipeline.fit(work, scene)
+    names = sorted(p.name for p in work.iterdir())
+    assert "fit.json" not in names and not [n for n in names if n.startswith(".")]
+
+
+def test_tracks_not_matching_the_scene(cell_run, tmp_path):
+    scene, out, _, _, _ = cell_run
+    tracks = pd.read_csv(out / "tracks.csv")
+    tracks = tracks[tracks["pair"] == 1]
+    (tmp_path / "tracks.csv").write_text(tracks.to_csv(index=False))
+    with pytest.raises(InputError, match=r"tracks\.csv: pairs \[1\] do not match"):
+        pipeline.events(tmp_path, scene)
