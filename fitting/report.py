@@ -121,9 +121,17 @@ def derived_stderr(
     for i, n in enumerate(var_names):
         sd = math.sqrt(max(covar[i, i], 0.0))
         h = 1e-4 * sd if sd > 0 else 1e-6 * max(abs(values[n]), 1e-8)
-        up = dict(values, **{n: values[n] + h})
-        dn = dict(values, **{n: values[n] - h})
-        grad[i] = (float(func(up)) - float(func(dn))) / (2.0 * h)
+        # keep the steps inside the bounds (the model may be undefined beyond them)
+        hi = min(values[n] + h, params[n].max)
+        lo = max(values[n] - h, params[n].min)
+        if not hi > lo:
+            return f0, None
+        try:
+            f_hi = float(func(dict(values, **{n: hi})))
+            f_lo = float(func(dict(values, **{n: lo})))
+        except (ValueError, ArithmeticError):
+            return f0, None
+        grad[i] = (f_hi - f_lo) / (hi - lo)
     if not np.all(np.isfinite(grad)):
         return f0, None
     var = float(grad @ covar @ grad)
