@@ -10,11 +10,13 @@ first pass with a generous background kernel, then a second pass at the estimate
 
 Sub-pixel centres (`refine_centres`) work on small patches around each dot, for every dot at
 once: a plane fitted robustly to the patch's border ring is the local background, and the
-centre is either the background-subtracted, intensity-weighted centroid under a soft circular
-window that follows the estimate ("centroid"), or a Gauss-Newton fit of a blurred disc on a
-plane ("fit"), or Parthasarathy's radial-symmetry centre ("radial"). Each returns a per-dot
-standard error from the image noise (measured on the border rings) propagated through the
-estimator. `benchmarks/tracking.py` compares them.
+centre is either the intensity-weighted centroid, under a soft circular window that follows
+the estimate, of the darkness above 10 % of the dot's own ("centroid"), or a Gauss-Newton fit
+of a blurred disc to the darkness ("fit"), or Parthasarathy's radial-symmetry centre
+("radial"). Darkness is relative to the local light (1 - I / background), so a dot is evenly
+dark under an illumination gradient and its centre is not pulled towards the bright side.
+"centroid" and "fit" return a per-dot standard error from the image noise (measured on the
+border rings) propagated through the estimator. `benchmarks/tracking.py` compares them.
 
 `track_strip` runs the whole chain over a video: full-frame detection in the first frame, then
 windows around the predicted positions (tracking.link), with a full-frame search whenever a dot
@@ -41,6 +43,11 @@ __all__ = [
 ]
 
 METHODS = ("centroid", "fit", "radial")
+# The centroid weighs darkness above this fraction of the dot's own: the background's noise and
+# texture then stay out of the weights. Higher levels help more on texture but lock sharp, small
+# dots to the pixel grid; 0.1 was best or near it over blur 0.3 to 2 px, 7 to 20 px dots and
+# textured or plain backgrounds (benchmarks/tracking.py prints the study).
+CENTROID_LEVEL = 0.1
 
 
 class DotError(ValueError):
@@ -95,14 +102,21 @@ class _Candidates:
     border: np.ndarray  # touches the image border
 
 
-def _candidates(c: np.ndarray, min_contrast: float) -> _Candidates:
-    """Connected dark regions of the contrast image and their shape statistics."""
+def _candidates(c: np.ndarray, min_contrast: float, open_px: int = 0) -> _Candidates:
+    """Connected dark regions of the contrast image and their shape statistics.
+
+    open_px: diameter of a morphological opening of the mask, which cuts thin slits away from
+    the dots they touch.
+    """
     sub = c[::4, ::4]
     med = float(np.median(sub))
     noise = 1.4826 * float(np.median(np.abs(sub - med)))
     thr = max(med + 5.0 * noise, min_contrast)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats((c > thr).astype(np.uint8), 8,
-                                                           cv2.CV_32S)
+    mask = (c > thr).astype(np.uint8)
+    if open_px >= 3:
+        se = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (open_px | 1, open_px | 1))
+        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, se)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, 8, cv2.CV_32S)
     empty = np.zeros(0)
     if n <= 1:
         return _Candidates(empty, empty, empty, empty, empty, empty, empty.astype(bool))
@@ -154,7 +168,7 @@ def _select(cand: _Candidates, diameter_px: float | None, max_axis_ratio: float,
         d = float(diameter_px)
     idx = idx[(cand.size[idx] > 0.6 * d) & (cand.size[idx] < 1.6 * d)]
     if idx.size:
-        idx = idx[cand.peak[idx] >= 0.35 * np.median(cand.peak[idx])]
+        idx = idx[cand.peak[idx] >= 0.5 * np.median(cand.peak[idx])]
     if diameter_px is None and idx.size:
         d = float(np.median(cand.size[idx]))
     return idx, d
@@ -171,8 +185,23 @@ def _detect(gray: np.ndarray, diameter_px: float | None, *, min_contrast: float,
             return cand, np.zeros(0, int), d
     else:
         d = float(diameter_px)
-    cand = _candidates(_contrast(gray, 4.0 * d + 4.0, max(0.8, d / 10)), min_contrast)
+    # A kernel just wider than a blurred dot: the background follows soft shadows.
+    c = _contrast(gray, 2.0 * d + 6.0, max(0.8, d / 10))
+    cand = _candidates(c, min_contrast, open_px=int(round(0.5 * d)))
     idx, d2 = _select(cand, d, max_axis_ratio, min_fill)
+    if idx.size:
+        # Again at 40 % of the dots' own darkness: dots in a shadow or touching a dark
+        # blot come apart from it.
+        level = 0.4 * float(np.median(cand.peak[idx]))
+        if level > min_contrast:
+            cand = _candidates(c, level, open_px=int(round(0.5 * d)))
+            idx, d2 = _select(cand, d, max_axis_ratio, min_fill)
+    # A dot split in two by noise or a crossing line: keep its stronger half.
+    if idx.size > 1:
+        xy = np.column_stack([cand.x[idx], cand.y[idx]])
+        near = np.linalg.norm(xy[:, None] - xy[None], axis=2) < 0.5 * d
+        stronger = cand.peak[idx][None, :] > cand.peak[idx][:, None]
+        idx = idx[~(near & stronger).any(1)]
     return cand, idx, (d if diameter_px is not None else d2)
 
 
@@ -206,6 +235,8 @@ def locate_dots(image: np.ndarray, *, diameter_px: float | None = None,
         "size": cand.size[idx], "contrast": cand.peak[idx],
         "axis_ratio": cand.axis_ratio[idx], "fill": cand.fill[idx],
     })
+    # A dot too near the image's edge for its window cannot be measured.
+    out = out[np.isfinite(cen.x)].reset_index(drop=True)
     out.attrs["diameter_px"] = d
     return out
 
@@ -284,16 +315,26 @@ class _Patches:
         self.noise = np.sqrt((wgt * res**2).sum(1) / dof)  # grey levels
 
 
-def _centroid(p: _Patches, cx: np.ndarray, cy: np.ndarray, iters: int = 3):
+def _centroid(p: _Patches, cx: np.ndarray, cy: np.ndarray, iters: int = 3,
+              level: np.ndarray | None = None):
     """Windowed centroid of the background-subtracted darkness.
 
-    Returns cx, cy (offsets from the patch centre), their variances, the mass and the window.
+    level: (n,) darkness subtracted (and clipped at zero) before weighting, which leaves the
+    background's noise and texture out of the weights.
+    Returns cx, cy (offsets from the patch centre), their variances, the mass and the window
+    (for ``level``, the window times the mask of the pixels above it).
     """
     D, o = p.dark, p.o
+    if level is not None:
+        D = D - level[:, None, None]
+        above = D > 0
+        D = np.where(above, D, 0.0)
     for _ in range(iters):
         r = np.sqrt((o[None, None, :] - cx[:, None, None]) ** 2
                     + (o[None, :, None] - cy[:, None, None]) ** 2)
         m = np.clip(p.r_in + 0.5 - r, 0.0, 1.0)
+        if level is not None:
+            m = m * above
         W = m * D
         col, row = W.sum(1), W.sum(2)  # (n, P): sums over rows, over columns
         S = col.sum(1)
@@ -393,8 +434,12 @@ def refine_centres(gray: np.ndarray, xy: np.ndarray, diameter_px: float, *,
     measured noise through the estimator (for "radial" the centroid's error is reported).
     """
     _check_method(method)
-    gray = to_gray(gray)
-    xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+    with np.errstate(invalid="ignore", divide="ignore"):  # an empty window gives NaN, flagged
+        return _refine(to_gray(gray), np.asarray(xy, dtype=float).reshape(-1, 2),
+                       float(diameter_px), method)
+
+
+def _refine(gray: np.ndarray, xy: np.ndarray, diameter_px: float, method: str) -> Centres:
     p = _Patches(gray, xy, diameter_px)
     fx, fy = xy[:, 0] - p.ix, xy[:, 1] - p.iy
     cx, cy, vx, vy, S, m = _centroid(p, fx, fy)
@@ -402,6 +447,7 @@ def refine_centres(gray: np.ndarray, xy: np.ndarray, diameter_px: float, *,
                                               p.oy - cy[:, None, None]), 0.0, 1.0)
     area = disc.sum((1, 2))
     contrast = (disc * p.dark).sum((1, 2)) / area
+    cx, cy, vx, vy, _, _ = _centroid(p, cx, cy, 2, level=CENTROID_LEVEL * contrast)
     if method == "fit":
         cx, cy, vx, vy = _disc_fit(p, cx, cy, contrast)
     elif method == "radial":

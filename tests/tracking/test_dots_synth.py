@@ -28,6 +28,8 @@ def disc_coverage(shape: tuple[int, int], xy: np.ndarray, radius: float, ss: int
         r0, c0 = iy - hw, ix - hw
         rs, cs = slice(max(r0, 0), min(r0 + 2 * hw + 1, h)), slice(max(c0, 0),
                                                                     min(c0 + 2 * hw + 1, w))
+        if rs.stop <= rs.start or cs.stop <= cs.start:
+            continue
         cov[rs, cs] = np.maximum(cov[rs, cs], inside[rs.start - r0:rs.stop - r0,
                                                      cs.start - c0:cs.stop - c0])
     return cov
@@ -72,7 +74,7 @@ def render(shape, xy: np.ndarray, diameter: float, look: Look, rng: np.random.Ge
     light *= 1.0 + look.flicker * rng.standard_normal()
     img = (look.background * light * alb).astype(np.float32)
     if look.motion_px > 0:
-        n = max(int(round(look.motion_px)), 1)
+        n = 2 * int(round(look.motion_px / 2)) + 1  # odd: the blur stays centred
         img = cv2.filter2D(img, -1, np.full((1, n), 1.0 / n, np.float32),
                            borderType=cv2.BORDER_REFLECT)
     if look.blur > 0:

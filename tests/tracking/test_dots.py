@@ -1,0 +1,105 @@
+"""tracking.dots: detection at the dots' own scale, rejection of what is not a dot, centres."""
+
+import numpy as np
+import pytest
+from test_dots_synth import Look, make_texture, render, strip_truth
+
+from tracking.dots import locate_dots, refine_centres
+
+SHAPE = (240, 320)
+
+
+def _strip_scene(rng, d, angle, *, look=None, n=5):
+    """Dots of one frame, with cut-line slits between the cells and clamps at both ends."""
+    pitch, width = 3.0 * d, 4.5 * d
+    centre = np.array([160.0, 120.0]) + rng.uniform(-3, 3, 2)
+    xy, _ = strip_truth(n, np.zeros((1, n)), centre=centre, angle_deg=angle, pitch=pitch,
+                        width=width)
+    a = np.radians(angle)
+    u, v = np.array([np.cos(a), -np.sin(a)]), np.array([np.sin(a), np.cos(a)])
+    slits = []
+    for k in range(n - 1):  # kirigami cut lines: thin, across the strip, between the cells
+        c = centre + (k - (n - 2) / 2) * pitch * u
+        p0, p1 = c - 0.7 * width * v, c + 0.7 * width * v
+        slits.append((*p0, *p1, 2))
+    look = look or Look()
+    look.slits = slits
+    look.clamps = [(0, 60, 22, 180), (298, 60, 320, 180)]
+    return xy[0], look
+
+
+@pytest.mark.parametrize("d,angle,seed", [(8, 0, 0), (12, 35, 1), (12, 90, 2), (20, 60, 3)])
+def test_finds_every_dot_at_its_scale_and_nothing_else(d, angle, seed):
+    rng = np.random.default_rng(seed)
+    look = Look(gradient=0.5, texture=0.03, shadow=(80, 200, 25, 0.35))
+    xy, look = _strip_scene(rng, d, angle, look=look, n=3 if d >= 20 else 5)
+    img = render(SHAPE, xy, d, look, rng, texture=make_texture(SHAPE, 0.03, rng))
+    det = locate_dots(img)  # no diameter given
+    assert len(det) == len(xy)
+    assert abs(det.attrs["diameter_px"] / d - 1) < 0.08
+    err = np.linalg.norm(det[["x", "y"]].to_numpy()[:, None] - xy[None], axis=2).min(1)
+    assert err.max() < 0.3  # a found dot (accuracy under texture: test_subpixel_*)
+
+
+def test_diameter_hint_and_bgr_input_agree_with_estimate():
+    rng = np.random.default_rng(4)
+    xy, look = _strip_scene(rng, 12, 20)
+    img = render(SHAPE, xy, 12, look, rng)
+    bgr = np.repeat(img[:, :, None], 3, axis=2)
+    a, b = locate_dots(img), locate_dots(bgr, diameter_px=12)
+    assert len(a) == len(b) == len(xy)
+    assert np.allclose(np.sort(a.x), np.sort(b.x), atol=0.02)
+
+
+def test_low_contrast_dots_are_found():
+    rng = np.random.default_rng(5)
+    xy, look = _strip_scene(rng, 12, 10, look=Look(dot_albedo=0.88, gradient=0.3))
+    det = locate_dots(render(SHAPE, xy, 12, look, rng))  # 20 grey levels, noise 3
+    assert len(det) == len(xy)
+
+
+def test_blank_frame_has_no_dots():
+    rng = np.random.default_rng(6)
+    img = render(SHAPE, np.zeros((0, 2)), 12, Look(gradient=0.4), rng)
+    det = locate_dots(img)
+    assert len(det) == 0 and list(det.columns[:2]) == ["x", "y"]
+
+
+def _centre_errors(method, d, look, n_frames=8, seed=7):
+    rng = np.random.default_rng(seed)
+    err, se = [], []
+    grid = np.stack(np.meshgrid(np.arange(40, 300, 4 * d), np.arange(40, 220, 4 * d)), -1)
+    grid = grid.reshape(-1, 2).astype(float)
+    for _ in range(n_frames):
+        xy = grid + rng.uniform(-0.5, 0.5, grid.shape)
+        img = render(SHAPE, xy, d, look, rng)
+        start = xy + rng.uniform(-1.5, 1.5, xy.shape)  # as a prediction would be
+        c = refine_centres(img, start, d, method=method)
+        err.append(np.column_stack([c.x, c.y]) - xy)
+        se.append(np.column_stack([c.x_err, c.y_err]))
+    return np.concatenate(err), np.concatenate(se)
+
+
+@pytest.mark.parametrize("method,bound", [("centroid", 0.018), ("fit", 0.015),
+                                          ("radial", 0.017)])
+def test_subpixel_accuracy_and_honest_errors(method, bound):
+    # 12 px dots, noise 3 grey levels, blur 1 px, an illumination gradient of 60 %
+    err, se = _centre_errors(method, 12, Look(gradient=0.6))
+    rms = float(np.sqrt(np.mean(err**2)))
+    assert rms < bound
+    assert abs(float(err.mean())) < 0.006  # no bias from the gradient
+    if method != "radial":
+        z = err / se
+        assert 0.8 < float(np.sqrt(np.mean(z**2))) < 1.2
+    else:
+        assert np.isnan(se).all()
+
+
+def test_centres_survive_motion_blur():
+    err, _ = _centre_errors("centroid", 14, Look(motion_px=6), n_frames=4)
+    assert float(np.sqrt(np.mean(err**2))) < 0.025
+
+
+def test_unknown_method_is_refused():
+    with pytest.raises(ValueError, match="centre method"):
+        locate_dots(np.zeros((20, 20), np.uint8), method="gauss")

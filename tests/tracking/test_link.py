@@ -1,0 +1,96 @@
+"""tracking.link: cell numbering per DESIGN section 4, linking, strain and its error."""
+
+import numpy as np
+import pytest
+from test_dots_synth import strip_truth
+
+from tracking.link import (
+    DotLinker,
+    PairingError,
+    assign_cells,
+    cell_strain,
+    jitter_scale,
+    match_nearest,
+    strip_axis,
+)
+
+
+@pytest.mark.parametrize("angle", [0, 10, 30, 44.9, 45, 45.1, 60, 80, 90, -20, 135, 170])
+def test_cells_numbered_from_left_or_top_end(angle):
+    rng = np.random.default_rng(int(abs(angle) * 10))
+    n = 7
+    xy, cell_of_pair = strip_truth(n, np.zeros((1, n)), centre=(300, 200), angle_deg=angle,
+                                   pitch=40, width=30)
+    xy = xy[0] + rng.normal(0, 0.2, xy[0].shape)
+    perm = rng.permutation(2 * n)  # detections come in no particular order
+    pairs = assign_cells(xy[perm], n)
+    got = perm[pairs]  # back to the generator's dot numbers, cell 1 first
+    for cell, (i, j) in enumerate(got, start=1):
+        assert {i // 2} == {j // 2}  # both dots of one pair
+        assert cell_of_pair[i // 2] == cell
+
+
+def test_exactly_45_degrees_counts_as_horizontal():
+    # cell centres on the diagonal running down to the right, and up to the right
+    for sign in (1, -1):
+        c = np.array([[k * 30.0, sign * k * 30.0] for k in range(4)])
+        off = np.array([10.0, -sign * 10.0])
+        xy = np.concatenate([c + off, c - off])
+        u = strip_axis(xy)
+        assert u[0] > 0 and np.isclose(abs(u[0]), abs(u[1]))
+        pairs = assign_cells(xy, 4)
+        assert xy[pairs[0]].mean(0)[0] == pytest.approx(0.0)  # cell 1 at the left end
+
+
+def test_wrong_count_and_skewed_pairs_are_refused():
+    xy, _ = strip_truth(3, np.zeros((1, 3)), centre=(100, 100), angle_deg=0, pitch=40, width=30)
+    with pytest.raises(PairingError, match="5 dots for 3 cells"):
+        assign_cells(xy[0][:5], 3)
+    skew = xy[0].copy()
+    skew[1::2, 0] += 35  # each pair's second dot moved far along the axis
+    with pytest.raises(PairingError, match="perpendicular"):
+        assign_cells(skew, 3)
+
+
+def test_match_nearest_is_one_to_one_within_the_gate():
+    pred = np.array([[0.0, 0.0], [10.0, 0.0], [50.0, 50.0]])
+    cand = np.array([[1.0, 0.0], [9.5, 0.0], [0.5, 0.2], [80.0, 80.0]])
+    j = match_nearest(pred, cand, gate=3.0)
+    assert list(j) == [2, 1, -1]
+
+
+def test_linker_predicts_constant_velocity_and_holds_after_memory():
+    lk = DotLinker(np.array([[0.0, 0.0], [100.0, 0.0]]), 0, memory=3)
+    lk.update(1, np.array([[2.0, 1.0], [100.0, 0.0]]), np.array([True, True]))
+    assert np.allclose(lk.predict(2)[0], [4.0, 2.0])
+    lk.update(2, np.array([[np.nan, np.nan], [100.0, 0.0]]), np.array([False, True]))
+    assert np.allclose(lk.predict(3)[0], [6.0, 3.0])  # lost: still moving
+    assert np.allclose(lk.predict(10)[0], [8.0, 4.0])  # beyond memory: held
+    assert lk.gate == pytest.approx(40.0)
+
+
+def test_strain_and_its_error_from_centre_errors():
+    n_t = 5
+    xy = np.zeros((n_t, 2, 2))
+    d = np.array([50.0, 51.0, 52.0, np.nan, 49.0])
+    xy[:, 1, 1] = d  # dots joined along y
+    err = np.full((n_t, 2, 2), 0.1)
+    err[:, :, 1] = 0.2  # only the error along the joining line counts
+    d_px, strain, se, scale = cell_strain(xy, err, np.array([[0, 1]]), ref=1)
+    assert scale == 1.0  # too short to judge the jitter
+    assert np.allclose(strain[:, 0], d / 51.0 - 1, equal_nan=True)
+    var_d = 2 * 0.2**2
+    expect = np.sqrt(var_d + (d / 51) ** 2 * var_d) / 51
+    expect[1] = 0.0  # the reference frame's strain is 0 by definition
+    assert np.allclose(se[:, 0], expect, equal_nan=True)
+    assert np.isnan(strain[3, 0]) and np.isnan(se[3, 0])  # a lost dot: nothing invented
+
+
+def test_jitter_scale_finds_underestimated_errors():
+    rng = np.random.default_rng(0)
+    t = np.arange(300)[:, None]
+    trend = 60 + 3 * np.tanh((t - 150) / 30.0)  # a slow snap
+    d = trend + rng.normal(0, 0.05, (300, 4))
+    assert jitter_scale(d, np.full_like(d, 0.05**2)) == pytest.approx(1.0, abs=0.1)
+    assert jitter_scale(d, np.full_like(d, 0.025**2)) == pytest.approx(2.0, rel=0.1)
+    assert jitter_scale(d, np.full_like(d, 0.1**2)) == 1.0  # never shrinks

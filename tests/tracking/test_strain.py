@@ -1,0 +1,150 @@
+"""tracking.dots.track_strip end to end on synthetic clips: strain against known truth."""
+
+import cv2
+import imageio_ffmpeg
+import numpy as np
+import pytest
+from test_dots_synth import Look, make_texture, render, strip_truth
+
+from tracking.dots import DotError, track_strip
+
+SHAPE = (240, 320)
+N = 5
+
+
+def clip(seed, *, d=12, angle=20.0, look=None, n_t=40, drift_px=0.6, hide=None,
+         texture=0.0):
+    """Frames (n_t, h, w) of a strip whose cells snap one after another, and the truth.
+
+    Returns frames, truth strain (n_t, N) by the contract's cell number, and the dot truth.
+    hide: (pair, dot, first, last) frames during which one dot is not drawn.
+    """
+    rng = np.random.default_rng(seed)
+    t = np.arange(n_t)[:, None]
+    # snaps of -8 % strain, one cell after the other; strain moves up to 0.002 per frame,
+    # faster than a real kink (0.0002 to 0.0005 per frame at the crossing)
+    onset = 0.2 * n_t + 0.12 * n_t * np.arange(N)[None, :]
+    strain = -0.04 * (1 + np.tanh((t - onset) / 20.0))
+    strain -= strain[0]
+    drift = np.column_stack([drift_px * np.arange(n_t), 0.3 * drift_px * np.arange(n_t)])
+    centre = np.array([135.0, 110.0]) + rng.uniform(-2, 2, 2)
+    xy, cell_of_pair = strip_truth(N, strain, centre=centre, angle_deg=angle, pitch=3.2 * d,
+                                   width=4 * d, drift=drift)
+    look = look or Look()
+    tex = make_texture(SHAPE, texture, rng) if texture else None
+    frames = []
+    for i in range(n_t):
+        pts = xy[i]
+        if hide is not None and hide[2] <= i <= hide[3]:
+            pts = np.delete(pts, 2 * hide[0] + hide[1], axis=0)
+        moved = None  # the surface texture moves with the strip
+        if tex is not None:
+            shift = np.float32([[1, 0, drift[i, 0]], [0, 1, drift[i, 1]]])
+            moved = cv2.warpAffine(tex, shift, SHAPE[::-1], borderMode=cv2.BORDER_REFLECT)
+        frames.append(render(SHAPE, pts, d, look, rng, texture=moved))
+    a, b = xy[:, 0::2], xy[:, 1::2]
+    dist = np.linalg.norm(b - a, axis=2)
+    truth = np.empty_like(strain)
+    truth[:, cell_of_pair - 1] = dist / dist[0] - 1
+    return np.stack(frames), truth
+
+
+def _table(df, col):
+    return df.pivot(index="frame", columns="cell", values=col).to_numpy()
+
+
+def _check(df, truth, rms_bound, coverage=0.9):
+    s, se = _table(df, "strain"), _table(df, "strain_stderr")
+    err = s - truth
+    rms = float(np.sqrt(np.nanmean(err[1:] ** 2)))
+    assert rms <= rms_bound, rms
+    ok = np.isfinite(err[1:])
+    inside = np.abs(err[1:][ok]) <= 1.96 * se[1:][ok]
+    assert inside.mean() >= coverage, inside.mean()
+    return rms
+
+
+CONDITIONS = [  # seed, diameter px, strip angle deg, look, texture
+    (0, 12, 0.0, Look(gradient=0.5, flicker=0.05), 0.0),
+    (1, 12, 70.0, Look(), 0.01),
+    (2, 16, 35.0, Look(shadow=(90, 150, 30, 0.35)), 0.0),
+    (3, 12, 90.0, Look(blur=1.0, noise=3.0, gradient=-0.4), 0.0),
+    (10, 13, 50.0, Look(blur=1.3, flicker=0.1), 0.01),
+]
+
+
+def test_strain_bar_over_conditions():
+    """RMS <= 0.001 for 12 px dots, noise 3, blur 1 px; the stderr covers the truth."""
+    inside = []
+    for seed, d, angle, look, texture in CONDITIONS:
+        frames, truth = clip(seed, d=d, angle=angle, look=look, texture=texture)
+        df = track_strip(frames, n_cells=N)
+        assert df["found"].all()
+        assert not df["full_search"].iloc[N:].any()  # windows did all the work after frame 0
+        # truth is by the contract's numbering: a wrong cell number fails here
+        _check(df, truth, 0.001, coverage=0.0)
+        err = _table(df, "strain")[1:] - truth[1:]
+        inside.append(np.abs(err) <= 1.96 * _table(df, "strain_stderr")[1:])
+    # pooled over 25 cells and 975 frames: the 95 % interval holds about 95 % of the time
+    assert 0.9 <= np.mean(inside) <= 0.99
+
+
+def test_h264_clip(tmp_path):
+    frames, truth = clip(4, d=14, angle=25.0, n_t=60)
+    path = tmp_path / "strip.mp4"
+    w = imageio_ffmpeg.write_frames(str(path), SHAPE[::-1], pix_fmt_in="gray", fps=30,
+                                    codec="libx264", output_params=["-crf", "16"],
+                                    macro_block_size=8)
+    w.send(None)
+    for f in frames:
+        w.send(f.tobytes())
+    w.close()
+    df = track_strip(path, n_cells=N)
+    assert df["t_s"].iloc[N] == pytest.approx(1 / 30, abs=1e-3)
+    _check(df, truth, 0.001, coverage=0.85)
+
+
+def test_hidden_dot_leaves_empty_strain_never_a_guess():
+    frames, truth = clip(5, hide=(2, 1, 15, 21))  # pair 2's second dot gone for 7 frames
+    df = track_strip(frames, n_cells=N)
+    s = _table(df, "strain")
+    gone = np.isnan(s)
+    assert gone[15:22].sum(0).max() == 7 and gone.sum() == 7  # one cell, exactly those frames
+    assert not _table(df, "found")[15:22].all()
+    err = np.abs(s - truth)
+    assert np.nanmax(err[22:]) < 0.004  # picked up again after the gap, same dot
+    _check(df, truth, 0.001)
+
+
+def test_low_contrast_and_motion_blur():
+    frames, truth = clip(6, d=16, look=Look(dot_albedo=0.85))  # 25 grey levels, noise 3
+    df = track_strip(frames, n_cells=N)
+    assert df["found"].all()
+    _check(df, truth, 0.0025)
+    frames, truth = clip(7, d=14, look=Look(motion_px=5))
+    _check(track_strip(frames, n_cells=N), truth, 0.001)
+
+
+def test_fast_strip_and_knobs_agree():
+    frames, truth = clip(8, d=14, drift_px=3.0, n_t=30)  # 3 px per frame
+    base = track_strip(frames, n_cells=N)
+    _check(base, truth, 0.001)
+    whole = track_strip(frames, n_cells=N, window_search=False)
+    assert whole["full_search"].all()
+    assert np.nanmax(np.abs(whole["strain"] - base["strain"])) < 5e-4
+    fit = track_strip(frames, n_cells=N, method="fit")
+    _check(fit, truth, 0.001)
+    half = track_strip(frames, n_cells=N, downscale=2.0, diameter_px=14)
+    _check(half, truth, 0.002)
+
+
+def test_clock_and_errors_name_the_frame():
+    frames, _ = clip(9, n_t=12, hide=(0, 0, 5, 6))
+    df = track_strip(frames, n_cells=N, fps=10.0)
+    assert np.allclose(df["t_s"], df["frame"] / 10.0)
+    with pytest.raises(DotError, match=r"^frame 0: found 10 dots, expected 12"):
+        track_strip(frames, n_cells=N + 1)
+    with pytest.raises(DotError, match="^frame 5: a dot is missing"):
+        track_strip(frames, n_cells=N, reference_frame=5)
+    with pytest.raises(DotError, match="^frame 40: the reference frame is not in the clip"):
+        track_strip(frames, n_cells=N, reference_frame=40)
