@@ -35,6 +35,9 @@ _BETA_BOUNDS = (1e-3, BETA_MAX * (1.0 - 1e-4))
 _LEVELS = (0.2, 0.5, 0.8)  # fractions of the jump at which snap times are read off
 _ATANH_06 = math.atanh(0.6)
 _PARAM_NAMES = ("beta", "L", "tau_s", "h", "g")
+# fitted: the jump g (u_down - u_up) instead of g, which the data pin down on their own (g alone
+# is correlated with beta beyond 0.999)
+_FIT_NAMES = ("beta", "L", "tau_s", "h", "jump")
 _COARSE = (1e-6, 1e-8)  # ODE tolerances for starting values only; the fit itself uses rtol <= 1e-8
 
 
@@ -63,6 +66,7 @@ class ChainFitResult:
     preferred: str | None = None
     explanation: str = ""
     correlations: dict[tuple[str, str], float] = field(default_factory=dict)
+    quantities: dict[str, dict[str, float | None]] = field(default_factory=dict)
     success: bool = False
     nfev: int = 0
     n_starts: int = 0
@@ -75,7 +79,7 @@ class ChainFitResult:
 
     def values(self) -> dict[str, dict[str, float | None]]:
         """``{"beta", "L", "tau_s", "h", "g"}`` each ``{"value", "stderr"}``; {} if not fitted."""
-        return {} if self.params is None else param_quantities(self.params, _PARAM_NAMES)
+        return dict(self.quantities)
 
     def report(self) -> str:
         """Readable summary: parameters, kink speeds, model comparison, warnings."""
@@ -134,6 +138,7 @@ def fit_chain(
     beta_grid: tuple[float, ...] = (0.012, 0.025, 0.045, 0.07, 0.1, 0.13),
     n_refine: int = 2,
     n_fits: int = 1,
+    method: str = "leastsq",
     max_nfev: int = 400,
     progress: bool = False,
 ) -> ChainFitResult:
@@ -145,9 +150,10 @@ def fit_chain(
     first cell to snap).  ``pitch_mm`` converts cells to mm for the kink speeds.  ``stride`` fits
     every stride-th frame only (cheaper, less precise); ``rtol`` and ``atol`` are the ODE
     tolerances (rtol is capped at 1e-8).  ``beta_grid`` are the beta values at which starting values
-    are built; the ``n_refine`` best are refined on the snap times and the ``n_fits`` best of
-    those fitted (the lowest chi-square wins).  Never raises on hard data (nothing
-    snapped, a pinned strip, gaps): the result then says why in ``warnings``.
+    are built; the ``n_refine`` best are refined on the snap times (0: none) and the ``n_fits``
+    best of those fitted (the lowest chi-square wins).  ``method``: "leastsq" (MINPACK
+    Levenberg-Marquardt) or "least_squares" (scipy's trust-region reflective).  Never raises on
+    hard data (nothing snapped, a pinned strip, gaps): the result then says why in ``warnings``.
     """
     t_s = np.asarray(t_s, dtype=float)
     y = np.asarray(strain, dtype=float)
@@ -185,11 +191,13 @@ def fit_chain(
         warnings.append("no starting values found: a chain with the measured kink speed and "
                         "snap width does not propagate at any beta of the grid")
         return result
-    scored = sorted(starts, key=lambda s: _chi2(data, s))[:n_refine]
-    refined = sorted((_prefit(data, s) for s in scored), key=lambda s: _chi2(data, s))
+    refined = sorted(starts, key=lambda s: _chi2(data, s))
+    if n_refine > 0:
+        refined = sorted((_prefit(data, s) for s in refined[:n_refine]),
+                         key=lambda s: _chi2(data, s))
     best = None
     for start in refined[:n_fits]:
-        fit = _fit(data, start, rtol, atol, max_nfev)
+        fit = _fit(data, start, rtol, atol, method, max_nfev)
         if best is None or fit.chisqr < best.chisqr:
             best = fit
     result.n_starts = len(starts)
@@ -320,7 +328,6 @@ def _start_values(data: _Data, beta: float) -> dict | None:
     """
     n = data.y.shape[1]
     u_down, u_mid, u_up = roots(beta)
-    g = data.jump / (u_down - u_up)
     # tanh front: 20-80 % width 2 atanh(0.6) / k in units of L, k = (u+ - u-) sqrt(beta/2) / 2
     k = (u_up - u_down) * math.sqrt(beta / 2.0) / 2.0
     L = max(0.2, data.width * k / (2.0 * _ATANH_06))
@@ -348,21 +355,33 @@ def _start_values(data: _Data, beta: float) -> dict | None:
     if speed is None:
         return None
     tau = speed / data.speed
-    # bias: bisection in log(h - h_c) on the touched cell's half-jump time against the onset
+    # bias: the touched cell's half-jump time against the measured onset, solved in
+    # x = log(h - h_c) by a safeguarded secant on log(time) (the delay is a power of h - h_c
+    # near the threshold and about 1/h far above it)
     t_on = data.cross[1, data.touched] / tau
     h_c = nucleation_threshold(beta, L, n_cells=n, touched=data.touched + 1, tol=1e-4)
-    lo, hi = math.log(1e-4 * h_c), math.log(max(h_big - h_c, 1e-3 * h_c))
-    for _ in range(10):
-        mid = 0.5 * (lo + hi)
-        cross = _model_crossings(beta, L, h_c + math.exp(mid), n, data.touched, 2.0 * t_on + 2.0,
+
+    def mismatch(x: float) -> float | None:
+        cross = _model_crossings(beta, L, h_c + math.exp(x), n, data.touched, 4.0 * t_on + 2.0,
                                  n_out=400)
         if cross is None:
             return None
-        if np.isfinite(cross[1, data.touched]) and cross[1, data.touched] < t_on:
-            hi = mid
-        else:
-            lo = mid
-    return {"beta": beta, "L": L, "tau_s": tau, "h": h_c + math.exp(hi), "g": g}
+        tk = cross[1, data.touched]
+        return math.log(tk / t_on) if np.isfinite(tk) and tk > 0 else math.log(4.0)
+
+    x, fx = math.log(h_c), mismatch(math.log(h_c))
+    x_prev = fx_prev = None
+    for _ in range(8):
+        if fx is None:
+            return None
+        if abs(fx) < 0.01:
+            break
+        slope = -0.5 if x_prev is None or fx == fx_prev else (fx - fx_prev) / (x - x_prev)
+        slope = min(slope, -0.05)  # the delay falls as the bias grows
+        x_prev, fx_prev = x, fx
+        x = x - float(np.clip(fx / slope, -3.0, 3.0))
+        fx = mismatch(x)
+    return {"beta": beta, "L": L, "tau_s": tau, "h": h_c + math.exp(x), "jump": data.jump}
 
 
 def _prefit(data: _Data, start: dict) -> dict:
@@ -402,10 +421,17 @@ def chain_strain(t_s: np.ndarray, *, beta: float, L: float, tau_s: float, h: flo
     return None if u is None else g * (u - roots(beta)[2])
 
 
+def _g(v: dict) -> float:
+    u_down, _, u_up = roots(v["beta"])
+    return v["jump"] / (u_down - u_up)
+
+
 def _residual(params, data: _Data, rtol, atol):
+    v = params.valuesdict()
     y = data.y[data.idx]
-    model = chain_strain(data.t[data.idx], **params.valuesdict(), n_cells=y.shape[1],
-                         touched_cell=data.touched + 1, rtol=rtol, atol=atol)
+    model = chain_strain(data.t[data.idx], beta=v["beta"], L=v["L"], tau_s=v["tau_s"], h=v["h"],
+                         g=_g(v), n_cells=y.shape[1], touched_cell=data.touched + 1, rtol=rtol,
+                         atol=atol)
     if model is None:  # solver failure: a large but finite residual steers the fit away
         model = np.zeros_like(y)
     return ((model - y) / data.sigma)[data.mask]
@@ -425,15 +451,19 @@ def _params(start: dict, data: _Data) -> lmfit.Parameters:
     p.add("L", value=start["L"], min=0.0)
     p.add("tau_s", value=start["tau_s"], min=0.0)
     p.add("h", value=start["h"], min=0.0)
-    p.add("g", value=start["g"])
+    p.add("jump", value=start["jump"])
     return p
 
 
-def _fit(data: _Data, start: dict, rtol, atol, max_nfev):
-    params = _params(start, data)
-    mini = lmfit.Minimizer(_residual, params, fcn_args=(data, rtol, atol))
+def _fit(data: _Data, start: dict, rtol, atol, method, max_nfev):
+    mini = lmfit.Minimizer(_residual, _params(start, data), fcn_args=(data, rtol, atol))
     # finite-difference steps well above the ODE's own error (rtol), else the Jacobian is noise
-    return mini.minimize(method="leastsq", epsfcn=1e-7, max_nfev=max_nfev)
+    if method == "leastsq":
+        return mini.minimize(method="leastsq", epsfcn=1e-7, max_nfev=max_nfev)
+    if method == "least_squares":
+        return mini.minimize(method="least_squares", diff_step=3e-4, x_scale="jac",
+                             max_nfev=max_nfev)
+    raise ValueError(f"method must be 'leastsq' or 'least_squares', got {method!r}")
 
 
 def _acceptable(fit, sigma_estimated: bool) -> bool:
@@ -473,19 +503,35 @@ def _fit_line(data: _Data):
     return lmfit.minimize(resid, p, method="leastsq"), resid
 
 
-def _model_speed(v: dict, data: _Data, rtol, atol) -> float:
-    """The model's steady kink speed in cells/s: fitting.kink on its half-jump crossing times,
-    root-found by the solver, over the interior cells (NaN when it has none)."""
+def _model_speed_fn(data: _Data, tau0: float, rtol, atol):
+    """``speed(values)``: the model's steady kink speed in cells/s, fitting.kink on its
+    half-jump crossing times (root-found by the solver) over the interior cells, NaN when it has
+    none.  Cached on (beta, L, h): tau only rescales time and the jump does not enter."""
     n = data.y.shape[1]
-    u_down, _, u_up = roots(v["beta"])
-    t_bar = np.array([0.0, 2.0 * data.t[-1] / v["tau_s"]])
-    try:
-        sol = simulate_chain(v["beta"], v["L"], n, t_bar, h=v["h"], touched=(data.touched + 1,),
-                             level=u_up + _LEVELS[1] * (u_down - u_up), rtol=rtol, atol=atol)
-    except (ValueError, ArithmeticError):
-        return float("nan")
-    kink = fit_kink(np.arange(n, dtype=float), sol.crossing_times * v["tau_s"], n_cells=n)
-    return float("nan") if kink.speed_mm_s is None else float(kink.speed_mm_s)
+    horizon = 2.0 * data.t[-1] / tau0
+    cache: dict[tuple[float, float, float], np.ndarray | None] = {}
+
+    def crossings(beta: float, L: float, h: float) -> np.ndarray | None:
+        key = (beta, L, h)
+        if key not in cache:
+            u_down, _, u_up = roots(beta)
+            try:
+                sol = simulate_chain(beta, L, n, [0.0, horizon], h=h, touched=(data.touched + 1,),
+                                     level=u_up + _LEVELS[1] * (u_down - u_up), rtol=rtol,
+                                     atol=atol)
+                cache[key] = sol.crossing_times if sol.success else None
+            except (ValueError, ArithmeticError):
+                cache[key] = None
+        return cache[key]
+
+    def speed(v: dict) -> float:
+        cross = crossings(v["beta"], v["L"], v["h"])
+        if cross is None:
+            return float("nan")
+        kink = fit_kink(np.arange(n, dtype=float), cross * v["tau_s"], n_cells=n)
+        return float("nan") if kink.speed_mm_s is None else float(kink.speed_mm_s)
+
+    return speed
 
 
 def _finish(result: ChainFitResult, data: _Data, fit, pitch_mm, rtol, atol, sigma_estimated):
@@ -508,10 +554,13 @@ def _finish(result: ChainFitResult, data: _Data, fit, pitch_mm, rtol, atol, sigm
             if names.index(b) > i:
                 result.correlations[(a, b)] = float(c)
     v = fit.params.valuesdict()
-    result.model_strain = chain_strain(data.t, **v, n_cells=n, touched_cell=data.touched + 1,
-                                       rtol=rtol, atol=atol)
-    speed, stderr = derived_stderr(lambda p: pitch_mm * _model_speed(p, data, rtol, atol),
-                                   fit.params, covar, names)
+    result.quantities = param_quantities(fit.params, _PARAM_NAMES[:4])
+    result.quantities["g"] = quantity(*derived_stderr(_g, fit.params, covar, names))
+    result.model_strain = chain_strain(
+        data.t, beta=v["beta"], L=v["L"], tau_s=v["tau_s"], h=v["h"], g=_g(v), n_cells=n,
+        touched_cell=data.touched + 1, rtol=rtol, atol=atol)
+    model_speed = _model_speed_fn(data, v["tau_s"], rtol, atol)
+    speed, stderr = derived_stderr(lambda p: pitch_mm * model_speed(p), fit.params, covar, names)
     if math.isfinite(speed):
         result.kink_speed_mm_s, result.kink_speed_stderr_mm_s = speed, stderr
     else:

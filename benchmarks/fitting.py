@@ -1,0 +1,259 @@
+"""Fitting benchmarks: chain fit (strip) and truss fit (cell), speed against parameter error.
+
+    python benchmarks/fitting.py            # every table, markdown on stdout
+    python benchmarks/fitting.py --quick    # fewer seeds and truths (a smoke run)
+
+Tables (each a pandas DataFrame from its function):
+
+- ``chain_options``: the chain fit on the bar case (12 cells, 1500 frames, tau 6 s, 10 fps,
+  L^2 = 1, beta = 0.05, h = 3, touched cell 1, jump 0.12, sigma 0.002) over the options it
+  offers (ODE rtol, frame stride, least-squares method): fit time, its ratio to the default run
+  in the same process, and the parameter errors.
+- ``chain_seeds``: the bar case over noise seeds: errors, |error| / stderr (the truth inside
+  2 stderr in >= 90 % of the seeds), fit time.
+- ``chain_truths``: random truths, beta in [0.01, 0.14], L^2 in [0.3, 5] (log-uniform), bias
+  h = (1.15 .. 2) h_c, touched cell 1 or N, tau so that the last cell snaps at 55 to 85 % of the
+  record: converged (chi-square at the fit not above that at the truth) and errors.
+- ``truss_options``: fitting.truss_fit.fit_truss on 0D snaps with 1 % noise, over method and a
+  fixed B: time and errors.
+
+Times are wall-clock seconds on a shared machine: compare ratios within one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import platform
+import sys
+import time
+
+import lmfit
+import numpy as np
+import pandas as pd
+import scipy
+
+from fitting.chain_fit import chain_strain, fit_chain
+from models.chain import simulate_chain
+from models.fronts import nucleation_threshold
+from models.truss import roots, snap_trajectory
+
+N_CELLS = 12
+N_FRAMES = 1500
+FPS = 10.0
+SIGMA = 0.002
+JUMP = 0.12
+BAR_TRUTH = {"beta": 0.05, "L": 1.0, "tau_s": 6.0, "h": 3.0, "touched_cell": 1}
+
+
+def bar_truth() -> dict:
+    """The issue's bar case, with g such that the strain jump is +0.12."""
+    u_down, _, u_up = roots(BAR_TRUTH["beta"])
+    return dict(BAR_TRUTH, g=JUMP / (u_down - u_up))
+
+
+def synthetic_strip(truth: dict, *, sigma: float = SIGMA, seed: int = 0, n_cells: int = N_CELLS,
+                    n_frames: int = N_FRAMES, fps: float = FPS) -> tuple[np.ndarray, np.ndarray]:
+    """(t_s, strain) of the exact chain solution plus white noise of ``sigma``."""
+    t = np.arange(n_frames) / fps
+    params = {k: truth[k] for k in ("beta", "L", "tau_s", "h", "g")}
+    y = chain_strain(t, **params, n_cells=n_cells, touched_cell=truth["touched_cell"])
+    return t, y + sigma * np.random.default_rng(seed).standard_normal(y.shape)
+
+
+def random_chain_truth(rng: np.random.Generator, *, n_cells: int = N_CELLS,
+                       n_frames: int = N_FRAMES, fps: float = FPS) -> dict:
+    """A random truth in the issue's ranges whose kink runs through the strip in the record."""
+    record = (n_frames - 1) / fps
+    while True:
+        beta = rng.uniform(0.01, 0.14)
+        L = math.sqrt(math.exp(rng.uniform(math.log(0.3), math.log(5.0))))
+        touched = int(rng.choice([1, n_cells]))
+        h = nucleation_threshold(beta, L, n_cells=n_cells, touched=touched) * rng.uniform(1.15, 2)
+        u_down, _, u_up = roots(beta)
+        sol = simulate_chain(beta, L, n_cells, [0.0, 3000.0], h=h, touched=(touched,),
+                             rtol=1e-6, atol=1e-8)
+        if not np.all(np.isfinite(sol.crossing_times)):
+            continue  # the kink stalls within the strip: not this sweep's case
+        tau = rng.uniform(0.55, 0.85) * record / float(np.max(sol.crossing_times))
+        g = float(rng.choice([-1.0, 1.0])) * JUMP / (u_up - u_down)
+        return {"beta": beta, "L": L, "tau_s": tau, "h": h, "g": g, "touched_cell": touched}
+
+
+def _chi2(t, y, params: dict, touched: int, sigma: float) -> float:
+    model = chain_strain(t, **params, n_cells=y.shape[1], touched_cell=touched)
+    r = (model - y) / sigma
+    return float(np.nansum(r**2))
+
+
+def _errors(fit, truth: dict) -> dict:
+    out = {}
+    vals = fit.values()
+    for name in ("beta", "L", "tau_s", "h"):
+        v = vals.get(name, {"value": None, "stderr": None})
+        if v["value"] is None:
+            out[f"err_{name}_%"] = np.nan
+            out[f"z_{name}"] = np.nan
+            continue
+        out[f"err_{name}_%"] = 100.0 * (v["value"] - truth[name]) / truth[name]
+        out[f"z_{name}"] = (abs(v["value"] - truth[name]) / v["stderr"]
+                            if v["stderr"] else np.inf)
+    return out
+
+
+def _timed_fit(t, y, truth, **kw):
+    """The fit, its wall time and its CPU time (the machine is shared: CPU time is steadier)."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    fit = fit_chain(t, y, sigma=SIGMA, touched_cell=truth["touched_cell"], pitch_mm=13.0, **kw)
+    return fit, time.perf_counter() - t0, time.process_time() - c0
+
+
+def chain_options(seed: int = 0) -> pd.DataFrame:
+    """Fit time against parameter error over rtol, stride and method on the bar case."""
+    truth = bar_truth()
+    t, y = synthetic_strip(truth, seed=seed)
+    options = [
+        {},
+        {"rtol": 1e-9, "atol": 1e-11},
+        {"rtol": 1e-10, "atol": 1e-12},
+        {"stride": 2},
+        {"stride": 5},
+        {"stride": 10},
+        {"method": "least_squares"},
+        {"n_refine": 1},
+        {"n_refine": 3, "n_fits": 2},
+    ]
+    rows = []
+    ref = None
+    for opt in options:
+        fit, dt, cpu = _timed_fit(t, y, truth, **opt)
+        ref = cpu if ref is None else ref
+        rows.append({"options": ", ".join(f"{k}={v}" for k, v in opt.items()) or "default",
+                     "time_s": dt, "cpu_s": cpu, "cpu_ratio": cpu / ref, "nfev": fit.nfev,
+                     "redchi": fit.redchi, **_errors(fit, truth)})
+    return pd.DataFrame(rows)
+
+
+def chain_seeds(n_seeds: int = 20) -> pd.DataFrame:
+    """The bar case over noise seeds: error, |error|/stderr, fit time."""
+    truth = bar_truth()
+    rows = []
+    for seed in range(n_seeds):
+        t, y = synthetic_strip(truth, seed=seed)
+        fit, dt, cpu = _timed_fit(t, y, truth)
+        rows.append({"seed": seed, "time_s": dt, "cpu_s": cpu, "redchi": fit.redchi,
+                     "speed_fit_mm_s": fit.kink_speed_mm_s,
+                     "speed_measured_mm_s": fit.measured_kink_speed_mm_s,
+                     **_errors(fit, truth)})
+    return pd.DataFrame(rows)
+
+
+def chain_truths(n_truths: int = 50, seed: int = 1234) -> pd.DataFrame:
+    """Random truths: converged (chi-square not above the truth's) and errors."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for i in range(n_truths):
+        truth = random_chain_truth(rng)
+        t, y = synthetic_strip(truth, seed=1000 + i)
+        fit, dt, cpu = _timed_fit(t, y, truth)
+        params = {k: truth[k] for k in ("beta", "L", "tau_s", "h", "g")}
+        chi2_truth = _chi2(t, y, params, truth["touched_cell"], SIGMA)
+        chi2_fit = (fit.redchi * (fit.n_points - 5)) if fit.fitted else np.inf
+        rows.append({"truth": i, "beta": truth["beta"], "L2": truth["L"] ** 2,
+                     "tau_s": truth["tau_s"], "h": truth["h"], "touched": truth["touched_cell"],
+                     "time_s": dt, "cpu_s": cpu, "chi2_fit_minus_truth": chi2_fit - chi2_truth,
+                     "converged": bool(fit.fitted and chi2_fit <= chi2_truth + 1.0),
+                     **_errors(fit, truth)})
+    return pd.DataFrame(rows)
+
+
+def truss_options(n_seeds: int = 5) -> pd.DataFrame:
+    """fitting.truss_fit.fit_truss on 0D snaps with 1 % noise: time and errors by option."""
+    from fitting.truss_fit import fit_truss
+
+    beta, tau, delta, a, b = 0.05, 6.0, 1e-3, 2.0, -5.0
+    t = np.arange(N_FRAMES) / FPS
+    clean = a + b * snap_trajectory(t / tau, beta, delta)
+    noise = 0.01 * abs(np.ptp(clean))
+    rows = []
+    ref = None
+    for label, kw in [("leastsq", {}), ("least_squares", {"method": "least_squares"}),
+                      ("leastsq, B fixed", {"fix": {"B": b}})]:
+        for seed in range(n_seeds):
+            y = clean + noise * np.random.default_rng(seed).standard_normal(t.shape)
+            t0 = time.perf_counter()
+            fit = fit_truss(t, y, sigma=noise, **kw)
+            dt = time.perf_counter() - t0
+            ref = dt if ref is None else ref
+            v = fit.values()
+            row = {"options": label, "seed": seed, "time_s": dt, "time_ratio": dt / ref}
+            for name, truth in (("beta", beta), ("tau_s", tau)):
+                val, err = v[name]["value"], v[name]["stderr"]
+                row[f"err_{name}_%"] = np.nan if val is None else 100 * (val - truth) / truth
+                row[f"z_{name}"] = (np.nan if val is None or not err
+                                    else abs(val - truth) / err)
+            rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def _summary_seeds(df: pd.DataFrame) -> str:
+    lines = []
+    for name in ("beta", "L", "tau_s", "h"):
+        lines.append(f"- {name}: max |error| {df[f'err_{name}_%'].abs().max():.2f} %, truth "
+                     f"inside 2 stderr in {100 * (df[f'z_{name}'] <= 2).mean():.0f} % of "
+                     f"{len(df)} seeds")
+    lines.append(f"- fit time: median {df['time_s'].median():.2f} s wall, "
+                 f"{df['cpu_s'].median():.2f} s CPU; max {df['cpu_s'].max():.2f} s CPU")
+    return "\n".join(lines)
+
+
+def _summary_truths(df: pd.DataFrame) -> str:
+    ok = df["converged"]
+    good = df[ok]
+    return (f"- converged from the default starts: {int(ok.sum())} of {len(df)} "
+            f"({100 * ok.mean():.0f} %)\n"
+            f"- among those, median |error| beta {good['err_beta_%'].abs().median():.2f} %, "
+            f"L {good['err_L_%'].abs().median():.2f} %, "
+            f"tau {good['err_tau_s_%'].abs().median():.2f} %\n"
+            f"- fit time: median {df['time_s'].median():.2f} s wall, "
+            f"{df['cpu_s'].median():.2f} s CPU; max {df['cpu_s'].max():.2f} s CPU")
+
+
+def markdown(df: pd.DataFrame) -> str:
+    """A DataFrame as a markdown table (4 significant digits)."""
+    def cell(v):
+        if isinstance(v, float | np.floating):
+            return f"{v:.4g}"
+        return str(v)
+    head = "| " + " | ".join(map(str, df.columns)) + " |"
+    rule = "| " + " | ".join("---" for _ in df.columns) + " |"
+    body = ["| " + " | ".join(cell(v) for v in row) + " |" for row in df.itertuples(index=False)]
+    return "\n".join([head, rule, *body])
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run every table and print them as markdown."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer seeds and truths")
+    args = parser.parse_args(argv)
+    n_seeds, n_truths = (3, 5) if args.quick else (20, 50)
+    print(f"python {platform.python_version()}, numpy {np.__version__}, scipy "
+          f"{scipy.__version__}, lmfit {lmfit.__version__}, {platform.machine()}, "
+          f"{platform.processor() or 'unknown cpu'}\n")
+    print("### chain fit: options (bar case, seed 0)\n")
+    print(markdown(chain_options()), "\n")
+    seeds = chain_seeds(n_seeds)
+    print(f"### chain fit: {n_seeds} noise seeds (bar case)\n")
+    print(markdown(seeds), "\n")
+    print(_summary_seeds(seeds), "\n")
+    truths = chain_truths(n_truths)
+    print(f"### chain fit: {n_truths} random truths\n")
+    print(markdown(truths), "\n")
+    print(_summary_truths(truths), "\n")
+    print("### truss fit: options (beta 0.05, tau 6 s, delta 1e-3, 1 % noise)\n")
+    print(markdown(truss_options()), "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
