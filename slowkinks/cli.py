@@ -11,11 +11,13 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import textwrap
 import traceback
 from pathlib import Path
 
 from slowkinks import __version__
 from slowkinks.errors import InputError
+from slowkinks.scene import CODECS
 
 log = logging.getLogger("slowkinks")
 
@@ -91,8 +93,12 @@ def _cmd_render(args: argparse.Namespace) -> int:
     from slowkinks.render import render
 
     scene = _load_scene(args.scene)
-    render(scene, Path(args.out), seed=args.seed, progress=_progress(args))
-    _say(args, f"rendered {args.scene} into {args.out}")
+    result = render(scene, Path(args.out), seed=args.seed, progress=_progress(args),
+                    codec=args.codec)
+    _say(args, f"rendered {result.n_frames} frames at {result.fps:g} fps ({result.codec}): "
+               f"{result.video}\ntruth: {result.truth_json}, {result.truth_tracks}")
+    for warning in result.warnings:
+        log.warning("%s", warning)
     return EXIT_OK
 
 
@@ -157,8 +163,8 @@ _EXAMPLES = {
     "render": "slowkinks render planned.toml --out synthetic/ --seed 3",
     "demo": "slowkinks demo            # report in ./slowkinks-demo/",
     "bench": "slowkinks bench --quick --out bench-results/",
-    "calibrate": "slowkinks calibrate board.mp4 --board 7x5 --square-mm 30 --marker-mm 22 "
-    "--dictionary DICT_5X5_100 >> scene.toml",
+    "calibrate": "slowkinks calibrate board.mp4 --board 7x5 --square-mm 30 --marker-mm 22 \\\n"
+    "      --dictionary DICT_5X5_100 >> scene.toml",
 }
 
 
@@ -176,22 +182,25 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser = argparse.ArgumentParser(
         prog="slowkinks",
-        description="Test-bench videos of viscoelastic kirigami to panel angles, strains, "
-        "snap events, kink speeds and fitted truss/chain models.",
+        description=textwrap.fill(
+            "Test-bench videos of viscoelastic kirigami to panel angles, strains, snap events, "
+            "kink speeds and fitted truss/chain models.", 88),
         epilog="examples:\n" + "\n".join(f"  {e}" for e in _EXAMPLES.values())
         + "\n\nexit status: 0 done, 2 bad input (one line on stderr), 1 a bug, 130 interrupted",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"slowkinks {__version__}")
-    parser.add_argument("-q", "--quiet", action="store_true", help=argparse.SUPPRESS)
-    parser.add_argument("-v", "--verbose", action="count", default=0, help=argparse.SUPPRESS)
+    parser.add_argument("-q", "--quiet", action="store_true",
+                        help="no progress bars, no summary; errors only")
+    parser.add_argument("-v", "--verbose", action="count", default=0,
+                        help="more detail on stderr (-vv for debug)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     def command(name: str, help_: str, description: str) -> argparse.ArgumentParser:
         return sub.add_parser(
             name,
             help=help_,
-            description=description,
+            description=textwrap.fill(description, 88),
             epilog=f"example:\n  {_EXAMPLES[name]}",
             formatter_class=argparse.RawDescriptionHelpFormatter,
             parents=[common],
@@ -242,7 +251,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("scene", metavar="SCENE", help="the scene file (TOML) with a [simulate] part")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    p.add_argument("--seed", type=int, help="seed of the noise and texture "
+                   "(default: the scene's simulate.seed)")
+    p.add_argument("--codec", choices=CODECS, help="video codec (default: the scene's "
+                   "simulate.codec)")
     p.set_defaults(func=_cmd_render)
 
     p = command(
