@@ -143,47 +143,76 @@ def chain_jacobian(beta: float, L: float, n: int, *, form: str) -> Callable:
     return jac_sparse
 
 
-def _component_evaluator(dense: object, idx: NDArray[np.intp]) -> Callable[[NDArray], NDArray]:
-    """``g(t)`` -> values of components ``idx[k]`` at times ``t[k]`` of one step's dense output.
+class _StepPolynomial:
+    """One step's dense output as ``y(t) = c0 + sum_j c[:, j] prod_{i <= j} (t - s_i) / d_i``.
 
-    Evaluates only the requested components (a long chain has thousands of cells but only a few
-    cross in one step). Reads the interpolants' polynomial coefficients (scipy's BDF and Radau
-    dense outputs); any other dense output falls back to evaluating every component.
+    That product form covers scipy's LSODA (Nordsieck: ``s_i = t``, ``d_i = h``), Radau
+    (``s_i = t_old``) and BDF (its own shifts), so steps can be evaluated in batches and, for
+    crossings, for a few components only, without scipy's per-call overhead.
     """
-    if isinstance(dense, BdfDenseOutput):
-        d = dense.D[:, idx]
-        shift = dense.t_shift[:, None]
-        denom = dense.denom[:, None]
 
-        def bdf(t: NDArray) -> NDArray:
-            p = np.cumprod((t[None, :] - shift) / denom, axis=0)
-            return d[0] + np.sum(d[1:] * p, axis=0)
+    def __init__(self, dense: object) -> None:
+        # shift and denom are scalars for the power forms (broadcast on use): fewer numpy calls
+        # per step, which is what a short chain's cost is made of
+        if isinstance(dense, LsodaDenseOutput):
+            self.c0, self.c = dense.yh[:, 0], dense.yh[:, 1:]
+            self.shift, self.denom = dense.t, dense.h
+        elif isinstance(dense, RadauDenseOutput):
+            self.c0, self.c = dense.y_old, dense.Q
+            self.shift, self.denom = dense.t_old, dense.h
+        elif isinstance(dense, BdfDenseOutput):
+            self.c0, self.c = dense.D[0], dense.D[1:].T
+            self.shift, self.denom = dense.t_shift[:, None], dense.denom[:, None]
+        else:  # pragma: no cover - the three solvers above are the only ones offered
+            raise TypeError(f"no polynomial form for {type(dense).__name__}")
 
-        return bdf
-    if isinstance(dense, LsodaDenseOutput):
-        yh = dense.yh[idx]
+    def paired(self, idx: NDArray[np.intp]) -> Callable[[NDArray], NDArray]:
+        """``g(t)``: component ``idx[k]`` at time ``t[k]`` for every k."""
+        c0, c = self.c0[idx], self.c[idx].T
+        shift, denom, q = self.shift, self.denom, self.c.shape[1]
+        return lambda t: c0 + np.sum(
+            c * np.cumprod(np.broadcast_to((t[None, :] - shift) / denom, (q, t.size)), axis=0),
+            axis=0)
 
-        def lsoda(t: NDArray) -> NDArray:
-            x = ((t - dense.t) / dense.h)[:, None] ** dense.p[None, :]
-            return np.sum(yh * x, axis=1)
 
-        return lsoda
-    if isinstance(dense, RadauDenseOutput):
-        q = dense.Q[idx]
-        y_old = dense.y_old[idx]
-        order = q.shape[1]
+class _Sampler:
+    """Fills ``out[k:j]`` from the steps' polynomials, many steps per numpy call.
 
-        def radau(t: NDArray) -> NDArray:
-            x = (t - dense.t_old) / dense.h
-            p = np.cumprod(np.repeat(x[None, :], order, axis=0), axis=0)
-            return y_old + np.sum(q.T * p, axis=0)
+    Buffers the polynomials of the steps that hold sample times and evaluates them together
+    (padded to the highest order) once the buffer holds ``limit`` numbers or at the end.
+    """
 
-        return radau
+    def __init__(self, t: NDArray, out: NDArray, limit: int = 1 << 20) -> None:
+        self.t, self.out, self.limit = t, out, limit
+        self.items: list[tuple[int, int, _StepPolynomial]] = []
+        self.size = 0
 
-    def generic(t: NDArray) -> NDArray:  # pragma: no cover - only for other scipy solvers
-        return np.array([dense(tk)[i] for tk, i in zip(t, idx, strict=True)])
+    def add(self, k: int, j: int, poly: _StepPolynomial) -> None:
+        self.items.append((k, j, poly))
+        self.size += poly.c.size + (j - k) * poly.c0.size
+        if self.size >= self.limit:
+            self.flush()
 
-    return generic
+    def flush(self) -> None:
+        if not self.items:
+            return
+        q = max(p.c.shape[1] for _, _, p in self.items)
+        n = self.items[0][2].c0.size
+        k0, j1 = self.items[0][0], self.items[-1][1]
+        m = j1 - k0
+        c0 = np.empty((m, n))
+        c = np.zeros((m, q, n))
+        shift = np.zeros((q, m))
+        denom = np.ones((q, m))
+        for k, j, p in self.items:
+            sl, r = slice(k - k0, j - k0), p.c.shape[1]
+            c0[sl] = p.c0
+            c[sl, :r] = p.c.T
+            shift[:r, sl] = p.shift
+            denom[:r, sl] = p.denom
+        basis = np.cumprod((self.t[k0:j1][None, :] - shift) / denom, axis=0)  # (q, m)
+        self.out[k0:j1] = c0 + np.einsum("qm,mqn->mn", basis, c)
+        self.items, self.size = [], 0
 
 
 def _crossing_in_step(
@@ -238,7 +267,9 @@ def simulate_chain(
     ``u_up``. level: crossing level, default ``u_mid``; crossing times are the first downward
     crossings of ``level`` (from above to at-or-below) per cell, root-found on the dense output.
     rtol, atol: integrator tolerances. method: ``"LSODA"`` (default), ``"BDF"`` or ``"Radau"``
-(see the module docstring). progress: show a tqdm bar over simulated time.
+    (see the module docstring). max_step: cap on the step. progress: tqdm bar over simulated time.
+    A cell whose crossing and re-crossing both fall inside one integrator step is not seen (the
+    steps resolve the snap, so this needs a state that wiggles faster than the dynamics).
     """
     beta = check_beta(beta)
     n = int(n_cells)
@@ -277,8 +308,12 @@ def simulate_chain(
         jac = chain_jacobian(beta, L, n, form="sparse" if n > _DENSE_JAC_MAX_CELLS else "dense")
     u_out = np.empty((t_eval.size, n))
     crossing = np.full(n, np.nan)
-    above = y0 > lev
+    # cells that can make their first downward crossing, and cells below the level that must
+    # rise above it first (possible only for a given u0)
+    watch = np.flatnonzero(y0 > lev)
+    wait = np.flatnonzero(y0 <= lev)
     t_end = float(t_eval[-1])
+    n_t = t_eval.size
 
     k = int(np.searchsorted(t_eval, 0.0, side="right"))
     u_out[:k] = y0
@@ -292,6 +327,7 @@ def simulate_chain(
     n_steps = 0
     message = "reached the last sample time"
     y_prev = y0
+    sampler = _Sampler(t_eval, u_out)
     while solver.status == "running":
         t_prev = solver.t
         msg = solver.step()
@@ -299,23 +335,30 @@ def simulate_chain(
         if solver.status == "failed":
             message = f"{name} failed at t = {solver.t:.6g}: {msg}"
             break
-        t_now, y_now = solver.t, solver.y
-        dense = None
-        j = int(np.searchsorted(t_eval, t_now, side="right"))
-        if j > k:
-            dense = solver.dense_output()
-            u_out[k:j] = dense(t_eval[k:j]).T
+        t_now, y_now = solver.t, solver.y  # the solvers hand out a new y array every step
+        poly = None
+        if k < n_t and t_eval[k] <= t_now:
+            j = int(np.searchsorted(t_eval, t_now, side="right"))
+            poly = _StepPolynomial(solver.dense_output())
+            sampler.add(k, j, poly)
             k = j
-        below = y_now <= lev
-        down = above & below
-        if down.any() and (new := np.flatnonzero(down & np.isnan(crossing))).size:
-            dense = dense or solver.dense_output()
-            g = _component_evaluator(dense, new)
-            crossing[new] = _crossing_in_step(g, t_prev, t_now, y_prev[new], y_now[new], lev)
-        above = ~below
-        y_prev = y_now.copy()
+        if watch.size:
+            hit = y_now[watch] <= lev
+            if hit.any():
+                new = watch[hit]
+                watch = watch[~hit]
+                poly = poly or _StepPolynomial(solver.dense_output())
+                crossing[new] = _crossing_in_step(poly.paired(new), t_prev, t_now,
+                                                  y_prev[new], y_now[new], lev)
+        if wait.size:
+            rose = y_now[wait] > lev
+            if rose.any():
+                watch = np.union1d(watch, wait[rose])
+                wait = wait[~rose]
+        y_prev = y_now
         if bar is not None:
             bar.update(t_now - bar.n)
+    sampler.flush()
     if bar is not None:
         bar.close()
     success = solver.status == "finished"
