@@ -1,0 +1,697 @@
+"""ArUco tiles: marker poses per frame and the fold psi of each hinged pair (DESIGN section 4).
+
+Pipeline per frame: detect the requested markers in a predicted region around their last
+positions (the full frame when one is lost), refine the corners, remove lens distortion, and
+solve both IPPE_SQUARE poses of every marker. After the last frame the planar ambiguity is
+resolved over the whole series at once (a Viterbi path over the candidate solutions), from
+
+- the reprojection errors of the candidates, as a likelihood under the corner noise estimated
+  from the residuals of the whole clip;
+- temporal continuity: the normals change little from one frame to the next;
+- for a pair, the rigid geometry of two hinged tiles: the height of b's centre above a's plane
+  and of a's above b's keep the fixed ratio of their distances to the hinge (at any fold), so a
+  combination with one flipped solution is inconsistent.
+
+Corner refinement ``"edges"`` (the default, chosen by measurement: benchmarks/RESULTS.md) fits
+straight lines to sub-pixel edge points along the four sides of each marker's black square
+(found from the area under intensity profiles across the edge, so symmetric blur does not move
+them) and intersects them; OpenCV's corner refinements are also offered.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import pandas as pd
+from numpy.typing import ArrayLike, NDArray
+
+from tracking.frames import open_frames
+from tracking.pose import pose_candidates, psi_deg, psi_gradient, viterbi
+
+__all__ = ["MarkerError", "REFINEMENTS", "Detection", "Found", "MarkerDetector", "edge_corners",
+           "get_dictionary", "track_markers", "pair_psi"]
+
+REFINEMENTS = ("edges", "subpix", "contour", "apriltag", "none")
+_OPENCV_REFINE = {"edges": cv2.aruco.CORNER_REFINE_NONE, "none": cv2.aruco.CORNER_REFINE_NONE,
+                  "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
+                  "contour": cv2.aruco.CORNER_REFINE_CONTOUR,
+                  "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG}
+_CHI2_2_MEDIAN = 2.0 * math.log(2.0)  # median of a chi-square with 2 degrees of freedom
+
+
+class MarkerError(ValueError):
+    """None of the requested marker ids was seen in any frame."""
+
+
+def get_dictionary(dictionary: str | int | cv2.aruco.Dictionary) -> cv2.aruco.Dictionary:
+    """An OpenCV predefined ArUco dictionary from its name ("DICT_4X4_50") or id."""
+    if isinstance(dictionary, cv2.aruco.Dictionary):
+        return dictionary
+    if isinstance(dictionary, str):
+        if not dictionary.startswith("DICT_") or not hasattr(cv2.aruco, dictionary):
+            raise ValueError(f"unknown ArUco dictionary {dictionary!r} (e.g. 'DICT_4X4_50')")
+        dictionary = getattr(cv2.aruco, dictionary)
+    return cv2.aruco.getPredefinedDictionary(int(dictionary))
+
+
+def _grey(image: NDArray) -> NDArray[np.uint8]:
+    return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+
+
+# ----------------------------------------------------------------------------------------------
+# corners from edges
+
+
+def _distort(points: NDArray, camera_matrix: NDArray, distortion: NDArray | None) -> NDArray:
+    """Undistorted pixel coordinates (n, 2) -> raw image coordinates."""
+    if distortion is None:
+        return points
+    k_inv = np.linalg.inv(camera_matrix)
+    rays = np.column_stack([points, np.ones(len(points))]) @ k_inv.T
+    raw, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), camera_matrix, distortion)
+    return raw.reshape(-1, 2)
+
+
+def _undistort(points: NDArray, camera_matrix: NDArray, distortion: NDArray | None) -> NDArray:
+    if distortion is None:
+        return points
+    pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 1, 2)
+    return cv2.undistortImagePoints(pts, camera_matrix, distortion).reshape(-1, 2)
+
+
+def _fit_lines(points: NDArray, weight: NDArray) -> tuple[NDArray, NDArray]:
+    """Weighted total least squares lines through (..., M, 2) points with weights (..., M):
+    centres (..., 2) and unit directions (..., 2)."""
+    wsum = np.maximum(weight.sum(axis=-1, keepdims=True), 1e-12)
+    centre = np.sum(weight[..., None] * points, axis=-2) / wsum
+    d = points - centre[..., None, :]
+    sxx = np.sum(weight * d[..., 0] ** 2, axis=-1)
+    syy = np.sum(weight * d[..., 1] ** 2, axis=-1)
+    sxy = np.sum(weight * d[..., 0] * d[..., 1], axis=-1)
+    angle = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # principal axis of the scatter
+    return centre, np.stack([np.cos(angle), np.sin(angle)], axis=-1)
+
+
+def _cross2(a: NDArray, b: NDArray) -> NDArray:
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _corner_covariance(edge: NDArray, weight: NDArray, centre: NDArray, direction: NDArray,
+                       corners: NDArray) -> NDArray:
+    """Covariance (n, 8, 8) of the corners (x0, y0, ..., x3, y3) from the scatter of the edge
+    points about their fitted lines.
+
+    Each line is known through its offset at the centroid (variance s^2 / m) and its angle
+    (s^2 / sum t^2), s the residual scatter, m the points, t their positions along the line;
+    a corner moves with the displacements of its two lines at the corner.
+    """
+    n = len(edge)
+    rel = edge - centre[..., None, :]
+    along = np.sum(rel * direction[..., None, :], axis=-1)
+    resid = _cross2(rel, direction[..., None, :])
+    m = weight.sum(axis=-1)
+    s2 = np.sum(weight * resid**2, axis=-1) / np.maximum(m - 2.0, 1.0)
+    var_offset = s2 / np.maximum(m, 1.0)
+    var_angle = s2 / np.maximum(np.sum(weight * along**2, axis=-1), 1e-9)
+    nu = np.stack([-direction[..., 1], direction[..., 0]], axis=-1)  # line normals (n, 4, 2)
+    a = np.zeros((n, 8, 8))  # corner coordinate <- (offset, angle) of each line
+    for i in range(4):
+        j_prev, j = (i - 1) % 4, i
+        normals = np.stack([nu[:, j_prev], nu[:, j]], axis=1)  # (n, 2, 2)
+        inv = np.linalg.inv(normals)
+        for col, line in enumerate((j_prev, j)):
+            t = np.sum((corners[:, i] - centre[:, line]) * direction[:, line], axis=-1)
+            a[:, 2 * i:2 * i + 2, 2 * line] += inv[:, :, col]
+            a[:, 2 * i:2 * i + 2, 2 * line + 1] += inv[:, :, col] * t[:, None]
+    var = np.zeros((n, 8))
+    var[:, 0::2], var[:, 1::2] = var_offset, var_angle
+    return np.einsum("nij,nj,nkj->nik", a, var, a)
+
+
+_N_ALONG = 32  # edge profiles per side
+_N_ACROSS = 13  # samples per profile
+
+
+def edge_corners(grey: NDArray[np.uint8], corners: NDArray, *, bits: int,
+                 camera_matrix: NDArray, distortion: NDArray | None = None,
+                 origin: tuple[int, int] = (0, 0), iterations: int = 2,
+                 min_good: float = 0.3) -> tuple[NDArray, NDArray, NDArray]:
+    """Undistorted sub-pixel corners of markers from straight-line fits to their edges.
+
+    grey: the image (or a patch of it whose top-left pixel is ``origin`` in the frame);
+    corners (n, 4, 2): rough raw frame coordinates in ArUco order; bits: cells across a marker
+    including its black border (markerSize + 2). Along each side, intensity profiles across the
+    edge are sampled (bilinear); the edge lies where the area under the profile splits between
+    the dark and bright levels at its two ends, which a symmetric blur leaves in place. Lines
+    are fitted in undistorted coordinates (where edges are straight) and intersected. Returns
+    corners (n, 4, 2), a validity mask (n,): False where on some side fewer than ``min_good``
+    of the profiles show a clean edge, or the lines do not meet; and the corners' covariance
+    (n, 8, 8) in px^2 from the scatter of the edge points about the lines.
+    """
+    raw = np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2)
+    n = len(raw)
+    lengths = np.linalg.norm(np.roll(raw, -1, axis=1) - raw, axis=2)
+    # profiles reach just under half a cell each way: inside the black border, out on the tile
+    half = np.clip(0.45 * lengths.mean(axis=1) / bits, 1.5, 6.0)  # (n,)
+    unit = np.linspace(-1.0, 1.0, _N_ACROSS)
+    offsets = half[:, None] * unit  # (n, P)
+    along = np.linspace(0.12, 0.88, _N_ALONG)
+    # a float copy of just the markers' surroundings
+    pad = int(np.ceil(half.max())) + 3
+    lo = np.maximum(np.floor(raw.reshape(-1, 2).min(axis=0)).astype(int) - pad - origin, 0)
+    hi = np.ceil(raw.reshape(-1, 2).max(axis=0)).astype(int) + pad + 1 - origin
+    image = grey[lo[1]:max(hi[1], lo[1] + 1), lo[0]:max(hi[0], lo[0] + 1)].astype(np.float32)
+    shift = np.asarray(origin, dtype=np.float64) + lo
+    valid = np.ones(n, dtype=bool)
+    result = raw.copy()
+    for _ in range(iterations):
+        p0, p1 = raw, np.roll(raw, -1, axis=1)
+        base = p0[:, :, None, :] + along[None, None, :, None] * (p1 - p0)[:, :, None, :]
+        d = (p1 - p0) / np.maximum(np.linalg.norm(p1 - p0, axis=2, keepdims=True), 1e-9)
+        normal = np.stack([d[..., 1], -d[..., 0]], axis=-1)  # (n, 4, 2)
+        outward = np.sign(np.sum((base.mean(axis=2) - raw.mean(axis=1, keepdims=True))
+                                 * normal, axis=2))
+        normal *= np.where(outward == 0, 1.0, outward)[..., None]
+        pts = (base[:, :, :, None, :]
+               + offsets[:, None, None, :, None] * normal[:, :, None, None, :]) - shift
+        maps = pts.reshape(-1, _N_ACROSS, 2).astype(np.float32)
+        prof = cv2.remap(image, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+        prof = prof.reshape(n, 4, _N_ALONG, _N_ACROSS)
+        inner = prof[..., :2].mean(axis=-1)
+        outer = prof[..., -2:].mean(axis=-1)
+        contrast = outer - inner
+        step = (offsets[:, 1] - offsets[:, 0])[:, None, None]
+        area = step * (prof.sum(axis=-1) - 0.5 * (prof[..., 0] + prof[..., -1]))
+        hw = half[:, None, None]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            e = (area - hw * (inner + outer)) / (inner - outer)
+        good = (contrast > 0.5 * np.median(contrast, axis=2, keepdims=True)) & \
+            (contrast > 5.0) & (np.abs(e) < 0.7 * hw)
+        edge = base + np.where(good, e, 0.0)[..., None] * normal[:, :, None, :]
+        edge = _undistort(edge.reshape(-1, 2), camera_matrix, distortion).reshape(edge.shape)
+        weight = good.astype(float)
+        centre, direction = _fit_lines(edge, weight)
+        # one round of outlier rejection: 3 robust sigmas (and a floor for clean images)
+        resid = np.abs(_cross2(edge - centre[..., None, :], direction[..., None, :]))
+        ranked = np.sort(np.where(good, resid, np.inf), axis=-1)
+        mid = np.maximum((np.count_nonzero(good, axis=-1) - 1) // 2, 0)
+        scale = 1.4826 * np.take_along_axis(ranked, mid[..., None], axis=-1)
+        weight *= resid <= 3.0 * scale + 0.05
+        centre, direction = _fit_lines(edge, weight)
+        # corner i joins side i - 1 (into it) and side i (out of it)
+        p_prev, d_prev = np.roll(centre, 1, axis=1), np.roll(direction, 1, axis=1)
+        denom = _cross2(d_prev, direction)
+        valid &= np.all(weight.sum(axis=-1) >= max(3.0, min_good * _N_ALONG), axis=1)
+        valid &= np.all(np.abs(denom) > 1e-6, axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = _cross2(centre - p_prev, direction) / denom
+        result = p_prev + t[..., None] * d_prev
+        valid &= np.all(np.isfinite(result), axis=(1, 2))
+        result[~valid] = 0.0
+        raw = np.where(valid[:, None, None],
+                       _distort(result.reshape(-1, 2), camera_matrix, distortion)
+                       .reshape(n, 4, 2), raw)
+    cov = _corner_covariance(edge, weight, centre, direction, result)
+    return result, valid, cov
+
+
+# ----------------------------------------------------------------------------------------------
+# detection with a predicted region of interest
+
+
+@dataclass
+class _Seen:
+    corners: NDArray  # raw corners (4, 2) at the last sighting
+    frame: int
+    velocity: NDArray = field(default_factory=lambda: np.zeros(2))  # px per frame
+
+
+@dataclass
+class Detection:
+    """The requested markers found in one frame: ``ids`` (n,), raw frame ``corners`` (n, 4, 2),
+    and the grey image they were found in (``patch``, its top-left pixel at ``origin``)."""
+
+    ids: list[int]
+    corners: NDArray
+    patch: NDArray | None
+    origin: tuple[int, int]
+
+
+@dataclass
+class Found:
+    """Refined markers of one frame: ``ids`` (n,), ``corners`` (n, 4, 2) undistorted px (for
+    the pose), ``raw`` (n, 4, 2) the same in the image, ``cov`` their covariance (edge
+    refinement only); ``tracked`` when they were followed from the previous frame without a
+    detection."""
+
+    ids: list[int]
+    corners: NDArray
+    raw: NDArray
+    cov: NDArray | None = None  # (n, 8, 8) px^2 when the refinement measures it
+    tracked: bool = False
+
+
+class MarkerDetector:
+    """Finds the requested markers in successive frames, searching first a region around
+    where they were (predicted by their velocity) and the full frame when one is missing.
+
+    refinement: one of REFINEMENTS; roi: use the predicted region (False: always the full
+    frame); downscale: detect on an image shrunk by this factor (>= 1) before refining the
+    corners at full resolution. A marker not found for a while is searched for in the full
+    frame at growing intervals (1, 2, 4, ... up to 16 frames) so that an absent marker does
+    not cost a full-frame search every frame.
+
+    With edge refinement and ``roi``, markers all seen in the previous frame are first followed
+    without detection: their predicted corners are refined directly, and kept when every side
+    shows a clean edge where predicted; a detection confirms their identity at least every
+    ``verify_every`` frames.
+    """
+
+    def __init__(self, dictionary, ids: Iterable[int], *, refinement: str = "edges",
+                 roi: bool = True, downscale: float = 1.0, camera_matrix: ArrayLike,
+                 distortion: ArrayLike | None = None, verify_every: int = 10):
+        if refinement not in REFINEMENTS:
+            raise ValueError(f"refinement must be one of {REFINEMENTS}, got {refinement!r}")
+        if not downscale >= 1.0:
+            raise ValueError(f"downscale must be >= 1, got {downscale!r}")
+        self.dictionary = get_dictionary(dictionary)
+        self.ids = [int(i) for i in ids]
+        self.refinement, self.roi, self.downscale = refinement, roi, float(downscale)
+        self.camera_matrix = np.asarray(camera_matrix, dtype=np.float64)
+        dist = None if distortion is None else np.asarray(distortion, dtype=np.float64).ravel()
+        self.distortion = None if dist is None or not np.any(dist) else dist
+        params = cv2.aruco.DetectorParameters()
+        # corners of a downscaled image are refined at full resolution below, not here
+        params.cornerRefinementMethod = (cv2.aruco.CORNER_REFINE_NONE if downscale > 1
+                                         else _OPENCV_REFINE[refinement])
+        params.cornerRefinementMinAccuracy = 0.01
+        self._detector = cv2.aruco.ArucoDetector(self.dictionary, params)
+        self._bits = self.dictionary.markerSize + 2
+        self._seen: dict[int, _Seen] = {}
+        self._next_full = 0
+        self._full_interval = 1
+        self._verified = -(10**9)
+        self.verify_every = int(verify_every)
+        self.full_searches = 0
+        self.tracked_frames = 0
+
+    def _detect(self, grey: NDArray, offset: tuple[int, int]) -> dict[int, NDArray]:
+        s = self.downscale
+        small = grey if s == 1 else cv2.resize(grey, None, fx=1 / s, fy=1 / s,
+                                               interpolation=cv2.INTER_AREA)
+        corners, found, _ = self._detector.detectMarkers(small)
+        out = {}
+        if found is None:
+            return out
+        for c, i in zip(corners, found.ravel(), strict=True):
+            i = int(i)
+            if i in self.ids and i not in out:
+                c = c.reshape(4, 2).astype(np.float64)
+                if s != 1:  # pixel centres: full = (small + 0.5) s - 0.5
+                    c = (c + 0.5) * s - 0.5
+                out[i] = c + offset
+        return out
+
+    def _region(self, frame_index: int, shape: tuple[int, int]) -> tuple[int, int, int, int]:
+        boxes = []
+        for seen in self._seen.values():
+            lag = frame_index - seen.frame
+            pred = seen.corners + seen.velocity * lag
+            size = np.ptp(pred, axis=0).max()
+            margin = 0.6 * size + 2.0 * np.abs(seen.velocity).max() * lag + 8.0
+            boxes.append(np.concatenate([pred.min(axis=0) - margin, pred.max(axis=0) + margin]))
+        box = np.array(boxes)
+        h, w = shape
+        x0, y0 = np.clip(np.floor(box[:, :2].min(axis=0)), 0, [w, h]).astype(int)
+        x1, y1 = np.clip(np.ceil(box[:, 2:].max(axis=0)), 0, [w, h]).astype(int)
+        return x0, y0, x1, y1
+
+    def detect(self, image: NDArray, frame_index: int) -> Detection:
+        """The requested markers in ``image`` (BGR or grey), frame number ``frame_index``."""
+        found: dict[int, NDArray] = {}
+        patch, origin = None, (0, 0)
+        full = not (self.roi and self._seen)
+        if not full:
+            x0, y0, x1, y1 = self._region(frame_index, image.shape[:2])
+            if x1 - x0 >= 16 and y1 - y0 >= 16:
+                patch, origin = _grey(image[y0:y1, x0:x1]), (int(x0), int(y0))
+                found = self._detect(patch, origin)
+            full = len(found) < len(self.ids) and frame_index >= self._next_full
+        if full:
+            patch, origin = _grey(image), (0, 0)
+            self.full_searches += 1
+            found = self._detect(patch, origin)
+            if len(found) < len(self.ids):
+                self._next_full = frame_index + self._full_interval
+                self._full_interval = min(2 * self._full_interval, 16)
+        if len(found) == len(self.ids):
+            self._full_interval = 1
+        ids = sorted(found)
+        corners = np.array([found[i] for i in ids]).reshape(-1, 4, 2)
+        return Detection(ids, corners, patch, origin)
+
+    def _remember(self, ids: list[int], raw: NDArray, frame_index: int) -> None:
+        for i, c in zip(ids, raw, strict=True):
+            prev = self._seen.get(i)
+            vel = np.zeros(2)
+            if prev is not None and frame_index > prev.frame:
+                vel = (c.mean(axis=0) - prev.corners.mean(axis=0)) / (frame_index - prev.frame)
+            self._seen[i] = _Seen(c, frame_index, vel)
+
+    def _follow(self, image: NDArray, frame_index: int) -> Found | None:
+        """Refine the predicted corners of markers all seen in the previous frame."""
+        seen = [self._seen.get(i) for i in self.ids]
+        if any(s is None or s.frame != frame_index - 1 for s in seen):
+            return None
+        pred = np.array([s.corners + s.velocity for s in seen])
+        pad = 12
+        h, w = image.shape[:2]
+        x0, y0 = np.maximum(np.floor(pred.reshape(-1, 2).min(axis=0)).astype(int) - pad, 0)
+        x1, y1 = np.minimum(np.ceil(pred.reshape(-1, 2).max(axis=0)).astype(int) + pad, [w, h])
+        if x1 - x0 < 16 or y1 - y0 < 16:
+            return None
+        patch = _grey(image[y0:y1, x0:x1])
+        corners, valid, cov = edge_corners(patch, pred, bits=self._bits,
+                                      camera_matrix=self.camera_matrix,
+                                      distortion=self.distortion, origin=(int(x0), int(y0)),
+                                      min_good=0.8)
+        if not valid.all():
+            return None
+        raw = _distort(corners.reshape(-1, 2), self.camera_matrix,
+                       self.distortion).reshape(-1, 4, 2)
+        # a clean edge where predicted, not a neighbouring one: a small correction only
+        if np.abs(raw - pred).max() > 1.5:
+            return None
+        return Found(list(self.ids), corners, raw, cov, tracked=True)
+
+    def find(self, image: NDArray, frame_index: int) -> Found:
+        """The requested markers in ``image`` (BGR or grey) with refined corners."""
+        found = None
+        if (self.refinement == "edges" and self.roi
+                and frame_index - self._verified < self.verify_every):
+            found = self._follow(image, frame_index)
+            if found is not None:
+                self.tracked_frames += 1
+        if found is None:
+            detection = self.detect(image, frame_index)
+            corners, valid, cov = self.refine(detection)
+            ids = [i for i, ok in zip(detection.ids, valid, strict=True) if ok]
+            corners = corners[valid]
+            raw = _distort(corners.reshape(-1, 2), self.camera_matrix,
+                           self.distortion).reshape(-1, 4, 2)
+            found = Found(ids, corners, raw, None if cov is None else cov[valid])
+            self._verified = frame_index
+        self._remember(found.ids, found.raw, frame_index)
+        return found
+
+    def refine(self, detection: Detection) -> tuple[NDArray, NDArray, NDArray | None]:
+        """Undistorted refined corners (n, 4, 2) of a detection, a validity mask (n,) and the
+        corners' covariance (n, 8, 8) px^2 where the refinement measures it (else None)."""
+        corners = detection.corners
+        if not len(corners):
+            return corners, np.zeros(0, dtype=bool), None
+        if self.refinement == "edges":
+            return edge_corners(detection.patch, corners, bits=self._bits,
+                                camera_matrix=self.camera_matrix, distortion=self.distortion,
+                                origin=detection.origin)
+        if self.downscale > 1 and self.refinement != "none":
+            # detection ran on a small image: polish the corners on the full one
+            size = np.ptp(corners, axis=1).max()
+            win = int(np.clip(size / self._bits * 0.3, 2, 10))
+            pts = (corners - np.asarray(detection.origin)).astype(np.float32).reshape(-1, 1, 2)
+            cv2.cornerSubPix(detection.patch, pts, (win, win), (-1, -1),
+                             (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+            corners = pts.reshape(-1, 4, 2).astype(np.float64) + np.asarray(detection.origin)
+        out = _undistort(corners.reshape(-1, 2), self.camera_matrix, self.distortion)
+        return out.reshape(-1, 4, 2), np.ones(len(corners), dtype=bool), None
+
+
+# ----------------------------------------------------------------------------------------------
+# tracking
+
+
+_COV_COLUMNS = ("ncov_xx", "ncov_xy", "ncov_xz", "ncov_yy", "ncov_yz", "ncov_zz")
+_COV_INDEX = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+
+
+def track_markers(frames, *, dictionary, marker_mm: float, camera_matrix: ArrayLike,
+                  distortion: ArrayLike | None = None, ids: Sequence[int],
+                  refinement: str = "edges", roi: bool = True, downscale: float = 1.0,
+                  progress: bool = False) -> pd.DataFrame:
+    """Pose of every requested marker in every frame.
+
+    frames: a FrameSource (or anything open_frames takes, or an iterable of Frame);
+    dictionary: ArUco dictionary name or id; marker_mm: side of the black square; camera_matrix
+    (3, 3) px and distortion (OpenCV order) of the camera; ids: marker ids to track.
+    Returns one row per frame and marker: ``frame, t_s, marker, found, cx, cy, cz`` (centre, mm,
+    camera coordinates), ``nx, ny, nz`` (unit normal, the marker's +z axis), ``reproj_px`` (RMS
+    corner residual), ``size_px`` (longest side in the image), ``u0, v0 .. u3, v3`` (refined raw
+    corners), ``sigma_px`` (corner noise estimated from the residuals), the alternative IPPE
+    solution as ``alt_*``, and the normal covariances ``ncov_*`` / ``alt_ncov_*`` (at sigma_px).
+    Frames that failed to decode get rows with found False. Raises MarkerError when none of
+    ``ids`` is seen in any frame.
+    """
+    if isinstance(frames, (str, np.ndarray)) or hasattr(frames, "__fspath__"):
+        frames = open_frames(frames, progress=progress)
+    ids = [int(i) for i in ids]
+    detector = MarkerDetector(dictionary, ids, refinement=refinement, roi=roi,
+                              downscale=downscale, camera_matrix=camera_matrix,
+                              distortion=distortion)
+    k = detector.camera_matrix
+    records: list[tuple] = []  # (frame, marker, raw corners, pose candidates)
+    frame_times: dict[int, float] = {}
+    for frame in frames:
+        frame_times[frame.index] = frame.t_s
+        found = detector.find(frame.image, frame.index)
+        covs = [None] * len(found.ids) if found.cov is None else found.cov
+        for marker, corners, raw, cov in zip(found.ids, found.corners, found.raw, covs,
+                                             strict=True):
+            cands = pose_candidates(corners, k, marker_mm, corner_cov=cov)
+            if cands[0].tvec[2] <= 0:
+                continue
+            records.append((frame.index, marker, raw, cands))
+    skipped = list(getattr(frames, "skipped", []))
+    times = getattr(frames, "times_s", None)
+    for i in skipped:
+        frame_times[i] = float(times[i]) if times is not None and i < len(times) else math.nan
+    if not records:
+        raise MarkerError(f"none of the marker ids {ids} was found in any of "
+                          f"{len(frame_times)} frames of {getattr(frames, 'name', 'the frames')}")
+    return _poses_table(records, frame_times, ids)
+
+
+def _poses_table(records, frame_times: dict[int, float], ids: list[int]) -> pd.DataFrame:
+    frames_all = np.array(sorted(frame_times))
+    n_rec = len(records)
+    frame = np.array([r[0] for r in records])
+    marker = np.array([r[1] for r in records])
+    corners = np.array([r[2] for r in records]).reshape(n_rec, 8)
+    sol = np.full((n_rec, 2, 8), np.nan)  # centre (3), normal (3), sse, chi2
+    cov = np.full((n_rec, 2, 3, 3), np.nan)
+    for j, (_, _, _, cands) in enumerate(records):
+        for s, c in enumerate(cands[:2]):
+            sol[j, s] = [*c.tvec, *c.normal, c.sse_px2, c.chi2]
+            cov[j, s] = c.normal_cov
+        if len(cands) == 1:
+            sol[j, 1], cov[j, 1] = sol[j, 0], cov[j, 0]
+    # records without a measured corner covariance: iid corner noise from the residuals
+    iid = ~np.isfinite(sol[:, 0, 7])
+    choice = np.zeros(n_rec, dtype=int)
+    r = np.arange(n_rec)
+    # noise from the lower-error solutions, choose, then again from the chosen ones
+    for _ in range(2):
+        sigma2 = _noise_variance(frame, sol[r, choice, 6])
+        chi2 = np.where(iid[:, None], sol[:, :, 6] / sigma2[:, None], sol[:, :, 7])
+        scale = np.where(iid, sigma2, 1.0)[:, None, None, None]
+        ncov = cov * scale
+        for m in np.unique(marker):
+            rows = np.flatnonzero(marker == m)
+            rows = rows[np.argsort(frame[rows])]
+            cands = [(sol[rows, s, 3:6], ncov[rows, s]) for s in range(2)]
+            choice[rows] = _resolve(frame[rows], [cands], chi2[rows] / 2.0)[:, 0]
+    best, alt = sol[r, choice], sol[r, 1 - choice]
+    cov_best, cov_alt = ncov[r, choice], ncov[r, 1 - choice]
+    chi2_best, chi2_alt = chi2[r, choice], chi2[r, 1 - choice]
+    sides = np.linalg.norm(np.roll(corners.reshape(n_rec, 4, 2), -1, axis=1)
+                           - corners.reshape(n_rec, 4, 2), axis=2)
+    data = {"frame": frame, "marker": marker, "found": np.ones(n_rec, bool)}
+    for name, col in zip(("cx", "cy", "cz", "nx", "ny", "nz"), range(6), strict=True):
+        data[name] = best[:, col]
+    data["reproj_px"] = np.sqrt(best[:, 6] / 4.0)
+    data["chi2"] = chi2_best
+    data["size_px"] = sides.max(axis=1)
+    for c in range(4):
+        data[f"u{c}"], data[f"v{c}"] = corners[:, 2 * c], corners[:, 2 * c + 1]
+    data["sigma_px"] = np.sqrt(sigma2)
+    for name, (a, b) in zip(_COV_COLUMNS, _COV_INDEX, strict=True):
+        data[name] = cov_best[:, a, b]
+    for name, col in zip(("cx", "cy", "cz", "nx", "ny", "nz"), range(6), strict=True):
+        data[f"alt_{name}"] = alt[:, col]
+    data["alt_reproj_px"] = np.sqrt(alt[:, 6] / 4.0)
+    data["alt_chi2"] = chi2_alt
+    for name, (a, b) in zip(_COV_COLUMNS, _COV_INDEX, strict=True):
+        data[f"alt_{name}"] = cov_alt[:, a, b]
+    found = pd.DataFrame(data)
+    grid = pd.MultiIndex.from_product([frames_all, ids], names=["frame", "marker"])
+    table = found.set_index(["frame", "marker"]).reindex(grid).reset_index()
+    table["found"] = table["found"].eq(True)
+    table.insert(1, "t_s", table["frame"].map(frame_times).astype(float))
+    return table
+
+
+def _noise_variance(frame: NDArray, sse: NDArray, window: int = 51) -> NDArray:
+    """Corner noise variance (px^2 per coordinate) for each record: a running median over
+    ``window`` frames of the pooled residuals of all markers (each pose leaves 8 - 6 = 2
+    degrees of freedom, so sse / sigma^2 is chi-square with 2)."""
+    order = np.argsort(frame, kind="stable")
+    per_frame = pd.Series(sse[order], index=frame[order]).groupby(level=0).median()
+    frames = per_frame.index.to_numpy()
+    full = pd.Series(per_frame.to_numpy(), index=frames)
+    rolled = full.rolling(window, center=True, min_periods=1).median()
+    # at least a couple of frames' worth of records: a single 2-dof value is too noisy
+    pooled = float(np.median(sse))
+    values = rolled.reindex(frame).to_numpy()
+    if len(frames) < 5:
+        values = np.full(len(frame), pooled)
+    return np.maximum(values / _CHI2_2_MEDIAN, 1e-6)
+
+
+def _angle2(n1: NDArray, n2: NDArray) -> NDArray:
+    """Squared chord between unit vectors (..., 3): the squared angle for small angles."""
+    return np.sum((n1 - n2) ** 2, axis=-1)
+
+
+def _joint_states(n_markers: int) -> NDArray[np.int64]:
+    """All combinations (S, n_markers) of one of two solutions per marker."""
+    return np.array(np.meshgrid(*[[0, 1]] * n_markers, indexing="ij")).reshape(n_markers, -1).T
+
+
+def _resolve(frame: NDArray, markers: list[list[tuple]], data_cost: NDArray) -> NDArray[np.int64]:
+    """Viterbi choice of one solution per marker per step.
+
+    frame (T,) ascending frame numbers; markers: per marker its 2 candidates as (normals (T, 3),
+    normal covariance (T, 3, 3) at the estimated noise); data_cost (T, S) the cost of each joint
+    state of ``_joint_states``. The transition cost is the Gaussian negative log-likelihood of
+    each normal's change between steps, with the variance of the two estimates plus a process
+    noise per frame (the median move of the best-matching candidates). Returns (T, n_markers)
+    the solution index of each marker.
+    """
+    states = _joint_states(len(markers))
+    n_t, n_s = data_cost.shape
+    if n_t == 1:
+        return states[[int(np.argmin(data_cost[0]))]]
+    gaps = np.diff(frame).astype(float)
+    moves = [np.min([_angle2(m[i][0][1:], m[j][0][:-1]) for i in (0, 1) for j in (0, 1)],
+                    axis=0) / gaps for m in markers]
+    q2 = max(float(np.median(np.concatenate(moves))), math.radians(0.05) ** 2)
+    trans = np.zeros((n_t - 1, n_s, n_s))
+    for m, cands in enumerate(markers):
+        trace = [np.trace(c[1], axis1=1, axis2=2) for c in cands]
+        for i in (0, 1):
+            for j in (0, 1):
+                var = 0.5 * (trace[i][:-1] + trace[j][1:]) + gaps * q2
+                cost = _angle2(cands[i][0][:-1], cands[j][0][1:]) / (2 * var) + np.log(var)
+                cost = np.nan_to_num(cost, nan=0.0, posinf=1e6)
+                mask = (states[:, m] == i)[:, None] & (states[:, m] == j)[None, :]
+                trans += cost[:, None, None] * mask[None]
+    return states[viterbi(data_cost, trans)]
+
+
+
+
+def _candidates(rows: pd.DataFrame) -> list[tuple]:
+    """The two solutions of one marker's rows: (normals, chi2, normal covariance, centres)."""
+    out = []
+    for prefix in ("", "alt_"):
+        normal = rows[[f"{prefix}nx", f"{prefix}ny", f"{prefix}nz"]].to_numpy()
+        centre = rows[[f"{prefix}cx", f"{prefix}cy", f"{prefix}cz"]].to_numpy()
+        c = rows[[f"{prefix}{n}" for n in _COV_COLUMNS]].to_numpy()
+        cov = c[:, [0, 1, 2, 1, 3, 4, 2, 4, 5]].reshape(-1, 3, 3)
+        out.append((normal, rows[f"{prefix}chi2"].to_numpy(), cov, centre))
+    return out
+
+
+def _hinge_cost(cand_a: list[tuple], cand_b: list[tuple], states: NDArray) -> NDArray:
+    """Cost (T, S) of each joint state against the rigid geometry of a hinged pair.
+
+    For two planar tiles sharing a hinge, h_ab = (c_b - c_a) . n_a and h_ba = (c_a - c_b) . n_b
+    are r_b sin(psi) and r_a sin(psi) (r the centres' distances to the hinge), so their ratio
+    rho = r_b / r_a is fixed. rho is estimated from the frames where both heights stand out of
+    the noise; a combination with one flipped solution breaks the ratio (usually its sign).
+    """
+    n_t, n_s = len(cand_a[0][0]), len(states)
+    h = np.zeros((n_t, n_s, 2))
+    var = np.zeros((n_t, n_s, 2))
+    for s, (i, j) in enumerate(states):
+        (n_a, _, cov_a, c_a), (n_b, _, cov_b, c_b) = cand_a[i], cand_b[j]
+        d = c_b - c_a
+        h[:, s, 0] = np.sum(d * n_a, axis=1)
+        h[:, s, 1] = -np.sum(d * n_b, axis=1)
+        var[:, s, 0] = np.einsum("ti,tij,tj->t", d, cov_a, d)
+        var[:, s, 1] = np.einsum("ti,tij,tj->t", d, cov_b, d)
+    strong = np.all(np.abs(h) > 3.0 * np.sqrt(var), axis=2)
+    ratio = h[..., 0] / np.where(h[..., 1] == 0, np.nan, h[..., 1])
+    usable = strong & (ratio > 0)
+    if np.count_nonzero(usable) < 3:
+        return np.zeros((n_t, n_s))
+    rho = float(np.nanmedian(ratio[usable]))
+    resid = h[..., 0] - rho * h[..., 1]
+    return resid**2 / (2.0 * (var[..., 0] + rho**2 * var[..., 1]) + 1e-12)
+
+
+def pair_psi(poses: pd.DataFrame, pairs: Sequence[Sequence[int]]) -> pd.DataFrame:
+    """psi per pair per frame (DESIGN section 4) from the table of :func:`track_markers`.
+
+    pairs: [(a, b), ...] marker ids; pair numbers are 1-based in this order. Each pair's
+    solutions are chosen jointly (reprojection likelihood, continuity of both normals, hinge
+    geometry). Returns ``frame, t_s, pair, psi_deg, psi_stderr_deg, found, reproj_px,
+    size_px, marker_a, marker_b``: found is True when both markers were found; psi and its
+    standard error (propagated from the corner noise through the poses) are NaN otherwise.
+    """
+    tables = []
+    frames = np.sort(poses["frame"].unique())
+    times = poses.groupby("frame")["t_s"].first().reindex(frames).to_numpy()
+    for number, (a, b) in enumerate(pairs, start=1):
+        out = pd.DataFrame({"frame": frames, "t_s": times, "pair": number,
+                            "psi_deg": np.nan, "psi_stderr_deg": np.nan, "found": False,
+                            "reproj_px": np.nan, "size_px": np.nan,
+                            "marker_a": int(a), "marker_b": int(b)})
+        ra = poses[(poses["marker"] == a) & poses["found"]].set_index("frame")
+        rb = poses[(poses["marker"] == b) & poses["found"]].set_index("frame")
+        both = np.intersect1d(ra.index.to_numpy(), rb.index.to_numpy())
+        if len(both):
+            ra, rb = ra.loc[both], rb.loc[both]
+            cand_a, cand_b = _candidates(ra), _candidates(rb)
+            states = _joint_states(2)
+            data = np.stack([(cand_a[i][1] + cand_b[j][1]) / 2.0 for i, j in states], axis=1)
+            data += _hinge_cost(cand_a, cand_b, states)
+            choice = _resolve(both, [[(c[0], c[2]) for c in cand_a],
+                                     [(c[0], c[2]) for c in cand_b]], data)
+
+            def chosen(cands, which, item):
+                return np.stack([cands[0][item], cands[1][item]], axis=1)[
+                    np.arange(len(which)), which]
+
+            n_a, c_a = chosen(cand_a, choice[:, 0], 0), chosen(cand_a, choice[:, 0], 3)
+            n_b, c_b = chosen(cand_b, choice[:, 1], 0), chosen(cand_b, choice[:, 1], 3)
+            cov_a, cov_b = chosen(cand_a, choice[:, 0], 2), chosen(cand_b, choice[:, 1], 2)
+            psi = psi_deg(n_a, n_b, c_a, c_b)
+            g_a, g_b = psi_gradient(n_a, n_b, c_a, c_b)
+            var = (np.einsum("ti,tij,tj->t", g_a, cov_a, g_a)
+                   + np.einsum("ti,tij,tj->t", g_b, cov_b, g_b))
+            sse_a = np.where(choice[:, 0] == 0, ra["reproj_px"], ra["alt_reproj_px"]) ** 2 * 4
+            sse_b = np.where(choice[:, 1] == 0, rb["reproj_px"], rb["alt_reproj_px"]) ** 2 * 4
+            idx = np.searchsorted(frames, both)
+            out.loc[idx, "psi_deg"] = psi
+            out.loc[idx, "psi_stderr_deg"] = np.sqrt(var)
+            out.loc[idx, "found"] = True
+            out.loc[idx, "reproj_px"] = np.sqrt(np.maximum(sse_a, sse_b) / 4.0)
+            out.loc[idx, "size_px"] = np.minimum(ra["size_px"].to_numpy(),
+                                                 rb["size_px"].to_numpy())
+        tables.append(out)
+    return pd.concat(tables, ignore_index=True)
