@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import textwrap
 import traceback
@@ -323,6 +324,11 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return EXIT_OK
     _configure_logging(args.verbose, args.quiet)
+    if args.verbose < 2:
+        # FFmpeg and OpenCV print their own lines for a damaged video ("moov atom not found",
+        # a backend warning) before our one-line error; they are read when cv2 first loads.
+        os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+        os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
     errors = _input_errors()
     try:
         return int(args.func(args) or EXIT_OK)
