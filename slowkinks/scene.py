@@ -46,6 +46,9 @@ Common to both kinds:
 ``flicker``         relative RMS frame-to-frame brightness flicker, in [0, 0.5); default 0.01.
 ``codec``           "ffv1", "mjpg", "mp4v" or "h264" (H.264 through imageio-ffmpeg); default from
                     the ``video`` file's extension (.mkv ffv1, .avi mjpg, .mp4 mp4v), else "mp4v".
+``crf``             H.264 constant rate factor, integer in 0..51 (lower is better quality and a
+                    bigger file; 23 is libx264's default); default 23. With "h264" the width and
+                    height must be even.
 ``seed``            integer seed of every random element (texture, noise, flicker); default 0.
 
 Strip (kind = "strip"); the chain model of DESIGN section 2,
@@ -167,6 +170,7 @@ class Simulate:
     blur: float = 0.7
     flicker: float = 0.01
     codec: str = "mp4v"
+    crf: int = 23
     seed: int = 0
 
 
@@ -430,15 +434,21 @@ def _read_common(t: _Table, scene_fps: float | None, video: Path | None,
     default_codec = "mp4v"
     if video is not None:
         default_codec = _EXTENSION_CODEC.get(video.suffix.lower(), "mp4v")
+    width = t.integer("width", default_size[0], lo=32, hi=8192)
+    height = t.integer("height", default_size[1], lo=32, hi=8192)
+    codec = t.string("codec", default_codec, choices=CODECS)
+    if codec == "h264" and (width % 2 or height % 2):
+        t.fail("codec", f"h264 needs an even width and height, got {width} x {height}")
     return dict(
-        width=t.integer("width", default_size[0], lo=32, hi=8192),
-        height=t.integer("height", default_size[1], lo=32, hi=8192),
+        width=width,
+        height=height,
         fps=fps if fps is not None else (scene_fps if scene_fps is not None else 10.0),
         duration_s=t.number("duration_s", None, lo=0.0, lo_open=True),
         noise=t.number("noise", 2.0, lo=0.0, hi=100.0),
         blur=t.number("blur", 0.7, lo=0.0, hi=50.0),
         flicker=t.number("flicker", 0.01, lo=0.0, hi=0.5, hi_open=True),
-        codec=t.string("codec", default_codec, choices=CODECS),
+        codec=codec,
+        crf=t.integer("crf", 23, lo=0, hi=51),
         seed=t.integer("seed", 0, lo=0),
     )
 
