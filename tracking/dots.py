@@ -78,7 +78,9 @@ def _background(gray: np.ndarray, kernel_px: float) -> np.ndarray:
     k = max(3, int(round(kernel_px / f)) | 1)
     se = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
     bg = cv2.morphologyEx(small, cv2.MORPH_CLOSE, se).astype(np.float32)
-    bg = cv2.GaussianBlur(bg, (0, 0), k / 4)
+    # Smoothed, but never below the envelope: beside a large dark area (the bench around the
+    # plate) a plain blur would sink under the light level and shrink the dots there.
+    bg = np.maximum(cv2.GaussianBlur(bg, (0, 0), k / 4), bg)
     if f > 1:
         bg = cv2.resize(bg, (w, h), interpolation=cv2.INTER_LINEAR)
     return bg
@@ -88,7 +90,8 @@ def _contrast(gray: np.ndarray, kernel_px: float, smooth_px: float) -> np.ndarra
     """Relative darkness (bg - I) / bg, smoothed by a Gaussian of ``smooth_px``."""
     bg = _background(gray, kernel_px)
     c = (bg - gray.astype(np.float32)) / np.maximum(bg, 1.0)
-    return cv2.GaussianBlur(c, (0, 0), smooth_px)
+    # Brighter than the background is no darkness (noise above the envelope, glints).
+    return cv2.GaussianBlur(np.maximum(c, 0.0), (0, 0), smooth_px)
 
 
 @dataclass
@@ -150,59 +153,72 @@ def _candidates(c: np.ndarray, min_contrast: float, open_px: int = 0) -> _Candid
                        np.sqrt(l1[sel] / l2[sel]), fill[sel], border[sel])
 
 
-def _select(cand: _Candidates, diameter_px: float | None, max_axis_ratio: float,
+def _common_size(cand: _Candidates, idx: np.ndarray) -> float:
+    """The dots' diameter: the size most candidates share, the roundest ones voting."""
+    rnd = idx[(cand.axis_ratio[idx] <= 1.3) & (cand.fill[idx] >= 0.9)]
+    rnd = rnd if rnd.size else idx
+    ls = np.log(cand.size[rnd])
+    # Each candidate votes, by its darkness, for the sizes within 20 % of its own: the printed
+    # dots share one size, specks of texture and pieces of slits do not.
+    near = np.abs(ls[:, None] - ls[None, :]) < np.log(1.2)
+    centre = ls[np.argmax(near @ cand.peak[rnd])]
+    return float(np.exp(np.median(ls[np.abs(ls - centre) < np.log(1.2)])))
+
+
+def _select(cand: _Candidates, d: float | None, max_axis_ratio: float,
             min_fill: float) -> tuple[np.ndarray, float]:
-    """Indices of the candidates that are dots, and the dots' common diameter."""
+    """Indices of the candidates that are dots, and the dots' common diameter (``d`` if given).
+
+    A dot is round and solid, off the image border, of the common size, and about as round
+    and as dark as the others (the dots of a strip are printed alike).
+    """
     shape_ok = (cand.axis_ratio <= max_axis_ratio) & (cand.fill >= min_fill) & ~cand.border
     shape_ok &= cand.size >= 2.5
     idx = np.flatnonzero(shape_ok)
     if idx.size == 0:
-        return idx, float(diameter_px or np.nan)
-    if diameter_px is None:
-        # Contrast-weighted median: dots outweigh specks of texture or dust.
-        s, wgt = cand.size[idx], cand.peak[idx] * cand.size[idx] ** 2
-        o = np.argsort(s)
-        cw = np.cumsum(wgt[o])
-        d = float(s[o][np.searchsorted(cw, 0.5 * cw[-1])])
-    else:
-        d = float(diameter_px)
-    idx = idx[(cand.size[idx] > 0.6 * d) & (cand.size[idx] < 1.6 * d)]
+        return idx, float(np.nan if d is None else d)
+    d = _common_size(cand, idx) if d is None else float(d)
+    idx = idx[(cand.size[idx] > 0.7 * d) & (cand.size[idx] < 1.45 * d)]
     if idx.size:
-        idx = idx[cand.peak[idx] >= 0.5 * np.median(cand.peak[idx])]
-    if diameter_px is None and idx.size:
-        d = float(np.median(cand.size[idx]))
+        ar = cand.axis_ratio[idx]
+        idx = idx[ar <= min(max_axis_ratio, max(1.3, 1.25 * float(np.median(ar))))]
+    if idx.size:
+        idx = idx[cand.peak[idx] >= 0.6 * np.median(cand.peak[idx])]
     return idx, d
 
 
 def _detect(gray: np.ndarray, diameter_px: float | None, *, min_contrast: float,
             max_axis_ratio: float, min_fill: float) -> tuple[_Candidates, np.ndarray, float]:
-    if diameter_px is None:
+    """Candidates, the indices of the dots among them, and the dots' diameter."""
+    d = diameter_px
+    if d is None:
         # First pass at a generous scale only to learn the dots' diameter.
         kernel = max(24.0, min(gray.shape) / 6)
         cand = _candidates(_contrast(gray, kernel, 1.0), min_contrast)
         _, d = _select(cand, None, max_axis_ratio, min_fill)
         if not np.isfinite(d):
             return cand, np.zeros(0, int), d
-    else:
-        d = float(diameter_px)
     # A kernel just wider than a blurred dot: the background follows soft shadows.
     c = _contrast(gray, 2.0 * d + 6.0, max(0.8, d / 10))
-    cand = _candidates(c, min_contrast, open_px=int(round(0.5 * d)))
-    idx, d2 = _select(cand, d, max_axis_ratio, min_fill)
+    opening = int(round(0.5 * d))
+    cand = _candidates(c, min_contrast, open_px=opening)
+    idx, _ = _select(cand, d, max_axis_ratio, min_fill)
     if idx.size:
         # Again at 40 % of the dots' own darkness: dots in a shadow or touching a dark
         # blot come apart from it.
         level = 0.4 * float(np.median(cand.peak[idx]))
         if level > min_contrast:
-            cand = _candidates(c, level, open_px=int(round(0.5 * d)))
-            idx, d2 = _select(cand, d, max_axis_ratio, min_fill)
+            cand = _candidates(c, level, open_px=opening)
+            idx, _ = _select(cand, d, max_axis_ratio, min_fill)
     # A dot split in two by noise or a crossing line: keep its stronger half.
     if idx.size > 1:
         xy = np.column_stack([cand.x[idx], cand.y[idx]])
         near = np.linalg.norm(xy[:, None] - xy[None], axis=2) < 0.5 * d
         stronger = cand.peak[idx][None, :] > cand.peak[idx][:, None]
         idx = idx[~(near & stronger).any(1)]
-    return cand, idx, (d if diameter_px is not None else d2)
+    if diameter_px is None and idx.size:
+        d = float(np.median(cand.size[idx]))
+    return cand, idx, float(d)
 
 
 def locate_dots(image: np.ndarray, *, diameter_px: float | None = None,
