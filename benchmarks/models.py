@@ -1,0 +1,293 @@
+"""Models benchmarks: the chain solver's work against precision, its cost against N, the 0D
+closed form against numerical integration.
+
+    python -m benchmarks.models            # every table, markdown on stdout
+    python benchmarks/models.py --quick    # smaller sizes (a smoke run)
+
+Tables (each a pandas DataFrame from its function; ``tables()`` returns them all):
+
+- ``chain_work_precision``: the front speed of a long free-end chain with L = 20 (the method
+  of lines for ``U_t = f(U) + U_XX`` at dx = 0.05), measured from the snap times of the interior
+  cells, for every method and tolerance that ``models.chain.simulate_chain`` offers, beside
+  scipy's explicit RK45 (the reference peer) and scipy's BDF with a dense Jacobian (the naive
+  peer), in one run: wall time, error of the speed against the analytic continuum value
+  ``L c(beta)`` (floor: the grid's own error, 1.1e-4 at dx = 0.05) and against a tight
+  reference of the same discrete chain.
+- ``chain_cost_vs_n``: the 12-cell bar problem (beta 0.05, L = 1, h = 3 on cell 1) on chains of
+  1e3, 1e4 and 1e5 cells: time, time per cell and step, and the ratio to the next smaller N.
+- ``chain_fit_size``: what one evaluation of a 12-cell chain fit costs (1500 sample times) per
+  method and tolerance, and its error in the snap times and the speed of cells 4..9.
+- ``truss_closed_form``: ``models.truss.snap_trajectory`` at 1500 times against solve_ivp at
+  several tolerances: time, speed-up, and error against the closed form.
+
+Times are wall-clock seconds on a shared machine: compare ratios within one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+from collections.abc import Callable
+
+import numpy as np
+import pandas as pd
+import scipy
+from scipy.integrate import solve_ivp
+from scipy.optimize import brentq
+
+if __package__ in (None, ""):  # run as a script: make the checkout importable
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from models.chain import METHODS, chain_jacobian, chain_rhs, simulate_chain  # noqa: E402
+from models.fronts import continuum_speed, kink_speed_from_crossings  # noqa: E402
+from models.truss import roots, snap_crossing_time, snap_trajectory  # noqa: E402
+
+BETA = 0.05
+
+
+def machine() -> str:
+    """One line naming the machine, its load and the versions the timings depend on."""
+    cpu = platform.processor() or "cpu unknown"
+    try:
+        with open("/proc/cpuinfo") as fh:
+            cpu = next(line.split(":", 1)[1].strip() for line in fh if "model name" in line)
+    except (OSError, StopIteration):
+        pass
+    load = f", load {os.getloadavg()[0]:.1f}" if hasattr(os, "getloadavg") else ""
+    return (f"{platform.node()} {platform.machine()} ({cpu}, {os.cpu_count()} cores{load}), "
+            f"python {platform.python_version()}, numpy {np.__version__}, scipy "
+            f"{scipy.__version__}, pandas {pd.__version__}")
+
+
+def _timed(fn: Callable[[], object], repeat: int = 1) -> tuple[float, object]:
+    """(best wall time of ``repeat`` runs, result of the last run)."""
+    best, out = np.inf, None
+    for _ in range(repeat):
+        start = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - start)
+    return best, out
+
+
+# --- chain: work against precision ------------------------------------------------------------
+
+
+def _front_problem(L: float) -> dict:
+    """A front launched at the free left end of a long chain, and its measuring window."""
+    u_down, _, u_up = roots(BETA)
+    width = 1.445 * L  # continuum front width in cells
+    n = int(np.ceil(80 + 16 * width))
+    launch = int(np.ceil(2 * width))
+    margin = int(np.ceil(4 * width)) + 5
+    cells = np.arange(launch + margin, n - margin + 1)
+    u0 = np.full(n, u_up)
+    u0[:launch] = u_down
+    t_end = 1.15 * cells[-1] / (L * continuum_speed(BETA))
+    return {"L": L, "n": n, "u0": u0, "cells": cells, "t_end": t_end}
+
+
+def _crossings_from_dense(sol, cells: np.ndarray, level: float, t_end: float) -> np.ndarray:
+    """Per-cell first downward crossings of a solve_ivp dense solution (peers only)."""
+    grid = np.linspace(0.0, t_end, 4001)
+    u = sol.sol(grid)[cells - 1]
+    out = np.full(cells.size, np.nan)
+    for i, row in enumerate(u):
+        below = np.flatnonzero(row <= level)
+        if below.size and below[0] > 0:
+            j = below[0]
+            out[i] = brentq(lambda t, c=cells[i] - 1: sol.sol(t)[c] - level, grid[j - 1],
+                            grid[j], xtol=1e-13)
+    return out
+
+
+def _peer(name: str, prob: dict, rtol: float) -> tuple[float, np.ndarray]:
+    """Time one scipy solve_ivp peer and return (seconds, crossing times of the window)."""
+    n, L = prob["n"], prob["L"]
+    rhs = chain_rhs(BETA, L, np.zeros(n))
+    kwargs: dict = {"method": "RK45"} if name == "RK45" else {
+        "method": "BDF", "jac": chain_jacobian(BETA, L, n, form="dense")}
+    seconds, sol = _timed(lambda: solve_ivp(rhs, (0.0, prob["t_end"]), prob["u0"], rtol=rtol,
+                                            atol=rtol * 1e-2, dense_output=True, **kwargs))
+    return seconds, _crossings_from_dense(sol, prob["cells"], roots(BETA)[1], prob["t_end"])
+
+
+def _ours(method: str, prob: dict, rtol: float) -> tuple[float, np.ndarray, int]:
+    seconds, sol = _timed(lambda: simulate_chain(
+        BETA, prob["L"], prob["n"], [0.0, prob["t_end"]], touched=(), u0=prob["u0"],
+        rtol=rtol, atol=rtol * 1e-2, method=method))
+    return seconds, sol.crossing_times[prob["cells"] - 1], sol.n_steps
+
+
+def chain_work_precision(L: float = 20.0, rtols: tuple = (1e-4, 1e-6, 1e-8, 1e-10),
+                         peer_rtols: tuple = (1e-4, 1e-6, 1e-8)) -> pd.DataFrame:
+    """Wall time against front-speed error, our methods and scipy's peers, in one run."""
+    prob = _front_problem(L)
+    cells = prob["cells"]
+    _, ref_ct, _ = _ours("Radau", prob, 1e-12)
+    v_ref = kink_speed_from_crossings(ref_ct, cells)
+    v_cont = L * continuum_speed(BETA)
+    rows = []
+
+    def row(label, method, rtol, seconds, ct, steps=None):
+        v = kink_speed_from_crossings(ct, cells)
+        rows.append({"solver": label, "method": method, "rtol": rtol, "seconds": seconds,
+                     "steps": steps, "speed": v, "err_vs_continuum": abs(v / v_cont - 1),
+                     "err_vs_reference": abs(v / v_ref - 1),
+                     "snap_time_err": float(np.nanmax(np.abs(ct - ref_ct)))})
+
+    for method in METHODS:
+        for rtol in rtols:
+            seconds, ct, steps = _ours(method, prob, rtol)
+            row("models.chain", method, rtol, seconds, ct, steps)
+    for name, label in (("RK45", "scipy RK45 (explicit peer)"),
+                        ("BDF-dense", "scipy BDF, dense Jacobian (naive peer)")):
+        for rtol in peer_rtols:
+            seconds, ct = _peer(name, prob, rtol)
+            row(label, name, rtol, seconds, ct)
+    frame = pd.DataFrame(rows)
+    base = frame.query("solver == 'models.chain' and method == 'LSODA' and rtol == 1e-8")
+    if not base.empty:
+        frame["time_ratio_to_default"] = frame["seconds"] / float(base["seconds"].iloc[0])
+    frame.attrs["problem"] = (f"beta={BETA}, L={L}, {prob['n']} cells, window cells "
+                              f"{cells[0]}..{cells[-1]}, t_end={prob['t_end']:.1f}, "
+                              f"L c = {v_cont:.6f}, reference speed {v_ref:.8f}")
+    return frame
+
+
+# --- chain: cost against N ----------------------------------------------------------------------
+
+
+def chain_cost_vs_n(sizes: tuple = (1_000, 10_000, 100_000), t_end: float = 20.0,
+                    methods: tuple = ("LSODA", "BDF")) -> pd.DataFrame:
+    """Cost of the bar problem against the number of cells (target: about linear)."""
+    rows = []
+    for method in methods:
+        prev = None
+        for n in sizes:
+            seconds, sol = _timed(lambda n=n, m=method: simulate_chain(
+                BETA, 1.0, n, [0.0, t_end], h=3.0, method=m))
+            rows.append({"method": method, "n_cells": n, "seconds": seconds,
+                         "steps": sol.n_steps, "us_per_cell_step": 1e6 * seconds /
+                         (n * sol.n_steps), "ratio_to_previous_n": seconds / prev if prev else
+                         np.nan, "crossed": int(np.isfinite(sol.crossing_times).sum())})
+            prev = seconds
+    return pd.DataFrame(rows)
+
+
+# --- chain: one evaluation of a 12-cell fit ----------------------------------------------------
+
+
+def chain_fit_size(rtols: tuple = (1e-6, 1e-8), repeat: int = 5) -> pd.DataFrame:
+    """Cost of one 12-cell, 1500-sample evaluation per method and tolerance, and its error."""
+    t = np.linspace(0.0, 120.0, 1500)
+    cells = np.arange(4, 10)
+    rows = []
+    for L2 in (0.3, 1.0):
+        L = float(np.sqrt(L2))
+        ref = simulate_chain(BETA, L, 12, t, h=3.0, method="Radau", rtol=1e-12, atol=1e-14)
+        v_ref = kink_speed_from_crossings(ref.crossing_times[cells - 1], cells)
+        for method in METHODS:
+            for rtol in rtols:
+                seconds, sol = _timed(lambda L=L, m=method, r=rtol: simulate_chain(
+                    BETA, L, 12, t, h=3.0, method=m, rtol=r, atol=r * 1e-2), repeat)
+                v = kink_speed_from_crossings(sol.crossing_times[cells - 1], cells)
+                rows.append({"L2": L2, "method": method, "rtol": rtol, "ms": 1e3 * seconds,
+                             "steps": sol.n_steps, "nfev": sol.nfev,
+                             "snap_time_err": float(np.max(np.abs(sol.crossing_times
+                                                                   - ref.crossing_times))),
+                             "u_err": float(np.max(np.abs(sol.u - ref.u))),
+                             "speed_rel_err": abs(v / v_ref - 1)})
+    return pd.DataFrame(rows)
+
+
+# --- 0D: closed form against numerical integration ----------------------------------------------
+
+
+def truss_closed_form(deltas: tuple = (1e-2, 1e-9), n_t: int = 1500,
+                      repeat: int = 20) -> pd.DataFrame:
+    """Closed-form snap trajectory against solve_ivp: time, speed-up, error."""
+    u_down, u_mid, u_up = roots(BETA)
+    rows = []
+    for delta in deltas:
+        t_snap = snap_crossing_time(BETA, delta, 0.5 * (u_down + u_mid))
+        t = np.linspace(0.0, 2.0 * t_snap, n_t)
+        t_closed, exact = _timed(lambda t=t, d=delta: snap_trajectory(t, BETA, d), repeat)
+        rows.append({"delta": delta, "solver": "closed form", "rtol": np.nan,
+                     "ms": 1e3 * t_closed, "speedup_of_closed_form": 1.0, "max_rel_err": 0.0})
+
+        def rhs(_t, v):
+            # integrate the offset from u_mid, so that delta enters exactly as in the closed form
+            u = u_mid + v
+            return -BETA * (u - u_down) * v * (u - u_up)
+
+        for method, rtol in (("DOP853", 1e-6), ("DOP853", 1e-9), ("DOP853", 1e-12),
+                             ("LSODA", 1e-9), ("Radau", 1e-9)):
+            seconds, sol = _timed(lambda t=t, d=delta, m=method, r=rtol: solve_ivp(
+                rhs, (0.0, t[-1]), [-d], method=m, rtol=r, atol=r * 1e-6 * d, t_eval=t),
+                max(1, repeat // 5))
+            err = np.max(np.abs(u_mid + sol.y[0] - exact) / np.abs(exact))
+            rows.append({"delta": delta, "solver": f"solve_ivp {method}", "rtol": rtol,
+                         "ms": 1e3 * seconds, "speedup_of_closed_form": seconds / t_closed,
+                         "max_rel_err": err})
+    return pd.DataFrame(rows)
+
+
+# --- driver -----------------------------------------------------------------------------------
+
+
+def tables(quick: bool = False) -> dict[str, pd.DataFrame]:
+    """Every table of this benchmark, full or quick sizes, by name."""
+    if quick:
+        return {
+            "chain_work_precision": chain_work_precision(L=10.0, rtols=(1e-6, 1e-8),
+                                                         peer_rtols=(1e-6,)),
+            "chain_cost_vs_n": chain_cost_vs_n(sizes=(1_000, 10_000), t_end=5.0,
+                                               methods=("LSODA",)),
+            "chain_fit_size": chain_fit_size(rtols=(1e-8,), repeat=2),
+            "truss_closed_form": truss_closed_form(deltas=(1e-9,), repeat=5),
+        }
+    return {
+        "chain_work_precision": chain_work_precision(),
+        "chain_cost_vs_n": chain_cost_vs_n(),
+        "chain_fit_size": chain_fit_size(),
+        "truss_closed_form": truss_closed_form(),
+    }
+
+
+def to_markdown(frames: dict[str, pd.DataFrame], command: str) -> str:
+    """The tables as a markdown section (the one that goes under "## models" in RESULTS.md)."""
+    lines = [f"Command: `{command}`", "", f"Machine: {machine()}", ""]
+    for name, frame in frames.items():
+        lines += [f"### {name}", ""]
+        if "problem" in frame.attrs:
+            lines += [f"Problem: {frame.attrs['problem']}", ""]
+        lines += [_markdown_table(frame), ""]
+    return "\n".join(lines)
+
+
+def _markdown_table(frame: pd.DataFrame) -> str:
+    def fmt(v):
+        if isinstance(v, float | np.floating):
+            return "" if np.isnan(v) else f"{v:.4g}"
+        return str(v)
+
+    head = "| " + " | ".join(frame.columns) + " |"
+    rule = "| " + " | ".join("---" for _ in frame.columns) + " |"
+    body = ["| " + " | ".join(fmt(v) for v in row) + " |" for row in frame.itertuples(False)]
+    return "\n".join([head, rule, *body])
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="benchmarks.models", description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="smaller sizes (a smoke run)")
+    args = parser.parse_args(argv)
+    command = "python -m benchmarks.models" + (" --quick" if args.quick else "")
+    print(to_markdown(tables(quick=args.quick), command))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
