@@ -87,19 +87,29 @@ def fit_warnings(
     if not getattr(result, "errorbars", False) and varied:
         warnings.append("covariance could not be estimated: stderr unavailable")
         return warnings
-    done = set()
-    for n in varied:
-        for m, c in (params[n].correl or {}).items():
-            key = tuple(sorted((n, m)))
-            if key in done or c is None or not np.isfinite(c):
-                continue
-            done.add(key)
-            if abs(c) > correlation_limit:
-                warnings.append(
-                    f"corr({label(key[0])}, {label(key[1])}) = {c:+.4f}: these are not "
-                    "separately determined by the data"
-                )
+    high = []
+    for (a, b), c in correlations(params).items():
+        if abs(c) > correlation_limit:
+            high.append((abs(c), f"corr({label(a)}, {label(b)}) = {c:+.4f}"))
+    if high:
+        high.sort(reverse=True)
+        warnings.append(
+            f"correlations above {correlation_limit:g} (these parameters are not separately "
+            "determined by the data): " + ", ".join(text for _, text in high)
+        )
     return warnings
+
+
+def correlations(params: lmfit.Parameters) -> dict[tuple[str, str], float]:
+    """Each pair of varied parameters (names sorted) with its finite correlation coefficient."""
+    out: dict[tuple[str, str], float] = {}
+    for n, p in params.items():
+        if not p.vary:
+            continue
+        for m, c in (p.correl or {}).items():
+            if c is not None and np.isfinite(c):
+                out[tuple(sorted((n, m)))] = float(c)
+    return out
 
 
 def derived_stderr(

@@ -34,6 +34,7 @@ from models.truss import BETA_MAX, reaction_prime, roots, snap_crossing_time, sn
 from ._stats import nan_moving_mean, noise_sigma
 from .events import detect_snap
 from .report import (
+    correlations,
     derived_stderr,
     fit_warnings,
     format_report,
@@ -53,6 +54,7 @@ _SHARED = ("beta", "tau_s")
 # Well-posed fits converge in 150 to 300 evaluations; a degenerate one (beta at a bound, no
 # snap) would wander for thousands.
 _MAX_NFEV = 1000
+_REPORT_CORRELATIONS = 8
 _PER_SERIES = ("log10_delta", "A", "B")
 
 
@@ -229,10 +231,23 @@ def _tau_candidates(beta: float, d: _DataStart) -> list[float]:
     return out
 
 
-def _best_start(s: _Series, d: _DataStart, fix: Mapping[str, float]) -> tuple[dict, float | None]:
+def _quiet_start(s: _Series, d: _DataStart, sigma: float, fix: Mapping[str, float]) -> dict:
+    """Start for data without a crossing: the truss creeping at its start level for the whole
+    window (the snap due long after the last sample), i.e. the truss's own account of "nothing
+    happened here"; the fit then has nothing to gain from a snap it cannot see."""
+    beta = fix.get("beta", 0.05)
+    u_down, u_mid, _ = roots(beta)
+    span = float(s.t[-1] - s.t[0]) or 1.0
+    size = max(abs(d.y1 - d.y0), 6.0 * sigma)
+    B = fix.get("B", math.copysign(size, d.y1 - d.y0 or 1.0) / (u_down - u_mid))
+    return dict(beta=beta, tau_s=fix.get("tau_s", span / 5.0),
+                log10_delta=fix.get("log10_delta", LOG10_DELTA_MIN + 1.0),
+                A=fix.get("A", float(np.median(s.y)) - B * u_mid), B=B)
+
+
+def _best_start(s: _Series, d: _DataStart, fix: Mapping[str, float]) -> dict | None:
     """Starting values: beta from the measured rate ratio plus a grid over the bistable range,
-    each completed from the plateaus, rates and crossing time; the best chi-square wins.
-    Returns (start, beta from the rate ratio or None)."""
+    each completed from the plateaus, rates and crossing time; the best chi-square wins."""
     beta_ratio = None
     if d.escape_rate and d.relax_rate:
         beta_ratio = _beta_from_ratio(d.escape_rate / d.relax_rate)
@@ -254,7 +269,7 @@ def _best_start(s: _Series, d: _DataStart, fix: Mapping[str, float]) -> tuple[di
             chi2 = float(r @ r)
             if np.isfinite(chi2) and chi2 < best_chi2:
                 best, best_chi2 = p, chi2
-    return best, beta_ratio
+    return best
 
 
 def _normalise_fix(fix: Mapping[str, float] | None) -> dict[str, float]:
@@ -404,9 +419,11 @@ class TrussFitResult:
             "AIC logistic step": self.logistic_aic,
             "BIC logistic step": self.logistic_bic,
         }
-        strong = {f"corr({a}, {b})": c for (a, b), c in self.correlations.items() if abs(c) > 0.8}
+        strong = sorted(self.correlations.items(), key=lambda kv: -abs(kv[1]))
+        strong = {f"corr({a}, {b})": c for (a, b), c in strong[:_REPORT_CORRELATIONS]
+                  if abs(c) > 0.9}
         if strong:
-            sections["correlations above 0.8"] = strong
+            sections["strongest correlations"] = strong
         title = "Truss fit (0D viscoelastic truss)" + (
             f", {self.n_series} series, shared beta and tau" if self.n_series > 1 else ""
         )
@@ -473,7 +490,8 @@ def _fit(
     data = [_data_start(s, sigmas[i]) for i, s in enumerate(series)]
     starts = []
     for i, (s, d) in enumerate(zip(series, data, strict=True)):
-        st, beta_ratio = _best_start(s, d, {**shared_fix, **fixes[i]})
+        fx = {**shared_fix, **fixes[i]}
+        st = _best_start(s, d, fx) if d.crossed else _quiet_start(s, d, sigmas[i], fx)
         if st is None:
             return _no_fit("no bistable snap: no usable starting values", n_series, n_data,
                            sigmas, sig_est, warnings)
@@ -504,11 +522,7 @@ def _fit(
         l_chi2 += c2
     l_aic, l_bic = information_criteria(l_chi2, n_data, 4 * n_series)
     warnings += fit_warnings(out)
-    correlations = {}
-    for a in out.var_names:
-        for b, c in (out.params[a].correl or {}).items():
-            if a < b and c is not None and np.isfinite(c):
-                correlations[(a, b)] = float(c)
+    corr = correlations(out.params)
     derived = []
     covar = out.covar if getattr(out, "errorbars", False) else None
     for i in range(n_series):
@@ -549,7 +563,7 @@ def _fit(
         params=out.params, snap=snap, verdict=verdict, n_series=n_series, n_data=n_data,
         n_varys=k, chi2=chi2, chi2_red=float(out.redchi), aic=aic, bic=bic,
         logistic_aic=l_aic, logistic_bic=l_bic, sigma=sigmas, sigma_estimated=sig_est,
-        correlations=correlations, derived=derived, start=start_values, warnings=warnings,
+        correlations=corr, derived=derived, start=start_values, warnings=warnings,
         result=out, logistic=logistic,
     )
 
@@ -573,8 +587,7 @@ def fit_truss(
     max_nfev: its budget of model evaluations (a fit that runs out is flagged in warnings).
     Never raises on data: a series without a bistable snap gives `snap=False` and a verdict.
     """
-    return _fit([(t_s, y, sigma)], [_normalise_fix(fix)], {}, method=method, single=True,
-                max_nfev=max_nfev)
+    return fit_truss_joint([(t_s, y, sigma)], fix=fix, method=method, max_nfev=max_nfev)
 
 
 def fit_truss_joint(
