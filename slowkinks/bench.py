@@ -11,7 +11,7 @@ import importlib
 import platform
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,7 +33,9 @@ class Table:
     quick: dict | None = field(default_factory=dict)
 
 
-BENCHMARKS: dict[str, tuple[Table, ...]] = {
+BENCHMARKS = ("models", "tracking", "fitting")
+# The table functions of the benchmarks that have no ``tables(quick)`` of their own.
+TABLES: dict[str, tuple[Table, ...]] = {
     "fitting": (
         Table("chain_options", quick=None),
         Table("chain_seeds", {"n_seeds": 20}, {"n_seeds": 2}),
@@ -80,19 +82,27 @@ def run_benchmarks(
     say(f"# slowkinks bench{' --quick' if quick else ''}: {machine()}")
     results: dict[str, pd.DataFrame] = {}
     for name in only or BENCHMARKS:
-        module = _module(name)
-        for table in BENCHMARKS[name]:
-            kwargs = table.quick if quick else table.full
-            if kwargs is None:
-                say(f"\n## {name}.{table.function}: left out of a quick run")
-                continue
-            start = time.perf_counter()
-            frame = getattr(module, table.function)(**kwargs)
-            key = f"{name}_{table.function}"
+        start = time.perf_counter()
+        for table, frame in _tables(_module(name), name, quick, say):
+            key = f"{name}_{table}"
             results[key] = frame
             with atomic_write(out / f"{key}.csv", newline="") as fh:
                 frame.to_csv(fh, index=False, float_format="%.6g")
-            say(f"\n## {name}.{table.function} ({time.perf_counter() - start:.1f} s) -> "
-                f"{out / (key + '.csv')}\n")
+            say(f"\n## {name}.{table} -> {out / (key + '.csv')}\n")
             say(frame.to_string(index=False, float_format=lambda v: f"{v:.4g}"))
+        say(f"\n({name}: {time.perf_counter() - start:.0f} s)")
     return results
+
+
+def _tables(module, name: str, quick: bool, say: Callable[[str], None]
+            ) -> Iterator[tuple[str, pd.DataFrame]]:
+    """(table name, table) of one benchmark: its own ``tables(quick)`` when it has one."""
+    if name not in TABLES:
+        yield from module.tables(quick=quick).items()
+        return
+    for table in TABLES[name]:
+        kwargs = table.quick if quick else table.full
+        if kwargs is None:
+            say(f"\n## {name}.{table.function}: left out of a quick run")
+            continue
+        yield table.function, getattr(module, table.function)(**kwargs)
