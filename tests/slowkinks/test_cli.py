@@ -162,3 +162,35 @@ def test_tracks_of_the_wrong_kind_is_exit_2(scene, tmp_path, capsys):
         """))
     assert main(["events", str(tmp_path), "--scene", str(scene)]) == 2
     assert "'cell' missing" in _one_error_line(capsys)
+
+
+def test_bench_prints_and_writes_each_table(tmp_path, monkeypatch, capsys):
+    import types
+
+    import pandas as pd
+
+    from slowkinks import bench
+
+    table = pd.DataFrame({"method": ["LSODA", "BDF"], "seconds": [0.5, 2.0]})
+    calls = []
+
+    def fake_module(name):
+        def tables(quick):
+            calls.append((name, quick))
+            return {"cost": table}
+        return types.SimpleNamespace(tables=tables)
+
+    monkeypatch.setattr(bench, "_module", fake_module)
+    assert main(["bench", "--quick", "--only", "models", "--out", str(tmp_path)]) == 0
+    assert calls == [("models", True)]
+    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "models_cost.csv"), table)
+    out = capsys.readouterr().out
+    assert "models.cost" in out and "LSODA" in out and "python" in out
+
+
+def test_bench_outside_a_checkout_is_exit_2(tmp_path, monkeypatch, capsys):
+    from slowkinks import bench
+
+    monkeypatch.setattr(bench, "ROOT", tmp_path)
+    assert main(["bench", "--only", "fitting", "--out", str(tmp_path / "b")]) == 2
+    assert "source checkout" in _one_error_line(capsys)
