@@ -1,0 +1,147 @@
+"""Snap times against the exact crossings of model solutions (DESIGN section 4 and 6)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fitting.events import detect_snap, detect_snaps
+from models.chain import simulate_chain
+from models.truss import roots, snap_crossing_time, snap_trajectory
+
+BETA, L2, N_CELLS = 0.05, 0.3, 12
+TAU_S, FPS, JUMP, THRESHOLD, NOISE = 6.0, 10.0, 0.12, 0.06, 0.001
+N_SEEDS = 25
+
+
+@pytest.fixture(scope="module")
+def strip():
+    """The issue's bar: 12 cells, tau 6 s, 10 fps, strain jump 0.12 (negative strain, so that
+    |strain| matters), threshold 0.06 at the middle of the jump. Truth: the root-found crossing
+    of U = (u_up + u_down) / 2, which is exactly |strain| = 0.06."""
+    u_down, _, u_up = roots(BETA)
+    t_s = np.arange(0.0, 340.0, 1.0 / FPS)
+    sol = simulate_chain(BETA, np.sqrt(L2), N_CELLS, t_s / TAU_S, h=2.0, touched=(1,),
+                         level=0.5 * (u_up + u_down))
+    assert sol.success and np.all(np.isfinite(sol.crossing_times))
+    strain = JUMP / (u_up - u_down) * (sol.u - u_up)  # 0 -> -0.12
+    return t_s, strain, sol.crossing_times * TAU_S
+
+
+@pytest.fixture(scope="module")
+def noisy_events(strip):
+    t_s, strain, truth = strip
+    t_fit, stderr, t_raw = [], [], []
+    for seed in range(N_SEEDS):
+        y = strain + np.random.default_rng(seed).normal(0.0, NOISE, strain.shape)
+        found = detect_snaps(t_s, y, threshold=THRESHOLD)
+        assert all(e.snapped for e in found)
+        t_fit.append([e.t_snap for e in found])
+        stderr.append([e.stderr for e in found])
+        t_raw.append(t_s[np.argmax(np.abs(y) >= THRESHOLD, axis=0)])
+    return np.array(t_fit), np.array(stderr), np.array(t_raw), truth
+
+
+def test_snap_times_within_one_frame_where_raw_crossings_are_frames_off(noisy_events):
+    t_fit, _, t_raw, truth = noisy_events
+    err = np.abs(t_fit - truth) * FPS  # frames
+    raw = np.abs(t_raw - truth) * FPS
+    # the first noisy frame past the threshold is frames off (the bar's premise)
+    assert np.mean(raw) > 1.5 and np.quantile(raw, 0.9) > 3.0
+    assert np.mean(err <= 1.0) >= 0.99
+    assert err.max() < 1.5
+    assert np.sqrt(np.mean(err**2)) < 0.45
+
+
+def test_stderr_covers_the_truth_at_its_stated_level(noisy_events):
+    t_fit, stderr, _, truth = noisy_events
+    assert np.all(np.isfinite(stderr)) and np.all(stderr > 0)
+    pull = (t_fit - truth) / stderr
+    # 300 events: binomial sd of the 1-sigma coverage is 0.027
+    assert 0.60 <= np.mean(np.abs(pull) < 1.0) <= 0.77
+    assert np.mean(np.abs(pull) < 2.0) >= 0.92
+    assert 0.8 < np.std(pull) < 1.2
+
+
+def test_noise_free_crossing_is_exact(strip):
+    t_s, strain, truth = strip
+    found = detect_snaps(t_s, strain, threshold=THRESHOLD, sigma=NOISE)
+    err = np.array([e.t_snap for e in found]) - truth
+    assert np.abs(err).max() * FPS < 0.2
+    assert all(e.sign == -1 and e.slope < 0 for e in found)
+
+
+def test_nan_gaps_and_variable_frame_rate(strip):
+    t_s, strain, truth = strip
+    rng = np.random.default_rng(7)
+    # jittered presentation times (a phone's variable frame rate); the model at those times
+    t_vfr = t_s + rng.uniform(-0.03, 0.03, t_s.size)
+    t_vfr[0] = 0.0
+    y = np.column_stack([np.interp(t_vfr, t_s, strain[:, j]) for j in range(N_CELLS)])
+    y += rng.normal(0.0, NOISE, y.shape)
+    y[rng.random(y.shape) < 0.05] = np.nan  # dropped detections
+    k = int(truth[5] * FPS)
+    y[k - 15 : k + 10, 5] = np.nan  # a 2.5 s gap right over cell 6's crossing
+    found = detect_snaps(t_vfr, y, threshold=THRESHOLD)
+    err = np.abs(np.array([e.t_snap for e in found]) - truth) * FPS
+    assert all(e.snapped for e in found)
+    assert np.all(err < 1.5)
+    assert found[5].stderr > np.median([e.stderr for e in found])  # the gap costs precision
+
+
+def test_cell_psi_zero_crossing_of_the_truss():
+    beta, tau, delta, A, B = 0.05, 2.0, 1e-3, 12.0, 7.5  # psi from +20 to -25 deg
+    t_s = np.arange(0.0, 40.0, 0.1)
+    psi = A + B * snap_trajectory(t_s / tau, beta, delta)
+    truth = tau * snap_crossing_time(beta, delta, -A / B)
+    errs = []
+    for seed in range(10):
+        y = psi + np.random.default_rng(seed).normal(0.0, 0.45, t_s.size)
+        ev = detect_snap(t_s, y, level=0.0)
+        assert ev.snapped and ev.sign == -1
+        errs.append((ev.t_snap - truth) / 0.1)
+    assert np.max(np.abs(errs)) < 1.0
+
+
+def test_never_snapping_and_noise_only_series_are_reported_as_such():
+    t_s = np.arange(0.0, 100.0, 0.1)
+    rng = np.random.default_rng(3)
+    creep = 0.03 * (1 - np.exp(-t_s / 30.0)) + rng.normal(0, NOISE, t_s.size)
+    ev = detect_snap(t_s, creep, threshold=THRESHOLD)
+    assert not ev.snapped and np.isnan(ev.t_snap) and np.isnan(ev.stderr)
+    assert "threshold" in ev.message
+    flat = rng.normal(0, 0.3, t_s.size)  # psi hovering at zero
+    ev = detect_snap(t_s, flat, level=0.0)
+    assert not ev.snapped and "level" in ev.message
+    ev = detect_snap(t_s[:5], creep[:5], threshold=THRESHOLD)
+    assert not ev.snapped and "finite samples" in ev.message
+    all_nan = np.full(t_s.size, np.nan)
+    assert not detect_snap(t_s, all_nan, threshold=THRESHOLD).snapped
+
+
+def test_hysteresis_ignores_a_spike_and_a_noise_excursion_before_the_snap(strip):
+    t_s, strain, truth = strip
+    y = strain[:, 3] + np.random.default_rng(11).normal(0, NOISE, t_s.size)
+    y[200:202] = -0.2  # a two-frame tracking glitch far past the threshold
+    y[400:420] = -0.07  # a short excursion that falls back
+    ev = detect_snap(t_s, y, threshold=THRESHOLD)
+    assert abs(ev.t_snap - truth[3]) * FPS < 1.0
+
+
+def test_reference_index_skips_samples_before_the_reference(strip):
+    t_s, strain, truth = strip
+    y = strain[:, 2].copy()
+    y[:50] = -0.1  # before the reference frame the strain means nothing
+    ev = detect_snap(t_s, y, threshold=THRESHOLD, reference_index=50)
+    assert abs(ev.t_snap - truth[2]) * FPS < 0.2
+    assert ev.index == int(round(truth[2] * FPS))
+
+
+def test_bad_arguments_raise():
+    t = np.arange(10.0)
+    with pytest.raises(ValueError, match="equal length"):
+        detect_snap(t, np.zeros(9), threshold=0.06)
+    with pytest.raises(ValueError, match="threshold"):
+        detect_snap(t, np.zeros(10))
+    with pytest.raises(ValueError, match="Y must be"):
+        detect_snaps(t, np.zeros(10), threshold=0.06)
