@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import eigvalsh_tridiagonal, solve_banded
 
-from models.chain import simulate_chain
+from models.chain import chain_jacobian, chain_rhs, simulate_chain
 from models.truss import check_beta, roots
 
 _NEWTON_TOL = 1e-12
@@ -191,24 +191,17 @@ def _stationary_newton(
     """
     u_down, _, u_up = roots(beta)
     jump = u_up - u_down
-    n = u.shape[0]
+    L = math.sqrt(p)
+    rhs = chain_rhs(beta, L, bias)
+    jac = chain_jacobian(beta, L, u.shape[0], form="banded")  # solve_banded's (1, 1) layout
     u = u.copy()
-    ab = np.zeros((3, n))
-    lap_d = np.full(n, -2.0)
-    lap_d[0] = lap_d[-1] = -1.0
     tol = _NEWTON_TOL * (1.0 + float(np.max(np.abs(bias))) + jump * (1.0 + p))
     for _ in range(max_iter):
-        lap = lap_d * u
-        lap[:-1] += u[1:]
-        lap[1:] += u[:-1]
-        res = u - beta * u**3 - 1.0 + p * lap - bias
+        res = rhs(0.0, u)
         if np.max(np.abs(res)) <= tol:
             return u
-        ab[0, 1:] = p
-        ab[2, :-1] = p
-        ab[1] = 1.0 - 3.0 * beta * u**2 + p * lap_d
         try:
-            step = solve_banded((1, 1), ab, -res)
+            step = solve_banded((1, 1), jac(0.0, u), -res)
         except (np.linalg.LinAlgError, ValueError):
             return None
         big = np.max(np.abs(step))
@@ -221,12 +214,10 @@ def _stationary_newton(
 def _is_stable(beta: float, p: float, u: NDArray) -> bool:
     """True when the Jacobian of the chain at the equilibrium ``u`` is negative definite."""
     n = u.shape[0]
-    lap_d = np.full(n, -2.0)
-    lap_d[0] = lap_d[-1] = -1.0
-    d = 1.0 - 3.0 * beta * u**2 + p * lap_d
+    band = chain_jacobian(beta, math.sqrt(p), n, form="banded")(0.0, u)
     if n == 1:
-        return bool(d[0] < 0.0)
-    top = eigvalsh_tridiagonal(d, np.full(n - 1, p), select="i", select_range=(n - 1, n - 1))
+        return bool(band[1, 0] < 0.0)
+    top = eigvalsh_tridiagonal(band[1], band[0, 1:], select="i", select_range=(n - 1, n - 1))
     return bool(top[0] < 0.0)
 
 
