@@ -25,6 +25,7 @@ is lost.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, fields
 
@@ -281,6 +282,17 @@ def _check_method(method: str) -> None:
         raise ValueError(f"unknown centre method {method!r}; choose one of {', '.join(METHODS)}")
 
 
+@functools.lru_cache(maxsize=16)
+def _geometry(hw: int, r_in: float):
+    """Patch offsets, border-ring mask and the ring's plane design matrix (cached per size)."""
+    o = np.arange(-hw, hw + 1, dtype=np.float64)
+    ring = np.hypot(o[None, :], o[:, None]) >= r_in
+    oy, ox = np.nonzero(ring)
+    A = np.column_stack([np.ones(ox.size), ox - hw, oy - hw]).astype(np.float64)  # (m, 3)
+    AA = (A[:, :, None] * A[:, None, :]).reshape(-1, 9)  # (m, 9) outer products
+    return o, ring, A, AA, np.linalg.pinv(A).T
+
+
 class _Patches:
     """Square patches of side 2 hw + 1 around integer centres, with their ring background."""
 
@@ -289,8 +301,8 @@ class _Patches:
         self.r_disc = r
         self.r_in = 1.25 * r + 2.0  # the window holds the blurred dot
         self.hw = hw = int(math.ceil(self.r_in + max(3.0, 0.4 * r)))
-        self.o = o = np.arange(-hw, hw + 1, dtype=np.float64)
-        self.ox, self.oy = o[None, :], o[:, None]
+        self.o, self.ring, A, AA, A_pinv_t = _geometry(hw, self.r_in)
+        self.ox, self.oy = self.o[None, :], self.o[:, None]
         h, w = gray.shape
         self.ix = np.rint(xy[:, 0]).astype(int)
         self.iy = np.rint(xy[:, 1]).astype(int)
@@ -299,18 +311,12 @@ class _Patches:
         self.img = gray[rows[:, :, None], cols[:, None, :]].astype(np.float64)  # (n, P, P)
         self.inside = ((self.iy - hw >= 0) & (self.iy + hw < h)
                        & (self.ix - hw >= 0) & (self.ix + hw < w))
-        self.ring = np.hypot(self.ox, self.oy) >= self.r_in
-        self._fit_background()
+        self._fit_background(A, AA, A_pinv_t)
 
-    def _fit_background(self) -> None:
+    def _fit_background(self, A, AA, A_pinv_t) -> None:
         """Robust plane on the border ring: local background under illumination gradients."""
-        ring = self.ring
-        ox, oy = np.broadcast_to(self.ox, ring.shape)[ring], np.broadcast_to(self.oy,
-                                                                              ring.shape)[ring]
-        A = np.column_stack([np.ones_like(ox), ox, oy])  # (m, 3)
-        AA = (A[:, :, None] * A[:, None, :]).reshape(-1, 9)  # (m, 9) outer products
-        v = self.img[:, ring]  # (n, m)
-        coef = v @ np.linalg.pinv(A).T
+        v = self.img[:, self.ring]  # (n, m)
+        coef = v @ A_pinv_t
         res = v - coef @ A.T
         mad = 1.4826 * np.median(np.abs(res), axis=1, keepdims=True) + 1e-3
         # A neighbouring dot or a slit in the ring is dark: leave it out of the plane.
@@ -440,9 +446,9 @@ def _box3(a: np.ndarray) -> np.ndarray:
     return (c[:, 3:, 3:] - c[:, :-3, 3:] - c[:, 3:, :-3] + c[:, :-3, :-3]) / 9.0
 
 
-def refine_centres(gray: np.ndarray, xy: np.ndarray, diameter_px: float, *,
+def refine_centres(image: np.ndarray, xy: np.ndarray, diameter_px: float, *,
                    method: str = "centroid") -> Centres:
-    """Sub-pixel centres of dark dots near ``xy`` (n, 2) px in a grey image.
+    """Sub-pixel centres of dark dots near ``xy`` (n, 2) px in a grey or BGR uint8 image.
 
     Every dot is handled at once on patches of about 2.5 diameters. The background is a
     robust plane on each patch's border ring; the centre estimator is ``method`` ("centroid",
@@ -451,14 +457,14 @@ def refine_centres(gray: np.ndarray, xy: np.ndarray, diameter_px: float, *,
     """
     _check_method(method)
     with np.errstate(invalid="ignore", divide="ignore"):  # an empty window gives NaN, flagged
-        return _refine(to_gray(gray), np.asarray(xy, dtype=float).reshape(-1, 2),
+        return _refine(to_gray(image), np.asarray(xy, dtype=float).reshape(-1, 2),
                        float(diameter_px), method)
 
 
 def _refine(gray: np.ndarray, xy: np.ndarray, diameter_px: float, method: str) -> Centres:
     p = _Patches(gray, xy, diameter_px)
     fx, fy = xy[:, 0] - p.ix, xy[:, 1] - p.iy
-    cx, cy, vx, vy, S, m = _centroid(p, fx, fy)
+    cx, cy, vx, vy, S, m = _centroid(p, fx, fy, 1)
     disc = np.clip(p.r_disc + 0.5 - np.hypot(p.ox - cx[:, None, None],
                                               p.oy - cy[:, None, None]), 0.0, 1.0)
     area = disc.sum((1, 2))
@@ -471,8 +477,8 @@ def _refine(gray: np.ndarray, xy: np.ndarray, diameter_px: float, method: str) -
         cx, cy = _radial(p, cx, cy)
         vx = vy = np.full(cx.size, np.nan)
     W = m * p.dark
-    r2 = ((W * ((p.ox - cx[:, None, None]) ** 2 + (p.oy - cy[:, None, None]) ** 2)).sum((1, 2))
-          / np.where(S > 1e-9, S, np.nan))
+    r2 = (((W.sum(1) * (p.o - cx[:, None]) ** 2).sum(1) + (W.sum(2) * (p.o - cy[:, None]) ** 2)
+           .sum(1)) / np.where(S > 1e-9, S, np.nan))
     bad = ~p.inside | ~np.isfinite(cx) | ~np.isfinite(cy)
     nan = np.where(bad, np.nan, 1.0)
     return Centres(
