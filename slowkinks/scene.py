@@ -58,7 +58,8 @@ Strip (kind = "strip"); the chain model of DESIGN section 2,
 ``tau_s``           time scale tau in s, > 0; default 6.0 (a kink of about 1 mm/s at 13 mm pitch).
 ``h``               bias on the touched cells, >= 0; default 3.0.
 ``touched``         1-based touched cells, distinct, inside 1..cells; default [1].
-``g``               strain gain, non-zero; default -0.0137 (a strain jump of about -0.12).
+``g``               strain gain, non-zero; default 0.0137 (a strain jump of about -0.12 as the
+                    cell snaps from the anti-symmetric to the symmetric mode).
                     The jump |g| (U+ - U-) must exceed ``strip.snap_threshold`` and stay below 0.9.
 ``dot_px``          dot diameter in px, >= 3; default 14.
 ``dot_gap_mm``      lateral separation of a cell's two dot centres in the reference state, > 0;
@@ -183,7 +184,7 @@ class StripSimulate(Simulate):
     tau_s: float = 6.0
     h: float = 3.0
     touched: tuple[int, ...] = (1,)
-    g: float = -0.0137
+    g: float = 0.0137
     dot_px: float = 14.0
     dot_gap_mm: float = 7.8
     plate_width_mm: float = 20.8
@@ -465,7 +466,7 @@ def _read_strip_simulate(t: _Table, strip: StripSpec, common: dict) -> StripSimu
             t.fail("touched", f"must list cells in 1..{strip.cells}, got {c!r}")
     if len(set(touched_raw)) != len(touched_raw):
         t.fail("touched", f"names a cell twice: {touched_raw!r}")
-    g = t.number("g", -0.0137, nonzero=True)
+    g = t.number("g", 0.0137, nonzero=True)
     u_down, _, u_up = roots(beta)
     jump = abs(g) * (u_up - u_down)
     if jump >= 0.9:

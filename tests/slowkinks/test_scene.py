@@ -51,7 +51,7 @@ def test_strip_scene_parses_with_physical_defaults(tmp_path):
     assert isinstance(sim, StripSimulate)
     # the paper's experiment: beta 0.05, L^2 about 1, tau 6 s, strain jump about -0.12
     assert (sim.beta, sim.L, sim.tau_s, sim.h, sim.touched) == (0.05, 1.0, 6.0, 3.0, (1,))
-    assert sim.g * (-4.9067 - 3.8473) == pytest.approx(0.12, rel=0.01)
+    assert sim.g * (-4.9067 - 3.8473) == pytest.approx(-0.12, rel=0.01)
     assert (sim.width, sim.height) == (960, 540)
     assert sim.fps == 30.0  # the scene's fps when [simulate] gives none
     assert sim.codec == "mp4v"  # from the video's extension
