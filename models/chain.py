@@ -44,7 +44,8 @@ class ChainSolution:
 
     ``t`` (n_t,) sample times; ``u`` (n_t, n_cells) the state at them; ``crossing_times``
     (n_cells,) first downward crossing of ``level`` per cell, NaN where the cell never crossed;
-    ``success`` / ``message`` from the integrator; ``nfev``, ``njev``, ``nlu`` its work counts.
+    ``success`` / ``message`` from the integrator; ``nfev``, ``njev``, ``nlu`` its work counts;
+    ``dense`` the whole dense solution when asked for (``dense_output=True``), else None.
     """
 
     t: NDArray[np.float64]
@@ -57,6 +58,7 @@ class ChainSolution:
     njev: int
     nlu: int
     n_steps: int
+    dense: ChainDense | None = None
 
 
 def _laplacian_coefficients(n: int) -> tuple[NDArray, NDArray]:
@@ -162,24 +164,48 @@ class _StepPolynomial:
             self.shift, self.denom = dense.t_old, dense.h
         elif isinstance(dense, BdfDenseOutput):
             self.c0, self.c = dense.D[0], dense.D[1:].T
-            self.shift, self.denom = dense.t_shift[:, None], dense.denom[:, None]
+            self.shift, self.denom = dense.t_shift, dense.denom
         else:  # pragma: no cover - the three solvers above are the only ones offered
             raise TypeError(f"no polynomial form for {type(dense).__name__}")
 
     def paired(self, idx: NDArray[np.intp]) -> Callable[[NDArray], NDArray]:
         """``g(t)``: component ``idx[k]`` at time ``t[k]`` for every k."""
         c0, c = self.c0[idx], self.c[idx].T
-        shift, denom, q = self.shift, self.denom, self.c.shape[1]
+        q = self.c.shape[1]
+        shift, denom = np.reshape(self.shift, (-1, 1)), np.reshape(self.denom, (-1, 1))
         return lambda t: c0 + np.sum(
             c * np.cumprod(np.broadcast_to((t[None, :] - shift) / denom, (q, t.size)), axis=0),
             axis=0)
+
+
+_Stack = tuple[NDArray, NDArray, NDArray, NDArray]
+
+
+def _stack(polys: list[_StepPolynomial]) -> _Stack:
+    """Steps' polynomials padded to one order: c0 (S, n), c (S, q, n), shift and denom (S, q)."""
+    q = max(p.c.shape[1] for p in polys)
+    size, n = len(polys), polys[0].c0.size
+    c0, c = np.empty((size, n)), np.zeros((size, q, n))
+    shift, denom = np.zeros((size, q)), np.ones((size, q))
+    for i, p in enumerate(polys):
+        r = p.c.shape[1]
+        c0[i], c[i, :r] = p.c0, p.c.T
+        shift[i, :r], denom[i, :r] = p.shift, p.denom
+    return c0, c, shift, denom
+
+
+def _evaluate(stack: _Stack, step: NDArray[np.intp], t: NDArray) -> NDArray:
+    """All components at times ``t`` (m,), each on its step ``step`` (m,): (m, n)."""
+    c0, c, shift, denom = stack
+    basis = np.cumprod((t[None, :] - shift[step].T) / denom[step].T, axis=0)  # (q, m)
+    return c0[step] + np.einsum("qm,mqn->mn", basis, c[step])
 
 
 class _Sampler:
     """Fills ``out[k:j]`` from the steps' polynomials, many steps per numpy call.
 
     Buffers the polynomials of the steps that hold sample times and evaluates them together
-    (padded to the highest order) once the buffer holds ``limit`` numbers or at the end.
+    once the buffer holds ``limit`` numbers or at the end.
     """
 
     def __init__(self, t: NDArray, out: NDArray, limit: int = 1 << 20) -> None:
@@ -196,23 +222,33 @@ class _Sampler:
     def flush(self) -> None:
         if not self.items:
             return
-        q = max(p.c.shape[1] for _, _, p in self.items)
-        n = self.items[0][2].c0.size
         k0, j1 = self.items[0][0], self.items[-1][1]
-        m = j1 - k0
-        c0 = np.empty((m, n))
-        c = np.zeros((m, q, n))
-        shift = np.zeros((q, m))
-        denom = np.ones((q, m))
-        for k, j, p in self.items:
-            sl, r = slice(k - k0, j - k0), p.c.shape[1]
-            c0[sl] = p.c0
-            c[sl, :r] = p.c.T
-            shift[:r, sl] = p.shift
-            denom[:r, sl] = p.denom
-        basis = np.cumprod((self.t[k0:j1][None, :] - shift) / denom, axis=0)  # (q, m)
-        self.out[k0:j1] = c0 + np.einsum("qm,mqn->mn", basis, c)
+        step = np.repeat(np.arange(len(self.items)), [j - k for k, j, _ in self.items])
+        stack = _stack([p for _, _, p in self.items])
+        self.out[k0:j1] = _evaluate(stack, step, self.t[k0:j1])
         self.items, self.size = [], 0
+
+
+@dataclass(frozen=True)
+class ChainDense:
+    """The whole dense solution of :func:`simulate_chain` (``dense_output=True``).
+
+    ``dense(t)`` -> (len(t), n_cells) for any times in ``[0, t_end]`` (one vectorised evaluation
+    of the integrator's own step polynomials). Rescaling time (a fit over ``tau``) needs no new
+    integration, only a new call.
+    """
+
+    t_end: float
+    step_ends: NDArray[np.float64]
+    stack: _Stack
+
+    def __call__(self, t: ArrayLike) -> NDArray[np.float64]:
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        if np.any(t < 0.0) or np.any(t > self.t_end * (1 + 1e-12)):
+            raise ValueError(f"ChainDense: times must lie in [0, {self.t_end:g}]")
+        step = np.minimum(np.searchsorted(self.step_ends, t, side="left"),
+                          self.step_ends.size - 1)
+        return _evaluate(self.stack, step, t)
 
 
 def _crossing_in_step(
@@ -256,6 +292,7 @@ def simulate_chain(
     atol: float = 1e-10,
     method: str | None = None,
     max_step: float = np.inf,
+    dense_output: bool = False,
     progress: bool = False,
 ) -> ChainSolution:
     """Integrate the free-end chain and return samples and per-cell crossing times.
@@ -267,7 +304,9 @@ def simulate_chain(
     ``u_up``. level: crossing level, default ``u_mid``; crossing times are the first downward
     crossings of ``level`` (from above to at-or-below) per cell, root-found on the dense output.
     rtol, atol: integrator tolerances. method: ``"LSODA"`` (default), ``"BDF"`` or ``"Radau"``
-    (see the module docstring). max_step: cap on the step. progress: tqdm bar over simulated time.
+    (see the module docstring). max_step: cap on the step. dense_output: also return the whole
+    dense solution (``.dense``; memory: steps x (order + 1) x n_cells numbers, fine for short
+    chains, not for 1e5 cells). progress: tqdm bar over simulated time.
     A cell whose crossing and re-crossing both fall inside one integrator step is not seen (the
     steps resolve the snap, so this needs a state that wiggles faster than the dynamics).
     """
@@ -328,6 +367,8 @@ def simulate_chain(
     message = "reached the last sample time"
     y_prev = y0
     sampler = _Sampler(t_eval, u_out)
+    kept: list[_StepPolynomial] = []
+    ends: list[float] = []
     while solver.status == "running":
         t_prev = solver.t
         msg = solver.step()
@@ -336,10 +377,13 @@ def simulate_chain(
             message = f"{name} failed at t = {solver.t:.6g}: {msg}"
             break
         t_now, y_now = solver.t, solver.y  # the solvers hand out a new y array every step
-        poly = None
+        poly = _StepPolynomial(solver.dense_output()) if dense_output else None
+        if dense_output:
+            kept.append(poly)
+            ends.append(t_now)
         if k < n_t and t_eval[k] <= t_now:
             j = int(np.searchsorted(t_eval, t_now, side="right"))
-            poly = _StepPolynomial(solver.dense_output())
+            poly = poly or _StepPolynomial(solver.dense_output())
             sampler.add(k, j, poly)
             k = j
         if watch.size:
@@ -364,8 +408,9 @@ def simulate_chain(
     success = solver.status == "finished"
     if not success:
         u_out[k:] = np.nan
+    dense = ChainDense(ends[-1], np.array(ends), _stack(kept)) if kept and success else None
     return ChainSolution(t_eval, u_out, crossing, lev, success, message,
-                         solver.nfev, solver.njev, solver.nlu, n_steps)
+                         solver.nfev, solver.njev, solver.nlu, n_steps, dense)
 
 
 def _progress_bar(progress: bool, total: float):

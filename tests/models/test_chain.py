@@ -195,3 +195,19 @@ def test_hundred_thousand_cells(strict):
                        rtol=1e-7)
     assert np.all(np.isnan(sol.crossing_times[300:]))
     assert np.max(np.abs(sol.u[-1, 1000:] - U_UP)) < 1e-9
+
+
+def test_dense_output_resamples_without_integrating():
+    t = np.linspace(0.0, 60.0, 301)
+    sol = simulate_chain(BETA, 1.0, 12, t, h=3.0, dense_output=True)
+    assert np.max(np.abs(sol.dense(t) - sol.u)) < 1e-12
+    # a time-rescaled sampling (a fit over tau) equals a new integration at those times (same
+    # end time, so the same steps)
+    t2 = np.append(0.93 * np.linspace(0.0, 60.0, 97), 60.0)
+    again = simulate_chain(BETA, 1.0, 12, t2, h=3.0)
+    assert np.max(np.abs(sol.dense(t2) - again.u)) < 1e-12
+    at = sol.dense(sol.crossing_times)
+    assert np.allclose(np.diag(at), U_MID, atol=1e-9)
+    with pytest.raises(ValueError, match="times must lie"):
+        sol.dense([61.0])
+    assert simulate_chain(BETA, 1.0, 12, t, h=3.0).dense is None
