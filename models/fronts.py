@@ -221,22 +221,27 @@ def _is_stable(beta: float, p: float, u: NDArray) -> bool:
     return bool(top[0] < 0.0)
 
 
-def _branch_end(
-    beta: float, solve_at, p_lo: float, u_lo: NDArray, p_hi: float, tol: float
-) -> float:
-    """Bisection for the end (fold) of a branch of stable equilibria, continued from ``p_lo``.
+def _branch_end(solve_at, p_lo: float, u_lo: NDArray, p_hi: float, tol: float) -> float:
+    """End (fold) of a branch of stable equilibria in the parameter p, continued from ``p_lo``.
 
     ``solve_at(p, u_start)`` returns the stable equilibrium on the branch near ``u_start`` or
-    None; the branch exists at ``p_lo`` (solution ``u_lo``) and not at ``p_hi``.
+    None; the branch exists at ``p_lo`` (solution ``u_lo``). Doubling ``p_hi - p_lo`` brackets the
+    end, bisection narrows it to relative ``tol``, and the failure at the upper end is then
+    confirmed from the nearby solution (a Newton failure from a distant start is not an end).
     """
-    while p_hi - p_lo > tol * max(1.0, abs(p_hi)):
-        p_mid = 0.5 * (p_lo + p_hi)
-        u_mid = solve_at(p_mid, u_lo)
-        if u_mid is None:
-            p_hi = p_mid
-        else:
-            p_lo, u_lo = p_mid, u_mid
-    return 0.5 * (p_lo + p_hi)
+    while True:
+        while (u_hi := solve_at(p_hi, u_lo)) is not None:
+            p_lo, u_lo, p_hi = p_hi, u_hi, p_hi + 2.0 * (p_hi - p_lo)
+        while p_hi - p_lo > tol * max(1.0, abs(p_hi)):
+            p_mid = 0.5 * (p_lo + p_hi)
+            u_mid = solve_at(p_mid, u_lo)
+            if u_mid is None:
+                p_hi = p_mid
+            else:
+                p_lo, u_lo = p_mid, u_mid
+        if solve_at(p_hi, u_lo) is None:
+            return 0.5 * (p_lo + p_hi)
+        p_hi = p_lo + 2.0 * (p_hi - p_lo)
 
 
 @lru_cache(maxsize=256)
@@ -267,14 +272,7 @@ def pinning_threshold(beta: float, *, tol: float = 1e-10) -> float:
         p_lo *= 0.125
         if p_lo < 1e-15:  # pragma: no cover - a step is stationary as the coupling vanishes
             raise RuntimeError(f"pinning_threshold: no pinned front at beta = {b}")
-    p_hi = p_lo
-    while True:
-        p_hi *= 2.0
-        u_hi = solve_at(p_hi, u_lo)
-        if u_hi is None:
-            break
-        p_lo, u_lo = p_hi, u_hi
-    return _branch_end(b, solve_at, p_lo, u_lo, p_hi, tol)
+    return _branch_end(solve_at, p_lo, u_lo, 2.0 * p_lo, tol)
 
 
 def nucleation_threshold(
@@ -308,12 +306,7 @@ def nucleation_threshold(
             return None
         return u
 
-    h_lo, u_lo = 0.0, np.full(n, u_up)
-    h_hi = 1.0
-    while (u_hi := solve_at(h_hi, u_lo)) is not None:
-        h_lo, u_lo = h_hi, u_hi
-        h_hi *= 2.0
-    return _branch_end(b, solve_at, h_lo, u_lo, h_hi, tol)
+    return _branch_end(solve_at, 0.0, np.full(n, u_up), 0.25, tol)
 
 
 def continuum_front_speed_mol(
