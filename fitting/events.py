@@ -179,6 +179,11 @@ def _oriented_snap(
             sign=orientation,
         )
     t_snap, stderr, slope, degree = local
+    if keep.size < _MIN_SAMPLES:
+        # A snap within a frame or two: the curve between the frames is not seen, so the
+        # crossing is known only to within the frame interval (uniform: dt / sqrt(12)).
+        dt = float(np.median(np.diff(t[keep])))
+        stderr = math.hypot(stderr, dt / math.sqrt(12.0))
     nearest = int(np.argmin(np.abs(t - t_snap)))
     return SnapEvent(
         t_snap=float(t_snap),
