@@ -103,6 +103,8 @@ def chain_jacobian(beta: float, L: float, n: int, *, form: str) -> Callable:
     c = float(L) ** 2
     lap_d, lap_o = _laplacian_coefficients(n)
     if form == "banded":
+        if n == 1:  # LSODA needs bandwidths below n: one cell is its own diagonal
+            return lambda _t, u: (1.0 - 3.0 * beta * u * u).reshape(1, 1)
         base = np.empty((3, n))
         base[0], base[1], base[2] = c, c * lap_d, c
 
@@ -328,9 +330,15 @@ def simulate_chain(
     touched_arr = np.atleast_1d(np.asarray(touched, dtype=int))
     if touched_arr.size and (touched_arr.min() < 1 or touched_arr.max() > n):
         raise ValueError(f"simulate_chain: touched cells must lie in 1..{n}, got {touched!r}")
+    h_arr = np.asarray(h, dtype=float)
+    if h_arr.ndim > 1 or (h_arr.ndim == 1 and h_arr.shape != touched_arr.shape) or not np.all(
+            np.isfinite(h_arr)):
+        raise ValueError(f"simulate_chain: h must be one finite number or one per touched cell "
+                         f"({touched_arr.size}), got {h!r}")
     bias = np.zeros(n)
-    np.add.at(bias, touched_arr - 1, np.broadcast_to(np.asarray(h, dtype=float),
-                                                      touched_arr.shape))
+    np.add.at(bias, touched_arr - 1, np.broadcast_to(h_arr, touched_arr.shape))
+    if not (rtol > 0 and atol >= 0):
+        raise ValueError(f"simulate_chain: need rtol > 0 and atol >= 0, got {rtol!r}, {atol!r}")
 
     u_down, u_mid, u_up = roots(beta)
     lev = u_mid if level is None else float(level)
@@ -342,7 +350,8 @@ def simulate_chain(
     options: dict = {}
     if name == "LSODA":
         jac = chain_jacobian(beta, L, n, form="banded")
-        options = {"lband": 1, "uband": 1}
+        band = min(1, n - 1)
+        options = {"lband": band, "uband": band}
     else:
         jac = chain_jacobian(beta, L, n, form="sparse" if n > _DENSE_JAC_MAX_CELLS else "dense")
     u_out = np.empty((t_eval.size, n))

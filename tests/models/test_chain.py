@@ -104,11 +104,24 @@ def test_bias_per_touched_cell_and_u0():
         ({"touched": (13,)}, "touched"),
         ({"u0": np.zeros(5)}, "u0"),
         ({"method": "RK45"}, "method"),
+        ({"h": [1.0, 2.0]}, "h must be"),
+        ({"h": float("nan")}, "h must be"),
+        ({"rtol": 0.0}, "rtol"),
     ],
 )
 def test_bad_arguments_raise(kwargs, match):
     with pytest.raises(ValueError, match=match):
         simulate_chain(BETA, 1.0, 12, [0.0, 1.0], **kwargs)
+
+
+@pytest.mark.parametrize("method", sorted(METHODS))
+def test_single_uncoupled_cell_is_the_truss(method):
+    t = np.linspace(0.0, 30.0, 61)
+    sol = simulate_chain(BETA, 0.0, 1, t, u0=[U_MID - 1e-3], level=0.0, method=method,
+                         rtol=1e-10, atol=1e-12)
+    assert sol.success
+    assert np.max(np.abs(sol.u[:, 0] - snap_trajectory(t, BETA, 1e-3))) < 1e-5
+    assert sol.crossing_times[0] == pytest.approx(snap_crossing_time(BETA, 1e-3, 0.0), rel=1e-6)
 
 
 def test_bad_times_and_beta_raise():
