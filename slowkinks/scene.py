@@ -34,9 +34,9 @@ Top level
 renders a sensible clip)
 
 Common to both kinds:
-``width``, ``height``  image size in px, integers in 32..8192; default 960 x 540 for a strip,
-                    and for a cell twice the camera's principal point (1920 x 1080 for cx, cy =
-                    960, 540).
+``width``, ``height``  image size in px, even integers in 32..8192; default 960 x 540 for a
+                    strip, and for a cell twice the camera's principal point rounded up (1920 x
+                    1080 for cx, cy = 960, 540 or 959.5, 539.5).
 ``fps``             frame rate of the rendered clip, > 0; default the scene's ``fps``, else 10.
                     If both are given they must agree.
 ``duration_s``      clip length in s, > 0; default: until the model's last snap plus a tail
@@ -47,8 +47,7 @@ Common to both kinds:
 ``codec``           "ffv1", "mjpg", "mp4v" or "h264" (H.264 through imageio-ffmpeg); default from
                     the ``video`` file's extension (.mkv ffv1, .avi mjpg, .mp4 mp4v), else "mp4v".
 ``crf``             H.264 constant rate factor, integer in 0..51 (lower is better quality and a
-                    bigger file; 23 is libx264's default); default 23. With "h264" the width and
-                    height must be even.
+                    bigger file; 23 is libx264's default); default 23.
 ``seed``            integer seed of every random element (texture, noise, flicker); default 0.
 
 Strip (kind = "strip"); the chain model of DESIGN section 2,
@@ -437,9 +436,10 @@ def _read_common(t: _Table, scene_fps: float | None, video: Path | None,
         default_codec = _EXTENSION_CODEC.get(video.suffix.lower(), "mp4v")
     width = t.integer("width", default_size[0], lo=32, hi=8192)
     height = t.integer("height", default_size[1], lo=32, hi=8192)
+    for name, value in (("width", width), ("height", height)):
+        if value % 2:  # every codec here subsamples chroma 2 x 2 and crops odd sizes
+            t.fail(name, f"must be even, got {value}")
     codec = t.string("codec", default_codec, choices=CODECS)
-    if codec == "h264" and (width % 2 or height % 2):
-        t.fail("codec", f"h264 needs an even width and height, got {width} x {height}")
     return dict(
         width=width,
         height=height,
@@ -555,8 +555,8 @@ def parse_scene(data: dict, path: str | os.PathLike) -> Scene:
     else:
         cell = _read_cell(top.sub("cell", required=True))
         camera = _read_camera(top.sub("camera", required=True))
-        default_size = (max(32, round(2 * camera.matrix[0][2])),
-                        max(32, round(2 * camera.matrix[1][2])))
+        default_size = (max(32, 2 * math.ceil(camera.matrix[0][2])),
+                        max(32, 2 * math.ceil(camera.matrix[1][2])))
     for other in ("strip", "cell", "camera"):
         if top.has(other) and (other == "strip") != (kind == "strip"):
             top.fail(other, f'not allowed for kind = "{kind}"')

@@ -141,7 +141,7 @@ SIM_BAD = [
     (STRIP, "drift_px = [1.0]", "simulate.drift_px", "2 numbers"),
     (STRIP, "fps = 25.0", "simulate.fps", "disagrees with the scene's fps = 30"),
     (STRIP, 'codec = "xvid"', "simulate.codec", "must be one of"),
-    (STRIP, 'codec = "h264"\nwidth = 641', "simulate.codec", "even width and height"),
+    (STRIP, 'codec = "h264"\nwidth = 641', "simulate.width", "must be even, got 641"),
     (STRIP, "width = 16", "simulate.width", "integer in 32..8192"),
     (STRIP, "noise = -1", "simulate.noise", "in [0, 100]"),
     (STRIP, "delta = 0.01", "simulate.delta", "unknown key"),
