@@ -193,7 +193,8 @@ def _stationary_newton(
     jump = u_up - u_down
     L = math.sqrt(p)
     rhs = chain_rhs(beta, L, bias)
-    jac = chain_jacobian(beta, L, u.shape[0], form="banded")  # solve_banded's (1, 1) layout
+    jac = chain_jacobian(beta, L, u.shape[0], form="banded")  # solve_banded's layout
+    band = min(1, u.shape[0] - 1)
     u = u.copy()
     tol = _NEWTON_TOL * (1.0 + float(np.max(np.abs(bias))) + jump * (1.0 + p))
     for _ in range(max_iter):
@@ -201,7 +202,7 @@ def _stationary_newton(
         if np.max(np.abs(res)) <= tol:
             return u
         try:
-            step = solve_banded((1, 1), jac(0.0, u), -res)
+            step = solve_banded((band, band), jac(0.0, u), -res)
         except (np.linalg.LinAlgError, ValueError):
             return None
         big = np.max(np.abs(step))
@@ -216,7 +217,7 @@ def _is_stable(beta: float, p: float, u: NDArray) -> bool:
     n = u.shape[0]
     band = chain_jacobian(beta, math.sqrt(p), n, form="banded")(0.0, u)
     if n == 1:
-        return bool(band[1, 0] < 0.0)
+        return bool(band[0, 0] < 0.0)
     top = eigvalsh_tridiagonal(band[1], band[0, 1:], select="i", select_range=(n - 1, n - 1))
     return bool(top[0] < 0.0)
 

@@ -126,6 +126,15 @@ def test_onset_delay_diverges_at_the_threshold():
     assert 2.5 < ratio < 3.6
 
 
+@pytest.mark.parametrize("beta", [0.01, 0.05, 0.14])
+def test_nucleation_threshold_of_a_lone_cell_is_the_top_of_f(beta):
+    """Uncoupled (or a single cell): the bias must exceed max f on the up side,
+    f(1/sqrt(3 beta)) = 2 / (3 sqrt(3 beta)) - 1."""
+    top = 2.0 / (3.0 * math.sqrt(3.0 * beta)) - 1.0
+    assert nucleation_threshold(beta, 0.0) == pytest.approx(top, rel=1e-9)
+    assert nucleation_threshold(beta, 2.0, n_cells=1) == pytest.approx(top, rel=1e-9)
+
+
 def test_nucleation_threshold_validation_and_interior_cell():
     assert nucleation_threshold(BETA, 1.0, n_cells=13, touched=7) > nucleation_threshold(BETA,
                                                                                        1.0)
