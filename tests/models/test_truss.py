@@ -120,7 +120,8 @@ def reference_snap(beta: float, delta: float, t: np.ndarray) -> np.ndarray:
 
 @pytest.mark.parametrize(
     "beta, delta",
-    [(0.05, 1e-2), (0.05, 1e-9), (1e-6, 1e-3), (BETA_NEAR_MAX_6, 1e-9), (0.1, -1e-3)],
+    [(0.05, 1e-2), (0.05, 1e-9), (1e-6, 1e-3), (1e-6, 1e-9), (BETA_NEAR_MAX_6, 1e-9),
+     (BETA_NEAR_MAX_9, 1e-12), (0.1, -1e-3)],
 )
 def test_snap_trajectory_matches_tight_integration(beta, delta):
     r = roots(beta)
