@@ -6,16 +6,22 @@ integrated by an implicit (stiff) method with the exact tridiagonal Jacobian, sa
 requested times, with the per-cell snap times (first downward crossing of a level) found by root
 finding on the integrator's own dense output of each step, not from the nearest sample.
 
-Methods (``method=``), all scipy solvers driven step by step here with the exact Jacobian:
+Methods (``method=``), all scipy solvers driven step by step here with the exact Jacobian
+(measured in ``benchmarks/models.py``, tables in ``benchmarks/RESULTS.md``):
 
 - ``"LSODA"`` (default): ODEPACK's variable-order BDF/Adams with automatic stiffness switching;
   the steps and the banded (tridiagonal) LU run in Fortran, so the Python cost per step is one
-  right-hand side and a few array operations. Fastest in ``benchmarks/models.py`` for short and
-  long chains alike at the same front-speed error, and linear in ``n_cells``.
+  or two right-hand sides and a few array operations. The fastest at every tolerance measured:
+  2 to 4 times cheaper than BDF and Radau on a 543-cell front at the same speed error, 4 to 20
+  times on the 12-cell fit problem, and linear in ``n_cells`` (time(1e5) / time(1e4) = 7).
 - ``"BDF"``: scipy's Python BDF (orders 1-5) with a dense Jacobian for short chains and a
-  ``scipy.sparse`` tridiagonal one otherwise (sparse LU, linear in ``n_cells``).
-- ``"Radau"``: implicit Runge-Kutta of order 5, same Jacobians; most work per step, useful as an
-  independent check at tight tolerances.
+  ``scipy.sparse`` tridiagonal one otherwise; measured super-linear beyond 1e4 cells.
+- ``"Radau"``: implicit Runge-Kutta of order 5, same Jacobians; most work per step, the most
+  accurate at a given rtol: an independent check at tight tolerances.
+
+No custom integrator: the cost of a short chain is Python overhead per step, which LSODA keeps
+lowest (its steps run in Fortran), and a Python-level implicit method of lower order would need
+more steps at the same error.
 """
 
 from __future__ import annotations
