@@ -19,6 +19,11 @@ Tables (each a pandas DataFrame from its function; ``tables()`` returns them all
   method and tolerance, and its error in the snap times and the speed of cells 4..9.
 - ``truss_closed_form``: ``models.truss.snap_trajectory`` at 1500 times against solve_ivp at
   several tolerances: time, speed-up, and error against the closed form.
+- ``implicit_stage_floor``: why there is no custom implicit integrator. The cost of one LSODA
+  step against the floor of one stage of any custom linearly implicit method in numpy (one
+  right-hand side, one tridiagonal LAPACK solve ``dgttrs`` with a factorisation made once, two
+  vector updates); a 4th-order Rosenbrock method (RODAS) needs 6 stages per step plus its
+  Jacobian and factorisation, so it can only win where ``stages_per_lsoda_step`` exceeds 6.
 
 Times are wall-clock seconds on a shared machine: compare ratios within one run.
 """
@@ -36,6 +41,7 @@ import numpy as np
 import pandas as pd
 import scipy
 from scipy.integrate import solve_ivp
+from scipy.linalg import lapack
 from scipy.optimize import brentq
 
 if __package__ in (None, ""):  # run as a script: make the checkout importable
@@ -235,6 +241,35 @@ def truss_closed_form(deltas: tuple = (1e-2, 1e-9), n_t: int = 1500,
     return pd.DataFrame(rows)
 
 
+# --- why no custom integrator -----------------------------------------------------------------
+
+
+def implicit_stage_floor(sizes: tuple = (12, 100_000), t_end: float = 20.0) -> pd.DataFrame:
+    """LSODA's cost per step against the floor cost of one stage of a custom implicit method."""
+    rows = []
+    for n in sizes:
+        bias = np.zeros(n)
+        bias[0] = 3.0
+        rhs = chain_rhs(BETA, 1.0, bias)
+        u = np.full(n, roots(BETA)[2])
+        lu = lapack.dgttrf(np.ones(n - 1), np.full(n, -3.0), np.ones(n - 1))
+
+        def stage(u=u, rhs=rhs, lu=lu):
+            k = rhs(0.0, u)
+            x = lapack.dgttrs(*lu[:5], k)[0]
+            return u + 0.3 * x - 0.1 * k
+
+        number = 2000 if n < 1000 else 20
+        stage_s, _ = _timed(lambda stage=stage, number=number: [stage() for _ in range(number)],
+                            5)
+        step_s, sol = _timed(lambda n=n: simulate_chain(BETA, 1.0, n, [0.0, t_end], h=3.0), 3)
+        per_step = step_s / sol.n_steps
+        per_stage = stage_s / number
+        rows.append({"n_cells": n, "lsoda_us_per_step": 1e6 * per_step,
+                     "stage_us": 1e6 * per_stage, "stages_per_lsoda_step": per_step / per_stage})
+    return pd.DataFrame(rows)
+
+
 # --- driver -----------------------------------------------------------------------------------
 
 
@@ -248,12 +283,14 @@ def tables(quick: bool = False) -> dict[str, pd.DataFrame]:
                                                methods=("LSODA",)),
             "chain_fit_size": chain_fit_size(rtols=(1e-8,), repeat=2),
             "truss_closed_form": truss_closed_form(deltas=(1e-9,), repeat=5),
+            "implicit_stage_floor": implicit_stage_floor(sizes=(12, 10_000), t_end=5.0),
         }
     return {
         "chain_work_precision": chain_work_precision(),
         "chain_cost_vs_n": chain_cost_vs_n(),
         "chain_fit_size": chain_fit_size(),
         "truss_closed_form": truss_closed_form(),
+        "implicit_stage_floor": implicit_stage_floor(),
     }
 
 
