@@ -33,7 +33,7 @@ from tracking.frames import open_frames
 from tracking.pose import pose_candidates, psi_deg, psi_gradient, viterbi
 
 __all__ = ["MarkerError", "REFINEMENTS", "Detection", "Found", "MarkerDetector", "edge_corners",
-           "get_dictionary", "track_markers", "pair_psi"]
+           "get_dictionary", "track_markers", "poses_from_corners", "pair_psi"]
 
 REFINEMENTS = ("edges", "subpix", "contour", "apriltag", "none")
 _OPENCV_REFINE = {"edges": cv2.aruco.CORNER_REFINE_NONE, "none": cv2.aruco.CORNER_REFINE_NONE,
@@ -121,8 +121,12 @@ def _corner_covariance(edge: NDArray, weight: NDArray, centre: NDArray, directio
     a = np.zeros((n, 8, 8))  # corner coordinate <- (offset, angle) of each line
     for i in range(4):
         j_prev, j = (i - 1) % 4, i
-        normals = np.stack([nu[:, j_prev], nu[:, j]], axis=1)  # (n, 2, 2)
-        inv = np.linalg.inv(normals)
+        # rows: the two lines' normals; its inverse maps their displacements to the corner's
+        (a11, a12), (a21, a22) = nu[:, j_prev].T, nu[:, j].T
+        det = a11 * a22 - a12 * a21
+        det = np.where(np.abs(det) > 1e-9, det, np.nan)
+        inv = np.stack([np.stack([a22, -a12], -1), np.stack([-a21, a11], -1)], 1) / det[:, None,
+                                                                                       None]
         for col, line in enumerate((j_prev, j)):
             t = np.sum((corners[:, i] - centre[:, line]) * direction[:, line], axis=-1)
             a[:, 2 * i:2 * i + 2, 2 * line] += inv[:, :, col]
@@ -210,13 +214,14 @@ def edge_corners(grey: NDArray[np.uint8], corners: NDArray, *, bits: int,
         valid &= np.all(np.abs(denom) > 1e-6, axis=1)
         with np.errstate(divide="ignore", invalid="ignore"):
             t = _cross2(centre - p_prev, direction) / denom
-        result = p_prev + t[..., None] * d_prev
+            result = p_prev + t[..., None] * d_prev
         valid &= np.all(np.isfinite(result), axis=(1, 2))
         result[~valid] = 0.0
         raw = np.where(valid[:, None, None],
                        _distort(result.reshape(-1, 2), camera_matrix, distortion)
                        .reshape(n, 4, 2), raw)
-    cov = _corner_covariance(edge, weight, centre, direction, result)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cov = _corner_covariance(edge, weight, centre, direction, result)
     return result, valid, cov
 
 
@@ -436,6 +441,7 @@ class MarkerDetector:
 
 
 _COV_COLUMNS = ("ncov_xx", "ncov_xy", "ncov_xz", "ncov_yy", "ncov_yz", "ncov_zz")
+_CCOV_COLUMNS = ("ccov_xx", "ccov_xy", "ccov_xz", "ccov_yy", "ccov_yz", "ccov_zz")
 _COV_INDEX = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
 
@@ -485,6 +491,32 @@ def track_markers(frames, *, dictionary, marker_mm: float, camera_matrix: ArrayL
     return _poses_table(records, frame_times, ids)
 
 
+def poses_from_corners(frame: ArrayLike, marker: ArrayLike, corners: ArrayLike, *,
+                       marker_mm: float, camera_matrix: ArrayLike, t_s: ArrayLike | None = None,
+                       corner_cov: ArrayLike | None = None) -> pd.DataFrame:
+    """The poses table of :func:`track_markers` from corners measured elsewhere.
+
+    frame, marker (n,): frame number and marker id of each measurement; corners (n, 4, 2)
+    undistorted px in ArUco order; t_s (n,) times (NaN when None); corner_cov (n, 8, 8) px^2
+    (None: iid corner noise estimated from the residuals).
+    """
+    frame = np.asarray(frame, dtype=int)
+    marker = np.asarray(marker, dtype=int)
+    corners = np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2)
+    k = np.asarray(camera_matrix, dtype=np.float64)
+    times = np.full(len(frame), np.nan) if t_s is None else np.asarray(t_s, dtype=float)
+    covs = [None] * len(frame) if corner_cov is None else np.asarray(corner_cov, dtype=float)
+    records = []
+    for f, m, c, cov in zip(frame, marker, corners, covs, strict=True):
+        cands = pose_candidates(c, k, marker_mm, corner_cov=cov)
+        if cands[0].tvec[2] > 0:
+            records.append((int(f), int(m), c, cands))
+    if not records:
+        raise MarkerError("no marker pose could be solved from the corners given")
+    frame_times = {int(f): float(t) for f, t in zip(frame, times, strict=True)}
+    return _poses_table(records, frame_times, sorted({int(m) for m in marker}))
+
+
 def _poses_table(records, frame_times: dict[int, float], ids: list[int]) -> pd.DataFrame:
     frames_all = np.array(sorted(frame_times))
     n_rec = len(records)
@@ -493,12 +525,13 @@ def _poses_table(records, frame_times: dict[int, float], ids: list[int]) -> pd.D
     corners = np.array([r[2] for r in records]).reshape(n_rec, 8)
     sol = np.full((n_rec, 2, 8), np.nan)  # centre (3), normal (3), sse, chi2
     cov = np.full((n_rec, 2, 3, 3), np.nan)
+    ccov = np.full((n_rec, 2, 3, 3), np.nan)
     for j, (_, _, _, cands) in enumerate(records):
         for s, c in enumerate(cands[:2]):
             sol[j, s] = [*c.tvec, *c.normal, c.sse_px2, c.chi2]
-            cov[j, s] = c.normal_cov
+            cov[j, s], ccov[j, s] = c.normal_cov, c.centre_cov
         if len(cands) == 1:
-            sol[j, 1], cov[j, 1] = sol[j, 0], cov[j, 0]
+            sol[j, 1], cov[j, 1], ccov[j, 1] = sol[j, 0], cov[j, 0], ccov[j, 0]
     # records without a measured corner covariance: iid corner noise from the residuals
     iid = ~np.isfinite(sol[:, 0, 7])
     choice = np.zeros(n_rec, dtype=int)
@@ -516,6 +549,8 @@ def _poses_table(records, frame_times: dict[int, float], ids: list[int]) -> pd.D
             choice[rows] = _resolve(frame[rows], [cands], chi2[rows] / 2.0)[:, 0]
     best, alt = sol[r, choice], sol[r, 1 - choice]
     cov_best, cov_alt = ncov[r, choice], ncov[r, 1 - choice]
+    ccov = ccov * scale
+    ccov_best, ccov_alt = ccov[r, choice], ccov[r, 1 - choice]
     chi2_best, chi2_alt = chi2[r, choice], chi2[r, 1 - choice]
     sides = np.linalg.norm(np.roll(corners.reshape(n_rec, 4, 2), -1, axis=1)
                            - corners.reshape(n_rec, 4, 2), axis=2)
@@ -528,14 +563,14 @@ def _poses_table(records, frame_times: dict[int, float], ids: list[int]) -> pd.D
     for c in range(4):
         data[f"u{c}"], data[f"v{c}"] = corners[:, 2 * c], corners[:, 2 * c + 1]
     data["sigma_px"] = np.sqrt(sigma2)
-    for name, (a, b) in zip(_COV_COLUMNS, _COV_INDEX, strict=True):
-        data[name] = cov_best[:, a, b]
+    for name, cname, (a, b) in zip(_COV_COLUMNS, _CCOV_COLUMNS, _COV_INDEX, strict=True):
+        data[name], data[cname] = cov_best[:, a, b], ccov_best[:, a, b]
     for name, col in zip(("cx", "cy", "cz", "nx", "ny", "nz"), range(6), strict=True):
         data[f"alt_{name}"] = alt[:, col]
     data["alt_reproj_px"] = np.sqrt(alt[:, 6] / 4.0)
     data["alt_chi2"] = chi2_alt
-    for name, (a, b) in zip(_COV_COLUMNS, _COV_INDEX, strict=True):
-        data[f"alt_{name}"] = cov_alt[:, a, b]
+    for name, cname, (a, b) in zip(_COV_COLUMNS, _CCOV_COLUMNS, _COV_INDEX, strict=True):
+        data[f"alt_{name}"], data[f"alt_{cname}"] = cov_alt[:, a, b], ccov_alt[:, a, b]
     found = pd.DataFrame(data)
     grid = pd.MultiIndex.from_product([frames_all, ids], names=["frame", "marker"])
     table = found.set_index(["frame", "marker"]).reindex(grid).reset_index()
@@ -586,8 +621,14 @@ def _resolve(frame: NDArray, markers: list[list[tuple]], data_cost: NDArray) -> 
     if n_t == 1:
         return states[[int(np.argmin(data_cost[0]))]]
     gaps = np.diff(frame).astype(float)
-    moves = [np.min([_angle2(m[i][0][1:], m[j][0][:-1]) for i in (0, 1) for j in (0, 1)],
-                    axis=0) / gaps for m in markers]
+    # process noise per frame and dimension: the best-matching candidates' moves, less what
+    # their own measurement noise explains
+    moves = []
+    for m in markers:
+        trace = [np.trace(c[1], axis1=1, axis2=2) for c in m]
+        moves.append(np.min([0.5 * _angle2(m[i][0][1:], m[j][0][:-1])
+                             - 0.5 * (trace[i][1:] + trace[j][:-1])
+                             for i in (0, 1) for j in (0, 1)], axis=0) / gaps)
     q2 = max(float(np.median(np.concatenate(moves))), math.radians(0.05) ** 2)
     trans = np.zeros((n_t - 1, n_s, n_s))
     for m, cands in enumerate(markers):
@@ -604,15 +645,21 @@ def _resolve(frame: NDArray, markers: list[list[tuple]], data_cost: NDArray) -> 
 
 
 
+def _symmetric(rows: pd.DataFrame, columns: Sequence[str]) -> NDArray:
+    c = rows[list(columns)].to_numpy()
+    return c[:, [0, 1, 2, 1, 3, 4, 2, 4, 5]].reshape(-1, 3, 3)
+
+
 def _candidates(rows: pd.DataFrame) -> list[tuple]:
-    """The two solutions of one marker's rows: (normals, chi2, normal covariance, centres)."""
+    """The two solutions of one marker's rows: (normals, chi2, normal covariance, centres,
+    centre covariance)."""
     out = []
     for prefix in ("", "alt_"):
         normal = rows[[f"{prefix}nx", f"{prefix}ny", f"{prefix}nz"]].to_numpy()
         centre = rows[[f"{prefix}cx", f"{prefix}cy", f"{prefix}cz"]].to_numpy()
-        c = rows[[f"{prefix}{n}" for n in _COV_COLUMNS]].to_numpy()
-        cov = c[:, [0, 1, 2, 1, 3, 4, 2, 4, 5]].reshape(-1, 3, 3)
-        out.append((normal, rows[f"{prefix}chi2"].to_numpy(), cov, centre))
+        out.append((normal, rows[f"{prefix}chi2"].to_numpy(),
+                    _symmetric(rows, [prefix + n for n in _COV_COLUMNS]), centre,
+                    _symmetric(rows, [prefix + n for n in _CCOV_COLUMNS])))
     return out
 
 
@@ -626,22 +673,65 @@ def _hinge_cost(cand_a: list[tuple], cand_b: list[tuple], states: NDArray) -> ND
     """
     n_t, n_s = len(cand_a[0][0]), len(states)
     h = np.zeros((n_t, n_s, 2))
-    var = np.zeros((n_t, n_s, 2))
+    var = np.zeros((n_t, n_s, 3))  # from n_a, from n_b, and the centres' error
     for s, (i, j) in enumerate(states):
-        (n_a, _, cov_a, c_a), (n_b, _, cov_b, c_b) = cand_a[i], cand_b[j]
+        (n_a, _, cov_a, c_a, _), (n_b, _, cov_b, c_b, _) = cand_a[i], cand_b[j]
         d = c_b - c_a
         h[:, s, 0] = np.sum(d * n_a, axis=1)
         h[:, s, 1] = -np.sum(d * n_b, axis=1)
         var[:, s, 0] = np.einsum("ti,tij,tj->t", d, cov_a, d)
         var[:, s, 1] = np.einsum("ti,tij,tj->t", d, cov_b, d)
-    strong = np.all(np.abs(h) > 3.0 * np.sqrt(var), axis=2)
+    cov_d = [cand_a[i][4] + cand_b[j][4] for i, j in states]  # weak in depth for long lenses
+    normals = [(cand_a[i][0], cand_b[j][0]) for i, j in states]
+    single = np.stack([[np.einsum("ti,tij,tj->t", n, cov_d[s], n) for n in normals[s]]
+                       for s in range(n_s)], axis=1).transpose(2, 1, 0)  # (T, S, 2)
+    strong = np.all(np.abs(h) > 3.0 * np.sqrt(var[..., :2] + single), axis=2)
     ratio = h[..., 0] / np.where(h[..., 1] == 0, np.nan, h[..., 1])
     usable = strong & (ratio > 0)
     if np.count_nonzero(usable) < 3:
         return np.zeros((n_t, n_s))
     rho = float(np.nanmedian(ratio[usable]))
     resid = h[..., 0] - rho * h[..., 1]
-    return resid**2 / (2.0 * (var[..., 0] + rho**2 * var[..., 1]) + 1e-12)
+    # h_ab - rho h_ba = d . (n_a + rho n_b): the centres' error enters once, through both
+    shared = np.stack([np.einsum("ti,tij,tj->t", n_a + rho * n_b, cov_d[s], n_a + rho * n_b)
+                       for s, (n_a, n_b) in enumerate(normals)], axis=1)
+    return resid**2 / (2.0 * (var[..., 0] + rho**2 * var[..., 1] + shared) + 1e-12)
+
+
+def _pair_series(ra: pd.DataFrame, rb: pd.DataFrame, frames: NDArray) -> dict[str, NDArray]:
+    """psi, its stderr and quality of one pair over the frames where both markers were found
+    (rows of the poses table indexed by frame)."""
+    cand_a, cand_b = _candidates(ra), _candidates(rb)
+    states = _joint_states(2)
+    data = np.stack([(cand_a[i][1] + cand_b[j][1]) / 2.0 for i, j in states], axis=1)
+    data += _hinge_cost(cand_a, cand_b, states)
+    choice = _resolve(frames, [[(c[0], c[2]) for c in cand_a], [(c[0], c[2]) for c in cand_b]],
+                      data)
+    psi_all = np.stack([psi_deg(cand_a[i][0], cand_b[j][0], cand_a[i][3], cand_b[j][3])
+                        for i, j in states], axis=1)
+    rows = np.arange(len(frames))
+    state = choice[:, 0] * 2 + choice[:, 1]  # index into _joint_states(2)
+
+    def pick(cands, which, item):
+        return np.stack([cands[0][item], cands[1][item]], axis=1)[rows, which]
+
+    n_a, c_a, cov_a = (pick(cand_a, choice[:, 0], k) for k in (0, 3, 2))
+    n_b, c_b, cov_b = (pick(cand_b, choice[:, 1], k) for k in (0, 3, 2))
+    psi = psi_all[rows, state]
+    g_a, g_b = psi_gradient(n_a, n_b, c_a, c_b)
+    var = (np.einsum("ti,tij,tj->t", g_a, cov_a, g_a)
+           + np.einsum("ti,tij,tj->t", g_b, cov_b, g_b))
+    # where the frame alone cannot tell the combinations apart (near face-on), their spread
+    # adds to the variance in proportion to how likely each is from this frame's data
+    like = np.exp(-(data - data.min(axis=1, keepdims=True)))
+    weight = like / like.sum(axis=1, keepdims=True)
+    var = var + np.sum(weight * (psi_all - psi[:, None]) ** 2, axis=1)
+    sse = [np.where(choice[:, m] == 0, r["reproj_px"], r["alt_reproj_px"]) ** 2
+           for m, r in enumerate((ra, rb))]
+    return {"psi_deg": psi, "psi_stderr_deg": np.sqrt(var),
+            "reproj_px": np.sqrt(np.maximum(*sse)),
+            "size_px": np.minimum(ra["size_px"].to_numpy(), rb["size_px"].to_numpy()),
+            "ambiguity": 1.0 - weight[rows, state]}
 
 
 def pair_psi(poses: pd.DataFrame, pairs: Sequence[Sequence[int]]) -> pd.DataFrame:
@@ -650,48 +740,32 @@ def pair_psi(poses: pd.DataFrame, pairs: Sequence[Sequence[int]]) -> pd.DataFram
     pairs: [(a, b), ...] marker ids; pair numbers are 1-based in this order. Each pair's
     solutions are chosen jointly (reprojection likelihood, continuity of both normals, hinge
     geometry). Returns ``frame, t_s, pair, psi_deg, psi_stderr_deg, found, reproj_px,
-    size_px, marker_a, marker_b``: found is True when both markers were found; psi and its
-    standard error (propagated from the corner noise through the poses) are NaN otherwise.
+    size_px, ambiguity, marker_a, marker_b``: found is True when both markers were found
+    (psi and the rest are NaN otherwise); psi_stderr_deg is propagated from the corner noise
+    through the poses, plus the spread of the other solution combinations where a frame
+    alone cannot rule them out; ambiguity is the probability of those others from the frame's
+    own data (before continuity is used), reproj_px the larger marker's RMS corner residual,
+    size_px the smaller marker's size.
     """
     tables = []
     frames = np.sort(poses["frame"].unique())
     times = poses.groupby("frame")["t_s"].first().reindex(frames).to_numpy()
+    columns = ("psi_deg", "psi_stderr_deg", "reproj_px", "size_px", "ambiguity")
     for number, (a, b) in enumerate(pairs, start=1):
-        out = pd.DataFrame({"frame": frames, "t_s": times, "pair": number,
-                            "psi_deg": np.nan, "psi_stderr_deg": np.nan, "found": False,
-                            "reproj_px": np.nan, "size_px": np.nan,
-                            "marker_a": int(a), "marker_b": int(b)})
+        out = pd.DataFrame({"frame": frames, "t_s": times, "pair": number})
+        for name in columns:
+            out[name] = np.nan
+        out["found"] = False
+        out["marker_a"], out["marker_b"] = int(a), int(b)
         ra = poses[(poses["marker"] == a) & poses["found"]].set_index("frame")
         rb = poses[(poses["marker"] == b) & poses["found"]].set_index("frame")
         both = np.intersect1d(ra.index.to_numpy(), rb.index.to_numpy())
         if len(both):
-            ra, rb = ra.loc[both], rb.loc[both]
-            cand_a, cand_b = _candidates(ra), _candidates(rb)
-            states = _joint_states(2)
-            data = np.stack([(cand_a[i][1] + cand_b[j][1]) / 2.0 for i, j in states], axis=1)
-            data += _hinge_cost(cand_a, cand_b, states)
-            choice = _resolve(both, [[(c[0], c[2]) for c in cand_a],
-                                     [(c[0], c[2]) for c in cand_b]], data)
-
-            def chosen(cands, which, item):
-                return np.stack([cands[0][item], cands[1][item]], axis=1)[
-                    np.arange(len(which)), which]
-
-            n_a, c_a = chosen(cand_a, choice[:, 0], 0), chosen(cand_a, choice[:, 0], 3)
-            n_b, c_b = chosen(cand_b, choice[:, 1], 0), chosen(cand_b, choice[:, 1], 3)
-            cov_a, cov_b = chosen(cand_a, choice[:, 0], 2), chosen(cand_b, choice[:, 1], 2)
-            psi = psi_deg(n_a, n_b, c_a, c_b)
-            g_a, g_b = psi_gradient(n_a, n_b, c_a, c_b)
-            var = (np.einsum("ti,tij,tj->t", g_a, cov_a, g_a)
-                   + np.einsum("ti,tij,tj->t", g_b, cov_b, g_b))
-            sse_a = np.where(choice[:, 0] == 0, ra["reproj_px"], ra["alt_reproj_px"]) ** 2 * 4
-            sse_b = np.where(choice[:, 1] == 0, rb["reproj_px"], rb["alt_reproj_px"]) ** 2 * 4
+            series = _pair_series(ra.loc[both], rb.loc[both], both)
             idx = np.searchsorted(frames, both)
-            out.loc[idx, "psi_deg"] = psi
-            out.loc[idx, "psi_stderr_deg"] = np.sqrt(var)
+            for name in columns:
+                out.loc[idx, name] = series[name]
             out.loc[idx, "found"] = True
-            out.loc[idx, "reproj_px"] = np.sqrt(np.maximum(sse_a, sse_b) / 4.0)
-            out.loc[idx, "size_px"] = np.minimum(ra["size_px"].to_numpy(),
-                                                 rb["size_px"].to_numpy())
-        tables.append(out)
+        tables.append(out[["frame", "t_s", "pair", "psi_deg", "psi_stderr_deg", "found",
+                           "reproj_px", "size_px", "ambiguity", "marker_a", "marker_b"]])
     return pd.concat(tables, ignore_index=True)

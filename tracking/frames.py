@@ -17,8 +17,10 @@ decode (``FrameSource.skipped``) and makes seeks exact.
 from __future__ import annotations
 
 import os
+import queue
 import re
 import sys
+import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -74,6 +76,7 @@ class FrameSource:
         self.skipped: list[int] = []
         self._n = n_frames
         self._progress = progress
+        self._read_ahead = False
 
     def __len__(self) -> int:
         return self._n
@@ -87,6 +90,8 @@ class FrameSource:
         start = max(0, start)
         self.skipped = []
         frames = self._frames(start, stop)
+        if self._read_ahead:
+            frames = _read_ahead(frames)
         seen = start
         for frame in _progress(frames, total=stop - start, enabled=self._progress,
                                desc=Path(self.name).name):
@@ -154,6 +159,8 @@ class _VideoFrames(FrameSource):
         times = _clock(n, fps) if fps is not None else (pts_ms - pts_ms[0]) / 1000.0
         nominal = fps if fps is not None else (container_fps if container_fps > 0 else None)
         super().__init__(str(path), n, times, nominal, progress)
+        # decoding releases the GIL: decode the next frames while the caller works on this one
+        self._read_ahead = True
         # a reported stamp identifies a frame when it is nearer to it than to its neighbours
         gaps = np.diff(pts_ms)
         half = np.full(n, np.inf)
@@ -216,6 +223,51 @@ class _VideoFrames(FrameSource):
                     yield Frame(k, float(self.times_s[k]), image)
         finally:
             cap.release()
+
+
+_DONE = object()
+
+
+def _read_ahead(frames: Iterator[Frame], depth: int = 4) -> Iterator[Frame]:
+    """Run ``frames`` in a thread, up to ``depth`` frames ahead of the consumer."""
+    buffer: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+
+    def produce() -> None:
+        try:
+            for frame in frames:
+                while not stop.is_set():
+                    try:
+                        buffer.put(frame, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if stop.is_set():
+                    break
+            buffer.put(_DONE)
+        except BaseException as exc:  # handed to the consumer, raised there
+            buffer.put(exc)
+        finally:
+            frames.close()
+
+    worker = threading.Thread(target=produce, name="frame-reader", daemon=True)
+    worker.start()
+    try:
+        while True:
+            item = buffer.get()
+            if item is _DONE:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        while worker.is_alive():  # unblock a producer waiting on a full buffer
+            try:
+                buffer.get(timeout=0.05)
+            except queue.Empty:
+                pass
+        worker.join()
 
 
 def _packet_times_ms(path: Path) -> np.ndarray:

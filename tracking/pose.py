@@ -50,9 +50,10 @@ class MarkerPose:
     """One pose solution of one marker: ``rvec``, ``tvec`` (mm) the marker-to-camera transform
     (``tvec`` is the marker's centre in camera coordinates), ``normal`` (3,) the marker's +z
     axis, ``sse_px2`` the sum of squared corner residuals, ``chi2`` the residuals' Mahalanobis
-    norm under the corner covariance (NaN without one), and ``normal_cov`` (3, 3) the
-    covariance of the normal from the linearised projection: in absolute terms when the
-    corner covariance was given, else per unit corner noise variance (px^2)."""
+    norm under the corner covariance (NaN without one), and ``normal_cov``, ``centre_cov``
+    (3, 3) the covariances of the normal and the centre from the linearised projection: in
+    absolute terms when the corner covariance was given, else per unit corner noise variance
+    (px^2)."""
 
     rvec: NDArray[np.float64]
     tvec: NDArray[np.float64]
@@ -60,6 +61,7 @@ class MarkerPose:
     sse_px2: float
     chi2: float
     normal_cov: NDArray[np.float64]
+    centre_cov: NDArray[np.float64]
 
 
 def _normal_jacobian(rvec: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -108,7 +110,7 @@ def pose_candidates(corners_px: NDArray, camera_matrix: NDArray, marker_mm: floa
         jn = _normal_jacobian(rvec.ravel())
         rot = rotation_matrices(rvec.ravel())
         out.append(MarkerPose(rvec.ravel(), tvec.ravel(), rot[:, 2], float(resid @ resid), chi2,
-                              jn @ cov_pose[:3, :3] @ jn.T))
+                              jn @ cov_pose[:3, :3] @ jn.T, cov_pose[3:, 3:]))
     out.sort(key=lambda p: p.sse_px2)
     return out
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+import pytest
 from numpy.typing import NDArray
 
 from slowkinks.render.sensor import expose, illumination
@@ -50,9 +51,8 @@ def marker_corners(pose, camera_matrix, marker_mm, distortion=None) -> NDArray:
 def _tile_template(marker_id: int, side_px: int, tile_scale: float) -> NDArray[np.float32]:
     dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, DICTIONARY))
     marker = cv2.aruco.generateImageMarker(dictionary, marker_id, side_px, borderBits=1)
-    tile_px = int(round(side_px * tile_scale))
-    tile = np.full((tile_px, tile_px), 255, np.uint8)
-    o = (tile_px - side_px) // 2
+    o = int(round(side_px * (tile_scale - 1) / 2))  # the marker exactly centred
+    tile = np.full((side_px + 2 * o, side_px + 2 * o), 255, np.uint8)
     tile[o:o + side_px, o:o + side_px] = marker
     return tile.astype(np.float32) / 255.0
 
@@ -87,6 +87,7 @@ def draw_tiles(size: tuple[int, int], camera_matrix: NDArray, tiles: list, marke
                            60, 1200)) // 6 * 6
         template = _tile_template(ids[i], side, tile_scale)
         t_px = template.shape[0]
+        tile_mm = marker_mm * t_px / side  # the template's own scale, not the nominal one
         to_plane = np.array([[tile_mm / t_px, 0, tile_mm / t_px / 2 - tile_mm / 2],
                              [0, -tile_mm / t_px, tile_mm / 2 - tile_mm / t_px / 2],
                              [0, 0, 1]])
@@ -95,7 +96,7 @@ def draw_tiles(size: tuple[int, int], camera_matrix: NDArray, tiles: list, marke
         mask = cv2.warpPerspective(np.ones_like(template), h, (cw * s, ch * s),
                                    flags=cv2.INTER_LINEAR)
         warped = cv2.warpPerspective(ink, h, (cw * s, ch * s), flags=cv2.INTER_LINEAR)
-        canvas = canvas * (1 - mask) + warped * mask
+        canvas = canvas * (1 - mask) + warped  # warped ink is already weighted by coverage
     crop = cv2.resize(canvas, (cw, ch), interpolation=cv2.INTER_AREA)
     image = np.full((height, width), background, np.float32)
     image[lo[1]:hi[1], lo[0]:hi[0]] = crop
@@ -111,19 +112,25 @@ def draw_tiles(size: tuple[int, int], camera_matrix: NDArray, tiles: list, marke
     return expose(image, blur=blur, noise=noise, rng=rng)
 
 
-def test_rendered_corners_are_where_the_camera_puts_them():
-    """The renderer's own check: ArUco's refined corners on a clean, sharp frame agree with the
-    projected truth to a few hundredths of a pixel."""
+def test_rendered_ink_has_the_marker_area_and_centroid():
+    """The renderer's own check, independent of any detector: on a frontal view the ink of a
+    marker (darkness below the tile's white) integrates to its projected area and has its
+    projected centroid, to about a hundredth of a pixel."""
     k = np.array([[1400.0, 0, 320], [0, 1400.0, 240], [0, 0, 1]])
-    tiles = hinge_pair(20.0, offset_mm=10.0, view_deg=(15.0, 25.0, 10.0), distance_mm=200.0)
-    image = draw_tiles((640, 480), k, tiles, 12.0)
-    params = cv2.aruco.DetectorParameters()
-    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
-    params.cornerRefinementMinAccuracy = 0.001
-    detector = cv2.aruco.ArucoDetector(
-        cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, DICTIONARY)), params)
-    corners, found, _ = detector.detectMarkers(image)
-    assert sorted(found.ravel().tolist()) == [0, 1]
-    for c, i in zip(corners, found.ravel(), strict=True):
-        err = c.reshape(4, 2) - marker_corners(tiles[i], k, 12.0)
-        assert np.sqrt(np.mean(err**2)) < 0.05
+    marker_mm, white, black = 12.0, 215.0, 30.0
+    rot = np.diag([1.0, -1.0, -1.0])  # frontal: marker z towards the camera
+    centre = np.array([0.37, -0.21, 180.0])
+    image = draw_tiles((640, 480), k, [(rot, centre)], marker_mm, ids=(3,), white=white,
+                       black=black, background=white).astype(float)
+    dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, DICTIONARY))
+    bits = cv2.aruco.generateImageMarker(dictionary, 3, 6, borderBits=1) < 128  # ink cells
+    side_px = 1400.0 * marker_mm / centre[2]
+    cell = side_px / 6
+    ink = (white - image) / (white - black)
+    assert ink.sum() == pytest.approx(bits.sum() * cell**2, rel=2e-4)
+    yy, xx = np.mgrid[0:480, 0:640]
+    corner = marker_corners((rot, centre), k, marker_mm)[0]  # top-left
+    rows, cols = np.nonzero(bits)
+    truth = corner + cell * (np.column_stack([cols, rows]).mean(axis=0) + 0.5)
+    got = np.array([(ink * xx).sum(), (ink * yy).sum()]) / ink.sum()
+    np.testing.assert_allclose(got, truth, atol=0.01)

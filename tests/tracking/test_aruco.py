@@ -1,0 +1,375 @@
+"""ArUco tracking and psi against the ground truth of rendered clips and synthetic corners.
+
+Two independent renderers are used: the package's (slowkinks.render.cell) and the small one in
+test_aruco_scene.py, with focal lengths, view angles, marker sizes, blur, noise, lighting,
+compression and seeds varied, so that nothing here is tuned to one look.
+"""
+
+from __future__ import annotations
+
+import subprocess
+
+import cv2
+import numpy as np
+import pandas as pd
+import pytest
+from test_aruco_scene import draw_tiles, hinge_pair, marker_corners
+
+from slowkinks.render.cell import (
+    camera_pose,
+    cell_background,
+    draw_cell_frame,
+    marker_corners_3d,
+    marker_tile,
+    pair_psi_deg,
+    pair_tile_poses,
+    project,
+)
+from tracking.aruco import (
+    MarkerDetector,
+    MarkerError,
+    pair_psi,
+    poses_from_corners,
+    track_markers,
+)
+from tracking.frames import open_frames
+from tracking.pose import pose_candidates, psi_deg
+
+DICT = "DICT_4X4_50"
+MM = 12.0
+SIZE = (480, 360)
+
+
+def camera(f: float, size=SIZE, centre=None) -> np.ndarray:
+    cx, cy = (size[0] / 2, size[1] / 2) if centre is None else centre
+    return np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
+
+
+def package_clip(psi: np.ndarray, *, f: float, px: float, tilt: float, azimuth: float = 20.0,
+                 blur: float = 0.8, noise: float = 3.0, seed: int = 0, hide=None,
+                 n_pairs: int = 1, size=SIZE):
+    """Frames of the package renderer: pairs folding through ``psi`` (n_frames, n_pairs)."""
+    k = camera(f, size)
+    tiles = [marker_tile(cv2.aruco.DICT_4X4_50, i, MM) for i in range(2 * n_pairs)]
+    rot, t = camera_pose(distance_mm=f * MM / px, tilt_deg=tilt, azimuth_deg=azimuth)
+    background = cell_background(size, seed=seed)
+    frames, truth = [], []
+    for i, p in enumerate(np.asarray(psi).reshape(len(psi), -1)):
+        poses = pair_tile_poses(list(p), tiles[0].side_mm, rot, t)
+        shown = [(tile, pose) for m, (tile, pose) in enumerate(zip(tiles, poses, strict=True))
+                 if not (hide is not None and hide(i, m))]
+        frames.append(draw_cell_frame(k, shown, size=size, background=background, blur=blur,
+                                      noise=noise, seed=seed * 1000 + i))
+        truth.append([pair_psi_deg(poses[2 * q], poses[2 * q + 1]) for q in range(n_pairs)])
+    return np.array(frames), np.array(truth), k
+
+
+def own_clip(psi: np.ndarray, *, f: float, px: float, view, blur: float, noise: float,
+             light: float = 0.0, seed: int = 0, distortion=None, shift_mm=(0.0, 0.0),
+             size=SIZE, centre=None):
+    """Frames of the tests' own renderer: one pair at view angles ``view`` (deg)."""
+    k = camera(f, size, centre)
+    rng = np.random.default_rng(seed)
+    frames, truth = [], []
+    for p in psi:
+        tiles = hinge_pair(p, offset_mm=0.8 * MM, view_deg=view, distance_mm=f * MM / px,
+                           shift_mm=shift_mm)
+        frames.append(draw_tiles(size, k, tiles, MM, distortion=distortion, blur=blur,
+                                 noise=noise, light=light, rng=rng))
+        truth.append(psi_deg(tiles[0][0][:, 2], tiles[1][0][:, 2], tiles[0][1], tiles[1][1]))
+    return np.array(frames), np.array(truth)[:, None], k
+
+
+def track_psi(frames, k, *, pairs=((0, 1),), distortion=None, **options) -> pd.DataFrame:
+    ids = sorted({m for p in pairs for m in p})
+    poses = track_markers(frames if not isinstance(frames, np.ndarray)
+                          else open_frames(frames, fps=30.0), dictionary=DICT, marker_mm=MM,
+                          camera_matrix=k, distortion=distortion, ids=ids, **options)
+    return pair_psi(poses, [list(p) for p in pairs])
+
+
+def errors(table: pd.DataFrame, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """psi error and z-score per (frame, pair), pair-major like pair_psi's rows."""
+    est = table["psi_deg"].to_numpy()
+    err = est - truth.T.ravel()
+    return err, err / table["psi_stderr_deg"].to_numpy()
+
+
+def sign_errors(table: pd.DataFrame, truth: np.ndarray) -> int:
+    t = truth.T.ravel()
+    return int(np.sum((np.abs(t) > 2.0) & (np.sign(table["psi_deg"].to_numpy()) != np.sign(t))))
+
+
+def rms(x) -> float:
+    return float(np.sqrt(np.mean(np.square(x))))
+
+
+SWEEP = np.linspace(24.0, -24.0, 22)  # through zero: the snap
+
+CASES = {
+    # name: (clip maker, kwargs, psi RMS bar in degrees)
+    "package frontal 85px": (package_clip, dict(f=1400.0, px=85, tilt=0.0, seed=1), 0.5),
+    "package 40deg 80px": (package_clip, dict(f=1400.0, px=80, tilt=40.0, azimuth=30.0,
+                                              blur=1.0, seed=2), 0.5),
+    "own frontal 100px light": (own_clip, dict(f=2000.0, px=100, view=(0.0, 0.0, 15.0),
+                                               blur=0.5, noise=2.0, light=0.3, seed=3), 0.5),
+    "own 40deg 80px blur": (own_clip, dict(f=1000.0, px=80, view=(40.0, 0.0, -20.0),
+                                           blur=1.3, noise=4.0, seed=4), 0.5),
+    "package long lens face-on": (package_clip, dict(f=6000.0, px=90, tilt=0.0, seed=5), 1.0),
+    "own long lens face-on": (own_clip, dict(f=6000.0, px=110, view=(2.0, 3.0, 30.0),
+                                             blur=0.7, noise=3.0, seed=6), 1.0),
+}
+
+
+@pytest.fixture(scope="module")
+def case_results():
+    out = {}
+    for name, (make, kwargs, bar) in CASES.items():
+        frames, truth, k = make(SWEEP, **kwargs)
+        out[name] = (track_psi(frames, k), truth, bar)
+    return out
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_psi_accuracy_and_sign_on_rendered_clips(case_results, name):
+    table, truth, bar = case_results[name]
+    assert table["found"].all()
+    err, _ = errors(table, truth)
+    assert rms(err) <= bar, f"{name}: psi RMS {rms(err):.3f} deg > {bar}"
+    assert sign_errors(table, truth) == 0
+    assert (table["pair"] == 1).all() and (table["size_px"] > 60).all()
+
+
+def test_stated_uncertainty_covers_the_truth_on_rendered_clips(case_results):
+    z = np.concatenate([errors(t, truth)[1] for t, truth, _ in case_results.values()])
+    coverage = np.mean(np.abs(z) < 1.96)
+    assert 0.88 <= coverage <= 0.995, f"95 % interval covers {coverage:.3f} of {len(z)} frames"
+
+
+def test_uncertainty_coverage_with_known_corner_noise():
+    """Many frames of exactly known Gaussian corner noise (no renderer): the 95 % interval of
+    psi covers the truth about 95 % of the time, through a normal and a long lens."""
+    rng = np.random.default_rng(11)
+    z_all = []
+    for f, view, noise in ((1400.0, (10.0, 35.0, 5.0), 0.08), (4000.0, (25.0, 15.0, 0.0), 0.05)):
+        k = camera(f, (1920, 1080))
+        psi = 15.0 + 10.0 * np.sin(np.linspace(0, 6, 400))
+        frame, marker, corners, truth = [], [], [], []
+        for i, p in enumerate(psi):
+            tiles = hinge_pair(p, offset_mm=10.0, view_deg=view, distance_mm=f * MM / 90)
+            for m, tile in enumerate(tiles):
+                frame.append(i)
+                marker.append(m)
+                corners.append(marker_corners(tile, k, MM) + rng.normal(0, noise, (4, 2)))
+            truth.append(psi_deg(tiles[0][0][:, 2], tiles[1][0][:, 2], tiles[0][1], tiles[1][1]))
+        poses = poses_from_corners(frame, marker, corners, marker_mm=MM, camera_matrix=k)
+        # the noise estimate from the residuals alone is close to the truth
+        assert poses["sigma_px"].median() == pytest.approx(noise, rel=0.15)
+        table = pair_psi(poses, [(0, 1)])
+        z_all.append((table["psi_deg"] - np.array(truth)) / table["psi_stderr_deg"])
+    coverage = float(np.mean(np.abs(np.concatenate(z_all)) < 1.96))
+    assert 0.92 <= coverage <= 0.98, coverage
+
+
+def long_lens_face_on(seed: int, n: int = 240):
+    """Corners of a hinged pair of 100 px markers through a long lens (f = 6000 px), nearly
+    face-on, 0.3 px corner noise, folding slowly from +30 through zero to -30 degrees.
+    Returns the camera, the measurements, the true psi, the psi of the oracle that picks
+    each marker's IPPE solution nearest the truth, and how often the lower-error one is wrong.
+    """
+    rng = np.random.default_rng(seed)
+    k = camera(6000.0, (1920, 1080))
+    psi = 30.0 * np.cos(np.linspace(0.0, np.pi, n))
+    frame, marker, corners, truth, oracle, lower_wrong = [], [], [], [], [], []
+    for i, p in enumerate(psi):
+        tiles = hinge_pair(p, offset_mm=10.0, view_deg=(3.0, 2.0, 10.0), distance_mm=720.0)
+        picked = []
+        for m, tile in enumerate(tiles):
+            c = marker_corners(tile, k, MM) + rng.normal(0.0, 0.3, (4, 2))
+            frame.append(i)
+            marker.append(m)
+            corners.append(c)
+            cands = pose_candidates(c, k, MM)
+            near = [c.normal @ tile[0][:, 2] for c in cands]
+            lower_wrong.append(near[0] < near[1])
+            picked.append(cands[int(np.argmax(near))])
+        truth.append(psi_deg(tiles[0][0][:, 2], tiles[1][0][:, 2], tiles[0][1], tiles[1][1]))
+        oracle.append(psi_deg(picked[0].normal, picked[1].normal, picked[0].tvec,
+                              picked[1].tvec))
+    return (k, np.array(frame), np.array(marker), np.array(corners), np.array(truth),
+            np.array(oracle), float(np.mean(lower_wrong)))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_long_lens_ambiguity_never_flips_psi(seed):
+    """0.3 px of corner noise on a 100 px marker at f = 6000 px leaves psi several degrees
+    uncertain near the snap even for an oracle that always picks the right IPPE solution, so
+    the bars are against that oracle and the naive first-solution peer."""
+    k, frame, marker, corners, truth, oracle, lower_wrong = long_lens_face_on(seed)
+    assert 0.2 <= lower_wrong <= 0.4  # the premise: the lower-error pose is often wrong
+    table = pair_psi(poses_from_corners(frame, marker, corners, marker_mm=MM, camera_matrix=k),
+                     [(0, 1)])
+    est, sd = table["psi_deg"].to_numpy(), table["psi_stderr_deg"].to_numpy()
+    first = [pose_candidates(c, k, MM)[0] for c in corners]
+    naive = np.array([psi_deg(first[2 * i].normal, first[2 * i + 1].normal, first[2 * i].tvec,
+                              first[2 * i + 1].tvec) for i in range(len(truth))])
+
+    def wrong_sign(x):
+        return (np.abs(truth) > 2.0) & (np.sign(x) != np.sign(truth))
+
+    # every sign error is one the stated uncertainty owns up to
+    assert not np.any(wrong_sign(est) & (np.abs(truth) > 2.0 * sd))
+    assert np.sum(wrong_sign(est)) <= 0.5 * np.sum(wrong_sign(naive))
+    assert rms(est - truth) < 0.4 * rms(naive - truth)
+    far = np.abs(truth) > 20.0  # where the tiles are well off face-on
+    assert rms((est - truth)[far]) <= 2.0 * rms((oracle - truth)[far])
+    assert np.mean(np.abs(est - truth) < 1.96 * sd) >= 0.9
+
+
+def test_marker_missing_for_several_frames():
+    psi = np.column_stack([np.linspace(20, -20, 24), np.linspace(-15, 15, 24)])
+    frames, truth, k = package_clip(psi, f=1400.0, px=70, tilt=30.0, n_pairs=2, seed=7,
+                                    size=(640, 480), hide=lambda i, m: m == 1 and 8 <= i < 14)
+    table = track_psi(frames, k, pairs=((0, 1), (2, 3)))
+    first = table[table["pair"] == 1].set_index("frame")
+    gone = (first.index >= 8) & (first.index < 14)
+    assert (~first["found"][gone]).all() and first["psi_deg"][gone].isna().all()
+    assert first["psi_stderr_deg"][gone].isna().all()
+    assert first["found"][~gone].all()
+    err, _ = errors(table, truth)
+    ok = np.isfinite(err)
+    assert np.count_nonzero(~ok) == 6
+    t = truth.T.ravel()
+    assert rms(err[ok]) < 0.5
+    assert not np.any(ok & (np.abs(t) > 2) & (np.sign(table["psi_deg"].to_numpy()) != np.sign(t)))
+
+
+def test_frame_that_fails_to_decode(tmp_path):
+    frames, truth, k = package_clip(np.linspace(15, -15, 16), f=1400.0, px=80, tilt=35.0,
+                                    seed=8, noise=2.0)
+    path = tmp_path / "cell.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 25, SIZE)
+    for image in frames:
+        writer.write(cv2.cvtColor(image, cv2.COLOR_GRAY2BGR))
+    writer.release()
+    data = bytearray(path.read_bytes())
+    starts = [i for i in range(len(data) - 3) if data[i:i + 3] == b"\xff\xd8\xff"]
+    data[starts[6]:starts[6] + 600] = bytes(600)
+    path.write_bytes(bytes(data))
+    source = open_frames(path)
+    poses = track_markers(source, dictionary=DICT, marker_mm=MM, camera_matrix=k, ids=[0, 1])
+    table = pair_psi(poses, [(0, 1)])
+    assert source.skipped == [6]
+    assert len(table) == 16 and table["t_s"].iloc[6] == pytest.approx(6 / 25)
+    assert not table["found"].iloc[6] and np.isnan(table["psi_deg"].iloc[6])
+    err, _ = errors(table, truth)
+    assert rms(np.delete(err, 6)) < 0.5
+
+
+def test_no_requested_marker_raises(tmp_path):
+    frames, _, k = package_clip(np.array([10.0, 5.0]), f=1400.0, px=80, tilt=20.0)
+    with pytest.raises(MarkerError, match=r"\[7, 9\]"):
+        track_markers(open_frames(frames), dictionary=DICT, marker_mm=MM, camera_matrix=k,
+                      ids=[7, 9])
+    blank = np.full((3, 120, 160), 128, np.uint8)
+    with pytest.raises(ValueError):
+        track_markers(blank, dictionary=DICT, marker_mm=MM, camera_matrix=k, ids=[0, 1])
+    with pytest.raises(ValueError, match="DICT_NOPE"):
+        track_markers(blank, dictionary="DICT_NOPE", marker_mm=MM, camera_matrix=k, ids=[0])
+
+
+def test_lens_distortion_is_removed():
+    distortion = np.array([-0.3, 0.12, 0.001, -0.001, 0.0])
+    psi = np.linspace(18.0, -18.0, 12)
+    frames, truth, k = own_clip(psi, f=700.0, px=90, view=(20.0, 30.0, 10.0), blur=0.6,
+                                noise=2.0, seed=9, distortion=distortion, size=(640, 480),
+                                shift_mm=(-24.0, -15.0))
+    corners = marker_corners(hinge_pair(0.0, offset_mm=9.6, view_deg=(20.0, 30.0, 10.0),
+                                        distance_mm=700.0 * MM / 90, shift_mm=(-24.0, -15.0))[0],
+                             k, MM)
+    assert np.linalg.norm(corners.mean(axis=0) - [320, 240]) > 200  # far off-axis
+    good = errors(track_psi(frames, k, distortion=distortion), truth)[0]
+    ignored = errors(track_psi(frames, k), truth)[0]
+    assert rms(good) < 0.5
+    assert rms(ignored) > 2.0 * rms(good)
+
+
+def test_h264_colour_video(tmp_path):
+    imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg")
+    psi = np.linspace(20.0, -20.0, 20)
+    frames, truth, k = package_clip(psi, f=1400.0, px=85, tilt=40.0, azimuth=-30.0, seed=10,
+                                    noise=2.0)
+    path = tmp_path / "cell.mp4"
+    raw = b"".join(cv2.cvtColor(f, cv2.COLOR_GRAY2BGR).tobytes() for f in frames)
+    subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-y", "-loglevel", "error", "-f",
+                    "rawvideo", "-pix_fmt", "bgr24", "-s", f"{SIZE[0]}x{SIZE[1]}", "-r", "30",
+                    "-i", "-", "-c:v", "libx264", "-crf", "23", "-pix_fmt", "yuv420p",
+                    str(path)], input=raw, check=True)
+    source = open_frames(path)
+    table = track_psi(source, k)
+    assert len(table) == 20 and table["found"].all()
+    np.testing.assert_allclose(table["t_s"], np.arange(20) / 30.0, atol=1e-6)
+    err, _ = errors(table, truth)
+    assert rms(err) < 0.5 and sign_errors(table, truth) == 0
+
+
+def test_sign_convention_ridge_positive_in_both_renderers():
+    for make, kwargs in ((package_clip, dict(f=1400.0, px=80, tilt=25.0)),
+                         (own_clip, dict(f=1400.0, px=80, view=(-20.0, 15.0, 0.0), blur=0.5,
+                                         noise=1.0))):
+        frames, truth, k = make(np.array([20.0, 20.0, -20.0, -20.0]), **kwargs)
+        np.testing.assert_allclose(truth.ravel(), [20, 20, -20, -20], atol=1e-9)
+        table = track_psi(frames, k)
+        np.testing.assert_allclose(table["psi_deg"], truth.ravel(), atol=0.6)
+
+
+def test_refinement_and_search_options_agree_and_edges_win():
+    psi = np.linspace(15.0, -15.0, 10)
+    frames, truth, k = own_clip(psi, f=1400.0, px=90, view=(30.0, 20.0, 5.0), blur=1.2,
+                                noise=3.0, seed=12)
+    results = {}
+    for options in (dict(), dict(roi=False), dict(downscale=2.0), dict(refinement="subpix"),
+                    dict(refinement="contour"), dict(refinement="apriltag"),
+                    dict(refinement="none")):
+        err, _ = errors(track_psi(frames, k, **options), truth)
+        results[tuple(options.items())] = rms(err)
+    assert all(v < 3.0 for v in results.values()), results
+    assert results[()] < 0.5 and results[(("roi", False),)] < 0.5
+    assert results[()] < results[(("refinement", "subpix"),)]
+    with pytest.raises(ValueError, match="refinement"):
+        MarkerDetector(DICT, [0], refinement="magic", camera_matrix=k)
+
+
+@pytest.mark.parametrize("blur", [0.0, 1.5])
+def test_edge_corners_are_unbiased_under_blur(blur):
+    """The corner refinement the psi accuracy rests on: against the projected truth, the edge
+    fits stay within a few hundredths of a pixel, sharp or blurred, where ArUco's own
+    sub-pixel refinement drifts inwards by tenths."""
+    k = camera(1400.0, (640, 480))
+    rng = np.random.default_rng(13)
+    err = {"edges": [], "subpix": []}
+    for _ in range(4):
+        view = tuple(rng.uniform(-35, 35, 3))
+        tiles = hinge_pair(rng.uniform(-30, 30), offset_mm=10.0, view_deg=view,
+                           distance_mm=1400.0 * MM / rng.uniform(50, 120),
+                           shift_mm=tuple(rng.normal(0, 2, 2)))
+        image = draw_tiles((640, 480), k, tiles, MM, blur=blur, noise=2.0, rng=rng)
+        for method in err:
+            detector = MarkerDetector(DICT, [0, 1], refinement=method, camera_matrix=k)
+            found = detector.find(image, 0)
+            assert found.ids == [0, 1]
+            for m, c in zip(found.ids, found.corners, strict=True):
+                err[method].append(c - marker_corners(tiles[m], k, MM))
+    edges, subpix = np.array(err["edges"]), np.array(err["subpix"])
+    assert rms(edges) < 0.05 and np.abs(edges.mean(axis=(0, 1))).max() < 0.02
+    assert rms(subpix) > 2.0 * rms(edges)
+
+
+def test_true_corners_projection_matches_package_renderer():
+    """The package renderer's own corner function agrees with ours (shared ArUco order)."""
+    k = camera(1400.0)
+    rot, t = camera_pose(distance_mm=200.0, tilt_deg=30.0)
+    poses = pair_tile_poses([10.0], 2 * MM, rot, t)
+    for pose in poses:
+        np.testing.assert_allclose(project(k, marker_corners_3d(pose, MM)),
+                                   marker_corners((pose.R, pose.t), k, MM), atol=1e-9)
