@@ -145,6 +145,9 @@ def _oriented_snap(
     hysteresis = _HYSTERESIS_SIGMAS * sigma_s
     i0 = _first_crossing(z_s, hysteresis, confirm=3 * _SMOOTH_WIDTH)
     if i0 is None:
+        first = z_s[np.isfinite(z_s)][:1]
+        if first.size and first[0] > hysteresis:
+            return _not_snapped("already past the level at the reference frame")
         return _not_snapped("never crossed (with hysteresis against noise)")
     z_lo = float(np.nanpercentile(z_s, 1.0))
     z_hi = float(np.nanpercentile(z_s, 99.0))
@@ -263,7 +266,11 @@ def detect_snap(
     found = [_oriented_snap(tt, s * yy - thr, noise, s, start) for s in (1, -1)]
     snapped = [ev for ev in found if ev.snapped]
     if not snapped:
-        return _not_snapped(f"|y| never reached the threshold {thr:g}")
+        past = [ev.message for ev in found if ev.message.startswith("already")]
+        return _not_snapped(
+            f"|y| already at or past the threshold {thr:g} at the reference frame" if past
+            else f"|y| never reached the threshold {thr:g}"
+        )
     return min(snapped, key=lambda ev: ev.t_snap)
 
 

@@ -135,6 +135,8 @@ def test_reference_index_skips_samples_before_the_reference(strip):
     ev = detect_snap(t_s, y, threshold=THRESHOLD, reference_index=50)
     assert abs(ev.t_snap - truth[2]) * FPS < 0.2
     assert ev.index == int(round(truth[2] * FPS))
+    ev = detect_snap(t_s, y, threshold=THRESHOLD)  # past the threshold from the first frame
+    assert not ev.snapped and "reference frame" in ev.message
 
 
 def test_bad_arguments_raise():
