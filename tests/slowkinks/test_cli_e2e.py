@@ -1,0 +1,264 @@
+"""End to end on the shipped samples (data_samples/): analyze's files against the contract and
+the samples' truth, bad input (exit 2, one line, nothing written), SIGINT, the real console
+script. One analyze run per sample, shared by the tests (module fixtures)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+import pytest
+
+from slowkinks.cli import main
+from slowkinks.pipeline import demo_scene_path
+
+REPO = Path(__file__).resolve().parents[2]
+SAMPLES = REPO / "data_samples"
+STRIP_SCENE = SAMPLES / "strip12.toml"
+CELL_SCENE = SAMPLES / "cell.toml"
+
+pytestmark = pytest.mark.slow
+
+
+def truth_of(scene: Path) -> dict:
+    return json.loads((scene.parent / f"{scene.stem}_truth.json").read_text())
+
+
+def video_of(scene: Path) -> Path:
+    import tomllib
+
+    return scene.parent / tomllib.loads(scene.read_text())["video"]
+
+
+def _rel(value: float, truth: float) -> float:
+    return abs(value - truth) / abs(truth)
+
+
+def _files(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir()) if folder.exists() else []
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    """`slowkinks demo` (analyze on the shipped strip) into a fresh folder."""
+    out = tmp_path_factory.mktemp("demo") / "slowkinks-demo"
+    assert main(["demo", "--out", str(out), "--quiet"]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def cell(tmp_path_factory):
+    """The cell sample through the three stages one at a time, as a user re-fitting would."""
+    out = tmp_path_factory.mktemp("cell") / "out"
+    scene = ["--scene", str(CELL_SCENE)]
+    assert main(["track", str(video_of(CELL_SCENE)), *scene, "--out", str(out), "-q"]) == 0
+    assert _files(out) == ["tracks.csv"]
+    assert main(["events", str(out), *scene, "-q"]) == 0
+    assert _files(out) == ["events.csv", "tracks.csv"]
+    assert main(["fit", str(out), *scene, "-q"]) == 0
+    return out
+
+
+def test_demo_uses_the_shipped_strip():
+    assert demo_scene_path().resolve() == STRIP_SCENE.resolve()
+
+
+def test_strip_outputs_follow_the_contract(demo):
+    assert {"tracks.csv", "events.csv", "fit.json", "kymograph.png", "strain.png",
+            "snap_times.png"} <= set(_files(demo))
+    assert not [n for n in _files(demo) if n.startswith(".")]  # no temporary files left
+    tracks = pd.read_csv(demo / "tracks.csv")
+    assert list(tracks.columns[:4]) == ["frame", "t_s", "cell", "strain"]
+    assert sorted(tracks["cell"].unique()) == list(range(1, 13))
+    events = pd.read_csv(demo / "events.csv")
+    assert list(events.columns[:4]) == ["cell", "x_mm", "t_snap_s", "t_snap_stderr_s"]
+    assert events["cell"].tolist() == list(range(1, 13))
+    fit = json.loads((demo / "fit.json").read_text())
+    assert set(fit["kink"]) >= {"speed_mm_s", "direction", "origin_cell", "onset_s"}
+    assert set(fit["chain"]) >= {"beta", "L", "tau_s", "h", "touched_cell"}
+    for part, names in (("kink", ("speed_mm_s", "onset_s")), ("chain", ("beta", "L", "tau_s",
+                                                                        "h"))):
+        for name in names:
+            assert set(fit[part][name]) == {"value", "stderr"}
+    for label in (fit["kink"]["direction"], fit["kink"]["origin_cell"],
+                  fit["chain"]["touched_cell"]):
+        assert type(label) is int
+    assert isinstance(fit["warnings"], list)
+
+
+def test_strip_values_match_the_truth(demo):
+    truth = truth_of(STRIP_SCENE)
+    fit = json.loads((demo / "fit.json").read_text())
+    assert fit["kink"]["direction"] == truth["kink"]["direction"]
+    assert fit["kink"]["origin_cell"] == truth["kink"]["origin_cell"]
+    assert _rel(fit["kink"]["speed_mm_s"]["value"], truth["kink"]["speed_mm_s"]) < 0.01
+    chain = fit["chain"]
+    assert chain["touched_cell"] == truth["chain"]["touched_cell"]
+    for name in ("beta", "L", "tau_s"):
+        assert _rel(chain[name]["value"], truth["chain"][name]) < 0.05, name
+    # every cell snapped, in the truth's order (snap-time accuracy is the events' own bar)
+    events = pd.read_csv(demo / "events.csv")
+    true_t = np.array([e["t_snap_s"] for e in truth["events"]])
+    assert np.array_equal(np.argsort(events["t_snap_s"].to_numpy()), np.argsort(true_t))
+
+
+def test_cell_outputs_and_values(cell):
+    assert {"tracks.csv", "events.csv", "fit.json", "psi.png"} <= set(_files(cell))
+    tracks = pd.read_csv(cell / "tracks.csv")
+    assert list(tracks.columns[:4]) == ["frame", "t_s", "pair", "psi_deg"]
+    events = pd.read_csv(cell / "events.csv")
+    assert list(events.columns[:3]) == ["pair", "t_snap_s", "t_snap_stderr_s"]
+    fit = json.loads((cell / "fit.json").read_text())
+    truss = fit["truss"]
+    assert type(truss["pair"]) is int and truss["pair"] == 1
+    for name in ("beta", "tau_s", "delta"):
+        assert set(truss[name]) == {"value", "stderr"}
+    truth = truth_of(CELL_SCENE)
+    assert _rel(truss["tau_s"]["value"], truth["truss"]["tau_s"]) < 0.05
+    assert "kink" not in fit and "chain" not in fit
+
+
+# --- bad input: exit 2, one line naming the culprit, nothing written ----------------------------
+
+
+@pytest.fixture(scope="module")
+def short_clips(tmp_path_factory):
+    """The first 40 frames of each sample (MJPG), so that a failing run is quick."""
+    folder = tmp_path_factory.mktemp("short")
+    clips = {}
+    for name, scene in (("strip", STRIP_SCENE), ("cell", CELL_SCENE)):
+        cap = cv2.VideoCapture(str(video_of(scene)))
+        path = folder / f"{name}.avi"
+        writer = None
+        for _ in range(40):
+            ok, image = cap.read()
+            assert ok
+            if writer is None:
+                h, w = image.shape[:2]
+                writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (w, h))
+            writer.write(image)
+        writer.release()
+        cap.release()
+        clips[name] = path
+    return clips
+
+
+def _scene_variant(tmp_path: Path, scene: Path, old: str, new: str) -> Path:
+    text = scene.read_text()
+    assert old in text
+    path = tmp_path / f"variant_{scene.name}"
+    path.write_text(text.replace(old, new))
+    return path
+
+
+def _bad(argv: list[str], out: Path, capsys, *expected: str) -> None:
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    for word in expected:
+        assert word in err[0], (word, err[0])
+    assert _files(out) == []
+
+
+def test_truncated_video(tmp_path, capsys):
+    data = video_of(STRIP_SCENE).read_bytes()
+    broken = tmp_path / "broken.mp4"
+    broken.write_bytes(data[: len(data) // 2])
+    out = tmp_path / "out"
+    _bad(["analyze", str(broken), "--scene", str(STRIP_SCENE), "--out", str(out)], out, capsys,
+         "broken.mp4")
+
+
+def test_scene_of_the_wrong_kind(short_clips, tmp_path, capsys):
+    out = tmp_path / "out"
+    _bad(["analyze", str(short_clips["strip"]), "--scene", str(CELL_SCENE), "--out", str(out)],
+         out, capsys, "strip.avi", "marker")
+    _bad(["analyze", str(short_clips["cell"]), "--scene", str(STRIP_SCENE), "--out", str(out)],
+         out, capsys, "cell.avi", "dots")
+
+
+def test_markers_of_other_ids(short_clips, tmp_path, capsys):
+    import tomllib
+
+    pairs = tomllib.loads(CELL_SCENE.read_text())["cell"]["pairs"]
+    other = [[a + 20, b + 20] for a, b in pairs]
+    scene = tmp_path / "other_ids.toml"
+    text = CELL_SCENE.read_text().replace(json.dumps(pairs).replace(",", ", "), json.dumps(other))
+    assert text != CELL_SCENE.read_text()
+    scene.write_text(text.replace('video = "', 'video = "ignored-'))
+    out = tmp_path / "out"
+    _bad(["analyze", str(short_clips["cell"]), "--scene", str(scene), "--out", str(out)], out,
+         capsys, "cell.avi", str(other[0][0]))
+
+
+def test_strip_with_the_wrong_number_of_dots(short_clips, tmp_path, capsys):
+    scene = _scene_variant(tmp_path, STRIP_SCENE, "cells = 12", "cells = 10")
+    out = tmp_path / "out"
+    _bad(["analyze", str(short_clips["strip"]), "--scene", str(scene), "--out", str(out)], out,
+         capsys, "strip.avi", "frame 0", "24 dots")
+
+
+# --- the real command: a subprocess ---------------------------------------------------------------
+
+
+def _slowkinks(*args: str, **kwargs) -> subprocess.Popen:
+    exe = shutil.which("slowkinks")
+    cmd = [exe] if exe else [sys.executable, "-m", "slowkinks"]
+    # a shell that started pytest in the background may have left SIGINT ignored
+    return subprocess.Popen([*cmd, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, preexec_fn=lambda: signal.signal(signal.SIGINT,
+                                                                       signal.SIG_DFL), **kwargs)
+
+
+def test_console_script_bad_video_one_line(tmp_path):
+    broken = tmp_path / "broken.mp4"
+    broken.write_bytes(video_of(STRIP_SCENE).read_bytes()[:5000])
+    proc = _slowkinks("analyze", str(broken), "--scene", str(STRIP_SCENE), "--out",
+                      str(tmp_path / "out"))
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 2
+    assert stderr.strip().splitlines() == [stderr.strip()] and "broken.mp4" in stderr
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("when", ["tracking", "fitting"])
+def test_sigint_leaves_no_partial_file(when, tmp_path):
+    out = tmp_path / "out"
+    proc = _slowkinks("analyze", "--scene", str(STRIP_SCENE), "--out", str(out), "--quiet")
+    deadline = time.monotonic() + 120
+    if when == "tracking":
+        time.sleep(3.0)
+    else:
+        while not (out / "tracks.csv").exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.5)
+    assert proc.poll() is None, "analyze finished before it could be interrupted"
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stderr
+    assert "interrupted" in stderr
+    names = _files(out)
+    assert not [n for n in names if n.startswith(".") or ".tmp" in n], names
+    assert "fit.json" not in names
+    if when == "fitting":
+        # the finished stage's file is whole: every frame and cell of the clip
+        tracks = pd.read_csv(out / "tracks.csv")
+        n_frames = int(cv2.VideoCapture(str(video_of(STRIP_SCENE))).get(
+            cv2.CAP_PROP_FRAME_COUNT))
+        assert len(tracks) == 12 * n_frames
+
+
+def test_readme_commands():
+    readme = (REPO / "README.md").read_text()
+    assert "pip install . && slowkinks demo" in readme
+    assert "./slowkinks-demo/" in readme
+    assert os.path.isfile(REPO / ".ci" / "run")
