@@ -187,7 +187,7 @@ def _check_inside(scene: Scene, dots: np.ndarray, size: tuple[int, int], dot_px:
 def _common_truth(scene: Scene, seed: int, n_frames: int, duration: float) -> dict:
     sim = scene.simulate
     return {
-        "scene_file": str(scene.path),
+        "scene_file": scene.path.name,
         "scene": scene.raw,
         "simulate": {**asdict(sim), "duration_s": duration, "seed": seed},
         "fps": sim.fps,
