@@ -87,12 +87,25 @@ def _background(gray: np.ndarray, kernel_px: float) -> np.ndarray:
     return bg
 
 
-def _contrast(gray: np.ndarray, kernel_px: float, smooth_px: float) -> np.ndarray:
-    """Relative darkness (bg - I) / bg, smoothed by a Gaussian of ``smooth_px``."""
+def _contrast(gray: np.ndarray, kernel_px: float, smooth_px: float
+              ) -> tuple[np.ndarray, float]:
+    """Relative darkness (bg - I) / bg smoothed by a Gaussian of ``smooth_px``, and its noise.
+
+    The noise is the sensor's (from differences of neighbouring pixels, which neither
+    illumination nor texture on the scale of the dots moves much) over the typical light
+    level, reduced by the smoothing.
+    """
     bg = _background(gray, kernel_px)
     c = (bg - gray.astype(np.float32)) / np.maximum(bg, 1.0)
     # Brighter than the background is no darkness (noise above the envelope, glints).
-    return cv2.GaussianBlur(np.maximum(c, 0.0), (0, 0), smooth_px)
+    c = cv2.GaussianBlur(np.maximum(c, 0.0), (0, 0), smooth_px)
+    rows = gray[::4].astype(np.int16)
+    diff = (rows[:, 1:] - rows[:, :-1]).ravel()
+    sigma = 1.4826 * float(np.median(np.abs(diff - np.median(diff)))) / math.sqrt(2.0)
+    # quantisation leaves at least 1/sqrt(12) grey levels; white noise under a Gaussian of s
+    # keeps 1 / (2 sqrt(pi) s) of its standard deviation
+    sigma = max(sigma, 12**-0.5) / (2.0 * math.sqrt(math.pi) * max(smooth_px, 0.5))
+    return c, sigma / max(float(np.median(bg[::8, ::8])), 1.0)
 
 
 @dataclass
@@ -106,16 +119,12 @@ class _Candidates:
     border: np.ndarray  # touches the image border
 
 
-def _candidates(c: np.ndarray, min_contrast: float, open_px: int = 0) -> _Candidates:
-    """Connected dark regions of the contrast image and their shape statistics.
+def _candidates(c: np.ndarray, thr: float, open_px: int = 0) -> _Candidates:
+    """Connected regions of the contrast image above ``thr`` and their shape statistics.
 
     open_px: diameter of a morphological opening of the mask, which cuts thin slits away from
     the dots they touch.
     """
-    sub = c[::4, ::4]
-    med = float(np.median(sub))
-    noise = 1.4826 * float(np.median(np.abs(sub - med)))
-    thr = max(med + 5.0 * noise, min_contrast)
     mask = (c > thr).astype(np.uint8)
     if open_px >= 3:
         se = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (open_px | 1, open_px | 1))
@@ -188,29 +197,53 @@ def _select(cand: _Candidates, d: float | None, max_axis_ratio: float,
     return idx, d
 
 
+def _dot_scale(gray: np.ndarray, min_contrast: float, d: float | None = None
+               ) -> tuple[float, float]:
+    """The dots' diameter (px; ``d`` if given) and darkness, NaN if no dot is seen.
+
+    Works at a generous background scale. Thresholds double from the noise floor: at too low
+    a level dots merge with shadows, texture and slits, at too high a level faint dots vanish.
+    The level whose round candidates of one common size weigh most (each by its darkness:
+    dots are the darkest round things in view) wins, and gives that size and darkness.
+    """
+    c, noise = _contrast(gray, max(24.0, min(gray.shape) / 6), 1.0)
+    level = max(min_contrast, 5.0 * noise)
+    top = float(c.max())
+    best, out = 0.0, (np.nan, np.nan)
+    while level < 0.9 * top:
+        # The opening cuts lines up to 2 px wide (slits) away from the dots they touch.
+        cand = _candidates(c, level, open_px=3)
+        rnd = np.flatnonzero((cand.axis_ratio <= 1.3) & (cand.fill >= 0.9) & ~cand.border
+                             & (cand.size >= 2.5))
+        if rnd.size:
+            size = _common_size(cand, rnd) if d is None else float(d)
+            member = rnd[np.abs(np.log(cand.size[rnd] / size)) < np.log(1.25)]
+            weight = float(cand.peak[member].sum())
+            if weight > best:
+                best, out = weight, (size, float(np.median(cand.peak[member])))
+        level *= 2.0
+    return out
+
+
 def _detect(gray: np.ndarray, diameter_px: float | None, *, min_contrast: float,
-            max_axis_ratio: float, min_fill: float) -> tuple[_Candidates, np.ndarray, float]:
-    """Candidates, the indices of the dots among them, and the dots' diameter."""
+            max_axis_ratio: float, min_fill: float, darkness: float | None = None
+            ) -> tuple[_Candidates, np.ndarray, float]:
+    """Candidates, the indices of the dots among them, and the dots' diameter.
+
+    darkness: the dots' peak relative darkness when known (a tracker's reference), else it is
+    measured with the scale.
+    """
     d = diameter_px
-    if d is None:
-        # First pass at a generous scale only to learn the dots' diameter.
-        kernel = max(24.0, min(gray.shape) / 6)
-        cand = _candidates(_contrast(gray, kernel, 1.0), min_contrast)
-        _, d = _select(cand, None, max_axis_ratio, min_fill)
+    if d is None or darkness is None:
+        d, darkness = _dot_scale(gray, min_contrast, d)
         if not np.isfinite(d):
-            return cand, np.zeros(0, int), d
-    # A kernel just wider than a blurred dot: the background follows soft shadows.
-    c = _contrast(gray, 2.0 * d + 6.0, max(0.8, d / 10))
-    opening = int(round(0.5 * d))
-    cand = _candidates(c, min_contrast, open_px=opening)
+            return _candidates(np.zeros((1, 1), np.float32), 1.0), np.zeros(0, int), d
+    # A kernel just wider than a blurred dot: the background follows soft shadows. The level,
+    # 40 % of the dots' darkness, drops texture and cuts dots out of shadows and blots.
+    c, noise = _contrast(gray, 2.0 * d + 6.0, max(0.8, d / 10))
+    thr = max(min_contrast, 5.0 * noise, 0.4 * darkness)
+    cand = _candidates(c, thr, open_px=int(round(0.5 * d)))
     idx, _ = _select(cand, d, max_axis_ratio, min_fill)
-    if idx.size:
-        # Again at 40 % of the dots' own darkness: dots in a shadow or touching a dark
-        # blot come apart from it.
-        level = 0.4 * float(np.median(cand.peak[idx]))
-        if level > min_contrast:
-            cand = _candidates(c, level, open_px=opening)
-            idx, _ = _select(cand, d, max_axis_ratio, min_fill)
     # A dot split in two by noise or a crossing line: keep its stronger half.
     if idx.size > 1:
         xy = np.column_stack([cand.x[idx], cand.y[idx]])
@@ -555,6 +588,7 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
             except PairingError as exc:
                 raise DotError(f"frame {fr.index}: {exc}") from None
             d = float(det.attrs["diameter_px"])
+            ref_peak = float(det["contrast"].median())
             cen = refine_centres(g, xy0[pairs.ravel()], d, method=method)
             ref_c, ref_r = cen.contrast.copy(), cen.radius.copy()
             linker = DotLinker(np.column_stack([cen.x, cen.y]), fr.index, memory=memory)
@@ -574,7 +608,7 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
             if full:
                 lost = np.flatnonzero(~found)
                 cand, sel, _ = _detect(g, d, min_contrast=0.04, max_axis_ratio=2.2,
-                                       min_fill=0.8)
+                                       min_fill=0.8, darkness=ref_peak)
                 cxy = np.column_stack([cand.x[sel], cand.y[sel]])
                 if found.any() and len(cxy):
                     near = np.linalg.norm(cxy[:, None] - np.column_stack(

@@ -1,0 +1,411 @@
+"""Tracking benchmarks, strip part: dark dots to lateral strain, against truth and the decoder.
+
+    python -m benchmarks.tracking            # every table, markdown on stdout
+    python benchmarks/tracking.py --quick    # smaller clips (a smoke run)
+
+The clips are drawn by the team's renderer (``slowkinks.render.strip``: a plate with cut-line
+slits on a textured bench, an illumination gradient, flicker, blur and sensor noise) and, where
+a table says so, compressed with libx264 (imageio-ffmpeg). The tracker was developed on a
+different synthetic generator (``tests/tracking/test_dots_synth.py``), so these tables are its
+test on a look it was not tuned to. Tables (``tables(quick)`` returns them all, with the cell
+tables of ``benchmarks/tracking_cell.py`` when that file is present):
+
+- ``strip_throughput``: plain decode of a 720p H.264 strip clip against ``track_strip`` on the
+  same file (decode included), alternated in one run; the ratio is the bar (>= 0.67).
+- ``strip_knobs``: speed against error over the knobs of ``track_strip`` (centre method, window
+  search on or off, downscaling) on that clip.
+- ``strip_conditions``: strain error and the coverage of the 95 % interval over strip angles,
+  dot sizes, noise, blur, compression, flicker, a hidden dot; trackpy's ``locate`` (dark
+  features, ``invert=True``) beside it on the same frames.
+- ``strip_trackpy``: trackpy beside ``track_strip`` on the 720p clip: strain error and frames
+  per second (both including decode).
+- ``centroid_level``: the centroid's darkness level (``tracking.dots.CENTROID_LEVEL``) against
+  the centre error over dot sizes and blur.
+
+trackpy is given every advantage: its features are assigned to the true dots (nearest within
+half a diameter, per frame), so it is judged on centring alone, not on detection or linking.
+Times are wall-clock on a shared machine: compare ratios within one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import platform
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+
+if __package__ in (None, ""):  # run as a script: make the checkout importable
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import tracking.dots as dots  # noqa: E402
+from slowkinks.render.sensor import flicker_gains  # noqa: E402
+from slowkinks.render.strip import StripLayout, draw_strip_frame, strip_background  # noqa: E402
+from tracking.dots import refine_centres, track_strip  # noqa: E402
+from tracking.frames import open_frames  # noqa: E402
+
+N_CELLS = 12
+PITCH_MM = 13.0
+
+
+def machine() -> str:
+    """One line naming the machine, its load and the versions the timings depend on."""
+    import imageio_ffmpeg
+    import scipy
+    import trackpy
+
+    cpu = platform.processor() or "cpu unknown"
+    try:
+        with open("/proc/cpuinfo") as fh:
+            cpu = next(line.split(":", 1)[1].strip() for line in fh if "model name" in line)
+    except (OSError, StopIteration):
+        pass
+    load = f", load {os.getloadavg()[0]:.1f}" if hasattr(os, "getloadavg") else ""
+    return (f"{platform.node()} {platform.machine()} ({cpu}, {os.cpu_count()} cores{load}), "
+            f"python {platform.python_version()}, numpy {np.__version__}, scipy "
+            f"{scipy.__version__}, pandas {pd.__version__}, opencv {cv2.__version__}, trackpy "
+            f"{trackpy.__version__}, ffmpeg {imageio_ffmpeg.get_ffmpeg_version()}")
+
+
+# ----------------------------------------------------------------------------------------------
+# clips
+
+
+def kink_strain(n_frames: int, n_cells: int = N_CELLS, *, amplitude: float = -0.08
+                ) -> np.ndarray:
+    """(n_frames, n_cells) strains of a kink running from cell 1: each cell snaps smoothly,
+    at most 0.0017 per frame (a real kink: 0.0002 to 0.0005)."""
+    t = np.arange(n_frames)[:, None]
+    onset = 0.1 * n_frames + 0.7 * n_frames * np.arange(n_cells)[None, :] / n_cells
+    s = 0.5 * amplitude * (1 + np.tanh((t - onset) / 24.0))
+    return s - s[0]
+
+
+def strip_clip(seed: int, *, size=(1280, 720), dot_px: float = 14.0, rotation: float = 20.0,
+               noise: float = 3.0, blur: float = 1.0, n_frames: int = 120,
+               gradient: float = 0.25, flicker: float = 0.0, drift=(0.15, 0.05),
+               hidden=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A strip with a running kink: grey frames (n, h, w), the true strain (n, N_CELLS) and the
+    true dot centres (n, N_CELLS, 2, 2) px.
+
+    hidden: (cell, dot, first, last): a dot left out of frames first..last.
+    """
+    layout = StripLayout.fit(size, N_CELLS, PITCH_MM, rotation_deg=rotation,
+                             margin_px=(2 * dot_px + abs(drift[0]) * n_frames,
+                                        2 * dot_px + abs(drift[1]) * n_frames))
+    bg = strip_background(layout, size, seed=seed, gradient=gradient)
+    strain = kink_strain(n_frames)
+    gains = flicker_gains(n_frames, flicker, np.random.default_rng(seed + 7))
+    frames, truth = [], []
+    for i in range(n_frames):
+        hide = [] if hidden is None or not hidden[2] <= i <= hidden[3] else [hidden[:2]]
+        img, d = draw_strip_frame(layout, strain[i], size=size, dot_px=dot_px, background=bg,
+                                  blur=blur, noise=noise, gain=float(gains[i]), hidden=hide,
+                                  offset_px=(drift[0] * i, drift[1] * i),
+                                  seed=seed * 100_003 + i)
+        frames.append(img)
+        truth.append(d)
+    truth = np.stack(truth)
+    dist = np.linalg.norm(truth[:, :, 1] - truth[:, :, 0], axis=2)
+    return np.stack(frames), dist / dist[0] - 1, truth
+
+
+def write_h264(frames: np.ndarray, path: Path, *, crf: int = 18, fps: float = 30.0) -> Path:
+    import imageio_ffmpeg
+
+    h, w = frames.shape[1:]
+    gen = imageio_ffmpeg.write_frames(str(path), (w, h), fps=fps, codec="libx264",
+                                      pix_fmt_in="gray", pix_fmt_out="yuv420p", quality=None,
+                                      macro_block_size=1, ffmpeg_log_level="error",
+                                      output_params=["-crf", str(crf), "-preset", "fast"])
+    gen.send(None)
+    for f in frames:
+        gen.send(np.ascontiguousarray(f))
+    gen.close()
+    return path
+
+
+def decompressed(frames: np.ndarray, crf: int, tmp: Path) -> np.ndarray:
+    """The frames after an H.264 round trip (grey)."""
+    path = write_h264(frames, tmp / f"round_{crf}.mp4", crf=crf)
+    return np.stack([cv2.cvtColor(f.image, cv2.COLOR_BGR2GRAY) for f in open_frames(path)])
+
+
+# ----------------------------------------------------------------------------------------------
+# scoring
+
+
+def score(df: pd.DataFrame, truth: np.ndarray) -> dict:
+    """Strain error statistics of a track_strip table against the true strain."""
+    s = df.pivot(index="frame", columns="cell", values="strain").to_numpy()
+    se = df.pivot(index="frame", columns="cell", values="strain_stderr").to_numpy()
+    err = (s - truth[: len(s)])[1:]
+    ok = np.isfinite(err)
+    return {
+        "rms_strain": float(np.sqrt(np.mean(err[ok] ** 2))),
+        "max_abs_strain": float(np.abs(err[ok]).max()),
+        "cover95": float(np.mean(np.abs(err[ok]) <= 1.96 * se[1:][ok])),
+        "found": float(df["found"].mean()),
+    }
+
+
+def trackpy_strain(frames: np.ndarray, dot_px: float, pairs_xy: np.ndarray
+                   ) -> tuple[np.ndarray, float]:
+    """Strain (n, N_CELLS) from trackpy.locate on each frame, features assigned to the true
+    dots (pairs_xy: (n, N_CELLS, 2, 2) true positions), and locate's frames per second."""
+    import trackpy
+
+    trackpy.quiet()
+    diameter = int(2 * np.ceil((dot_px + 2) / 2) + 1)  # odd, a little over the dot
+    n = len(frames)
+    xy = np.full((n, N_CELLS, 2, 2), np.nan)
+    t0 = time.perf_counter()
+    located = []
+    for f in frames:
+        located.append(trackpy.locate(f, diameter, invert=True)[["x", "y"]].to_numpy())
+    dt = time.perf_counter() - t0
+    for i, loc in enumerate(located):
+        if len(loc) == 0:
+            continue
+        truth = pairs_xy[i].reshape(-1, 2)
+        dist = np.linalg.norm(truth[:, None] - loc[None], axis=2)
+        j = dist.argmin(1)
+        ok = dist[np.arange(len(truth)), j] < 0.5 * dot_px
+        got = np.where(ok[:, None], loc[j], np.nan)
+        xy[i] = got.reshape(N_CELLS, 2, 2)
+    d = np.linalg.norm(xy[:, :, 1] - xy[:, :, 0], axis=2)
+    return d / d[0] - 1, n / dt
+
+
+# ----------------------------------------------------------------------------------------------
+# tables
+
+
+def _timed(fn, repeats: int) -> tuple[float, object]:
+    best, out = np.inf, None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def _decode(path: Path) -> int:
+    n = 0
+    for _ in open_frames(path):
+        n += 1
+    return n
+
+
+def strip_throughput(clip_path: Path, truth: np.ndarray, *, repeats: int = 3) -> pd.DataFrame:
+    """Plain decode against tracking on one H.264 clip, alternated, best of ``repeats``."""
+    dec, trk, df = [], [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        n = _decode(clip_path)
+        dec.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        df = track_strip(clip_path, n_cells=N_CELLS)
+        trk.append(time.perf_counter() - t0)
+    h, w = next(iter(open_frames(clip_path))).image.shape[:2]
+    row = {"clip": f"{w}x{h} H.264, {n} frames, {N_CELLS} cells",
+           "decode_fps": n / min(dec), "track_fps": n / min(trk),
+           "ratio": min(dec) / min(trk), "ratio_median": float(np.median(dec) / np.median(trk)),
+           **score(df, truth)}
+    return pd.DataFrame([row])
+
+
+def strip_knobs(clip_path: Path, truth: np.ndarray, *, repeats: int = 2) -> pd.DataFrame:
+    """Speed against error over method, window search and downscaling (decode included)."""
+    dec, _ = _timed(lambda: _decode(clip_path), repeats)
+    n = len(truth)
+    rows = []
+    for method in ("centroid", "radial", "fit"):
+        for window in (True, False):
+            for k in (1.0, 2.0):
+                if method != "centroid" and (not window or k != 1.0):
+                    continue  # the other knobs are measured with the default method
+                t, df = _timed(lambda m=method, w=window, k=k: track_strip(
+                    clip_path, n_cells=N_CELLS, method=m, window_search=w, downscale=k),
+                    repeats)
+                rows.append({"method": method, "window_search": window, "downscale": k,
+                             "fps": n / t, "ratio_to_decode": dec / t, **score(df, truth)})
+    return pd.DataFrame(rows)
+
+
+CONDITIONS = [  # name, strip_clip keyword arguments, H.264 crf (None: uncompressed)
+    ("reference: 14 px, noise 3, blur 1, 20 deg", {}, None),
+    ("12 px dots", {"dot_px": 12.0}, None),
+    ("8 px dots", {"dot_px": 8.0}, None),
+    ("24 px dots", {"dot_px": 24.0}, None),
+    ("0 deg", {"rotation": 0.0}, None),
+    ("45 deg", {"rotation": 45.0}, None),
+    ("60 deg, 12 px", {"rotation": 60.0, "dot_px": 12.0}, None),
+    ("90 deg", {"rotation": 90.0}, None),
+    ("noise 6", {"noise": 6.0}, None),
+    ("blur 0.4", {"blur": 0.4}, None),
+    ("blur 2.5", {"blur": 2.5}, None),
+    ("gradient 0.8, flicker 5 %", {"gradient": 0.8, "flicker": 0.05}, None),
+    ("dot 5 hidden in frames 20-29", {"hidden": (5, 1, 20, 29)}, None),
+    ("fast drift 2 px/frame", {"drift": (2.0, 0.7)}, None),
+    ("H.264 crf 18", {}, 18),
+    ("H.264 crf 23, 12 px", {"dot_px": 12.0}, 23),
+]
+
+
+def strip_conditions(*, n_frames: int = 60, size=(960, 540), quick: bool = False,
+                     tmp: Path | None = None) -> pd.DataFrame:
+    """Strain error of track_strip (centroid and fit) and of trackpy over conditions."""
+    rows = []
+    conds = CONDITIONS[:4] + CONDITIONS[-2:-1] if quick else CONDITIONS
+    for k, (name, kw, crf) in enumerate(conds):
+        kw = {"size": size, "n_frames": n_frames, **kw}
+        frames, truth, pairs = strip_clip(100 + k, **kw)
+        if crf is not None:
+            frames = decompressed(frames, crf, tmp)
+        row = {"condition": name}
+        for method in ("centroid", "fit"):
+            try:
+                s = score(track_strip(frames, n_cells=N_CELLS, method=method), truth)
+            except dots.DotError as exc:
+                row[f"{method}_rms"] = np.nan
+                row["note"] = str(exc)
+                continue
+            row[f"{method}_rms"] = s["rms_strain"]
+            if method == "centroid":
+                row["centroid_max"] = s["max_abs_strain"]
+                row["cover95"] = s["cover95"]
+                row["found"] = s["found"]
+        tp, _ = trackpy_strain(frames, kw.get("dot_px", 14.0), pairs)
+        err = (tp - truth)[1:]
+        row["trackpy_rms"] = float(np.sqrt(np.nanmean(err**2)))
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def strip_trackpy(frames: np.ndarray, clip_path: Path, truth: np.ndarray, pairs: np.ndarray,
+                  dot_px: float, n_frames: int) -> pd.DataFrame:
+    """trackpy.locate beside track_strip on the first ``n_frames`` of the 720p clip."""
+    sub = frames[:n_frames]
+    t_dec, _ = _timed(lambda: sum(1 for _ in open_frames(clip_path).iter_range(0, n_frames)),
+                      2)
+    t_ours, df = _timed(lambda: track_strip(open_frames(clip_path).iter_range(0, n_frames),
+                                            n_cells=N_CELLS), 2)
+    tp, tp_fps = trackpy_strain(sub, dot_px, pairs[:n_frames])
+    err = (tp - truth[:n_frames])[1:]
+    ours = score(df, truth[:n_frames])
+    return pd.DataFrame([
+        {"tracker": "tracking.dots.track_strip (centroid, windows)",
+         "fps_with_decode": n_frames / t_ours, "rms_strain": ours["rms_strain"],
+         "max_abs_strain": ours["max_abs_strain"], "found": ours["found"]},
+        {"tracker": "trackpy.locate(invert=True), assigned to the true dots",
+         "fps_with_decode": 1 / (t_dec / n_frames + 1 / tp_fps),
+         "rms_strain": float(np.sqrt(np.nanmean(err**2))),
+         "max_abs_strain": float(np.nanmax(np.abs(err))),
+         "found": float(np.isfinite(tp).mean())},
+    ])
+
+
+def centroid_level(*, n_frames: int = 6, levels=(0.0, 0.1, 0.2, 0.3)) -> pd.DataFrame:
+    """Centre RMS error (px) of the centroid against its darkness level, on renderer frames."""
+    size = (640, 360)
+    cases = [(7.0, 0.3), (7.0, 1.0), (12.0, 0.3), (12.0, 1.0), (20.0, 2.0)]
+    rows = []
+    saved = dots.CENTROID_LEVEL
+    try:
+        for dot_px, blur in cases:
+            row = {"dot_px": dot_px, "blur_px": blur}
+            rng = np.random.default_rng(int(dot_px * 10 + blur * 100))
+            sets = []
+            for i in range(n_frames):
+                layout = StripLayout.fit(size, 8, PITCH_MM, rotation_deg=rng.uniform(0, 90),
+                                         margin_px=(4 * dot_px, 4 * dot_px))
+                off = rng.uniform(-1, 1, 2)
+                img, xy = draw_strip_frame(layout, 0.0, size=size, dot_px=dot_px, blur=blur,
+                                           noise=3.0, offset_px=off, seed=i + 1)
+                sets.append((img, xy.reshape(-1, 2)))
+            for level in levels:
+                dots.CENTROID_LEVEL = level
+                err = np.concatenate([np.column_stack([(c := refine_centres(
+                    img, xy + rng.uniform(-1, 1, xy.shape), dot_px)).x, c.y]) - xy
+                    for img, xy in sets])
+                row[f"level_{level:g}"] = float(np.sqrt(np.mean(err**2)))
+            rows.append(row)
+    finally:
+        dots.CENTROID_LEVEL = saved
+    return pd.DataFrame(rows)
+
+
+def _cell_tables(quick: bool) -> dict[str, pd.DataFrame]:
+    """The cell (ArUco) tables of benchmarks/tracking_cell.py, when it is there."""
+    if not (Path(__file__).with_name("tracking_cell.py")).is_file():
+        return {}
+    name = f"{__package__}.tracking_cell" if __package__ else "tracking_cell"
+    if not __package__:
+        sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    module = importlib.import_module(name)
+    return dict(module.tables(quick=quick))
+
+
+def tables(quick: bool = False) -> dict[str, pd.DataFrame]:
+    """Every tracking table by name (strip tables, then the cell tables)."""
+    n_frames = 60 if quick else 150
+    with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        tmp = Path(tmp)
+        dot_px = 14.0
+        frames, truth, pairs = strip_clip(1, dot_px=dot_px, n_frames=n_frames)
+        clip = write_h264(frames, tmp / "strip720.mp4", crf=18)
+        out = {
+            "strip_throughput": strip_throughput(clip, truth, repeats=2 if quick else 3),
+            "strip_knobs": strip_knobs(clip, truth, repeats=1 if quick else 2),
+            "strip_trackpy": strip_trackpy(frames, clip, truth, pairs, dot_px,
+                                           20 if quick else 40),
+            "strip_conditions": strip_conditions(n_frames=40 if quick else 60, quick=quick,
+                                                 tmp=tmp),
+            "centroid_level": centroid_level(n_frames=2 if quick else 6),
+        }
+    out.update(_cell_tables(quick))
+    return out
+
+
+def to_markdown(frames: dict[str, pd.DataFrame], command: str) -> str:
+    """The tables as markdown (for the tracking sections of RESULTS.md)."""
+    lines = [f"Command: `{command}`", "", f"Machine: {machine()}", ""]
+    for name, frame in frames.items():
+        lines += [f"### {name}", "", _markdown_table(frame), ""]
+    return "\n".join(lines)
+
+
+def _markdown_table(frame: pd.DataFrame) -> str:
+    def fmt(v):
+        if isinstance(v, float | np.floating):
+            return "" if np.isnan(v) else f"{v:.4g}"
+        return str(v)
+
+    head = "| " + " | ".join(map(str, frame.columns)) + " |"
+    rule = "| " + " | ".join("---" for _ in frame.columns) + " |"
+    body = ["| " + " | ".join(fmt(v) for v in row) + " |" for row in frame.itertuples(False)]
+    return "\n".join([head, rule, *body])
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="benchmarks.tracking",
+                                     description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="smaller clips (a smoke run)")
+    args = parser.parse_args(argv)
+    command = "python -m benchmarks.tracking" + (" --quick" if args.quick else "")
+    print(to_markdown(tables(quick=args.quick), command))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
