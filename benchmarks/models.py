@@ -30,25 +30,35 @@ Times are wall-clock seconds on a shared machine: compare ratios within one run.
 
 from __future__ import annotations
 
-import argparse
 import os
-import platform
-import sys
-import time
-from collections.abc import Callable
 
-import numpy as np
-import pandas as pd
-import scipy
-from scipy.integrate import solve_ivp
-from scipy.linalg import lapack
-from scipy.optimize import brentq
+# One BLAS thread unless the caller chose: on a shared 2-core machine a threaded OpenBLAS made
+# the dense-Jacobian peer's LU 20 times slower (17 s against 0.8 s), which measures contention,
+# not the method. Only effective when this module is the first to load numpy (``python -m``).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import platform  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+import scipy  # noqa: E402
+from scipy.integrate import solve_ivp  # noqa: E402
+from scipy.linalg import lapack  # noqa: E402
+from scipy.optimize import brentq  # noqa: E402
 
 if __package__ in (None, ""):  # run as a script: make the checkout importable
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from models.chain import METHODS, chain_jacobian, chain_rhs, simulate_chain  # noqa: E402
-from models.fronts import continuum_speed, kink_speed_from_crossings  # noqa: E402
+from models.fronts import (  # noqa: E402
+    continuum_speed,
+    kink_speed_from_crossings,
+    launched_front,
+)
 from models.truss import roots, snap_crossing_time, snap_trajectory  # noqa: E402
 
 BETA = 0.05
@@ -63,9 +73,10 @@ def machine() -> str:
     except (OSError, StopIteration):
         pass
     load = f", load {os.getloadavg()[0]:.1f}" if hasattr(os, "getloadavg") else ""
+    threads = os.environ.get("OPENBLAS_NUM_THREADS", "default")
     return (f"{platform.node()} {platform.machine()} ({cpu}, {os.cpu_count()} cores{load}), "
             f"python {platform.python_version()}, numpy {np.__version__}, scipy "
-            f"{scipy.__version__}, pandas {pd.__version__}")
+            f"{scipy.__version__}, pandas {pd.__version__}, OPENBLAS_NUM_THREADS={threads}")
 
 
 def _timed(fn: Callable[[], object], repeat: int = 1) -> tuple[float, object]:
@@ -83,16 +94,10 @@ def _timed(fn: Callable[[], object], repeat: int = 1) -> tuple[float, object]:
 
 def _front_problem(L: float) -> dict:
     """A front launched at the free left end of a long chain, and its measuring window."""
-    u_down, _, u_up = roots(BETA)
-    width = 1.445 * L  # continuum front width in cells
-    n = int(np.ceil(80 + 16 * width))
-    launch = int(np.ceil(2 * width))
-    margin = int(np.ceil(4 * width)) + 5
-    cells = np.arange(launch + margin, n - margin + 1)
-    u0 = np.full(n, u_up)
-    u0[:launch] = u_down
-    t_end = 1.15 * cells[-1] / (L * continuum_speed(BETA))
-    return {"L": L, "n": n, "u0": u0, "cells": cells, "t_end": t_end}
+    u0, first, last = launched_front(BETA, L)
+    cells = np.arange(first, last + 1)
+    t_end = 1.15 * last / (L * continuum_speed(BETA))
+    return {"L": L, "n": u0.size, "u0": u0, "cells": cells, "t_end": t_end}
 
 
 def _crossings_from_dense(sol, cells: np.ndarray, level: float, t_end: float) -> np.ndarray:
@@ -277,7 +282,7 @@ def tables(quick: bool = False) -> dict[str, pd.DataFrame]:
     """Every table of this benchmark, full or quick sizes, by name."""
     if quick:
         return {
-            "chain_work_precision": chain_work_precision(L=10.0, rtols=(1e-6, 1e-8),
+            "chain_work_precision": chain_work_precision(L=5.0, rtols=(1e-6, 1e-8),
                                                          peer_rtols=(1e-6,)),
             "chain_cost_vs_n": chain_cost_vs_n(sizes=(1_000, 10_000), t_end=5.0,
                                                methods=("LSODA",)),

@@ -97,8 +97,31 @@ class FrontSpeed:
     crossing_times: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
 
 
-def _front_width_cells(beta: float, L: float) -> float:
-    return continuum_width(beta) * L
+def launched_front(
+    beta: float, L: float, *, n_cells: int | None = None, window: tuple[int, int] | None = None
+) -> tuple[NDArray[np.float64], int, int]:
+    """Start state of a front at the free left end of a long chain and its measuring window.
+
+    Returns ``(u0, first, last)``: the first ``max(3, 2 w L)`` cells down, the rest up
+    (``w L`` the front width in cells), and the 1-based window (inclusive), by default several
+    front widths from the launch region and from the far end. ``n_cells`` defaults to
+    ``80 + 16 w L`` so that the window is free of end effects.
+    """
+    width = continuum_width(beta) * L
+    n = int(n_cells) if n_cells is not None else int(math.ceil(80 + 16 * width))
+    launch = max(3, int(math.ceil(2 * width)))
+    if window is None:
+        margin = int(math.ceil(4 * width)) + 5
+        first, last = launch + margin, n - margin
+    else:
+        first, last = int(window[0]), int(window[1])
+    if not (launch < first < last <= n) or last - first < 2:
+        raise ValueError(f"launched_front: window {first}..{last} does not fit {n} cells "
+                         f"with a launch region of {launch} cells; give more n_cells")
+    u_down, _, u_up = roots(beta)
+    u0 = np.full(n, u_up)
+    u0[:launch] = u_down
+    return u0, first, last
 
 
 def discrete_front_speed(
@@ -133,20 +156,8 @@ def discrete_front_speed(
         return FrontSpeed(0.0, True, float("nan"),
                           f"pinned: L^2 = {L * L:.6g} <= L_c^2 = {lc2:.6g} (a stable stationary "
                           "front exists; propagation failure)")
-    width = _front_width_cells(b, L)
-    n = int(n_cells) if n_cells is not None else int(math.ceil(80 + 16 * width))
-    launch = max(3, int(math.ceil(2 * width)))
-    if window is None:
-        margin = int(math.ceil(4 * width)) + 5
-        first, last = launch + margin, n - margin
-    else:
-        first, last = (int(window[0]), int(window[1]))
-    if not (1 <= first < last <= n) or last - first < 2:
-        raise ValueError(f"discrete_front_speed: window {first}..{last} does not fit {n} cells "
-                         f"with a launch region of {launch} cells; give more n_cells")
-    u_down, _, u_up = roots(b)
-    u = np.full(n, u_up)
-    u[:launch] = u_down
+    u, first, last = launched_front(b, L, n_cells=n_cells, window=window)
+    n = u.size
     # Speed guess for the time budget: the continuum value, slowed by the square-root law
     # v ~ 0.4 sqrt(L^2 - L_c^2) near the threshold (the coefficient only sets the budget).
     v_guess = min(L * continuum_speed(b), 0.4 * math.sqrt(L * L - lc2))
