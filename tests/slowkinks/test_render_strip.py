@@ -230,3 +230,54 @@ def test_strip_that_leaves_the_image_is_a_scene_error(tmp_path):
     scene = load_scene(_strip_scene(tmp_path, TINY + "px_per_mm = 9.0\n", cells=4))
     with pytest.raises(SceneError, match=r"strip\.toml: simulate: the strip leaves"):
         prepare(scene)
+
+
+def _ring_centroid(image: np.ndarray, x: float, y: float, r: int) -> np.ndarray:
+    """Intensity-weighted centroid against the median of the window's border: no knowledge of
+    the background, as a tracker would do it."""
+    x0, y0 = int(round(x)), int(round(y))
+    win = image[y0 - r:y0 + r + 1, x0 - r:x0 + r + 1].astype(float)
+    ring = np.concatenate([win[0], win[-1], win[:, 0], win[:, -1]])
+    w = np.clip(np.median(ring) - win, 0.0, None)
+    yy, xx = np.mgrid[y0 - r:y0 + r + 1, x0 - r:x0 + r + 1]
+    return np.array([(w * xx).sum() / w.sum(), (w * yy).sum() / w.sum()])
+
+
+def test_clip_frames_show_the_truth_strain(tmp_path):
+    # rotation, drift and flicker on, noise off: the strain measured on the clip's own frames
+    # (drift moves plate and dots together) follows truth_tracks
+    scene = load_scene(_strip_scene(tmp_path, """
+        rotation_deg = 12.0
+        drift_px = [9.0, -5.5]
+        noise = 0.0
+        fps = 1.0
+        width = 640
+        height = 360
+        """, cells=6))
+    clip = prepare(scene)
+    tr = clip.tracks
+    frames = np.linspace(0, clip.n_frames - 1, 12).astype(int)
+    measured, truth = [], []
+    for k in frames:
+        image = clip.frame(k)
+        rows = tr[tr.frame == k]
+        d = [np.linalg.norm(_ring_centroid(image, r.x2_px, r.y2_px, 10)
+                            - _ring_centroid(image, r.x1_px, r.y1_px, 10))
+             for r in rows.itertuples()]
+        measured.append(d)
+        truth.append(rows.strain.to_numpy())
+    measured = np.array(measured) / np.array(measured)[0] - 1.0
+    truth = np.array(truth)
+    assert np.ptp(truth) > 0.1  # the cells did snap
+    assert np.abs(measured - truth).max() < 1e-3
+
+
+def test_no_snap_below_the_nucleation_threshold(tmp_path):
+    # h_c = 1.70 at an end cell (L = 1, beta = 0.05): below it nothing runs
+    scene = load_scene(_strip_scene(tmp_path, "h = 1.5\nduration_s = 100.0\nfps = 1.0\n",
+                                    cells=6))
+    truth = prepare(scene).truth
+    assert all(e["t_snap_s"] is None or not np.isfinite(e["t_snap_s"])
+               for e in truth["events"])
+    assert truth["kink"]["speed_mm_s"] is None and truth["kink"]["origin_cell"] is None
+    assert any("no cell snapped" in w for w in truth["warnings"])
