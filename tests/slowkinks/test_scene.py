@@ -76,6 +76,16 @@ def test_absolute_video_path_is_kept(tmp_path):
     assert scene.simulate.codec == "mjpg"
 
 
+def assert_one_line_error(path: Path, key: str, words: str) -> None:
+    """load_scene(path) fails with one line: the file, the dotted key, then ``words``."""
+    with pytest.raises(SceneError) as info:
+        load_scene(path)
+    message = str(info.value)
+    assert "\n" not in message
+    assert message.startswith(f"{path}: {key}: "), message
+    assert words in message, message
+
+
 def _swap(text: str, old: str, new: str) -> str:
     assert old in text
     return text.replace(old, new)
@@ -120,13 +130,8 @@ BAD = [
 @pytest.mark.parametrize(("base", "old", "new", "key", "words"), BAD,
                          ids=[f"{b[3]}:{b[4]}" for b in BAD])
 def test_bad_scene_gives_one_line_naming_file_and_key(tmp_path, base, old, new, key, words):
-    path = write(tmp_path, _swap(base, old, new), name="bad_scene.toml")
-    with pytest.raises(SceneError) as info:
-        load_scene(path)
-    message = str(info.value)
-    assert "\n" not in message
-    assert message.startswith(f"{path}: {key}: "), message
-    assert words in message, message
+    assert_one_line_error(write(tmp_path, _swap(base, old, new), name="bad_scene.toml"), key,
+                          words)
 
 
 SIM_BAD = [
@@ -158,13 +163,7 @@ SIM_BAD = [
 @pytest.mark.parametrize(("base", "extra", "key", "words"), SIM_BAD,
                          ids=[f"{b[2]}:{b[3]}" for b in SIM_BAD])
 def test_bad_simulate_key(tmp_path, base, extra, key, words):
-    path = write(tmp_path, base + "\n[simulate]\n" + extra + "\n")
-    with pytest.raises(SceneError) as info:
-        load_scene(path)
-    message = str(info.value)
-    assert "\n" not in message
-    assert message.startswith(f"{path}: {key}: "), message
-    assert words in message, message
+    assert_one_line_error(write(tmp_path, base + "\n[simulate]\n" + extra + "\n"), key, words)
 
 
 def test_unreadable_and_invalid_files(tmp_path):
