@@ -110,8 +110,10 @@ def read_tracks(out: Path, scene: Scene) -> Series:
             f"{path}: {label}s {labels.tolist()} do not match the scene {scene.path} "
             f"({label}s 1..{len(expected)})"
         )
-    wide = tracks.pivot_table(index="frame", columns=label, values=value, dropna=False)
-    wide = wide.reindex(columns=expected)
+    try:
+        wide = tracks.pivot(index="frame", columns=label, values=value).reindex(columns=expected)
+    except ValueError:
+        raise InputError(f"{path}: more than one row for a frame and {label}") from None
     times = tracks.groupby("frame")["t_s"].first().reindex(wide.index)
     t_s = times.to_numpy(float)
     if not np.all(np.isfinite(t_s)):
@@ -121,7 +123,7 @@ def read_tracks(out: Path, scene: Scene) -> Series:
         raise InputError(f"{path}: t_s does not increase at frame {bad}")
     stderr = None
     if err in tracks.columns:
-        stderr = tracks.pivot_table(index="frame", columns=label, values=err, dropna=False)
+        stderr = tracks.pivot(index="frame", columns=label, values=err)
         stderr = stderr.reindex(index=wide.index, columns=expected).to_numpy(float)
     return Series(t_s, wide.index.to_numpy(int), expected, wide.to_numpy(float), stderr)
 
@@ -161,6 +163,8 @@ def track(
     out = Path(out)
     path = _video_of(video, scene)
     frames = open_frames(path, fps=scene.fps, progress=progress)
+    if len(frames) and not np.isfinite(frames.times_s).any():
+        raise InputError(f"{path}: images without a clock; set `fps` in {scene.path}")
     try:
         if scene.kind == "strip":
             tracks = track_strip(

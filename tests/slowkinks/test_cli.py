@@ -194,3 +194,18 @@ def test_bench_outside_a_checkout_is_exit_2(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(bench, "ROOT", tmp_path)
     assert main(["bench", "--only", "fitting", "--out", str(tmp_path / "b")]) == 2
     assert "source checkout" in _one_error_line(capsys)
+
+
+def test_images_without_a_clock_is_exit_2(scene, tmp_path, capsys):
+    import cv2
+    import numpy as np
+
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(folder / f"f{i:03d}.png"), np.full((40, 60), 200, np.uint8))
+    out = tmp_path / "out"
+    assert main(["track", str(folder), "--scene", str(scene), "--out", str(out)]) == 2
+    line = _one_error_line(capsys)
+    assert "frames" in line and "`fps`" in line
+    assert not out.exists()
