@@ -1,0 +1,345 @@
+"""Tracking benchmarks, cell part: ArUco tiles to psi, against truth, the decoder and a peer.
+
+    python -m benchmarks.tracking_cell            # every cell table, markdown on stdout
+    python -m benchmarks.tracking_cell --quick    # smaller clips (a smoke run)
+
+The clips are drawn by the team's renderer (``slowkinks.render.cell``: textured tiles on a
+textured mat with an illumination gradient, supersampled, then blur and sensor noise) and
+compressed with libx264 (imageio-ffmpeg) where a table says so. The tracker was developed on
+the tests' own renderer (tests/tracking/test_aruco_scene.py), so these tables test it on a look
+it was not tuned to. ``tables(quick)`` returns:
+
+- ``cell_throughput``: a 1080p H.264 clip of two pairs (four markers): the plain decode rate
+  (cv2.VideoCapture.read), then ``track_markers`` + ``pair_psi`` on the same file (decode
+  included) and the naive peer, alternated in one run; the ratio to plain decode is the bar
+  (>= 0.67).
+- ``cell_peers``: our psi beside the naive peer (ArUco's SUBPIX corners, full-frame detection,
+  and the first, lower-error IPPE_SQUARE solution of cv2.solvePnP) over views, lenses and
+  marker sizes, plus the corner-noise stress case of a long lens face-on (with the oracle that
+  always picks the right IPPE solution as the floor): RMS and max error, sign errors where
+  |psi| > 2 degrees, coverage of the 95 % interval, frames per second (tracking only).
+- ``cell_knobs``: speed against error over the knobs of ``track_markers`` (corner refinement,
+  region search on or off, downscaling) on the 1080p clip, decode included.
+- ``cell_corners``: corner error of each refinement method against the projected truth over
+  marker sizes and blur: the measurement behind the default (``edges``).
+
+Times are wall-clock on a shared machine: compare ratios within one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+
+if __package__ in (None, ""):  # run as a script: make the checkout importable
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from benchmarks.tracking import to_markdown, write_h264  # noqa: E402
+from slowkinks.render.cell import (  # noqa: E402
+    camera_pose,
+    cell_background,
+    draw_cell_frame,
+    marker_corners_3d,
+    marker_tile,
+    pair_psi_deg,
+    pair_tile_poses,
+    project,
+)
+from tracking.aruco import (  # noqa: E402
+    MarkerDetector,
+    get_dictionary,
+    pair_psi,
+    poses_from_corners,
+    track_markers,
+)
+from tracking.frames import open_frames  # noqa: E402
+from tracking.pose import pose_candidates, psi_deg, square_points  # noqa: E402
+
+DICT = "DICT_4X4_50"
+MM = 12.0
+
+
+def camera(f: float, size: tuple[int, int]) -> np.ndarray:
+    return np.array([[f, 0.0, size[0] / 2], [0.0, f, size[1] / 2], [0.0, 0.0, 1.0]])
+
+
+def cell_clip(psi: np.ndarray, *, size=(1920, 1080), f: float = 2200.0, px: float = 90.0,
+              tilt: float = 30.0, azimuth: float = 20.0, blur: float = 0.8,
+              noise: float = 3.0, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Grey frames (n, h, w) of pairs folding through ``psi`` (n, n_pairs), the true psi and
+    the camera matrix."""
+    psi = np.asarray(psi, dtype=float).reshape(len(psi), -1)
+    k = camera(f, size)
+    tiles = [marker_tile(cv2.aruco.DICT_4X4_50, i, MM) for i in range(2 * psi.shape[1])]
+    rot, t = camera_pose(distance_mm=f * MM / px, tilt_deg=tilt, azimuth_deg=azimuth)
+    background = cell_background(size, seed=seed)
+    frames, truth = [], []
+    for i, p in enumerate(psi):
+        poses = pair_tile_poses(list(p), tiles[0].side_mm, rot, t)
+        frames.append(draw_cell_frame(k, zip(tiles, poses, strict=True), size=size,
+                                      background=background, blur=blur, noise=noise,
+                                      seed=seed * 10_000 + i))
+        truth.append([pair_psi_deg(poses[2 * q], poses[2 * q + 1])
+                      for q in range(psi.shape[1])])
+    return np.array(frames), np.array(truth), k
+
+
+def naive_psi(frames, k: np.ndarray, pairs) -> pd.DataFrame:
+    """The peer: ArUco SUBPIX corners in the full frame and cv2.solvePnP's IPPE_SQUARE pose
+    (its first, lower-error solution) per marker; psi per DESIGN section 4."""
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    detector = cv2.aruco.ArucoDetector(get_dictionary(DICT), params)
+    obj = square_points(MM)
+    rows = []
+    for frame in frames:
+        image = frame.image
+        grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+        corners, ids, _ = detector.detectMarkers(grey)
+        pose = {}
+        for c, i in zip(corners, [] if ids is None else ids.ravel(), strict=False):
+            ok, rvec, tvec = cv2.solvePnP(obj, c.reshape(4, 1, 2).astype(np.float64), k, None,
+                                          flags=cv2.SOLVEPNP_IPPE_SQUARE)
+            if ok:
+                pose[int(i)] = (cv2.Rodrigues(rvec)[0][:, 2], tvec.ravel())
+        for number, (a, b) in enumerate(pairs, start=1):
+            psi = np.nan
+            if a in pose and b in pose:
+                psi = float(psi_deg(pose[a][0], pose[b][0], pose[a][1], pose[b][1]))
+            rows.append((frame.index, number, psi))
+    table = pd.DataFrame(rows, columns=["frame", "pair", "psi_deg"])
+    return table.sort_values(["pair", "frame"], ignore_index=True)
+
+
+def score(table: pd.DataFrame, truth: np.ndarray) -> dict:
+    """psi RMS and max error, sign errors where |psi| > 2 deg, coverage of the 95 % interval."""
+    t = np.asarray(truth).T.ravel()
+    est = table["psi_deg"].to_numpy()
+    err = est - t
+    out = {"psi_rms_deg": float(np.sqrt(np.nanmean(err**2))),
+           "psi_max_deg": float(np.nanmax(np.abs(err))),
+           "sign_errors": int(np.sum((np.abs(t) > 2) & (np.sign(est) != np.sign(t)))),
+           "missing": int(np.sum(~np.isfinite(est)))}
+    if "psi_stderr_deg" in table:
+        z = err / table["psi_stderr_deg"].to_numpy()
+        out["coverage95"] = float(np.nanmean(np.abs(z) < 1.96))
+    return out
+
+
+def ours(source, k: np.ndarray, pairs, **options) -> pd.DataFrame:
+    ids = sorted({m for p in pairs for m in p})
+    poses = track_markers(source, dictionary=DICT, marker_mm=MM, camera_matrix=k, ids=ids,
+                          **options)
+    return pair_psi(poses, pairs)
+
+
+def _plain_decode(path: Path) -> int:
+    cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
+    n = 0
+    while cap.read()[0]:
+        n += 1
+    cap.release()
+    return n
+
+
+def _best_rate(fn, n_frames: int, repeats: int) -> tuple[float, object]:
+    best, out = np.inf, None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return n_frames / best, out
+
+
+PAIRS = [(0, 1), (2, 3)]
+
+
+def snap_psi(n: int) -> np.ndarray:
+    """Pair 1 snaps through zero, pair 2 creeps."""
+    return np.column_stack([24.0 * np.cos(np.linspace(0, np.pi, n)), np.linspace(16, 11, n)])
+
+
+def cell_throughput(path: Path, truth: np.ndarray, k: np.ndarray, *, repeats: int = 2
+                    ) -> pd.DataFrame:
+    n = len(truth)
+    runs = {"plain decode (cv2.VideoCapture.read)": lambda: _plain_decode(path),
+            "open_frames (decode only)": lambda: sum(1 for _ in open_frames(path)),
+            "track_markers + pair_psi (defaults)": lambda: ours(open_frames(path), k, PAIRS),
+            "naive peer (SUBPIX, full frame, first IPPE)":
+                lambda: naive_psi(open_frames(path), k, PAIRS)}
+    rates = {name: [] for name in runs}
+    outputs = {}
+    for _ in range(repeats):  # alternate, so that the load of the machine hits all alike
+        for name, fn in runs.items():
+            rate, out = _best_rate(fn, n, 1)
+            rates[name].append(rate)
+            outputs[name] = out
+    plain = max(rates["plain decode (cv2.VideoCapture.read)"])
+    rows = []
+    for name in runs:
+        row = {"run": name, "fps": max(rates[name]), "ratio_to_decode": max(rates[name]) / plain}
+        if isinstance(outputs[name], pd.DataFrame):
+            row.update(score(outputs[name], truth))
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def cell_knobs(path: Path, truth: np.ndarray, k: np.ndarray, *, quick: bool) -> pd.DataFrame:
+    n = len(truth)
+    grid = [dict(refinement=r, roi=roi) for r in ("edges", "subpix", "contour", "apriltag",
+                                                   "none") for roi in (True, False)]
+    grid += [dict(refinement=r, roi=roi, downscale=2.0) for r in ("edges", "subpix")
+             for roi in (True, False)]
+    if quick:
+        grid = [g for g in grid if g["refinement"] in ("edges", "subpix")]
+    plain, _ = _best_rate(lambda: _plain_decode(path), n, 1)
+    rows = []
+    for options in grid:
+        rate, table = _best_rate(lambda o=options: ours(open_frames(path), k, PAIRS, **o), n, 1)
+        rows.append({"refinement": options["refinement"], "roi": options["roi"],
+                     "downscale": options.get("downscale", 1.0), "fps": rate,
+                     "ratio_to_decode": rate / plain, **score(table, truth)})
+    return pd.DataFrame(rows)
+
+
+def long_lens_corners(seed: int, n: int = 240, noise: float = 0.3, px: float = 100.0):
+    """The stress case: corners of a pair through f = 6000 px, nearly face-on, with Gaussian
+    corner noise, folding from +30 through zero to -30 degrees. Returns the poses table input,
+    the truth and the oracle's psi (each marker's IPPE solution nearest the truth)."""
+    rng = np.random.default_rng(seed)
+    k = camera(6000.0, (1920, 1080))
+    rot0, t0 = camera_pose(distance_mm=6000.0 * MM / px, tilt_deg=3.0, azimuth_deg=30.0,
+                           roll_deg=10.0)
+    psi = 30.0 * np.cos(np.linspace(0.0, np.pi, n))
+    frame, marker, corners, truth, oracle = [], [], [], [], []
+    for i, p in enumerate(psi):
+        poses = pair_tile_poses([p], 2 * MM, rot0, t0)
+        picked = []
+        for m, pose in enumerate(poses):
+            c = project(k, marker_corners_3d(pose, MM)) + rng.normal(0.0, noise, (4, 2))
+            frame.append(i)
+            marker.append(m)
+            corners.append(c)
+            cands = pose_candidates(c, k, MM)
+            picked.append(max(cands, key=lambda s, n_=pose.normal: s.normal @ n_))
+        truth.append(pair_psi_deg(*poses))
+        oracle.append(psi_deg(picked[0].normal, picked[1].normal, picked[0].tvec,
+                              picked[1].tvec))
+    return k, (frame, marker, corners), np.array(truth)[:, None], np.array(oracle)
+
+
+def cell_peers(*, quick: bool) -> pd.DataFrame:
+    n = 24 if quick else 48
+    size = (960, 540)
+    conditions = {
+        "frontal, f 1400, 85 px": dict(f=1400.0, px=85, tilt=0.0),
+        "40 deg, f 1400, 80 px": dict(f=1400.0, px=80, tilt=40.0, azimuth=30.0, blur=1.0),
+        "20 deg, f 900, 50 px": dict(f=900.0, px=50, tilt=20.0, azimuth=-40.0),
+        "face-on, f 6000, 90 px": dict(f=6000.0, px=90, tilt=0.0),
+        "face-on, f 6000, 90 px, H.264 crf 28": dict(f=6000.0, px=90, tilt=0.0, crf=28),
+    }
+    rows = []
+    psi = 24.0 * np.cos(np.linspace(0, np.pi, n))
+    with tempfile.TemporaryDirectory() as tmp:
+        for seed, (name, kw) in enumerate(conditions.items()):
+            kw = dict(kw)
+            crf = kw.pop("crf", None)
+            frames, truth, k = cell_clip(psi, size=size, seed=seed + 1, **kw)
+            if crf is not None:
+                path = write_h264(frames, Path(tmp) / f"peer{seed}.mp4", crf=crf)
+                frames = np.array([f.image for f in open_frames(path)])
+            for method, run in (("ours", lambda fr=frames, k_=k: ours(
+                    open_frames(fr), k_, [(0, 1)])),
+                                ("naive first IPPE", lambda fr=frames, k_=k: naive_psi(
+                                    open_frames(fr), k_, [(0, 1)]))):
+                rate, table = _best_rate(run, n, 1)
+                rows.append({"condition": name, "method": method, **score(table, truth),
+                             "fps": rate})
+    for seed in range(1 if quick else 3):
+        k, (frame, marker, corners), truth, oracle = long_lens_corners(seed)
+        name = f"corners: face-on, f 6000, 100 px, 0.3 px noise, seed {seed}"
+        t0 = time.perf_counter()
+        table = pair_psi(poses_from_corners(frame, marker, corners, marker_mm=MM,
+                                            camera_matrix=k), [(0, 1)])
+        rate = len(truth) / (time.perf_counter() - t0)
+        rows.append({"condition": name, "method": "ours", **score(table, truth), "fps": rate})
+        first = [pose_candidates(c, k, MM)[0] for c in corners]
+        naive = [psi_deg(first[2 * i].normal, first[2 * i + 1].normal, first[2 * i].tvec,
+                         first[2 * i + 1].tvec) for i in range(len(truth))]
+        rows.append({"condition": name, "method": "naive first IPPE",
+                     **score(pd.DataFrame({"psi_deg": naive}), truth), "fps": np.nan})
+        rows.append({"condition": name, "method": "oracle IPPE choice (floor)",
+                     **score(pd.DataFrame({"psi_deg": oracle}), truth), "fps": np.nan})
+    return pd.DataFrame(rows)
+
+
+def cell_corners(*, quick: bool) -> pd.DataFrame:
+    size = (640, 480)
+    k = camera(1400.0, size)
+    rng = np.random.default_rng(5)
+    tiles = [marker_tile(cv2.aruco.DICT_4X4_50, i, MM) for i in range(2)]
+    rows = []
+    n_views = 3 if quick else 8
+    for px in (40.0, 80.0, 150.0):
+        for blur in (0.0, 1.0, 1.5):
+            err = {m: [] for m in ("edges", "subpix", "contour", "apriltag", "none")}
+            took = dict.fromkeys(err, 0.0)
+            for v in range(n_views):
+                rot, t = camera_pose(distance_mm=1400.0 * MM / px, tilt_deg=rng.uniform(0, 45),
+                                     azimuth_deg=rng.uniform(-90, 90),
+                                     roll_deg=rng.uniform(-30, 30))
+                poses = pair_tile_poses([rng.uniform(-30, 30)], tiles[0].side_mm, rot, t)
+                image = draw_cell_frame(k, zip(tiles, poses, strict=True), size=size,
+                                        blur=blur, noise=3.0, seed=v)
+                truth = [project(k, marker_corners_3d(p, MM)) for p in poses]
+                for method in err:
+                    detector = MarkerDetector(DICT, [0, 1], refinement=method, camera_matrix=k,
+                                              roi=False)
+                    t0 = time.perf_counter()
+                    found = detector.find(image, 0)
+                    took[method] += time.perf_counter() - t0
+                    for m, c in zip(found.ids, found.corners, strict=True):
+                        err[method].append(c - truth[m])
+            for method, e in err.items():
+                e = np.array(e)
+                rows.append({"marker_px": px, "blur_px": blur, "method": method,
+                             "found": len(e), "corner_rms_px": float(np.sqrt(np.mean(e**2))),
+                             "mean_shift_px": float(np.linalg.norm(e.mean(axis=(0, 1)))),
+                             "ms_per_frame": 1000 * took[method] / n_views})
+    return pd.DataFrame(rows)
+
+
+def tables(quick: bool = False) -> dict[str, pd.DataFrame]:
+    """Every cell table by name."""
+    n = 60 if quick else 150
+    with tempfile.TemporaryDirectory() as tmp:
+        frames, truth, k = cell_clip(snap_psi(n), seed=0)
+        path = write_h264(frames, Path(tmp) / "cell1080.mp4", crf=18)
+        del frames
+        out = {"cell_throughput": cell_throughput(path, truth, k, repeats=2 if quick else 3),
+               "cell_knobs": cell_knobs(path, truth, k, quick=quick)}
+    out["cell_peers"] = cell_peers(quick=quick)
+    out["cell_corners"] = cell_corners(quick=quick)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="benchmarks.tracking_cell",
+                                     description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="smaller clips (a smoke run)")
+    args = parser.parse_args(argv)
+    command = "python -m benchmarks.tracking_cell" + (" --quick" if args.quick else "")
+    print(to_markdown(tables(quick=args.quick), command))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
