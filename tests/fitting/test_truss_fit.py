@@ -98,6 +98,19 @@ def test_A_fixed_from_a_calibration_and_a_strain_series_of_negative_gain():
     assert fit.params["tau_s"].value == pytest.approx(6.0, rel=0.05)
 
 
+def test_a_too_small_given_sigma_scales_the_stderr_up():
+    y, sigma = _series(6)
+    honest = fit_truss(T_S, y, sigma=sigma)
+    small = fit_truss(T_S, y, sigma=0.4 * sigma)
+    assert small.chi2_red == pytest.approx(honest.chi2_red / 0.16, rel=1e-3)
+    assert any("stderr scaled up" in w for w in small.warnings)
+    assert not any("stderr scaled up" in w for w in honest.warnings)
+    for name in ("beta", "tau_s", "log10_delta"):
+        # sigma 0.4x gives a covariance 0.16x, scaled back by chi2_red / 0.16
+        assert small.params[name].stderr == pytest.approx(
+            honest.params[name].stderr * math.sqrt(honest.chi2_red), rel=0.02)
+
+
 def test_joint_fit_shares_beta_and_tau():
     beta, tau = TRUTH["beta"], TRUTH["tau_s"]
     configs = [(-3.0, 12.0, 7.5), (-2.0, -5.0, -4.0), (-4.5, 0.0, 3.0)]
