@@ -128,6 +128,11 @@ def prepare_strip(scene: Scene, seed: int) -> Clip:
     dots = np.stack([layout.dot_centres(model_strain[k], drift[k]) for k in range(n_frames)])
     _check_inside(scene, dots, size, sim.dot_px)
     d = np.linalg.norm(dots[:, :, 1] - dots[:, :, 0], axis=-1)  # (n_frames, n_cells)
+    closest = min(float(d.min()), layout.pitch_mm * layout.px_per_mm)
+    if closest - sim.dot_px < 2.0:
+        raise SceneError(f"{scene.path}: simulate.dot_px: dots of {sim.dot_px:g} px would touch "
+                         f"(centres {closest:.1f} px apart at the closest); use smaller dots or a "
+                         "larger px_per_mm")
     strain = d / d[strip.reference_frame] - 1.0
 
     if strip.reference_frame > 0:  # strain from a later frame: each cell has its own level

@@ -281,3 +281,10 @@ def test_no_snap_below_the_nucleation_threshold(tmp_path):
                for e in truth["events"])
     assert truth["kink"]["speed_mm_s"] is None and truth["kink"]["origin_cell"] is None
     assert any("no cell snapped" in w for w in truth["warnings"])
+
+
+def test_dots_that_would_touch_are_a_scene_error(tmp_path):
+    scene = load_scene(_strip_scene(tmp_path, TINY.replace("dot_px = 8.0", "dot_px = 34.0"),
+                                    cells=4))
+    with pytest.raises(SceneError, match=r"strip\.toml: simulate\.dot_px: dots of 34 px"):
+        prepare(scene)
