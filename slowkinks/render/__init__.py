@@ -19,6 +19,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from slowkinks.errors import InputError
 from slowkinks.io import atomic_path
 from slowkinks.render.clips import Clip, prepare
 from slowkinks.render.truth import write_truth
@@ -67,6 +68,8 @@ def render(scene: Scene, out_dir: str | os.PathLike, *, seed: int | None = None,
     if codec not in CODECS:
         raise SceneError(f"{scene.path}: simulate.codec: must be one of "
                          f"{', '.join(CODECS)}, got {codec!r}")
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or seed < 0):
+        raise InputError(f"render: the seed must be an integer >= 0, got {seed!r}")
     clip = prepare(scene, seed)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

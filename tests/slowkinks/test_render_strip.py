@@ -12,6 +12,7 @@ import pandas as pd
 import pytest
 
 from models.fronts import discrete_front_speed
+from slowkinks.errors import InputError
 from slowkinks.render import prepare, render
 from slowkinks.render import strip as S
 from slowkinks.scene import SceneError, load_scene
@@ -288,3 +289,10 @@ def test_dots_that_would_touch_are_a_scene_error(tmp_path):
                                     cells=4))
     with pytest.raises(SceneError, match=r"strip\.toml: simulate\.dot_px: dots of 34 px"):
         prepare(scene)
+
+
+def test_negative_seed_is_an_input_error(tmp_path):
+    scene = load_scene(_strip_scene(tmp_path, TINY, cells=4))
+    with pytest.raises(InputError, match="seed must be an integer >= 0, got -1"):
+        render(scene, tmp_path / "out", seed=-1, progress=False)
+    assert not (tmp_path / "out").exists()
