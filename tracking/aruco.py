@@ -539,8 +539,15 @@ def _poses_table(records, frame_times: dict[int, float], ids: list[int]) -> pd.D
     # noise from the lower-error solutions, choose, then again from the chosen ones
     for _ in range(2):
         sigma2 = _noise_variance(frame, sol[r, choice, 6])
-        chi2 = np.where(iid[:, None], sol[:, :, 6] / sigma2[:, None], sol[:, :, 7])
-        scale = np.where(iid, sigma2, 1.0)[:, None, None, None]
+        # a measured corner covariance misses errors correlated along an edge (compression):
+        # the residuals' variance factor, where it exceeds 1, scales it up
+        factor = np.ones(n_rec)
+        if np.any(~iid):
+            factor[~iid] = np.maximum(
+                _noise_variance(frame[~iid], sol[~iid, choice[~iid], 7]), 1.0)
+        chi2 = np.where(iid[:, None], sol[:, :, 6] / sigma2[:, None],
+                        sol[:, :, 7] / factor[:, None])
+        scale = np.where(iid, sigma2, factor)[:, None, None, None]
         ncov = cov * scale
         for m in np.unique(marker):
             rows = np.flatnonzero(marker == m)
