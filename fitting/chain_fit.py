@@ -38,6 +38,7 @@ _PARAM_NAMES = ("beta", "L", "tau_s", "h", "g")
 # fitted: the jump g (u_down - u_up) instead of g, which the data pin down on their own (g alone
 # is correlated with beta beyond 0.999)
 _FIT_NAMES = ("beta", "L", "tau_s", "h", "jump")
+_CACHE_SIZE = 8  # dense solutions kept: one Jacobian's worth, so tau and jump reuse them
 _COARSE = (1e-6, 1e-8)  # ODE tolerances for starting values only; the fit itself uses rtol <= 1e-8
 
 
@@ -123,6 +124,7 @@ class _Data:
     used: np.ndarray         # bool, the interior cells of the steady speed (DESIGN section 4)
     speed: float | None      # measured kink speed in cells/s
     width: float | None      # measured 20-80 % width of a snap in cells
+    solutions: dict = field(default_factory=dict)  # (beta, L, h, rtol, atol) -> dense solution
 
 
 def fit_chain(
@@ -139,7 +141,7 @@ def fit_chain(
     n_refine: int = 2,
     n_fits: int = 1,
     method: str = "leastsq",
-    max_nfev: int = 400,
+    max_nfev: int = 1000,
     progress: bool = False,
 ) -> ChainFitResult:
     """Fit the kymograph ``strain`` (n_t, n_cells; NaN = masked) to the discrete chain.
@@ -166,6 +168,8 @@ def fit_chain(
         raise ValueError("t_s must be strictly increasing")
     if stride < 1:
         raise ValueError(f"stride must be >= 1, got {stride}")
+    if method not in ("leastsq", "least_squares"):
+        raise ValueError(f"method must be 'leastsq' or 'least_squares', got {method!r}")
     rtol = min(rtol, 1e-8)
     warnings: list[str] = []
     data = _prepare(t_s, y, sigma, touched_cell, stride, warnings)
@@ -191,10 +195,11 @@ def fit_chain(
         warnings.append("no starting values found: a chain with the measured kink speed and "
                         "snap width does not propagate at any beta of the grid")
         return result
-    refined = sorted(starts, key=lambda s: _chi2(data, s))
-    if n_refine > 0:
-        refined = sorted((_prefit(data, s) for s in refined[:n_refine]),
-                         key=lambda s: _chi2(data, s))
+    # the refinement usually helps but can land worse (in the kymograph's chi-square) than its
+    # start, so both compete
+    ranked = sorted(starts, key=lambda s: _chi2(data, s))
+    candidates = ranked[:max(n_refine, 1)] + [_refine_start(data, s) for s in ranked[:n_refine]]
+    refined = sorted(candidates, key=lambda s: _chi2(data, s))
     best = None
     for start in refined[:n_fits]:
         fit = _fit(data, start, rtol, atol, method, max_nfev)
@@ -355,9 +360,17 @@ def _start_values(data: _Data, beta: float) -> dict | None:
     if speed is None:
         return None
     tau = speed / data.speed
-    # bias: the touched cell's half-jump time against the measured onset, solved in
-    # x = log(h - h_c) by a safeguarded secant on log(time) (the delay is a power of h - h_c
-    # near the threshold and about 1/h far above it)
+    h = _bias_for_onset(data, beta, L, tau)
+    if h is None:
+        return None
+    return {"beta": beta, "L": L, "tau_s": tau, "h": h, "jump": data.jump}
+
+
+def _bias_for_onset(data: _Data, beta: float, L: float, tau: float) -> float | None:
+    """h such that the touched cell's half-jump time matches the measured onset, solved in
+    x = log(h - h_c) by a safeguarded secant on log(time): the delay is a power of h - h_c near
+    the threshold and about 1/h far above it."""
+    n = data.y.shape[1]
     t_on = data.cross[1, data.touched] / tau
     h_c = nucleation_threshold(beta, L, n_cells=n, touched=data.touched + 1, tol=1e-4)
 
@@ -381,34 +394,28 @@ def _start_values(data: _Data, beta: float) -> dict | None:
         x_prev, fx_prev = x, fx
         x = x - float(np.clip(fx / slope, -3.0, 3.0))
         fx = mismatch(x)
-    return {"beta": beta, "L": L, "tau_s": tau, "h": h_c + math.exp(x), "jump": data.jump}
+    return h_c + math.exp(x)
 
 
-def _prefit(data: _Data, start: dict) -> dict:
-    """Refine L, tau and h at fixed beta and g on the level-crossing times (a smooth problem)."""
+def _refine_start(data: _Data, start: dict) -> dict:
+    """One more round at the start's own bias: the snap width and speed of a 12-cell chain
+    still depend on h (the kink has little room to settle), which the first round, run with a
+    strong bias, leaves out; so L is corrected by the width ratio, then tau and h again."""
     n = data.y.shape[1]
-    t_end = data.t[-1]
-    dt = t_end / max(len(data.t) - 1, 1)
-    meas = data.cross
-    seen = np.isfinite(meas)
-
-    def resid(p):
-        v = p.valuesdict()
-        horizon = 1.3 * t_end / v["tau_s"]
-        cross = _model_crossings(start["beta"], v["L"], v["h"], n, data.touched, horizon)
-        if cross is None:
-            return np.full(seen.size, 1e3)
-        model = np.where(np.isfinite(cross), cross * v["tau_s"], 1.3 * t_end)
-        # a cell that never snapped in the data must not snap in the model within the record
-        r = np.where(seen, model - meas, np.maximum(t_end - model, 0.0))
-        return (r / dt).ravel()
-
-    p = lmfit.Parameters()
-    p.add("L", value=start["L"], min=1e-2)
-    p.add("tau_s", value=start["tau_s"], min=1e-6)
-    p.add("h", value=start["h"], min=0.0)
-    fit = lmfit.minimize(resid, p, method="leastsq", epsfcn=1e-6, max_nfev=60)
-    return dict(start, **{k: float(fit.params[k].value) for k in ("L", "tau_s", "h")})
+    beta, L = start["beta"], start["L"]
+    horizon = 1.3 * data.t[-1] / start["tau_s"]
+    cross = _model_crossings(beta, L, start["h"], n, data.touched, horizon)
+    speed, width, _ = (None, None, None) if cross is None else _kink_speed_width(cross, n)
+    if speed is None or width is None:
+        return start
+    L *= float(np.clip(data.width / width, 0.7, 1.4))
+    cross = _model_crossings(beta, L, start["h"], n, data.touched, horizon)
+    speed = None if cross is None else _kink_speed_width(cross, n)[0]
+    if speed is None:
+        return start
+    tau = speed / data.speed
+    h = _bias_for_onset(data, beta, L, tau)
+    return start if h is None else dict(start, L=L, tau_s=tau, h=h)
 
 
 def chain_strain(t_s: np.ndarray, *, beta: float, L: float, tau_s: float, h: float, g: float,
@@ -422,18 +429,41 @@ def chain_strain(t_s: np.ndarray, *, beta: float, L: float, tau_s: float, h: flo
 
 
 def _g(v: dict) -> float:
+    """The gain g from the fitted jump."""
     u_down, _, u_up = roots(v["beta"])
     return v["jump"] / (u_down - u_up)
+
+
+def _dense_u(data: _Data, beta, L, h, t_bar, rtol, atol) -> np.ndarray | None:
+    """U at ``t_bar`` from a cached dense solution: the Jacobian's tau and jump columns and the
+    other starts at the same (beta, L, h) resample it instead of integrating again."""
+    key = (beta, L, h, rtol, atol)
+    dense = data.solutions.get(key)
+    if dense is None or dense.t_end < t_bar[-1]:
+        n = data.y.shape[1]
+        try:
+            sol = simulate_chain(beta, L, n, [0.0, 1.2 * float(t_bar[-1])], h=h,
+                                 touched=(data.touched + 1,), rtol=rtol, atol=atol,
+                                 dense_output=True)
+        except (ValueError, ArithmeticError):
+            return None
+        if not sol.success:
+            return None
+        dense = sol.dense
+        if len(data.solutions) >= _CACHE_SIZE:
+            data.solutions.pop(next(iter(data.solutions)))
+        data.solutions[key] = dense
+    u = dense(t_bar)
+    return u if np.all(np.isfinite(u)) else None
 
 
 def _residual(params, data: _Data, rtol, atol):
     v = params.valuesdict()
     y = data.y[data.idx]
-    model = chain_strain(data.t[data.idx], beta=v["beta"], L=v["L"], tau_s=v["tau_s"], h=v["h"],
-                         g=_g(v), n_cells=y.shape[1], touched_cell=data.touched + 1, rtol=rtol,
-                         atol=atol)
-    if model is None:  # solver failure: a large but finite residual steers the fit away
-        model = np.zeros_like(y)
+    u = _dense_u(data, v["beta"], v["L"], v["h"], data.t[data.idx] / v["tau_s"], rtol, atol)
+    if u is None:  # solver failure: a large but finite residual steers the fit away
+        return (-y / data.sigma)[data.mask]
+    model = _g(v) * (u - roots(v["beta"])[2])
     return ((model - y) / data.sigma)[data.mask]
 
 
@@ -456,14 +486,13 @@ def _params(start: dict, data: _Data) -> lmfit.Parameters:
 
 
 def _fit(data: _Data, start: dict, rtol, atol, method, max_nfev):
-    mini = lmfit.Minimizer(_residual, _params(start, data), fcn_args=(data, rtol, atol))
+    mini = lmfit.Minimizer(_residual, _params(start, data),
+                           fcn_args=(data, rtol, atol))
     # finite-difference steps well above the ODE's own error (rtol), else the Jacobian is noise
     if method == "leastsq":
-        return mini.minimize(method="leastsq", epsfcn=1e-7, max_nfev=max_nfev)
-    if method == "least_squares":
-        return mini.minimize(method="least_squares", diff_step=3e-4, x_scale="jac",
-                             max_nfev=max_nfev)
-    raise ValueError(f"method must be 'leastsq' or 'least_squares', got {method!r}")
+        return mini.minimize(method="leastsq", epsfcn=1e-9, max_nfev=max_nfev)
+    return mini.minimize(method="least_squares", diff_step=3e-4, x_scale="jac",
+                         max_nfev=max_nfev)
 
 
 def _acceptable(fit, sigma_estimated: bool) -> bool:

@@ -1,0 +1,176 @@
+"""Chain fit of strip kymographs: exact chain solutions plus noise (issue 5, DESIGN 2, 4, 5).
+
+The full sweeps (20 noise seeds, 50 random truths) are in benchmarks/fitting.py with their
+figures in benchmarks/RESULTS.md; here a smaller sweep of the same kind, which fails if the
+stderr are not honest or the default starts do not converge.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fitting.chain_fit import chain_strain, fit_chain
+from fitting.kink import fit_kink
+from models.chain import simulate_chain
+from models.truss import roots
+
+_BENCH = Path(__file__).resolve().parents[2] / "benchmarks" / "fitting.py"
+_spec = importlib.util.spec_from_file_location("_bench_fitting", _BENCH)
+bench = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(bench)
+
+SIGMA = bench.SIGMA
+PITCH_MM = 13.0
+NAMES = ("beta", "L", "tau_s")
+
+
+def _truth(**over) -> dict:
+    truth = dict(bench.bar_truth(), **over)
+    u_down, _, u_up = roots(truth["beta"])
+    truth["g"] = bench.JUMP / (u_down - u_up)
+    return truth
+
+
+def _truth_speed_mm_s(truth: dict, n_cells: int = 12) -> float:
+    """The true chain's steady speed: fitting.kink on its exact half-jump crossing times."""
+    u_down, _, u_up = roots(truth["beta"])
+    sol = simulate_chain(truth["beta"], truth["L"], n_cells, [0.0, 200.0], h=truth["h"],
+                         touched=(truth["touched_cell"],), level=0.5 * (u_up + u_down))
+    x = np.arange(n_cells) * PITCH_MM
+    return fit_kink(x, sol.crossing_times * truth["tau_s"], n_cells=n_cells).speed_mm_s
+
+
+@pytest.fixture(scope="module")
+def bar_fits():
+    truth = _truth()
+    fits = []
+    for seed in range(5):
+        t, y = bench.synthetic_strip(truth, seed=seed)
+        fits.append(fit_chain(t, y, sigma=SIGMA, touched_cell=1, pitch_mm=PITCH_MM))
+    return truth, fits
+
+
+def test_bar_case_within_5_percent(bar_fits):
+    truth, fits = bar_fits
+    for fit in fits:
+        assert fit.success and fit.fitted
+        v = fit.values()
+        assert set(v) == {"beta", "L", "tau_s", "h", "g"}
+        for name in NAMES:
+            assert abs(v[name]["value"] / truth[name] - 1) < 0.05, (name, v[name])
+        assert fit.touched_cell == 1
+        assert fit.model_strain.shape == (1500, 12)
+
+
+def test_bar_case_stderr_honest(bar_fits):
+    # 2-stderr coverage per parameter over the seeds (the 20-seed sweep is in the benchmark):
+    # at most one seed of five outside; stderr three times too small fails this
+    truth, fits = bar_fits
+    for name in (*NAMES, "h", "g"):
+        z = [abs(f.values()[name]["value"] - truth[name]) / f.values()[name]["stderr"]
+             for f in fits]
+        assert sum(zi <= 2.0 for zi in z) >= 4, (name, z)
+        # and not absurdly loose either: the errors are not all far inside 2 stderr
+        assert max(z) > 0.3, (name, z)
+
+
+def test_bar_case_kink_speed_and_model_choice(bar_fits):
+    truth, fits = bar_fits
+    speed = _truth_speed_mm_s(truth)
+    for fit in fits:
+        assert abs(fit.kink_speed_mm_s / speed - 1) < 0.01
+        assert abs(fit.measured_kink_speed_mm_s / speed - 1) < 0.01
+        assert fit.kink_speed_stderr_mm_s is not None and fit.kink_speed_stderr_mm_s > 0
+        assert fit.preferred == "chain" and fit.bic < fit.line_bic - 100
+        assert abs(fit.redchi - 1) < 0.05
+    report = fits[0].report()
+    for word in ("beta", "tau_s", "kink speed", "preferred", "chain"):
+        assert word in report
+
+
+@pytest.mark.parametrize("index", [5, 7])
+def test_random_truths_converge(index):
+    # two of the benchmark's 50 random truths (seed 1234) that sit close to the nucleation
+    # threshold at high beta, the hardest corner for the default starts
+    rng = np.random.default_rng(1234)
+    for _ in range(index + 1):
+        truth = bench.random_chain_truth(rng)
+    t, y = bench.synthetic_strip(truth, seed=1000 + index)
+    fit = fit_chain(t, y, sigma=SIGMA, touched_cell=truth["touched_cell"])
+    params = {k: truth[k] for k in ("beta", "L", "tau_s", "h", "g")}
+    model = chain_strain(t, **params, n_cells=12, touched_cell=truth["touched_cell"])
+    chi2_truth = float(np.sum(((model - y) / SIGMA) ** 2))
+    assert fit.redchi * (fit.n_points - 5) <= chi2_truth + 5.0
+    for name in NAMES:
+        assert abs(fit.values()[name]["value"] / truth[name] - 1) < 0.05
+
+
+def test_beta_near_both_ends():
+    for beta, h, tau in ((0.011, 7.5, 2.5), (0.145, 0.2, 3.0)):
+        truth = _truth(beta=beta, h=h, tau_s=tau)
+        t, y = bench.synthetic_strip(truth, seed=3, n_cells=8, n_frames=900)
+        fit = fit_chain(t, y, sigma=SIGMA, touched_cell=1)
+        assert fit.fitted
+        v = fit.values()
+        for name in NAMES:
+            assert abs(v[name]["value"] / truth[name] - 1) < 0.05, (beta, name, v[name])
+            assert v[name]["stderr"] is not None
+
+
+def test_gaps_unsnapped_cells_and_estimated_sigma():
+    truth = _truth()
+    t, y = bench.synthetic_strip(truth, seed=11)
+    rng = np.random.default_rng(5)
+    y[rng.random(y.shape) < 0.1] = np.nan
+    y[300:500, 4] = np.nan
+    y[:, 8] = np.nan  # a cell never tracked
+    t, y = t[:1250], y[:1250]  # the record ends before the last cell snaps
+    fit = fit_chain(t, y, touched_cell=1, pitch_mm=PITCH_MM)
+    assert abs(fit.sigma / SIGMA - 1) < 0.1
+    assert any("estimated" in w for w in fit.warnings)
+    v = fit.values()
+    for name in NAMES:
+        assert abs(v[name]["value"] / truth[name] - 1) < 0.05, (name, v[name])
+    assert np.isfinite(fit.model_strain).all()  # the model covers masked samples too
+    assert fit.n_points == int(np.isfinite(y).sum())
+
+
+def test_pinned_strip_and_noise_only_give_warnings_not_numbers():
+    pinned = _truth(L=math.sqrt(0.08), h=6.0)  # below the pinning threshold L_c^2 = 0.127
+    t, y = bench.synthetic_strip(pinned, seed=0)
+    fit = fit_chain(t, y, sigma=SIGMA, touched_cell=1)
+    assert not fit.fitted and fit.values() == {} and fit.kink_speed_mm_s is None
+    assert any("pinned" in w for w in fit.warnings)
+    noise = SIGMA * np.random.default_rng(1).standard_normal((1500, 12))
+    fit = fit_chain(t, noise)
+    assert not fit.fitted and fit.values() == {}
+    assert any("no cell snapped" in w for w in fit.warnings)
+    assert "not fitted" in fit.report() or "warnings" in fit.report()
+
+
+def test_constant_speed_line_wins_on_line_data():
+    # a kymograph made of identical logistic steps at constant speed: the line explains it, the
+    # chain (creep, free-end speed-up, asymmetric snaps) cannot, and BIC must say so
+    t = np.arange(900) / 10.0
+    cells = np.arange(8)
+    y = 0.12 / (1 + np.exp(-(t[:, None] - 10.0 - cells[None, :] * 8.0) / 2.0))
+    y = y + SIGMA * np.random.default_rng(2).standard_normal(y.shape)
+    fit = fit_chain(t, y, sigma=SIGMA, touched_cell=1)
+    assert fit.preferred == "line"
+    assert fit.line_bic < fit.bic
+    assert any("line" in w for w in fit.warnings)
+
+
+def test_bad_input_raises_clearly():
+    t = np.arange(10.0)
+    with pytest.raises(ValueError, match="strain must be"):
+        fit_chain(t, np.zeros((9, 3)))
+    with pytest.raises(ValueError, match="touched_cell"):
+        fit_chain(t, np.zeros((10, 3)), touched_cell=7)
+    with pytest.raises(ValueError, match="increasing"):
+        fit_chain(t[::-1], np.zeros((10, 3)))
