@@ -137,9 +137,11 @@ def _local_crossing(
 
 
 def _oriented_snap(
-    t: np.ndarray, z: np.ndarray, sigma: float, orientation: int, offset: int
+    t: np.ndarray, z: np.ndarray, sigma: float, orientation: int, offset: int,
+    offset_sigma: float = 0.0,
 ) -> SnapEvent:
-    """Snap of the series z (rising through 0) with samples t; indices shifted by `offset`."""
+    """Snap of the series z (rising through 0) with samples t; indices shifted by `offset`;
+    `offset_sigma` is the uncertainty of the series' zero, common to all samples."""
     z_s = nan_moving_mean(z, _SMOOTH_WIDTH)
     sigma_s = sigma / math.sqrt(_SMOOTH_WIDTH)
     hysteresis = _HYSTERESIS_SIGMAS * sigma_s
@@ -182,6 +184,9 @@ def _oriented_snap(
             sign=orientation,
         )
     t_snap, stderr, slope, degree = local
+    if offset_sigma > 0.0:
+        # an error common to the whole series shifts the crossing by offset / slope
+        stderr = math.hypot(stderr, offset_sigma / abs(slope))
     if keep.size < _MIN_SAMPLES:
         # A snap within a frame or two: the curve between the frames is not seen, so the
         # crossing is known only to within the frame interval (uniform: dt / sqrt(12)).
@@ -210,6 +215,7 @@ def detect_snap(
     level: float | None = None,
     reference_index: int = 0,
     sigma: float | None = None,
+    offset_sigma: float = 0.0,
 ) -> SnapEvent:
     """Snap time of one series.
 
@@ -220,6 +226,10 @@ def detect_snap(
       `threshold` when both are given. The crossing's direction is read from the series' start.
     reference_index: samples before it are ignored (the strain's reference frame).
     sigma: the series' noise level; estimated from second differences when omitted.
+    offset_sigma: uncertainty of the series' zero common to all samples, added to the stderr
+      as offset_sigma / |slope|. A strain measured against a single reference frame carries
+      that frame's noise in every sample (about the per-frame strain noise): pass it here to
+      have t_snap_stderr_s cover the crossing of the true strain (default 0: an exact zero).
     Never raises on data: a series that never snaps (or has too few samples) gives
     `snapped=False` with the reason in `.message`.
     """
@@ -258,12 +268,12 @@ def detect_snap(
             orientation = 1 if np.median(tail) > 0 else -1
         else:
             return _not_snapped(f"never leaves the level {level:g} beyond the noise")
-        return _oriented_snap(tt, orientation * z, noise, orientation, start)
+        return _oriented_snap(tt, orientation * z, noise, orientation, start, offset_sigma)
 
     thr = float(threshold)
     if not thr > 0:
         raise ValueError(f"threshold must be positive, got {threshold}")
-    found = [_oriented_snap(tt, s * yy - thr, noise, s, start) for s in (1, -1)]
+    found = [_oriented_snap(tt, s * yy - thr, noise, s, start, offset_sigma) for s in (1, -1)]
     snapped = [ev for ev in found if ev.snapped]
     if not snapped:
         past = [ev.message for ev in found if ev.message.startswith("already")]
@@ -282,14 +292,17 @@ def detect_snaps(
     level: float | None = None,
     reference_index: int = 0,
     sigma: float | np.ndarray | None = None,
+    offset_sigma: float | np.ndarray = 0.0,
 ) -> list[SnapEvent]:
-    """`detect_snap` for each column of Y (n_t, n_series); sigma scalar or one per column."""
+    """`detect_snap` for each column of Y (n_t, n_series); sigma and offset_sigma scalar or
+    one per column."""
     Y = np.asarray(Y, dtype=float)
     if Y.ndim != 2:
         raise ValueError(f"Y must be (n_t, n_series), got shape {Y.shape}")
     sigmas = np.broadcast_to(
         np.asarray(np.nan if sigma is None else sigma, dtype=float), (Y.shape[1],)
     )
+    offsets = np.broadcast_to(np.asarray(offset_sigma, dtype=float), (Y.shape[1],))
     return [
         detect_snap(
             t,
@@ -298,6 +311,7 @@ def detect_snaps(
             level=level,
             reference_index=reference_index,
             sigma=None if not np.isfinite(sigmas[j]) else float(sigmas[j]),
+            offset_sigma=float(offsets[j]) if np.isfinite(offsets[j]) else 0.0,
         )
         for j in range(Y.shape[1])
     ]

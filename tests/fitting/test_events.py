@@ -63,6 +63,22 @@ def test_stderr_covers_the_truth_at_its_stated_level(noisy_events):
     assert 0.8 < np.std(pull) < 1.2
 
 
+def test_offset_sigma_covers_the_noise_of_a_single_reference_frame(strip):
+    # A tracker's strain d / d_ref - 1 with d_ref from one frame carries that frame's noise in
+    # every sample: an offset of about the per-frame noise, i.e. noise / slope in time.
+    t_s, strain, truth = strip
+    pulls, pulls_without = [], []
+    for seed in range(10):
+        e = np.random.default_rng(100 + seed).normal(0.0, NOISE, strain.shape)
+        y = (1.0 + strain) * (1.0 + e) / (1.0 + e[0]) - 1.0
+        for off, out in ((NOISE, pulls), (0.0, pulls_without)):
+            found = detect_snaps(t_s, y, threshold=THRESHOLD, offset_sigma=off)
+            out.append([(f.t_snap - tr) / f.stderr for f, tr in zip(found, truth, strict=True)])
+    pulls, pulls_without = np.abs(pulls), np.abs(pulls_without)
+    assert np.mean(pulls < 2.0) >= 0.9 and 0.55 <= np.mean(pulls < 1.0) <= 0.8
+    assert np.mean(pulls_without < 2.0) < 0.5  # the white-noise stderr alone is far too small
+
+
 def test_noise_free_crossing_is_exact(strip):
     t_s, strain, truth = strip
     found = detect_snaps(t_s, strain, threshold=THRESHOLD, sigma=NOISE)
