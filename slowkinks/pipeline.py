@@ -165,6 +165,7 @@ def track(
     frames = open_frames(path, fps=scene.fps, progress=progress)
     if len(frames) and not np.isfinite(frames.times_s).any():
         raise InputError(f"{path}: images without a clock; set `fps` in {scene.path}")
+    log.info("tracking %s (%d frames, %s)", path, len(frames), scene.kind)
     try:
         if scene.kind == "strip":
             tracks = track_strip(
@@ -361,6 +362,7 @@ def fit(out: str | Path, scene: Scene, *, progress: bool = False) -> dict:
     out = Path(out)
     series = read_tracks(out, scene)
     table = read_events(out, scene)
+    log.info("fitting %s", out)
     report: dict = {"kind": scene.kind, "warnings": []}
     if scene.kind == "strip":
         models = _fit_strip(series, table, scene, report, progress)

@@ -187,17 +187,11 @@ def test_scene_of_the_wrong_kind(short_clips, tmp_path, capsys):
 
 
 def test_markers_of_other_ids(short_clips, tmp_path, capsys):
-    import tomllib
-
-    pairs = tomllib.loads(CELL_SCENE.read_text())["cell"]["pairs"]
-    other = [[a + 20, b + 20] for a, b in pairs]
-    scene = tmp_path / "other_ids.toml"
-    text = CELL_SCENE.read_text().replace(json.dumps(pairs).replace(",", ", "), json.dumps(other))
-    assert text != CELL_SCENE.read_text()
-    scene.write_text(text.replace('video = "', 'video = "ignored-'))
+    scene = _scene_variant(tmp_path, CELL_SCENE, "pairs = [[0, 1], [2, 3]]",
+                           "pairs = [[20, 21], [22, 23]]")
     out = tmp_path / "out"
     _bad(["analyze", str(short_clips["cell"]), "--scene", str(scene), "--out", str(out)], out,
-         capsys, "cell.avi", str(other[0][0]))
+         capsys, "cell.avi", "[20, 21, 22, 23]")
 
 
 def test_strip_with_the_wrong_number_of_dots(short_clips, tmp_path, capsys):
@@ -230,31 +224,38 @@ def test_console_script_bad_video_one_line(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize("when", ["tracking", "fitting"])
-def test_sigint_leaves_no_partial_file(when, tmp_path):
-    out = tmp_path / "out"
-    proc = _slowkinks("analyze", "--scene", str(STRIP_SCENE), "--out", str(out), "--quiet")
-    deadline = time.monotonic() + 120
-    if when == "tracking":
-        time.sleep(3.0)
-    else:
-        while not (out / "tracks.csv").exists() and time.monotonic() < deadline:
-            time.sleep(0.05)
-        time.sleep(0.5)
-    assert proc.poll() is None, "analyze finished before it could be interrupted"
+def _interrupt_when(proc: subprocess.Popen, line_starts: str, delay_s: float) -> str:
+    """SIGINT ``delay_s`` after the stage announces itself on stderr (-v); returns stderr."""
+    seen = []
+    for line in proc.stderr:
+        seen.append(line)
+        if line.startswith(f"slowkinks: {line_starts}"):
+            time.sleep(delay_s)
+            break
+    assert proc.poll() is None, f"finished before it could be interrupted: {''.join(seen)}"
     proc.send_signal(signal.SIGINT)
-    _, stderr = proc.communicate(timeout=60)
+    _, rest = proc.communicate(timeout=60)
+    return "".join(seen) + rest
+
+
+def test_sigint_during_analyze_leaves_no_partial_file(tmp_path):
+    out = tmp_path / "out"
+    proc = _slowkinks("analyze", "--scene", str(STRIP_SCENE), "--out", str(out), "-v")
+    stderr = _interrupt_when(proc, "tracking", 1.0)
     assert proc.returncode == 130, stderr
     assert "interrupted" in stderr
-    names = _files(out)
-    assert not [n for n in names if n.startswith(".") or ".tmp" in n], names
-    assert "fit.json" not in names
-    if when == "fitting":
-        # the finished stage's file is whole: every frame and cell of the clip
-        tracks = pd.read_csv(out / "tracks.csv")
-        n_frames = int(cv2.VideoCapture(str(video_of(STRIP_SCENE))).get(
-            cv2.CAP_PROP_FRAME_COUNT))
-        assert len(tracks) == 12 * n_frames
+    assert _files(out) == []
+
+
+def test_sigint_during_fit_leaves_the_stage_inputs_whole(demo, tmp_path):
+    for name in ("tracks.csv", "events.csv"):
+        shutil.copy(demo / name, tmp_path / name)
+    proc = _slowkinks("fit", str(tmp_path), "--scene", str(STRIP_SCENE), "-v")
+    stderr = _interrupt_when(proc, "fitting", 0.5)
+    assert proc.returncode == 130, stderr
+    assert _files(tmp_path) == ["events.csv", "tracks.csv"]  # no fit.json, plots or temp files
+    for name in ("tracks.csv", "events.csv"):
+        assert (tmp_path / name).read_bytes() == (demo / name).read_bytes()
 
 
 def test_readme_commands():
