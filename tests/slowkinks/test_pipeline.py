@@ -111,3 +111,36 @@ def test_tracks_not_matching_the_scene(cell_run, tmp_path):
     (tmp_path / "tracks.csv").write_text(tracks.to_csv(index=False))
     with pytest.raises(InputError, match=r"tracks\.csv: pairs \[1\] do not match"):
         pipeline.events(tmp_path, scene)
+
+
+STRIP_SCENE = """\
+kind = "strip"
+fps = 10.0
+[strip]
+cells = 6
+pitch_mm = 13.0
+"""
+
+
+def test_strip_that_never_snapped(tmp_path):
+    """Nothing to fit: kink and chain absent, each explained in warnings; plots still drawn."""
+    (tmp_path / "strip.toml").write_text(STRIP_SCENE)
+    scene = load_scene(tmp_path / "strip.toml")
+    t = np.arange(200) / 10.0
+    rng = np.random.default_rng(2)
+    frames, cells = np.meshgrid(np.arange(t.size), np.arange(1, 7), indexing="ij")
+    pd.DataFrame({"frame": frames.ravel(), "t_s": t[frames.ravel()], "cell": cells.ravel(),
+                  "strain": rng.normal(0.0, 0.001, frames.size)}).to_csv(
+        tmp_path / "tracks.csv", index=False)
+    pipeline.events(tmp_path, scene)
+    events = pd.read_csv(tmp_path / "events.csv")
+    assert events["t_snap_s"].isna().all() and events["x_mm"].tolist() == [0, 13, 26, 39, 52, 65]
+    report = pipeline.fit(tmp_path, scene)
+    saved = json.loads((tmp_path / "fit.json").read_text())
+    assert "kink" not in saved and "chain" not in saved
+    assert any(w.startswith("kink: not fitted") for w in saved["warnings"])
+    assert any(w.startswith("chain: not fitted") for w in saved["warnings"])
+    for name in pipeline.PLOTS["strip"]:
+        assert (tmp_path / name).stat().st_size > 5_000
+    text = pipeline.summary(report, tmp_path)
+    assert "kink speed" not in text and "warning: kink: not fitted" in text
