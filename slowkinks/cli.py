@@ -207,42 +207,31 @@ def build_parser() -> argparse.ArgumentParser:
             parents=[common],
         )
 
-    video_help = "the video (a file or a folder of images); default: the scene's `video`"
-    p = command(
-        "analyze",
-        "track, detect snaps and fit: video to report",
-        "Track the video, detect the snaps and fit the models, writing tracks.csv, events.csv, "
-        "fit.json and the plots into DIR, then print a summary.",
+    # the stages: analyze and track read a video, events and fit a folder of earlier outputs
+    stages = (
+        ("analyze", _cmd_analyze, "video", "track, detect snaps and fit: video to report",
+         "Track the video, detect the snaps and fit the models, writing tracks.csv, events.csv, "
+         "fit.json and the plots into DIR, then print a summary."),
+        ("track", _cmd_track, "video", "stage 1: video to DIR/tracks.csv",
+         "Track the video into DIR/tracks.csv."),
+        ("events", _cmd_events, "tracks.csv", "stage 2: DIR/tracks.csv to DIR/events.csv",
+         "Detect the snap of each cell or pair in DIR/tracks.csv; write DIR/events.csv."),
+        ("fit", _cmd_fit, "tracks.csv and events.csv",
+         "stage 3: DIR/tracks.csv + events.csv to fit.json and plots",
+         "Fit the kink and the chain (strip) or the truss (cell); write DIR/fit.json and the "
+         "plots, then print a summary."),
     )
-    p.add_argument("video", nargs="?", metavar="VIDEO", help=video_help)
-    p.add_argument("--scene", required=True, help="the scene file (TOML) describing the video")
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    p.set_defaults(func=_cmd_analyze)
-
-    p = command("track", "stage 1: video to DIR/tracks.csv", "Track the video into DIR/tracks.csv.")
-    p.add_argument("video", nargs="?", metavar="VIDEO", help=video_help)
-    p.add_argument("--scene", required=True, help="the scene file (TOML)")
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    p.set_defaults(func=_cmd_track)
-
-    p = command(
-        "events",
-        "stage 2: DIR/tracks.csv to DIR/events.csv",
-        "Detect the snap of each cell or pair in DIR/tracks.csv; write DIR/events.csv.",
-    )
-    p.add_argument("dir", metavar="DIR", help="folder holding tracks.csv")
-    p.add_argument("--scene", required=True, help="the scene file (TOML)")
-    p.set_defaults(func=_cmd_events)
-
-    p = command(
-        "fit",
-        "stage 3: DIR/tracks.csv + events.csv to fit.json and plots",
-        "Fit the kink and the chain (strip) or the truss (cell); write DIR/fit.json and the "
-        "plots, then print a summary.",
-    )
-    p.add_argument("dir", metavar="DIR", help="folder holding tracks.csv and events.csv")
-    p.add_argument("--scene", required=True, help="the scene file (TOML)")
-    p.set_defaults(func=_cmd_fit)
+    for name, func, reads, help_, description in stages:
+        p = command(name, help_, description)
+        if reads == "video":
+            p.add_argument("video", nargs="?", metavar="VIDEO",
+                           help="the video (a file or a folder of images); default: the "
+                           "scene's `video`")
+            p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+        else:
+            p.add_argument("dir", metavar="DIR", help=f"folder holding {reads}")
+        p.add_argument("--scene", required=True, help="the scene file (TOML) describing the video")
+        p.set_defaults(func=func)
 
     p = command(
         "render",
