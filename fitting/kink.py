@@ -243,7 +243,8 @@ def fit_kink(
     sigma = sig[used] if known else np.ones(n_used)
     coef, cov, chi2, _, dof = _huber_line(du, tu, sigma, known)
     chi2_red = chi2 / dof if dof > 0 else None
-    if known and dof > 0 and stats.chi2.sf(chi2, dof) < 0.01:
+    inflated = known and dof > 0 and stats.chi2.sf(chi2, dof) < 0.01
+    if inflated:
         cov = cov * chi2_red
         warnings.append(
             f"snap times scatter about the line more than their stderr (reduced chi-square "
@@ -261,7 +262,8 @@ def fit_kink(
             speed_mm_s=speed, direction=direction, chi2_red=chi2_red, **common
         )
     se_slow = math.sqrt(var)
-    q = stats.norm.ppf(0.975) if known else stats.t.ppf(0.975, dof)
+    # Student's t whenever the scatter, not the given stderr, sets the scale
+    q = stats.norm.ppf(0.975) if known and not inflated else stats.t.ppf(0.975, dof)
     lo_slow, hi_slow = slowness - q * se_slow, slowness + q * se_slow
     ci = (1.0 / hi_slow, 1.0 / lo_slow if lo_slow > 0 else math.inf)
     return result(
