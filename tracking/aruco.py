@@ -151,7 +151,8 @@ def edge_corners(grey: NDArray[np.uint8], corners: NDArray, *, bits: int,
     including its black border (markerSize + 2). Along each side, intensity profiles across the
     edge are sampled (bilinear); the edge lies where the area under the profile splits between
     the dark and bright levels at its two ends, which a symmetric blur leaves in place. Lines
-    are fitted in undistorted coordinates (where edges are straight) and intersected. Returns
+    are fitted in undistorted coordinates (where edges are straight) and intersected, twice at
+    most (again only if the corners moved by more than 0.2 px, re-centring the profiles). Returns
     corners (n, 4, 2), a validity mask (n,): False where on some side fewer than ``min_good``
     of the profiles show a clean edge, or the lines do not meet; and the corners' covariance
     (n, 8, 8) in px^2 from the scatter of the edge points about the lines.
@@ -217,9 +218,14 @@ def edge_corners(grey: NDArray[np.uint8], corners: NDArray, *, bits: int,
             result = p_prev + t[..., None] * d_prev
         valid &= np.all(np.isfinite(result), axis=(1, 2))
         result[~valid] = 0.0
-        raw = np.where(valid[:, None, None],
-                       _distort(result.reshape(-1, 2), camera_matrix, distortion)
-                       .reshape(n, 4, 2), raw)
+        moved = np.where(valid[:, None, None],
+                         _distort(result.reshape(-1, 2), camera_matrix, distortion)
+                         .reshape(n, 4, 2), raw)
+        # profiles centred within a fifth of a pixel of the edge need no second pass
+        settled = np.abs(moved - raw).max() < 0.2
+        raw = moved
+        if settled:
+            break
     with np.errstate(invalid="ignore", divide="ignore"):
         cov = _corner_covariance(edge, weight, centre, direction, result)
     return result, valid, cov

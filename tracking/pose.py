@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 __all__ = [
-    "MarkerPose", "square_points", "rotation_matrices", "pose_candidates", "psi_deg",
+    "MarkerPose", "square_points", "pose_candidates", "psi_deg",
     "psi_gradient", "viterbi",
 ]
 
@@ -27,22 +27,6 @@ def square_points(marker_mm: float) -> NDArray[np.float64]:
     the order that SOLVEPNP_IPPE_SQUARE and ArUco share."""
     h = marker_mm / 2.0
     return np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
-
-
-def rotation_matrices(rvec: NDArray) -> NDArray[np.float64]:
-    """Rodrigues' formula for rotation vectors (..., 3) -> rotation matrices (..., 3, 3)."""
-    rvec = np.asarray(rvec, dtype=float)
-    theta = np.linalg.norm(rvec, axis=-1)[..., None, None]
-    k = np.zeros(rvec.shape[:-1] + (3, 3))
-    x, y, z = rvec[..., 0], rvec[..., 1], rvec[..., 2]
-    k[..., 0, 1], k[..., 0, 2], k[..., 1, 2] = -z, y, -x
-    k[..., 1, 0], k[..., 2, 0], k[..., 2, 1] = z, -y, x
-    small = theta < 1e-8
-    safe = np.where(small, 1.0, theta)
-    # sin(t)/t and (1 - cos t)/t^2 on the unnormalised skew matrix; their limits near zero
-    a = np.where(small, 1.0, np.sin(safe) / safe)
-    b = np.where(small, 0.5, (1.0 - np.cos(safe)) / safe**2)
-    return np.eye(3) + a * k + b * (k @ k)
 
 
 @dataclass(frozen=True)
@@ -64,12 +48,11 @@ class MarkerPose:
     centre_cov: NDArray[np.float64]
 
 
-def _normal_jacobian(rvec: NDArray[np.float64]) -> NDArray[np.float64]:
-    """d(normal)/d(rvec) (3, 3) by central differences on Rodrigues' formula."""
-    step = 1e-6
-    probes = rvec + np.concatenate([np.eye(3), -np.eye(3)]) * step
-    normals = rotation_matrices(probes)[:, :, 2]
-    return ((normals[:3] - normals[3:]) / (2 * step)).T
+def _normal_and_jacobian(rvec: NDArray[np.float64]) -> tuple[NDArray, NDArray]:
+    """The normal (R's third column) and d(normal)/d(rvec) (3, 3) from cv2.Rodrigues."""
+    rot, jac = cv2.Rodrigues(rvec)
+    # jac is (3, 9): d(R.ravel())/d(rvec); the normal is R[:, 2], elements 2, 5, 8
+    return rot[:, 2].copy(), jac[:, [2, 5, 8]].T
 
 
 def pose_candidates(corners_px: NDArray, camera_matrix: NDArray, marker_mm: float,
@@ -107,9 +90,8 @@ def pose_candidates(corners_px: NDArray, camera_matrix: NDArray, marker_mm: floa
         # least squares estimate under correlated corner errors: the sandwich covariance
         cov_pose = bread if corner_cov is None else bread @ j.T @ corner_cov @ j @ bread
         chi2 = math.nan if info is None else float(resid @ info @ resid)
-        jn = _normal_jacobian(rvec.ravel())
-        rot = rotation_matrices(rvec.ravel())
-        out.append(MarkerPose(rvec.ravel(), tvec.ravel(), rot[:, 2], float(resid @ resid), chi2,
+        normal, jn = _normal_and_jacobian(rvec)
+        out.append(MarkerPose(rvec.ravel(), tvec.ravel(), normal, float(resid @ resid), chi2,
                               jn @ cov_pose[:3, :3] @ jn.T, cov_pose[3:, 3:]))
     out.sort(key=lambda p: p.sse_px2)
     return out

@@ -1,0 +1,70 @@
+"""tracking.pose: IPPE candidates, psi and its gradient, the Viterbi chooser."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from tracking.pose import pose_candidates, psi_deg, psi_gradient, square_points, viterbi
+
+
+def test_pose_candidates_recover_an_exact_pose_and_its_mirror():
+    k = np.array([[1500.0, 0, 640], [0, 1500.0, 360], [0, 0, 1]])
+    rvec, tvec = np.array([0.4, -0.3, 0.2]), np.array([10.0, -5.0, 300.0])
+    img, _ = cv2.projectPoints(square_points(12.0), rvec, tvec, k, None)
+    cands = pose_candidates(img.reshape(4, 2), k, 12.0, corner_cov=np.eye(8) * 1e-4)
+    assert len(cands) == 2 and cands[0].sse_px2 < 1e-12 < cands[1].sse_px2
+    np.testing.assert_allclose(cands[0].tvec, tvec, atol=1e-6)
+    np.testing.assert_allclose(cands[0].normal, cv2.Rodrigues(rvec)[0][:, 2], atol=1e-9)
+    assert cands[0].chi2 == pytest.approx(0.0, abs=1e-6)
+    # the covariance scales with the corner covariance and is tangent to the unit normal
+    half = pose_candidates(img.reshape(4, 2), k, 12.0, corner_cov=np.eye(8) * 0.5e-4)[0]
+    np.testing.assert_allclose(half.normal_cov, cands[0].normal_cov / 2, rtol=1e-6)
+    assert abs(cands[0].normal @ cands[0].normal_cov @ cands[0].normal) < 1e-12
+
+
+def test_psi_sign_convention_and_smooth_gradient():
+    def tiles(psi):
+        h = np.radians(psi) / 2
+        n_a = np.array([-np.sin(h), 0, -np.cos(h)])  # camera looks along +z
+        n_b = np.array([np.sin(h), 0, -np.cos(h)])
+        c_a = np.array([-10 * np.cos(h), 0, 300 + 10 * np.sin(h)])
+        c_b = np.array([10 * np.cos(h), 0, 300 + 10 * np.sin(h)])
+        return n_a, n_b, c_a, c_b
+
+    # with z away from the camera a ridge (hinge nearer) is positive
+    assert psi_deg(*tiles(30.0)) == pytest.approx(30.0)
+    assert psi_deg(*tiles(-12.0)) == pytest.approx(-12.0)
+    for psi in (25.0, 0.0, -7.0):
+        n_a, n_b, c_a, c_b = tiles(psi)
+        g_a, g_b = psi_gradient(n_a, n_b, c_a, c_b)
+        # turning one tile by a small angle about the hinge changes psi by that angle, turning
+        # both together leaves it; away from zero this is psi_deg's own derivative
+        eps = 1e-5
+        turn = cv2.Rodrigues(np.array([0.0, eps, 0.0]))[0]
+        d_a, d_b = g_a @ (turn @ n_a - n_a), g_b @ (turn @ n_b - n_b)
+        assert abs(d_b) == pytest.approx(np.degrees(eps), rel=1e-3)
+        assert d_a + d_b == pytest.approx(0.0, abs=1e-9)
+        if psi != 0.0:
+            moved = psi_deg(n_a, turn @ n_b, c_a, c_b) - psi_deg(n_a, n_b, c_a, c_b)
+            assert d_b == pytest.approx(moved, rel=1e-3)
+
+
+def test_viterbi_takes_the_cheapest_path():
+    rng = np.random.default_rng(0)
+    data = rng.uniform(0, 1, (30, 3))
+    trans = rng.uniform(0, 1, (29, 3, 3))
+    path = viterbi(data, trans)
+
+    def cost(p):
+        return data[np.arange(30), p].sum() + trans[np.arange(29), p[:-1], p[1:]].sum()
+
+    # no single-state change of the path lowers its cost, and a few random paths are dearer
+    for t in range(30):
+        for s in range(3):
+            other = path.copy()
+            other[t] = s
+            assert cost(other) >= cost(path) - 1e-12
+    for _ in range(200):
+        assert cost(rng.integers(0, 3, 30)) >= cost(path) - 1e-12
