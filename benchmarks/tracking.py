@@ -316,8 +316,8 @@ def strip_trackpy(frames: np.ndarray, clip_path: Path, truth: np.ndarray, pairs:
 
 def centroid_level(*, n_frames: int = 6, levels=(0.0, 0.1, 0.2, 0.3)) -> pd.DataFrame:
     """Centre RMS error (px) of the centroid against its darkness level, on renderer frames."""
-    size = (640, 360)
-    cases = [(7.0, 0.3), (7.0, 1.0), (12.0, 0.3), (12.0, 1.0), (20.0, 2.0)]
+    size = (800, 800)
+    cases = [(7.0, 0.3), (7.0, 1.0), (12.0, 0.3), (12.0, 1.0), (12.0, 2.0), (20.0, 2.0)]
     rows = []
     saved = dots.CENTROID_LEVEL
     try:
@@ -326,8 +326,9 @@ def centroid_level(*, n_frames: int = 6, levels=(0.0, 0.1, 0.2, 0.3)) -> pd.Data
             rng = np.random.default_rng(int(dot_px * 10 + blur * 100))
             sets = []
             for i in range(n_frames):
-                layout = StripLayout.fit(size, 8, PITCH_MM, rotation_deg=rng.uniform(0, 90),
-                                         margin_px=(4 * dot_px, 4 * dot_px))
+                # dots 4 diameters apart, as on a real strip
+                layout = StripLayout.fit(size, 3, PITCH_MM, rotation_deg=rng.uniform(0, 90),
+                                         px_per_mm=4 * dot_px / (0.6 * PITCH_MM))
                 off = rng.uniform(-1, 1, 2)
                 img, xy = draw_strip_frame(layout, 0.0, size=size, dot_px=dot_px, blur=blur,
                                            noise=3.0, offset_px=off, seed=i + 1)

@@ -116,24 +116,30 @@ class _Candidates:
     peak: np.ndarray  # peak relative contrast (smoothed)
     axis_ratio: np.ndarray
     fill: np.ndarray  # area / area of the moment ellipse (1 for a filled ellipse)
-    border: np.ndarray  # touches the image border
 
 
-def _candidates(c: np.ndarray, thr: float, open_px: int = 0) -> _Candidates:
+def _candidates(c: np.ndarray, thr: float, open_px: int = 0,
+                max_area: float = np.inf) -> _Candidates:
     """Connected regions of the contrast image above ``thr`` and their shape statistics.
 
     open_px: diameter of a morphological opening of the mask, which cuts thin slits away from
-    the dots they touch.
+    the dots they touch. Regions touching the image border (clamps, cut-off dots) or larger
+    than ``max_area`` px are no dots and are dropped before any per-pixel work.
     """
     mask = (c > thr).astype(np.uint8)
     if open_px >= 3:
         se = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (open_px | 1, open_px | 1))
         mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, se)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, 8, cv2.CV_32S)
+    x0, y0, bw, bh, area0 = (stats[:, i] for i in range(5))
+    h, w = c.shape
+    good = ((area0 >= 3) & (area0 <= max_area) & (x0 > 0) & (y0 > 0) & (x0 + bw < w)
+            & (y0 + bh < h))
+    good[0] = False
     empty = np.zeros(0)
-    if n <= 1:
-        return _Candidates(empty, empty, empty, empty, empty, empty, empty.astype(bool))
-    yy, xx = np.nonzero(labels)
+    if not good.any():
+        return _Candidates(empty, empty, empty, empty, empty, empty)
+    yy, xx = np.nonzero(good[labels])
     lab = labels[yy, xx]
     cv = c[yy, xx]
     peak = np.zeros(n)
@@ -154,13 +160,9 @@ def _candidates(c: np.ndarray, thr: float, open_px: int = 0) -> _Candidates:
     disc = np.sqrt(np.maximum(tr**2 / 4 - det, 0.0))
     l1, l2 = tr / 2 + disc, np.maximum(tr / 2 - disc, 1e-6)
     fill = area / (4 * np.pi * np.sqrt(det))
-    x0, y0, bw, bh = (stats[:, i] for i in range(4))
-    h, w = c.shape
-    border = (x0 == 0) | (y0 == 0) | (x0 + bw >= w) | (y0 + bh >= h)
-    sel = np.flatnonzero(ok)
-    sel = sel[sel > 0]
+    sel = np.flatnonzero(ok & good)
     return _Candidates(mx[sel], my[sel], 2 * np.sqrt(area[sel] / np.pi), peak[sel],
-                       np.sqrt(l1[sel] / l2[sel]), fill[sel], border[sel])
+                       np.sqrt(l1[sel] / l2[sel]), fill[sel])
 
 
 def _common_size(cand: _Candidates, idx: np.ndarray) -> float:
@@ -182,7 +184,7 @@ def _select(cand: _Candidates, d: float | None, max_axis_ratio: float,
     A dot is round and solid, off the image border, of the common size, and about as round
     and as dark as the others (the dots of a strip are printed alike).
     """
-    shape_ok = (cand.axis_ratio <= max_axis_ratio) & (cand.fill >= min_fill) & ~cand.border
+    shape_ok = (cand.axis_ratio <= max_axis_ratio) & (cand.fill >= min_fill)
     shape_ok &= cand.size >= 2.5
     idx = np.flatnonzero(shape_ok)
     if idx.size == 0:
@@ -206,15 +208,15 @@ def _dot_scale(gray: np.ndarray, min_contrast: float, d: float | None = None
     The level whose round candidates of one common size weigh most (each by its darkness:
     dots are the darkest round things in view) wins, and gives that size and darkness.
     """
-    c, noise = _contrast(gray, max(24.0, min(gray.shape) / 6), 1.0)
+    kernel = max(24.0, min(gray.shape) / 6)
+    c, noise = _contrast(gray, kernel, 1.0)
     level = max(min_contrast, 5.0 * noise)
     top = float(c.max())
     best, out = 0.0, (np.nan, np.nan)
     while level < 0.9 * top:
         # The opening cuts lines up to 2 px wide (slits) away from the dots they touch.
-        cand = _candidates(c, level, open_px=3)
-        rnd = np.flatnonzero((cand.axis_ratio <= 1.3) & (cand.fill >= 0.9) & ~cand.border
-                             & (cand.size >= 2.5))
+        cand = _candidates(c, level, open_px=3, max_area=kernel**2)
+        rnd = np.flatnonzero((cand.axis_ratio <= 1.3) & (cand.fill >= 0.9) & (cand.size >= 2.5))
         if rnd.size:
             size = _common_size(cand, rnd) if d is None else float(d)
             member = rnd[np.abs(np.log(cand.size[rnd] / size)) < np.log(1.25)]
@@ -237,12 +239,13 @@ def _detect(gray: np.ndarray, diameter_px: float | None, *, min_contrast: float,
     if d is None or darkness is None:
         d, darkness = _dot_scale(gray, min_contrast, d)
         if not np.isfinite(d):
-            return _candidates(np.zeros((1, 1), np.float32), 1.0), np.zeros(0, int), d
+            return _candidates(np.zeros((3, 3), np.float32), 1.0), np.zeros(0, int), d
     # A kernel just wider than a blurred dot: the background follows soft shadows. The level,
     # 40 % of the dots' darkness, drops texture and cuts dots out of shadows and blots.
-    c, noise = _contrast(gray, 2.0 * d + 6.0, max(0.8, d / 10))
+    kernel = 2.0 * d + 6.0
+    c, noise = _contrast(gray, kernel, max(0.8, d / 10))
     thr = max(min_contrast, 5.0 * noise, 0.4 * darkness)
-    cand = _candidates(c, thr, open_px=int(round(0.5 * d)))
+    cand = _candidates(c, thr, open_px=int(round(0.5 * d)), max_area=kernel**2)
     idx, _ = _select(cand, d, max_axis_ratio, min_fill)
     # A dot split in two by noise or a crossing line: keep its stronger half.
     if idx.size > 1:
@@ -335,6 +338,7 @@ class _Patches:
         self.r_in = 1.25 * r + 2.0  # the window holds the blurred dot
         self.hw = hw = int(math.ceil(self.r_in + max(3.0, 0.4 * r)))
         self.o, self.ring, A, AA, A_pinv_t = _geometry(hw, self.r_in)
+        self.o32 = self.o.astype(np.float32)
         self.ox, self.oy = self.o[None, :], self.o[:, None]
         h, w = gray.shape
         self.ix = np.rint(xy[:, 0]).astype(int)
@@ -366,7 +370,7 @@ class _Patches:
         # Darkness relative to the local light, in grey levels at the patch centre: a dot's
         # darkness is then even across it under an illumination gradient.
         scale = b0[:, None, None] / np.maximum(bg, 1.0)
-        self.dark = (bg - self.img) * scale  # (n, P, P), dark dots positive
+        self.dark = ((bg - self.img) * scale).astype(np.float32)  # (n, P, P), dark positive
         self.noise = np.sqrt((wgt * res**2).sum(1) / dof)  # grey levels
 
 
@@ -379,30 +383,35 @@ def _centroid(p: _Patches, cx: np.ndarray, cy: np.ndarray, iters: int = 3,
     Returns cx, cy (offsets from the patch centre), their variances, the mass and the window
     (for ``level``, the window times the mask of the pixels above it).
     """
-    D, o = p.dark, p.o
+    D, o = p.dark, p.o32
     if level is not None:
-        D = D - level[:, None, None]
+        D = D - level[:, None, None].astype(np.float32)
         above = D > 0
-        D = np.where(above, D, 0.0)
+        D = np.where(above, D, np.float32(0))
+    edge = np.float32(p.r_in + 0.5)
     for _ in range(iters):
-        r = np.sqrt((o[None, None, :] - cx[:, None, None]) ** 2
-                    + (o[None, :, None] - cy[:, None, None]) ** 2)
-        m = np.clip(p.r_in + 0.5 - r, 0.0, 1.0)
+        # float32 and in place: this loop is most of the per-frame work of a tracker
+        dx2 = (o[None, :] - cx[:, None].astype(np.float32)) ** 2
+        dy2 = (o[None, :] - cy[:, None].astype(np.float32)) ** 2
+        m = np.sqrt(dy2[:, :, None] + dx2[:, None, :])
+        np.subtract(edge, m, out=m)
+        np.clip(m, 0.0, 1.0, out=m)
         if level is not None:
-            m = m * above
+            m *= above
         W = m * D
-        col, row = W.sum(1), W.sum(2)  # (n, P): sums over rows, over columns
+        col, row = W.sum(1, dtype=np.float64), W.sum(2, dtype=np.float64)  # (n, P)
         S = col.sum(1)
         S = np.where(np.abs(S) > 1e-9, S, 1e-9)
-        cx, cy = col @ o / S, row @ o / S
+        cx, cy = col @ p.o / S, row @ p.o / S
+    o = p.o
     dx, dy = o[None, :] - cx[:, None], o[None, :] - cy[:, None]  # (n, P)
     m2 = m * m
     s2 = p.noise**2
     # Pixel noise straight through the weights, plus the error of the fitted plane's slopes.
-    vx = s2 * (m2.sum(1) * dx**2).sum(1) / S**2
-    vy = s2 * (m2.sum(2) * dy**2).sum(1) / S**2
-    gx = (m.sum(1) * dx * o).sum(1) / S
-    gy = (m.sum(2) * dy * o).sum(1) / S
+    vx = s2 * (m2.sum(1, dtype=np.float64) * dx**2).sum(1) / S**2
+    vy = s2 * (m2.sum(2, dtype=np.float64) * dy**2).sum(1) / S**2
+    gx = (m.sum(1, dtype=np.float64) * dx * o).sum(1) / S
+    gy = (m.sum(2, dtype=np.float64) * dy * o).sum(1) / S
     vx += s2 * gx**2 * p.cov_unit[:, 1, 1]
     vy += s2 * gy**2 * p.cov_unit[:, 2, 2]
     return cx, cy, vx, vy, S, m

@@ -117,17 +117,19 @@ class DotLinker:
         self.seen[found] = frame
 
 
-def jitter_scale(d: np.ndarray, var_d: np.ndarray, window: int = 21) -> float:
+def jitter_scale(d: np.ndarray, var_d: np.ndarray, window: int | None = None) -> float:
     """Ratio (>= 1) of the observed scatter of d about its local trend to the predicted one.
 
     d, var_d: (n_t, n_cells) distances and their predicted variances. The strain of a kink
     moves slowly against the frame rate, so the residual of d about a local quadratic over
-    ``window`` frames (Savitzky-Golay) is noise. Compression (H.264) hides part of the sensor
-    noise from the image, and its inter-frame prediction makes the errors of neighbouring
-    frames alike; this ratio, a robust median over cells, puts what the image does not show
-    back. It never shrinks the prediction.
+    ``window`` frames (Savitzky-Golay; default 21, fewer in clips under 63 frames) is noise.
+    Compression (H.264) hides part of the sensor noise from the image, and its inter-frame
+    prediction makes the errors of neighbouring frames alike; this ratio, a robust median over
+    cells, puts back what the image does not show. It never shrinks the prediction.
     """
     n_t = d.shape[0]
+    if window is None:
+        window = max(7, min(21, (n_t // 3) | 1))
     if n_t < 2 * window:
         return 1.0
     t = np.arange(n_t)
