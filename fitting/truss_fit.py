@@ -358,9 +358,10 @@ class TrussFitResult:
     `params`: lmfit Parameters (beta, tau_s, log10_delta, A, B; per-series names carry a suffix
     _1, _2, ... in a joint fit), None when nothing could be fitted. `snap`: True when the data
     show a bistable snap that the truss explains better than a logistic step; otherwise
-    `values()` holds None and `verdict` says why. `derived`: per series, the well-determined
-    quantities (jump in series units, escape and relaxation rates in 1/s, onset_s = time
-    halfway through the snap, start and end levels, delta) as {"value","stderr"}. Times in s.
+    `values()` holds None and `verdict` says why. `derived_series`: per series, the
+    well-determined quantities (jump in series units, escape and relaxation rates in 1/s,
+    onset_s = time halfway through the snap, start and end levels, delta) as
+    {"value","stderr"}; `derived` is the first series' (a single fit's). Times in s.
     """
 
     params: lmfit.Parameters | None
@@ -378,11 +379,16 @@ class TrussFitResult:
     sigma: list[float]
     sigma_estimated: bool
     correlations: dict[tuple[str, str], float] = field(default_factory=dict)
-    derived: list[dict[str, dict]] = field(default_factory=list)
+    derived_series: list[dict[str, dict]] = field(default_factory=list)
     start: dict[str, float] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     result: lmfit.minimizer.MinimizerResult | None = None
     logistic: list[lmfit.Parameters] = field(default_factory=list)
+
+    @property
+    def derived(self) -> dict[str, dict]:
+        """The first (in a single fit the only) series' derived quantities."""
+        return self.derived_series[0] if self.derived_series else {}
 
     def values(self) -> dict[str, dict[str, float | None]]:
         """fit.json's "truss" quantities beta, tau_s, delta (first series' delta in a joint fit)
@@ -390,7 +396,7 @@ class TrussFitResult:
         if not self.snap or self.params is None:
             return {k: quantity(None) for k in ("beta", "tau_s", "delta")}
         out = param_quantities(self.params, ["beta", "tau_s"])
-        out["delta"] = dict(self.derived[0]["delta"])
+        out["delta"] = dict(self.derived["delta"])
         return out
 
     def model(self, t_s: np.ndarray, series: int = 0) -> np.ndarray:
@@ -405,7 +411,7 @@ class TrussFitResult:
         sections: dict[str, dict] = {}
         if self.params is not None:
             sections["parameters"] = param_quantities(self.params)
-            for i, d in enumerate(self.derived):
+            for i, d in enumerate(self.derived_series):
                 sections[f"derived{_suffix(i, self.n_series) or ''}"] = d
         sections["fit"] = {
             "verdict": self.verdict,
@@ -573,7 +579,7 @@ def _fit(
         params=out.params, snap=snap, verdict=verdict, n_series=n_series, n_data=n_data,
         n_varys=k, chi2=chi2, chi2_red=float(out.redchi), aic=aic, bic=bic,
         logistic_aic=l_aic, logistic_bic=l_bic, sigma=sigmas, sigma_estimated=sig_est,
-        correlations=corr, derived=derived, start=start_values, warnings=warnings,
+        correlations=corr, derived_series=derived, start=start_values, warnings=warnings,
         result=out, logistic=logistic,
     )
 

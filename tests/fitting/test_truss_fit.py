@@ -53,7 +53,8 @@ def test_weakly_identified_beta_is_flagged_and_derived_quantities_are_sharp(swee
     assert abs(fit.correlations[("B", "beta")]) > 0.99
     rel_beta = fit.params["beta"].stderr / fit.params["beta"].value
     assert 0.05 < rel_beta < 0.35
-    d = fit.derived[0]
+    d = fit.derived
+    assert fit.derived_series == [d]
     assert d["jump"]["value"] == pytest.approx(jump, abs=3 * d["jump"]["stderr"])
     assert d["jump"]["stderr"] < 0.005 * abs(jump)
     escape = (1.0 - 3.0 * TRUTH["beta"] * u_mid**2) / TRUTH["tau_s"]
@@ -120,7 +121,7 @@ def test_joint_fit_shares_beta_and_tau():
         clean = truss_curve(T_S, beta, tau, ld, A, B)
         series.append((T_S, clean + rng.normal(0.0, _noise(beta, B), T_S.size)))
     joint = fit_truss_joint(series)
-    assert joint.snap and joint.n_series == 3 and len(joint.derived) == 3
+    assert joint.snap and joint.n_series == 3 and len(joint.derived_series) == 3
     for name, true in (("beta", beta), ("tau_s", tau)):
         p = joint.params[name]
         assert abs(p.value - true) <= 2.0 * p.stderr
