@@ -33,6 +33,7 @@ from tracking.frames import open_frames
 from tracking.pose import pose_candidates, psi_deg, psi_gradient, viterbi
 
 __all__ = ["MarkerError", "REFINEMENTS", "Detection", "Found", "MarkerDetector", "edge_corners",
+           "marker_bits",
            "get_dictionary", "track_markers", "poses_from_corners", "pair_psi"]
 
 REFINEMENTS = ("edges", "subpix", "contour", "apriltag", "none")
@@ -235,6 +236,32 @@ def edge_corners(grey: NDArray[np.uint8], corners: NDArray, *, bits: int,
 # detection with a predicted region of interest
 
 
+def marker_bits(grey: NDArray, corners: NDArray, bits: int,
+                origin: tuple[int, int] = (0, 0)) -> tuple[NDArray, NDArray]:
+    """Read the cells of markers from the image: (n, bits, bits) booleans (True = white) and
+    the contrast (n,) between the cells' white and black levels.
+
+    corners (n, 4, 2) raw frame coordinates in ArUco order; each cell is sampled at its centre
+    (bilinear, through the homography of the marker's square) and split at the midpoint of the
+    darkest and brightest cells.
+    """
+    n = len(corners)
+    centres = (np.arange(bits) + 0.5)
+    gx, gy = np.meshgrid(centres, centres)
+    unit = np.column_stack([gx.ravel(), gy.ravel(), np.ones(bits * bits)])
+    square = np.array([[0, 0], [bits, 0], [bits, bits], [0, bits]], np.float32)
+    maps = np.empty((n, bits * bits, 2), np.float32)
+    for i, c in enumerate(corners):
+        # corners are pixel centres; the marker's outline runs through them
+        h = cv2.getPerspectiveTransform(square, (c - np.asarray(origin)).astype(np.float32))
+        p = unit @ h.T
+        maps[i] = p[:, :2] / p[:, 2:]
+    values = cv2.remap(grey.astype(np.float32), maps[..., 0], maps[..., 1], cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_REPLICATE).reshape(n, bits, bits)
+    lo, hi = values.min(axis=(1, 2)), values.max(axis=(1, 2))
+    return values > ((lo + hi) / 2)[:, None, None], hi - lo
+
+
 @dataclass
 class _Seen:
     corners: NDArray  # raw corners (4, 2) at the last sighting
@@ -279,8 +306,8 @@ class MarkerDetector:
 
     With edge refinement and ``roi``, markers all seen in the previous frame are first followed
     without detection: their predicted corners are refined directly, and kept when every side
-    shows a clean edge where predicted; a detection confirms their identity at least every
-    ``verify_every`` frames.
+    shows a clean edge where predicted; every ``verify_every`` frames their cells are read and
+    must match their ids' codes (at most one cell wrong), else the frame is detected afresh.
     """
 
     def __init__(self, dictionary, ids: Iterable[int], *, refinement: str = "edges",
@@ -303,6 +330,14 @@ class MarkerDetector:
         params.cornerRefinementMinAccuracy = 0.01
         self._detector = cv2.aruco.ArucoDetector(self.dictionary, params)
         self._bits = self.dictionary.markerSize + 2
+        size = self.dictionary.markerSize
+        # each id's cells with its black border, in the ArUco corner order's rotation
+        self._codes = {}
+        for i in self.ids:
+            code = np.zeros((self._bits, self._bits), bool)
+            code[1:-1, 1:-1] = cv2.aruco.Dictionary.getBitsFromByteList(
+                self.dictionary.bytesList[i:i + 1], size).astype(bool)
+            self._codes[i] = code
         self._seen: dict[int, _Seen] = {}
         self._next_full = 0
         self._full_interval = 1
@@ -398,13 +433,19 @@ class MarkerDetector:
         # a clean edge where predicted, not a neighbouring one: a small correction only
         if np.abs(raw - pred).max() > 1.5:
             return None
+        if frame_index - self._verified >= self.verify_every:
+            cells, contrast = marker_bits(patch, raw, self._bits, origin=(int(x0), int(y0)))
+            wrong = [np.count_nonzero(c != self._codes[i]) for c, i in zip(cells, self.ids,
+                                                                         strict=True)]
+            if max(wrong) > 1 or np.min(contrast) < 10.0:
+                return None
+            self._verified = frame_index
         return Found(list(self.ids), corners, raw, cov, tracked=True)
 
     def find(self, image: NDArray, frame_index: int) -> Found:
         """The requested markers in ``image`` (BGR or grey) with refined corners."""
         found = None
-        if (self.refinement == "edges" and self.roi
-                and frame_index - self._verified < self.verify_every):
+        if self.refinement == "edges" and self.roi:
             found = self._follow(image, frame_index)
             if found is not None:
                 self.tracked_frames += 1

@@ -373,3 +373,23 @@ def test_true_corners_projection_matches_package_renderer():
     for pose in poses:
         np.testing.assert_allclose(project(k, marker_corners_3d(pose, MM)),
                                    marker_corners((pose.R, pose.t), k, MM), atol=1e-9)
+
+
+def test_followed_marker_whose_identity_changes_is_dropped():
+    """Following markers without detection must not keep a marker that was replaced by
+    another one in place: the cells are read every verify_every frames."""
+    k = camera(1400.0)
+    rot, t = camera_pose(distance_mm=1400.0 * MM / 80, tilt_deg=30.0)
+    poses = pair_tile_poses([12.0], 2 * MM, rot, t)
+    background = cell_background(SIZE, seed=3)
+    frames = []
+    for i in range(30):
+        ids = (0, 1) if i < 12 else (5, 1)
+        tiles = [marker_tile(cv2.aruco.DICT_4X4_50, m, MM) for m in ids]
+        frames.append(draw_cell_frame(k, zip(tiles, poses, strict=True), size=SIZE,
+                                      background=background, noise=2.0, seed=i))
+    table = track_markers(np.array(frames), dictionary=DICT, marker_mm=MM, camera_matrix=k,
+                          ids=[0, 1])
+    zero = table[table["marker"] == 0].set_index("frame")["found"]
+    assert zero[:11].all() and not zero[12 + 10:].any()
+    assert table[table["marker"] == 1]["found"].all()
