@@ -125,16 +125,18 @@ def _peer(name: str, prob: dict, rtol: float) -> tuple[float, np.ndarray]:
     return seconds, _crossings_from_dense(sol, prob["cells"], roots(BETA)[1], prob["t_end"])
 
 
-def _ours(method: str, prob: dict, rtol: float) -> tuple[float, np.ndarray, int]:
+def _ours(method: str, prob: dict, rtol: float, repeat: int = 1) -> tuple[float, np.ndarray, int]:
     seconds, sol = _timed(lambda: simulate_chain(
         BETA, prob["L"], prob["n"], [0.0, prob["t_end"]], touched=(), u0=prob["u0"],
-        rtol=rtol, atol=rtol * 1e-2, method=method))
+        rtol=rtol, atol=rtol * 1e-2, method=method), repeat)
     return seconds, sol.crossing_times[prob["cells"] - 1], sol.n_steps
 
 
 def chain_work_precision(L: float = 20.0, rtols: tuple = (1e-4, 1e-6, 1e-8, 1e-10),
-                         peer_rtols: tuple = (1e-4, 1e-6, 1e-8)) -> pd.DataFrame:
-    """Wall time against front-speed error, our methods and scipy's peers, in one run."""
+                         peer_rtols: tuple = (1e-4, 1e-6, 1e-8), repeat: int = 3) -> pd.DataFrame:
+    """Wall time against front-speed error, our methods and scipy's peers, in one run.
+
+    Our times are the best of ``repeat`` runs; the peers (10 to 100 times slower) run once."""
     prob = _front_problem(L)
     cells = prob["cells"]
     _, ref_ct, _ = _ours("Radau", prob, 1e-12)
@@ -151,7 +153,7 @@ def chain_work_precision(L: float = 20.0, rtols: tuple = (1e-4, 1e-6, 1e-8, 1e-1
 
     for method in METHODS:
         for rtol in rtols:
-            seconds, ct, steps = _ours(method, prob, rtol)
+            seconds, ct, steps = _ours(method, prob, rtol, repeat)
             row("models.chain", method, rtol, seconds, ct, steps)
     for name, label in (("RK45", "scipy RK45 (explicit peer)"),
                         ("BDF-dense", "scipy BDF, dense Jacobian (naive peer)")):
@@ -172,14 +174,15 @@ def chain_work_precision(L: float = 20.0, rtols: tuple = (1e-4, 1e-6, 1e-8, 1e-1
 
 
 def chain_cost_vs_n(sizes: tuple = (1_000, 10_000, 100_000), t_end: float = 20.0,
-                    methods: tuple = ("LSODA", "BDF")) -> pd.DataFrame:
-    """Cost of the bar problem against the number of cells (target: about linear)."""
+                    methods: tuple = ("LSODA", "BDF"), repeat: int = 3) -> pd.DataFrame:
+    """Cost of the bar problem against the number of cells (target: about linear); best of
+    ``repeat`` runs."""
     rows = []
     for method in methods:
         prev = None
         for n in sizes:
             seconds, sol = _timed(lambda n=n, m=method: simulate_chain(
-                BETA, 1.0, n, [0.0, t_end], h=3.0, method=m))
+                BETA, 1.0, n, [0.0, t_end], h=3.0, method=m), repeat)
             rows.append({"method": method, "n_cells": n, "seconds": seconds,
                          "steps": sol.n_steps, "us_per_cell_step": 1e6 * seconds /
                          (n * sol.n_steps), "ratio_to_previous_n": seconds / prev if prev else
@@ -283,9 +286,9 @@ def tables(quick: bool = False) -> dict[str, pd.DataFrame]:
     if quick:
         return {
             "chain_work_precision": chain_work_precision(L=5.0, rtols=(1e-6, 1e-8),
-                                                         peer_rtols=(1e-6,)),
+                                                         peer_rtols=(1e-6,), repeat=1),
             "chain_cost_vs_n": chain_cost_vs_n(sizes=(1_000, 10_000), t_end=5.0,
-                                               methods=("LSODA",)),
+                                               methods=("LSODA",), repeat=1),
             "chain_fit_size": chain_fit_size(rtols=(1e-8,), repeat=2),
             "truss_closed_form": truss_closed_form(deltas=(1e-9,), repeat=5),
             "implicit_stage_floor": implicit_stage_floor(sizes=(12, 10_000), t_end=5.0),

@@ -91,13 +91,20 @@ def chain_rhs(beta: float, L: float, bias: NDArray[np.float64]) -> Callable:
 
         return rhs_small
 
+    bond = np.empty(n - 1)
+
     def rhs(_t: float, u: NDArray) -> NDArray:
-        d = np.diff(u)
-        d *= c
-        out = u - shift
-        out -= beta * u * u * u
-        out[:-1] += d
-        out[1:] -= d
+        # in place, one new array per call: long chains are memory-bound, and every temporary
+        # of 1e5 cells is a fresh allocation
+        out = np.multiply(u, u)
+        out *= u
+        out *= -beta
+        out += u
+        out -= shift
+        np.subtract(u[1:], u[:-1], out=bond)
+        np.multiply(bond, c, out=bond)
+        out[:-1] += bond
+        out[1:] -= bond
         return out
 
     return rhs
@@ -364,8 +371,10 @@ def simulate_chain(
     crossing = np.full(n, np.nan)
     # cells that can make their first downward crossing, and cells below the level that must
     # rise above it first (possible only for a given u0)
-    watch = np.flatnonzero(y0 > lev)
-    wait = np.flatnonzero(y0 <= lev)
+    watch = y0 > lev
+    wait = ~watch
+    waiting = bool(wait.any())
+    hit = np.empty(n, dtype=bool)
     t_end = float(t_eval[-1])
     n_t = t_eval.size
 
@@ -401,19 +410,21 @@ def simulate_chain(
             poly = poly or _StepPolynomial(solver.dense_output())
             sampler.add(k, j, poly)
             k = j
-        if watch.size:
-            hit = y_now[watch] <= lev
-            if hit.any():
-                new = watch[hit]
-                watch = watch[~hit]
-                poly = poly or _StepPolynomial(solver.dense_output())
-                crossing[new] = _crossing_in_step(poly.paired(new), t_prev, t_now,
-                                                  y_prev[new], y_now[new], lev)
-        if wait.size:
-            rose = y_now[wait] > lev
+        # boolean masks, not index arrays: two passes of one byte per cell for a long chain
+        np.less_equal(y_now, lev, out=hit)
+        hit &= watch
+        if hit.any():
+            new = np.flatnonzero(hit)
+            watch[new] = False
+            poly = poly or _StepPolynomial(solver.dense_output())
+            crossing[new] = _crossing_in_step(poly.paired(new), t_prev, t_now,
+                                              y_prev[new], y_now[new], lev)
+        if waiting:
+            rose = wait & (y_now > lev)
             if rose.any():
-                watch = np.union1d(watch, wait[rose])
-                wait = wait[~rose]
+                watch |= rose
+                wait &= ~rose
+                waiting = bool(wait.any())
         y_prev = y_now
         if bar is not None:
             bar.update(t_now - bar.n)
