@@ -160,9 +160,10 @@ def test_a_cell_that_never_snaps_in_the_window():
 
 
 def test_pure_relaxation_is_not_called_a_bistable_snap():
-    y = -25.0 + 45.0 * np.exp(-T_S / 3.0)
-    y = y + np.random.default_rng(0).normal(0.0, 0.45, T_S.size)
-    fit = fit_truss(T_S, y)
+    t_s = T_S[::2]  # 5 fps keeps this (wandering, bound-hitting) fit cheap
+    y = -25.0 + 45.0 * np.exp(-t_s / 3.0)
+    y = y + np.random.default_rng(0).normal(0.0, 0.45, t_s.size)
+    fit = fit_truss(t_s, y)
     assert not fit.snap and fit.values()["beta"]["value"] is None
 
 
