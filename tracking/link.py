@@ -117,35 +117,45 @@ class DotLinker:
         self.seen[found] = frame
 
 
-def jitter_scale(d: np.ndarray, var_d: np.ndarray, window: int | None = None) -> float:
-    """Ratio (>= 1) of the observed scatter of d about its local trend to the predicted one.
-
-    d, var_d: (n_t, n_cells) distances and their predicted variances. The strain of a kink
-    moves slowly against the frame rate, so the residual of d about a local quadratic over
-    ``window`` frames (Savitzky-Golay; default 21, fewer in clips under 63 frames) is noise.
-    Compression (H.264) hides part of the sensor noise from the image, and its inter-frame
-    prediction makes the errors of neighbouring frames alike; this ratio, a robust median over
-    cells, puts back what the image does not show. It never shrinks the prediction.
-    """
+def _trend_scatter(d: np.ndarray, var_d: np.ndarray, window: int) -> float:
+    """Median over cells of (robust scatter of d about a local polynomial over ``window``
+    frames) / (predicted standard error); NaN when no cell has enough frames."""
     n_t = d.shape[0]
-    if window is None:
-        window = max(7, min(21, (n_t // 3) | 1))
-    if n_t < 2 * window:
-        return 1.0
+    order = 2 if window <= 21 else 3
+    h0 = savgol_coeffs(window, order)[window // 2]
     t = np.arange(n_t)
-    coef = savgol_coeffs(window, 2)
     ratios = []
     for j in range(d.shape[1]):
         ok = np.isfinite(d[:, j])
         if ok.sum() < 2 * window:
             continue
         filled = np.interp(t, t[ok], d[ok, j])  # gaps only bridge the trend, never the output
-        res = (filled - savgol_filter(filled, window, 2, mode="interp"))[ok]
-        obs = 1.4826 * np.median(np.abs(res - np.median(res))) / np.sqrt(1 - coef[window // 2])
+        res = (filled - savgol_filter(filled, window, order, mode="interp"))[ok]
+        obs = 1.4826 * np.median(np.abs(res - np.median(res))) / np.sqrt(1 - h0)
         pred = np.sqrt(np.median(var_d[ok, j]))
         if pred > 0:
             ratios.append(obs / pred)
-    return float(max(1.0, np.median(ratios))) if ratios else 1.0
+    return float(np.median(ratios)) if ratios else np.nan
+
+
+def jitter_scale(d: np.ndarray, var_d: np.ndarray) -> float:
+    """Ratio (>= 1) of the observed scatter of d about its local trend to the predicted one.
+
+    d, var_d: (n_t, n_cells) distances and their predicted variances. The strain of a kink
+    moves slowly against the frame rate, so the residual of d about a local polynomial
+    (Savitzky-Golay) is noise. Compression (H.264) hides part of the sensor noise from the
+    image, and its inter-frame prediction makes the errors of frames near each other alike,
+    over tens to hundreds of frames; so the scatter is taken about trends over 21 frames (fewer
+    in clips under 63 frames), and over 51, 101 and 201 frames in clips at least four times as
+    long, and the largest ratio (a robust median over cells) puts back what the image does not
+    show. It never shrinks the prediction.
+    """
+    n_t = d.shape[0]
+    first = max(7, min(21, (n_t // 3) | 1))
+    windows = [first] + [w for w in (51, 101, 201) if n_t >= 4 * w]
+    ratios = [_trend_scatter(d, var_d, w) for w in windows if n_t >= 2 * w]
+    ratios = [r for r in ratios if np.isfinite(r)]
+    return float(max(1.0, *ratios)) if ratios else 1.0
 
 
 def cell_strain(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray, ref: int):
