@@ -356,8 +356,17 @@ def _cell_tables(quick: bool) -> dict[str, pd.DataFrame]:
     return dict(module.tables(quick=quick))
 
 
-def tables(quick: bool = False) -> dict[str, pd.DataFrame]:
-    """Every tracking table by name (strip tables, then the cell tables)."""
+def tables(quick: bool = False, parts: tuple[str, ...] = ("strip", "cell")
+           ) -> dict[str, pd.DataFrame]:
+    """Every tracking table by name: the strip tables, then the cell tables."""
+    out = strip_tables(quick) if "strip" in parts else {}
+    if "cell" in parts:
+        out.update(_cell_tables(quick))
+    return out
+
+
+def strip_tables(quick: bool = False) -> dict[str, pd.DataFrame]:
+    """The strip (dark dots, strain) tables by name."""
     n_frames = 60 if quick else 150
     with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
@@ -374,7 +383,6 @@ def tables(quick: bool = False) -> dict[str, pd.DataFrame]:
                                                  tmp=tmp),
             "centroid_level": centroid_level(n_frames=2 if quick else 6),
         }
-    out.update(_cell_tables(quick))
     return out
 
 
@@ -402,9 +410,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="benchmarks.tracking",
                                      description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="smaller clips (a smoke run)")
+    parser.add_argument("--part", choices=("strip", "cell"), action="append",
+                        help="only the strip or the cell tables (repeatable; default both)")
     args = parser.parse_args(argv)
-    command = "python -m benchmarks.tracking" + (" --quick" if args.quick else "")
-    print(to_markdown(tables(quick=args.quick), command))
+    parts = tuple(args.part or ("strip", "cell"))
+    command = ("python -m benchmarks.tracking" + (" --quick" if args.quick else "")
+               + "".join(f" --part {p}" for p in args.part or ()))
+    print(to_markdown(tables(quick=args.quick, parts=parts), command))
     return 0
 
 

@@ -345,32 +345,35 @@ class _Patches:
         self.iy = np.rint(xy[:, 1]).astype(int)
         rows = np.clip(self.iy[:, None] + np.arange(-hw, hw + 1), 0, h - 1)
         cols = np.clip(self.ix[:, None] + np.arange(-hw, hw + 1), 0, w - 1)
-        self.img = gray[rows[:, :, None], cols[:, None, :]].astype(np.float64)  # (n, P, P)
+        self.img = gray[rows[:, :, None], cols[:, None, :]].astype(np.float32)  # (n, P, P)
         self.inside = ((self.iy - hw >= 0) & (self.iy + hw < h)
                        & (self.ix - hw >= 0) & (self.ix + hw < w))
         self._fit_background(A, AA, A_pinv_t)
 
     def _fit_background(self, A, AA, A_pinv_t) -> None:
         """Robust plane on the border ring: local background under illumination gradients."""
-        v = self.img[:, self.ring]  # (n, m)
+        v = self.img[:, self.ring].astype(np.float64)  # (n, m)
         coef = v @ A_pinv_t
         res = v - coef @ A.T
         mad = 1.4826 * np.median(np.abs(res), axis=1, keepdims=True) + 1e-3
         # A neighbouring dot or a slit in the ring is dark: leave it out of the plane.
         wgt = (np.abs(res) < 3.0 * mad).astype(np.float64)
         N = (wgt @ AA).reshape(-1, 3, 3) + 1e-9 * np.eye(3)
-        coef = np.linalg.solve(N, ((wgt * v) @ A)[..., None])[..., 0]
+        self.cov_unit = np.linalg.inv(N)  # (n, 3, 3): plane covariance / noise^2
+        coef = np.einsum("nij,nj->ni", self.cov_unit, (wgt * v) @ A)
         res = v - coef @ A.T
         dof = np.maximum(wgt.sum(1) - 3, 1)
         b0 = np.maximum(coef[:, 0], 1.0)
         self.coef = coef
-        self.cov_unit = np.linalg.inv(N)  # (n, 3, 3): plane covariance / noise^2
-        bg = (coef[:, 0, None, None] + coef[:, 1, None, None] * self.ox
-              + coef[:, 2, None, None] * self.oy)
+        c32 = coef.astype(np.float32)
+        bg = (c32[:, 0, None, None] + c32[:, 1, None, None] * self.o32[None, None, :]
+              + c32[:, 2, None, None] * self.o32[None, :, None])
         # Darkness relative to the local light, in grey levels at the patch centre: a dot's
         # darkness is then even across it under an illumination gradient.
-        scale = b0[:, None, None] / np.maximum(bg, 1.0)
-        self.dark = ((bg - self.img) * scale).astype(np.float32)  # (n, P, P), dark positive
+        scale = b0.astype(np.float32)[:, None, None] / np.maximum(bg, np.float32(1))
+        bg -= self.img
+        bg *= scale
+        self.dark = bg  # (n, P, P) float32, dark dots positive
         self.noise = np.sqrt((wgt * res**2).sum(1) / dof)  # grey levels
 
 
@@ -426,7 +429,7 @@ def _disc_fit(p: _Patches, cx: np.ndarray, cy: np.ndarray, A0: np.ndarray, iters
     use = np.hypot(p.ox, p.oy) <= p.hw + 0.5
     ox = np.broadcast_to(p.ox, use.shape)[use]
     oy = np.broadcast_to(p.oy, use.shape)[use]
-    z = p.dark[:, use]  # (n, m)
+    z = p.dark[:, use].astype(np.float64)  # (n, m)
     theta = np.column_stack([cx, cy, np.full(n, p.r_disc), np.maximum(A0, 1.0),
                              np.full(n, 1.0), np.zeros(n)])  # x, y, R, A, s, c0
     for _ in range(iters):
@@ -507,10 +510,12 @@ def _refine(gray: np.ndarray, xy: np.ndarray, diameter_px: float, method: str) -
     p = _Patches(gray, xy, diameter_px)
     fx, fy = xy[:, 0] - p.ix, xy[:, 1] - p.iy
     cx, cy, vx, vy, S, m = _centroid(p, fx, fy, 1)
-    disc = np.clip(p.r_disc + 0.5 - np.hypot(p.ox - cx[:, None, None],
-                                              p.oy - cy[:, None, None]), 0.0, 1.0)
-    area = disc.sum((1, 2))
-    contrast = (disc * p.dark).sum((1, 2)) / area
+    disc = np.sqrt((p.o32[None, :] - cy[:, None].astype(np.float32))[:, :, None] ** 2
+                   + (p.o32[None, :] - cx[:, None].astype(np.float32))[:, None, :] ** 2)
+    np.subtract(np.float32(p.r_disc + 0.5), disc, out=disc)
+    np.clip(disc, 0.0, 1.0, out=disc)
+    area = disc.sum((1, 2), dtype=np.float64)
+    contrast = (disc * p.dark).sum((1, 2), dtype=np.float64) / area
     cx, cy, vx, vy, _, _ = _centroid(p, cx, cy, 2, level=CENTROID_LEVEL * contrast)
     if method == "fit":
         cx, cy, vx, vy = _disc_fit(p, cx, cy, contrast)
