@@ -48,7 +48,7 @@ def open_writer(path: str | os.PathLike, codec: str, fps: float, size: tuple[int
         gen = imageio_ffmpeg.write_frames(
             str(path), (width, height), fps=fps, codec="libx264", pix_fmt_in="gray",
             pix_fmt_out="yuv420p", quality=None, macro_block_size=1,
-            output_params=["-crf", str(int(crf)), "-preset", "medium", "-f", "mp4"],
+            output_params=["-crf", str(int(crf)), "-preset", "medium"],
             ffmpeg_log_level="error",
         )
         gen.send(None)
