@@ -32,7 +32,6 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
-import platform
 import sys
 import tempfile
 import time
@@ -47,6 +46,8 @@ if __package__ in (None, ""):  # run as a script: make the checkout importable
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import tracking.dots as dots  # noqa: E402
+from benchmarks.models import _markdown_table, _timed  # noqa: E402
+from benchmarks.models import machine as models_machine  # noqa: E402
 from slowkinks.render.sensor import flicker_gains  # noqa: E402
 from slowkinks.render.strip import StripLayout, draw_strip_frame, strip_background  # noqa: E402
 from tracking.dots import refine_centres, track_strip  # noqa: E402
@@ -59,20 +60,10 @@ PITCH_MM = 13.0
 def machine() -> str:
     """One line naming the machine, its load and the versions the timings depend on."""
     import imageio_ffmpeg
-    import scipy
     import trackpy
 
-    cpu = platform.processor() or "cpu unknown"
-    try:
-        with open("/proc/cpuinfo") as fh:
-            cpu = next(line.split(":", 1)[1].strip() for line in fh if "model name" in line)
-    except (OSError, StopIteration):
-        pass
-    load = f", load {os.getloadavg()[0]:.1f}" if hasattr(os, "getloadavg") else ""
-    return (f"{platform.node()} {platform.machine()} ({cpu}, {os.cpu_count()} cores{load}), "
-            f"python {platform.python_version()}, numpy {np.__version__}, scipy "
-            f"{scipy.__version__}, pandas {pd.__version__}, opencv {cv2.__version__}, trackpy "
-            f"{trackpy.__version__}, ffmpeg {imageio_ffmpeg.get_ffmpeg_version()}")
+    return (f"{models_machine()}, opencv {cv2.__version__}, trackpy {trackpy.__version__}, "
+            f"ffmpeg {imageio_ffmpeg.get_ffmpeg_version()}")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -187,15 +178,6 @@ def trackpy_strain(frames: np.ndarray, dot_px: float, pairs_xy: np.ndarray
 
 # ----------------------------------------------------------------------------------------------
 # tables
-
-
-def _timed(fn, repeats: int) -> tuple[float, object]:
-    best, out = np.inf, None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t0)
-    return best, out
 
 
 def _decode(path: Path) -> int:
@@ -349,11 +331,7 @@ def _cell_tables(quick: bool) -> dict[str, pd.DataFrame]:
     """The cell (ArUco) tables of benchmarks/tracking_cell.py, when it is there."""
     if not (Path(__file__).with_name("tracking_cell.py")).is_file():
         return {}
-    name = f"{__package__}.tracking_cell" if __package__ else "tracking_cell"
-    if not __package__:
-        sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    module = importlib.import_module(name)
-    return dict(module.tables(quick=quick))
+    return dict(importlib.import_module("benchmarks.tracking_cell").tables(quick=quick))
 
 
 def tables(quick: bool = False, parts: tuple[str, ...] = ("strip", "cell")
@@ -392,18 +370,6 @@ def to_markdown(frames: dict[str, pd.DataFrame], command: str) -> str:
     for name, frame in frames.items():
         lines += [f"### {name}", "", _markdown_table(frame), ""]
     return "\n".join(lines)
-
-
-def _markdown_table(frame: pd.DataFrame) -> str:
-    def fmt(v):
-        if isinstance(v, float | np.floating):
-            return "" if np.isnan(v) else f"{v:.4g}"
-        return str(v)
-
-    head = "| " + " | ".join(map(str, frame.columns)) + " |"
-    rule = "| " + " | ".join("---" for _ in frame.columns) + " |"
-    body = ["| " + " | ".join(fmt(v) for v in row) + " |" for row in frame.itertuples(False)]
-    return "\n".join([head, rule, *body])
 
 
 def main(argv: list[str] | None = None) -> int:
