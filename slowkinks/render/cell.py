@@ -49,8 +49,8 @@ PASSES = 8
 class MarkerTile:
     """A square tile with an ArUco marker centred on it.
 
-    ``texture`` (T, T) float32 grey levels, row 0 at the marker's top; ``side_mm`` the tile's
-    side; ``marker_mm`` the side of the marker's black square.
+    ``texture`` (T, T) float32 grey levels (whole numbers 0..255), row 0 at the marker's top;
+    ``side_mm`` the tile's side; ``marker_mm`` the side of the marker's black square.
     """
 
     marker_id: int
@@ -175,10 +175,14 @@ def _draw_tile(frame: NDArray[np.float32], camera_matrix: NDArray, tile: MarkerT
     # texel (u, v) covers [u - 0.5, u + 0.5]; tile edges are at -0.5 and n - 0.5
     tex = np.array([[-0.5, -0.5], [n - 0.5, -0.5], [n - 0.5, n - 0.5], [-0.5, n - 0.5]])
     s = supersample
+    if s * s * passes > 255:
+        raise ValueError(f"supersample**2 * passes must stay below 256, got {s * s * passes}")
     to_image = cv2.getPerspectiveTransform(tex.astype(np.float32), img.astype(np.float32))
     shape = ((y1 - y0) * s, (x1 - x0) * s)
-    colour = np.zeros(shape, np.float32)
-    alpha = np.zeros(shape, np.float32)
+    # one warp per pass carries both the grey level and the coverage: code = 1 + 256 level is
+    # 0 off the tile, and a pixel's sum of codes over its n <= 255 samples is n_on + 256 sum(level)
+    codes = (1 + 256 * tile.texture.astype(np.uint16)).astype(np.uint16)
+    total = np.zeros(shape, np.float64)
     for p in range(passes):
         # pass p samples at x0 - 0.5 + (j + 0.5) / s + d: the passes' offsets d along the diagonal
         # give distinct x and y sample positions (n-rooks), so an axis-aligned edge is resolved
@@ -186,17 +190,18 @@ def _draw_tile(frame: NDArray[np.float32], camera_matrix: NDArray, tile: MarkerT
         d = ((p + 0.5) / passes - 0.5) / s
         to_ss = np.array([[s, 0.0, s * (0.5 - x0 - d) - 0.5], [0.0, s, s * (0.5 - y0 - d) - 0.5],
                           [0.0, 0.0, 1.0]])
-        # every texel is > 0, so the zero border marks samples off the tile
-        sample = cv2.warpPerspective(tile.texture, to_ss @ to_image, (shape[1], shape[0]),
+        sample = cv2.warpPerspective(codes, to_ss @ to_image, (shape[1], shape[0]),
                                      flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
-                                     borderValue=0.0)
-        colour += sample
-        alpha += sample > 0
-    small = cv2.resize(np.dstack([colour, alpha]), (x1 - x0, y1 - y0),
-                       interpolation=cv2.INTER_AREA) * np.float32(1.0 / passes)
+                                     borderValue=0)
+        cv2.accumulate(sample, total)
+    n = s * s * passes
+    sums = np.rint(cv2.resize(total, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA) * (s * s))
+    covered = np.mod(sums, 256.0)
+    alpha = (covered / n).astype(np.float32)
+    colour = ((sums - covered) / (256.0 * n)).astype(np.float32)
     region = frame[y0:y1, x0:x1]
-    region *= 1.0 - small[..., 1]
-    region += small[..., 0]
+    region *= 1.0 - alpha
+    region += colour
 
 
 @functools.lru_cache(maxsize=4)
