@@ -1,7 +1,7 @@
 """Fitting benchmarks: chain fit (strip) and truss fit (cell), speed against parameter error.
 
-    python benchmarks/fitting.py            # every table, markdown on stdout
-    python benchmarks/fitting.py --quick    # fewer seeds and truths (a smoke run)
+    python -m benchmarks.fitting            # every table, markdown on stdout
+    python -m benchmarks.fitting --quick    # fewer seeds and truths (a smoke run)
 
 Tables (each a pandas DataFrame from its function):
 
@@ -13,7 +13,7 @@ Tables (each a pandas DataFrame from its function):
   2 stderr in >= 90 % of the seeds), fit time.
 - ``chain_truths``: random truths, beta in [0.01, 0.14], L^2 in [0.3, 5] (log-uniform), bias
   h = (1.15 .. 2) h_c, touched cell 1 or N, tau so that the last cell snaps at 55 to 85 % of the
-  record: converged (chi-square at the fit not above that at the truth) and errors.
+  record: converged (chi-square at the fit at most 5 above that at the truth) and errors.
 - ``truss_options``: fitting.truss_fit.fit_truss on 0D snaps with 1 % noise, over method and a
   fixed B: time and errors.
 
@@ -43,6 +43,9 @@ N_FRAMES = 1500
 FPS = 10.0
 SIGMA = 0.002
 JUMP = 0.12
+# converged: the fit's chi-square at most this far above the truth's (a wrong local minimum is
+# hundreds to millions above; LM stops within a few tenths of the minimum)
+CONVERGED_DCHI2 = 5.0
 BAR_TRUTH = {"beta": 0.05, "L": 1.0, "tau_s": 6.0, "h": 3.0, "touched_cell": 1}
 
 
@@ -149,7 +152,7 @@ def chain_seeds(n_seeds: int = 20) -> pd.DataFrame:
 
 
 def chain_truths(n_truths: int = 50, seed: int = 1234) -> pd.DataFrame:
-    """Random truths: converged (chi-square not above the truth's) and errors."""
+    """Random truths: converged (chi-square at most CONVERGED_DCHI2 above the truth's), errors."""
     rng = np.random.default_rng(seed)
     rows = []
     for i in range(n_truths):
@@ -162,7 +165,7 @@ def chain_truths(n_truths: int = 50, seed: int = 1234) -> pd.DataFrame:
         rows.append({"truth": i, "beta": truth["beta"], "L2": truth["L"] ** 2,
                      "tau_s": truth["tau_s"], "h": truth["h"], "touched": truth["touched_cell"],
                      "time_s": dt, "cpu_s": cpu, "chi2_fit_minus_truth": chi2_fit - chi2_truth,
-                     "converged": bool(fit.fitted and chi2_fit <= chi2_truth + 1.0),
+                     "converged": bool(fit.fitted and chi2_fit <= chi2_truth + CONVERGED_DCHI2),
                      **_errors(fit, truth)})
     return pd.DataFrame(rows)
 

@@ -4,14 +4,15 @@ Model (DESIGN section 2): every cell starts at ``u_up``, the touched cell carrie
 
     dU_i/dt_bar = f(U_i) + L**2 lap(U)_i - h [i == touched],   strain_i(t) = g (U_i(t / tau) - u_up)
 
-with free ends.  The fit is a weighted least-squares fit (lmfit, Levenberg-Marquardt) of every
-finite sample of the kymograph, residuals divided by the strain noise ``sigma``.  Starting values
-come from the data: the jump fixes ``g`` for a given ``beta``; the width of each cell's snap in
-cells (its duration times the measured kink speed) fixes ``L``; the measured kink speed against
-the model's speed fixes ``tau``; the delay of the first snap fixes ``h``.  ``beta`` enters only
-through the discreteness of the chain, the free ends and the onset, so the fit starts from a few
-values of ``beta`` (cheapest first) and keeps the first start whose chi-square is statistically
-acceptable.
+with free ends.  The fit is a least-squares fit (lmfit, Levenberg-Marquardt) of every finite
+sample of the kymograph, residuals divided by the strain noise ``sigma``, of beta, L, tau_s, h and
+the jump ``g (u_down - u_up)`` (g itself is derived: fitted directly it is correlated with beta
+beyond 0.999).  Starting values come from the data, for each beta of a grid: the jump gives g;
+the width of a snap in cells (its 20-80 % duration times the measured kink speed) gives L; the
+measured kink speed against the model's gives tau; the delay of the first snap gives h.  In the
+continuum limit the front is a tanh whose shape does not depend on beta, so beta is fixed only
+by the discreteness, the free ends and the creep before the first snap, and chi-square has local
+minima along beta: the grid's starts are ranked by chi-square and the fit runs from the best.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from dataclasses import dataclass, field
 
 import lmfit
 import numpy as np
+from tqdm.auto import tqdm
 
 from models.chain import simulate_chain
 from models.fronts import nucleation_threshold
@@ -35,9 +37,6 @@ _BETA_BOUNDS = (1e-3, BETA_MAX * (1.0 - 1e-4))
 _LEVELS = (0.2, 0.5, 0.8)  # fractions of the jump at which snap times are read off
 _ATANH_06 = math.atanh(0.6)
 _PARAM_NAMES = ("beta", "L", "tau_s", "h", "g")
-# fitted: the jump g (u_down - u_up) instead of g, which the data pin down on their own (g alone
-# is correlated with beta beyond 0.999)
-_FIT_NAMES = ("beta", "L", "tau_s", "h", "jump")
 _CACHE_SIZE = 8  # dense solutions kept: one Jacobian's worth, so tau and jump reuse them
 _COARSE = (1e-6, 1e-8)  # ODE tolerances for starting values only; the fit itself uses rtol <= 1e-8
 
@@ -149,13 +148,14 @@ def fit_chain(
     ``t_s`` (n_t,) are frame times in seconds; the model starts (all cells up, bias on) at
     ``t_s[0]``.  ``sigma`` is the strain noise per sample (estimated from the frame-to-frame
     scatter when None, and said so in ``warnings``).  ``touched_cell`` is 1-based (default: the
-    first cell to snap).  ``pitch_mm`` converts cells to mm for the kink speeds.  ``stride`` fits
-    every stride-th frame only (cheaper, less precise); ``rtol`` and ``atol`` are the ODE
-    tolerances (rtol is capped at 1e-8).  ``beta_grid`` are the beta values at which starting values
-    are built; the ``n_refine`` best are refined on the snap times (0: none) and the ``n_fits``
-    best of those fitted (the lowest chi-square wins).  ``method``: "leastsq" (MINPACK
-    Levenberg-Marquardt) or "least_squares" (scipy's trust-region reflective).  Never raises on
-    hard data (nothing snapped, a pinned strip, gaps): the result then says why in ``warnings``.
+    first cell to snap).  ``pitch_mm`` converts cells to mm for the kink speeds.  ``stride``
+    fits every stride-th frame only; ``rtol`` and ``atol`` are the ODE tolerances (rtol is
+    capped at 1e-8).  ``beta_grid``: the beta values at which starting values are built; the
+    ``n_refine`` best are refined once more at their own bias (0: none) and the ``n_fits`` best
+    of all these fitted (the lowest chi-square wins).  ``method``: "leastsq" (MINPACK
+    Levenberg-Marquardt) or "least_squares" (scipy's trust-region reflective).  ``progress``:
+    a tqdm bar over the starts and fits.  Never raises on hard data (nothing snapped, a pinned
+    strip, gaps): the result then says why in ``warnings``.
     """
     t_s = np.asarray(t_s, dtype=float)
     y = np.asarray(strain, dtype=float)
@@ -187,11 +187,18 @@ def fit_chain(
                         "speed and width would fix L and tau; chain fit skipped")
         return result
 
-    # beta is fixed only by the discreteness, the free ends and the onset, and chi-square has
-    # local minima along the valley in beta: rank a grid of starts (each matched to the kink
-    # speed, snap width and onset), refine the best few on the snap times, fit from the best
-    starts = [s for s in (_start_values(data, b) for b in beta_grid) if s is not None]
+    # chi-square has local minima along beta (see the module docstring): rank a grid of starts,
+    # each matched to the kink speed, snap width and onset, refine the best few, fit the best
+    bar = tqdm(total=len(beta_grid) + n_fits, desc="chain fit", unit="start",
+               disable=not progress)
+    starts = []
+    for b in beta_grid:
+        start = _start_values(data, b)
+        bar.update()
+        if start is not None:
+            starts.append(start)
     if not starts:
+        bar.close()
         warnings.append("no starting values found: a chain with the measured kink speed and "
                         "snap width does not propagate at any beta of the grid")
         return result
@@ -203,8 +210,10 @@ def fit_chain(
     best = None
     for start in refined[:n_fits]:
         fit = _fit(data, start, rtol, atol, method, max_nfev)
+        bar.update()
         if best is None or fit.chisqr < best.chisqr:
             best = fit
+    bar.close()
     result.n_starts = len(starts)
     _finish(result, data, best, pitch_mm, rtol, atol, sigma is None)
     return result

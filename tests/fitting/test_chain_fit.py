@@ -105,7 +105,7 @@ def test_random_truths_converge(index):
     params = {k: truth[k] for k in ("beta", "L", "tau_s", "h", "g")}
     model = chain_strain(t, **params, n_cells=12, touched_cell=truth["touched_cell"])
     chi2_truth = float(np.sum(((model - y) / SIGMA) ** 2))
-    assert fit.redchi * (fit.n_points - 5) <= chi2_truth + 5.0
+    assert fit.redchi * (fit.n_points - 5) <= chi2_truth + bench.CONVERGED_DCHI2
     for name in NAMES:
         assert abs(fit.values()[name]["value"] / truth[name] - 1) < 0.05
 
