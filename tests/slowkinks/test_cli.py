@@ -209,3 +209,24 @@ def test_images_without_a_clock_is_exit_2(scene, tmp_path, capsys):
     line = _one_error_line(capsys)
     assert "frames" in line and "`fps`" in line
     assert not out.exists()
+
+
+def test_render_writes_clip_and_truth(tmp_path, capsys):
+    scene = tmp_path / "tiny.toml"
+    scene.write_text(STRIP_SCENE.replace("cells = 12", "cells = 4") + textwrap.dedent("""\
+        [simulate]
+        width = 320
+        height = 120
+        fps = 10.0
+        duration_s = 2.0
+        """))
+    out = tmp_path / "render"
+    assert main(["render", str(scene), "--out", str(out), "--seed", "1", "--codec", "mjpg"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["tiny.avi", "truth.json", "truth_tracks.csv"]
+    import json
+
+    n_frames = json.loads((out / "truth.json").read_text())["n_frames"]
+    assert n_frames in (20, 21)  # 2 s at 10 fps, with or without the end point
+    captured = capsys.readouterr()
+    assert f"rendered {n_frames} frames at 10 fps (mjpg)" in captured.out
+    assert "no cell snapped" in captured.err  # the renderer's warnings reach the user
