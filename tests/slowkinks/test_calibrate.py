@@ -9,6 +9,7 @@ import pytest
 from slowkinks.calibrate import BoardSpec, calibrate_charuco
 from slowkinks.cli import main
 from slowkinks.errors import InputError
+from slowkinks.scene import load_scene
 
 SPEC = BoardSpec((9, 6), square_mm=20.0, marker_mm=15.0, dictionary="DICT_5X5_100")
 SIZE = (800, 600)  # w, h
@@ -98,6 +99,10 @@ def test_cli_prints_a_camera_section_that_a_scene_accepts(views, tmp_path, capsy
     assert tomllib.loads(out.read_text()) == {"camera": camera}
     np.testing.assert_allclose(np.array(camera["matrix"])[[0, 1], [0, 1]], [760, 765], rtol=1e-2)
     assert len(camera["distortion"]) == 5
+    scene = tmp_path / "cell.toml"
+    scene.write_text('kind = "cell"\n[cell]\ndictionary = "DICT_4X4_50"\nmarker_mm = 12.0\n'
+                     + printed)
+    np.testing.assert_array_equal(load_scene(scene).camera.matrix_array, camera["matrix"])
 
 
 def test_wrong_dictionary_is_bad_input(views):
@@ -111,3 +116,18 @@ def test_cli_bad_board_exits_2(tmp_path, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "9by6" in err[0]
+
+
+def test_cli_reads_a_video_one_frame_per_view(views, tmp_path, capsys):
+    """A video of the board: frames are spread evenly up to --max-views (no repeated views)."""
+    path = tmp_path / "board.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, SIZE)
+    for view in views[:8]:
+        for _ in range(3):  # the camera lingers: three identical frames per view
+            writer.write(cv2.cvtColor(view, cv2.COLOR_GRAY2BGR))
+    writer.release()
+    argv = ["calibrate", str(path), "--board", "9x6", "--square-mm", "20", "--marker-mm", "15",
+            "--dictionary", "DICT_5X5_100", "--max-views", "8"]
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "8 views of 800x600 px (0 rejected)" in printed
