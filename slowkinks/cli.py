@@ -28,14 +28,16 @@ EXIT_OK, EXIT_BUG, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 def _input_errors() -> tuple[type[BaseException], ...]:
     """The exceptions that mean bad input, never a blanket ``ValueError``.
 
-    ``SceneError`` is an ``InputError``; the others are the libraries' own ``ValueError``
-    subclasses for a missing or unreadable video, markers not found, dots miscounted.
+    ``SceneError`` is an ``InputError``; then the libraries' own ``ValueError`` subclasses for
+    a missing or unreadable video, markers not found, dots miscounted; then the file-system
+    errors of an output path the user gave that cannot be written (their message names it).
     """
     from tracking.aruco import MarkerError
     from tracking.dots import DotError
     from tracking.frames import FrameSourceError
 
-    return (InputError, FrameSourceError, MarkerError, DotError)
+    return (InputError, FrameSourceError, MarkerError, DotError,
+            PermissionError, FileExistsError, NotADirectoryError, IsADirectoryError)
 
 
 def _progress(args: argparse.Namespace) -> bool:

@@ -230,3 +230,18 @@ def test_render_writes_clip_and_truth(tmp_path, capsys):
     captured = capsys.readouterr()
     assert f"rendered {n_frames} frames at 10 fps (mjpg)" in captured.out
     assert "no cell snapped" in captured.err  # the renderer's warnings reach the user
+
+
+def test_output_folder_that_is_a_file_is_exit_2(tmp_path, monkeypatch, capsys):
+    import types
+
+    import pandas as pd
+
+    from slowkinks import bench
+
+    monkeypatch.setattr(bench, "_module", lambda name: types.SimpleNamespace(
+        tables=lambda quick: {"cost": pd.DataFrame({"a": [1]})}))
+    blocked = tmp_path / "a_file"
+    blocked.write_text("")
+    assert main(["bench", "--only", "models", "--out", str(blocked / "sub"), "-q"]) == 2
+    assert "a_file" in _one_error_line(capsys)
