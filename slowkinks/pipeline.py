@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -21,6 +22,9 @@ import pandas as pd
 from slowkinks.errors import InputError
 from slowkinks.io import atomic_write
 from slowkinks.scene import Scene
+
+if TYPE_CHECKING:
+    from slowkinks.plots import KinkLine
 
 log = logging.getLogger("slowkinks")
 
@@ -269,7 +273,7 @@ def _fitted(values: dict, names: Sequence[str]) -> bool:
 class _Models:
     """What the plots draw besides the data."""
 
-    kink: object | None = None  # plots.KinkLine
+    kink: KinkLine | None = None
     curves: np.ndarray | None = None  # (n_t, n) model of the series
 
 
