@@ -7,8 +7,8 @@ Tables (each a pandas DataFrame from its function):
 
 - ``chain_options``: the chain fit on the bar case (12 cells, 1500 frames, tau 6 s, 10 fps,
   L^2 = 1, beta = 0.05, h = 3, touched cell 1, jump 0.12, sigma 0.002) over the options it
-  offers (ODE rtol, frame stride, least-squares method): fit time, its ratio to the default run
-  in the same process, and the parameter errors.
+  offers (ODE rtol, frame stride, least-squares method, start refinement): fit time (wall and
+  CPU), the CPU ratio to the default run in the same process, and the parameter errors.
 - ``chain_seeds``: the bar case over noise seeds: errors, |error| / stderr (the truth inside
   2 stderr in >= 90 % of the seeds), fit time.
 - ``chain_truths``: random truths, beta in [0.01, 0.14], L^2 in [0.3, 5] (log-uniform), bias
@@ -111,10 +111,12 @@ def _timed_fit(t, y, truth, **kw):
     return fit, time.perf_counter() - t0, time.process_time() - c0
 
 
-def chain_options(seed: int = 0) -> pd.DataFrame:
-    """Fit time against parameter error over rtol, stride and method on the bar case."""
+def chain_options(n_seeds: int = 3) -> pd.DataFrame:
+    """Fit time against parameter error over rtol, stride and method on the bar case: per
+    option the mean wall and CPU time over ``n_seeds`` noise seeds, the CPU ratio to the default,
+    the RMS error of each parameter over the seeds and the largest |error| / stderr."""
     truth = bar_truth()
-    t, y = synthetic_strip(truth, seed=seed)
+    data = [synthetic_strip(truth, seed=seed) for seed in range(n_seeds)]
     options = [
         {},
         {"rtol": 1e-9, "atol": 1e-11},
@@ -123,17 +125,23 @@ def chain_options(seed: int = 0) -> pd.DataFrame:
         {"stride": 5},
         {"stride": 10},
         {"method": "least_squares"},
-        {"n_refine": 1},
+        {"n_refine": 0},
         {"n_refine": 3, "n_fits": 2},
     ]
     rows = []
     ref = None
     for opt in options:
-        fit, dt, cpu = _timed_fit(t, y, truth, **opt)
+        runs = [_timed_fit(t, y, truth, **opt) for t, y in data]
+        errs = pd.DataFrame([_errors(fit, truth) for fit, _, _ in runs])
+        cpu = float(np.mean([c for _, _, c in runs]))
         ref = cpu if ref is None else ref
-        rows.append({"options": ", ".join(f"{k}={v}" for k, v in opt.items()) or "default",
-                     "time_s": dt, "cpu_s": cpu, "cpu_ratio": cpu / ref, "nfev": fit.nfev,
-                     "redchi": fit.redchi, **_errors(fit, truth)})
+        row = {"options": ", ".join(f"{k}={v}" for k, v in opt.items()) or "default",
+               "time_s": float(np.mean([w for _, w, _ in runs])), "cpu_s": cpu,
+               "cpu_ratio": cpu / ref, "nfev": float(np.mean([f.nfev for f, _, _ in runs]))}
+        for name in ("beta", "L", "tau_s", "h"):
+            row[f"rms_err_{name}_%"] = float(np.sqrt(np.mean(errs[f"err_{name}_%"] ** 2)))
+        row["max_z"] = float(errs[[c for c in errs if c.startswith("z_")]].to_numpy().max())
+        rows.append(row)
     return pd.DataFrame(rows)
 
 
@@ -184,12 +192,13 @@ def truss_options(n_seeds: int = 5) -> pd.DataFrame:
                       ("leastsq, B fixed", {"fix": {"B": b}})]:
         for seed in range(n_seeds):
             y = clean + noise * np.random.default_rng(seed).standard_normal(t.shape)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             fit = fit_truss(t, y, sigma=noise, **kw)
-            dt = time.perf_counter() - t0
-            ref = dt if ref is None else ref
+            dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+            ref = cpu if ref is None else ref
             v = fit.values()
-            row = {"options": label, "seed": seed, "time_s": dt, "time_ratio": dt / ref}
+            row = {"options": label, "seed": seed, "time_s": dt, "cpu_s": cpu,
+                   "cpu_ratio": cpu / ref}
             for name, truth in (("beta", beta), ("tau_s", tau)):
                 val, err = v[name]["value"], v[name]["stderr"]
                 row[f"err_{name}_%"] = np.nan if val is None else 100 * (val - truth) / truth
@@ -239,12 +248,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer seeds and truths")
     args = parser.parse_args(argv)
-    n_seeds, n_truths = (3, 5) if args.quick else (20, 50)
+    n_opt, n_seeds, n_truths = (1, 3, 5) if args.quick else (3, 20, 50)
     print(f"python {platform.python_version()}, numpy {np.__version__}, scipy "
           f"{scipy.__version__}, lmfit {lmfit.__version__}, {platform.machine()}, "
           f"{platform.processor() or 'unknown cpu'}\n")
-    print("### chain fit: options (bar case, seed 0)\n")
-    print(markdown(chain_options()), "\n")
+    print(f"### chain fit: options (bar case, mean over {n_opt} noise seeds)\n")
+    print(markdown(chain_options(n_opt)), "\n")
     seeds = chain_seeds(n_seeds)
     print(f"### chain fit: {n_seeds} noise seeds (bar case)\n")
     print(markdown(seeds), "\n")
