@@ -236,14 +236,13 @@ def _snap_residuals(ax, x_mm, residual, err, used, xs, band) -> None:
         sel = inside & mask
         if sel.any():
             ax.errorbar(x_mm[sel], residual[sel], yerr=err[sel], **_marker_style(mask is used))
-    mid = 0.5 * (np.nanmin(x_mm) + np.nanmax(x_mm))
     for x, r in zip(x_mm[ok & ~inside], residual[ok & ~inside], strict=True):
-        edge = 0.92 * lim * np.sign(r)
+        edge = 0.9 * lim * np.sign(r)
         ax.plot(x, edge, "^" if r > 0 else "v", color="tab:blue", mfc="white", ms=8)
-        left = x > mid  # label towards the middle so that it stays inside the axes
+        # the value under an arrow at the top, over one at the bottom: inside the axes
         ax.annotate(f"{r:+.3g} s", (x, edge), textcoords="offset points",
-                    xytext=(-7 if left else 7, -3), ha="right" if left else "left",
-                    fontsize="x-small", color="tab:blue")
+                    xytext=(0, -13 if r > 0 else 7), ha="center", fontsize="x-small",
+                    color="tab:blue")
     if band is not None:
         ax.fill_between(xs, *band, color="tab:orange", alpha=0.3)
     ax.axhline(0.0, color="tab:orange", lw=1.0)
