@@ -92,7 +92,7 @@ def kymograph(
         cells = np.linspace(labels.min(), labels.max(), 200)
         ax.plot(
             kink.times((cells - 1) * pitch_mm), cells, "k--", lw=1.5, zorder=2,
-            label=f"kink {kink.speed_mm_s:.3g} mm/s",
+            label=f"kink {kink.speed_mm_s:.4g} mm/s",
         )
     ax.set_xlim(edges_t[0], edges_t[-1])
     ax.set_ylim(edges_c[0], edges_c[-1])
