@@ -69,7 +69,10 @@ def cell(tmp_path_factory):
 
 
 def test_demo_uses_the_shipped_strip():
-    assert demo_scene_path().resolve() == STRIP_SCENE.resolve()
+    # an installed package carries its own copy of the sample: the same files, not the same path
+    found = demo_scene_path()
+    assert found.read_bytes() == STRIP_SCENE.read_bytes()
+    assert video_of(found).read_bytes() == video_of(STRIP_SCENE).read_bytes()
 
 
 def test_strip_outputs_follow_the_contract(demo):
