@@ -1,12 +1,14 @@
 """ArUco tiles: marker poses per frame and the fold psi of each hinged pair (DESIGN section 4).
 
-Pipeline per frame: detect the requested markers in a predicted region around their last
-positions (the full frame when one is lost), refine the corners, remove lens distortion, and
-solve both IPPE_SQUARE poses of every marker. After the last frame the planar ambiguity is
-resolved over the whole series at once (a Viterbi path over the candidate solutions), from
+Pipeline per frame: follow the markers seen in the previous frame by refining their predicted
+corners (their cells are read every few frames to confirm their ids), else detect them in a
+predicted region around their last positions, else in the full frame; refine the corners,
+remove lens distortion, and solve both IPPE_SQUARE poses of every marker with their
+covariances. After the last frame the planar ambiguity is resolved over the whole series at
+once (a Viterbi path over the candidate solutions), from
 
-- the reprojection errors of the candidates, as a likelihood under the corner noise estimated
-  from the residuals of the whole clip;
+- the reprojection errors of the candidates, as a likelihood under the corner noise (measured
+  from the edge fits, or estimated from the pose residuals of the whole clip);
 - temporal continuity: the normals change little from one frame to the next;
 - for a pair, the rigid geometry of two hinged tiles: the height of b's centre above a's plane
   and of a's above b's keep the fixed ratio of their distances to the hinge (at any fold), so a
@@ -33,8 +35,7 @@ from tracking.frames import open_frames
 from tracking.pose import pose_candidates, psi_deg, psi_gradient, viterbi
 
 __all__ = ["MarkerError", "REFINEMENTS", "Detection", "Found", "MarkerDetector", "edge_corners",
-           "marker_bits",
-           "get_dictionary", "track_markers", "poses_from_corners", "pair_psi"]
+           "marker_bits", "get_dictionary", "track_markers", "poses_from_corners", "pair_psi"]
 
 REFINEMENTS = ("edges", "subpix", "contour", "apriltag", "none")
 _OPENCV_REFINE = {"edges": cv2.aruco.CORNER_REFINE_NONE, "none": cv2.aruco.CORNER_REFINE_NONE,
@@ -115,7 +116,10 @@ def _corner_covariance(edge: NDArray, weight: NDArray, centre: NDArray, directio
     along = np.sum(rel * direction[..., None, :], axis=-1)
     resid = _cross2(rel, direction[..., None, :])
     m = weight.sum(axis=-1)
-    s2 = np.sum(weight * resid**2, axis=-1) / np.maximum(m - 2.0, 1.0)
+    # a floor for edges that compression has smoothed dead straight: their scatter says
+    # nothing about where they are, and a zero would make the covariance singular
+    s2 = np.maximum(np.sum(weight * resid**2, axis=-1) / np.maximum(m - 2.0, 1.0),
+                    _MIN_EDGE_SCATTER_PX**2)
     var_offset = s2 / np.maximum(m, 1.0)
     var_angle = s2 / np.maximum(np.sum(weight * along**2, axis=-1), 1e-9)
     nu = np.stack([-direction[..., 1], direction[..., 0]], axis=-1)  # line normals (n, 4, 2)
@@ -138,6 +142,7 @@ def _corner_covariance(edge: NDArray, weight: NDArray, centre: NDArray, directio
 
 
 _N_ALONG = 32  # edge profiles per side
+_MIN_EDGE_SCATTER_PX = 0.02
 _N_ACROSS = 13  # samples per profile
 
 
@@ -498,16 +503,19 @@ def track_markers(frames, *, dictionary, marker_mm: float, camera_matrix: ArrayL
                   progress: bool = False) -> pd.DataFrame:
     """Pose of every requested marker in every frame.
 
-    frames: a FrameSource (or anything open_frames takes, or an iterable of Frame);
-    dictionary: ArUco dictionary name or id; marker_mm: side of the black square; camera_matrix
-    (3, 3) px and distortion (OpenCV order) of the camera; ids: marker ids to track.
+    frames: a FrameSource, anything open_frames takes (then ``progress`` shows a bar), or an
+    iterable of Frame; dictionary: ArUco dictionary name or id; marker_mm: side of the black
+    square; camera_matrix (3, 3) px and distortion (OpenCV order k1 k2 p1 p2 k3) of the camera;
+    ids: marker ids to track; refinement, roi, downscale: see MarkerDetector.
     Returns one row per frame and marker: ``frame, t_s, marker, found, cx, cy, cz`` (centre, mm,
     camera coordinates), ``nx, ny, nz`` (unit normal, the marker's +z axis), ``reproj_px`` (RMS
-    corner residual), ``size_px`` (longest side in the image), ``u0, v0 .. u3, v3`` (refined raw
-    corners), ``sigma_px`` (corner noise estimated from the residuals), the alternative IPPE
-    solution as ``alt_*``, and the normal covariances ``ncov_*`` / ``alt_ncov_*`` (at sigma_px).
-    Frames that failed to decode get rows with found False. Raises MarkerError when none of
-    ``ids`` is seen in any frame.
+    corner residual), ``chi2`` (residual against the corner noise), ``size_px`` (longest side
+    in the image), ``u0, v0 .. u3, v3`` (refined image corners), ``sigma_px`` (corner noise
+    estimated from the pose residuals), the covariances of the normal ``ncov_*`` and of the
+    centre ``ccov_*`` (mm^2), and the same for the other IPPE solution as ``alt_*``. The
+    solution given first is the one chosen by the marker's own Viterbi path (error and
+    continuity); pair_psi chooses again per pair. Frames that failed to decode get rows with
+    found False. Raises MarkerError when none of ``ids`` is seen in any frame.
     """
     if isinstance(frames, (str, np.ndarray)) or hasattr(frames, "__fspath__"):
         frames = open_frames(frames, progress=progress)
