@@ -7,7 +7,7 @@ Tables (each a pandas DataFrame from its function):
 
 - ``chain_options``: the chain fit on the bar case (12 cells, 1500 frames, tau 6 s, 10 fps,
   L^2 = 1, beta = 0.05, h = 3, touched cell 1, jump 0.12, sigma 0.002) over the options it
-  offers (ODE rtol, frame stride, least-squares method, start refinement): fit time (wall and
+  offers (ODE rtol, frame stride, least-squares method, starts): fit time (wall and
   CPU), the CPU ratio to the default run in the same process, and the parameter errors.
 - ``chain_seeds``: the bar case over noise seeds: errors, |error| / stderr (the truth inside
   2 stderr in >= 90 % of the seeds), fit time.
@@ -125,8 +125,8 @@ def chain_options(n_seeds: int = 3) -> pd.DataFrame:
         {"stride": 5},
         {"stride": 10},
         {"method": "least_squares"},
-        {"n_refine": 0},
-        {"n_refine": 3, "n_fits": 2},
+        {"n_fits": 2},
+        {"beta_grid": (0.02, 0.06, 0.12)},
     ]
     rows = []
     ref = None

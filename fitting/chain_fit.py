@@ -137,7 +137,6 @@ def fit_chain(
     rtol: float = 1e-8,
     atol: float = 1e-10,
     beta_grid: tuple[float, ...] = (0.012, 0.025, 0.045, 0.07, 0.1, 0.13),
-    n_refine: int = 2,
     n_fits: int = 1,
     method: str = "leastsq",
     max_nfev: int = 1000,
@@ -151,11 +150,11 @@ def fit_chain(
     first cell to snap).  ``pitch_mm`` converts cells to mm for the kink speeds.  ``stride``
     fits every stride-th frame only; ``rtol`` and ``atol`` are the ODE tolerances (rtol is
     capped at 1e-8).  ``beta_grid``: the beta values at which starting values are built; the
-    ``n_refine`` best are refined once more at their own bias (0: none) and the ``n_fits`` best
-    of all these fitted (the lowest chi-square wins).  ``method``: "leastsq" (MINPACK
-    Levenberg-Marquardt) or "least_squares" (scipy's trust-region reflective).  ``progress``:
-    a tqdm bar over the starts and fits.  Never raises on hard data (nothing snapped, a pinned
-    strip, gaps): the result then says why in ``warnings``.
+    ``n_fits`` best of them (by chi-square) are fitted and the lowest chi-square wins.
+    ``method``: "leastsq" (MINPACK Levenberg-Marquardt) or "least_squares" (scipy's
+    trust-region reflective).  ``progress``: a tqdm bar over the starts and fits.  Never raises
+    on hard data (nothing snapped, a pinned strip, gaps): the result then says why in
+    ``warnings``.
     """
     t_s = np.asarray(t_s, dtype=float)
     y = np.asarray(strain, dtype=float)
@@ -188,7 +187,7 @@ def fit_chain(
         return result
 
     # chi-square has local minima along beta (see the module docstring): rank a grid of starts,
-    # each matched to the kink speed, snap width and onset, refine the best few, fit the best
+    # each matched to the kink speed, snap width and onset, and fit from the best
     bar = tqdm(total=len(beta_grid) + n_fits, desc="chain fit", unit="start",
                disable=not progress)
     starts = []
@@ -202,13 +201,8 @@ def fit_chain(
         warnings.append("no starting values found: a chain with the measured kink speed and "
                         "snap width does not propagate at any beta of the grid")
         return result
-    # the refinement usually helps but can land worse (in the kymograph's chi-square) than its
-    # start, so both compete
-    ranked = sorted(starts, key=lambda s: _chi2(data, s))
-    candidates = ranked[:max(n_refine, 1)] + [_refine_start(data, s) for s in ranked[:n_refine]]
-    refined = sorted(candidates, key=lambda s: _chi2(data, s))
     best = None
-    for start in refined[:n_fits]:
+    for start in sorted(starts, key=lambda s: _chi2(data, s))[:n_fits]:
         fit = _fit(data, start, rtol, atol, method, max_nfev)
         bar.update()
         if best is None or fit.chisqr < best.chisqr:
@@ -404,27 +398,6 @@ def _bias_for_onset(data: _Data, beta: float, L: float, tau: float) -> float | N
         x = x - float(np.clip(fx / slope, -3.0, 3.0))
         fx = mismatch(x)
     return h_c + math.exp(x)
-
-
-def _refine_start(data: _Data, start: dict) -> dict:
-    """One more round at the start's own bias: the snap width and speed of a 12-cell chain
-    still depend on h (the kink has little room to settle), which the first round, run with a
-    strong bias, leaves out; so L is corrected by the width ratio, then tau and h again."""
-    n = data.y.shape[1]
-    beta, L = start["beta"], start["L"]
-    horizon = 1.3 * data.t[-1] / start["tau_s"]
-    cross = _model_crossings(beta, L, start["h"], n, data.touched, horizon)
-    speed, width, _ = (None, None, None) if cross is None else _kink_speed_width(cross, n)
-    if speed is None or width is None:
-        return start
-    L *= float(np.clip(data.width / width, 0.7, 1.4))
-    cross = _model_crossings(beta, L, start["h"], n, data.touched, horizon)
-    speed = None if cross is None else _kink_speed_width(cross, n)[0]
-    if speed is None:
-        return start
-    tau = speed / data.speed
-    h = _bias_for_onset(data, beta, L, tau)
-    return start if h is None else dict(start, L=L, tau_s=tau, h=h)
 
 
 def chain_strain(t_s: np.ndarray, *, beta: float, L: float, tau_s: float, h: float, g: float,
