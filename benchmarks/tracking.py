@@ -16,7 +16,7 @@ tables of ``benchmarks/tracking_cell.py`` when that file is present):
   search on or off, downscaling) on that clip.
 - ``strip_conditions``: strain error and the coverage of the 95 % interval over strip angles,
   dot sizes, noise, blur, compression, flicker, a hidden dot; trackpy's ``locate`` (dark
-  features, ``invert=True``) beside it on the same frames.
+  features, ``invert=True``) beside it on the first 20 frames of the same clips.
 - ``strip_trackpy``: trackpy beside ``track_strip`` on the 720p clip: strain error and frames
   per second (both including decode).
 - ``centroid_level``: the centroid's darkness level (``tracking.dots.CENTROID_LEVEL``) against
@@ -266,8 +266,9 @@ def strip_conditions(*, n_frames: int = 60, size=(960, 540), quick: bool = False
                 row["centroid_max"] = s["max_abs_strain"]
                 row["cover95"] = s["cover95"]
                 row["found"] = s["found"]
-        tp, _ = trackpy_strain(frames, kw.get("dot_px", 14.0), pairs)
-        err = (tp - truth)[1:]
+        # trackpy takes about a second a frame here: its first 20 frames
+        tp, _ = trackpy_strain(frames[:20], kw.get("dot_px", 14.0), pairs[:20])
+        err = (tp - truth[:20])[1:]
         row["trackpy_rms"] = float(np.sqrt(np.nanmean(err**2)))
         rows.append(row)
     return pd.DataFrame(rows)

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import functools
 import math
+import warnings
 from dataclasses import dataclass, fields
 
 import cv2
@@ -205,9 +206,17 @@ def _dot_scale(gray: np.ndarray, min_contrast: float, d: float | None = None
 
     Works at a generous background scale. Thresholds double from the noise floor: at too low
     a level dots merge with shadows, texture and slits, at too high a level faint dots vanish.
-    The level whose round candidates of one common size weigh most (each by its darkness:
-    dots are the darkest round things in view) wins, and gives that size and darkness.
+    The level whose round candidates of one common size weigh most (each by its darkness
+    squared: dots are the darkest round things in view, darker than a textured bench beside
+    a bright plate) wins, and gives that size and darkness.
     """
+    # Large frames are searched at half size: dots of 6 px and more still show, at a quarter
+    # of the cost.
+    f = 2 if min(gray.shape) >= 600 else 1
+    if f > 1:
+        gray = cv2.resize(gray, (gray.shape[1] // f, gray.shape[0] // f),
+                          interpolation=cv2.INTER_AREA)
+        d = None if d is None else d / f
     kernel = max(24.0, min(gray.shape) / 6)
     c, noise = _contrast(gray, kernel, 1.0)
     level = max(min_contrast, 5.0 * noise)
@@ -220,9 +229,12 @@ def _dot_scale(gray: np.ndarray, min_contrast: float, d: float | None = None
         if rnd.size:
             size = _common_size(cand, rnd) if d is None else float(d)
             member = rnd[np.abs(np.log(cand.size[rnd] / size)) < np.log(1.25)]
-            weight = float(cand.peak[member].sum())
+            pk = cand.peak[member]
+            weight = float((pk**2).sum())
             if weight > best:
-                best, out = weight, (size, float(np.median(cand.peak[member])))
+                # the darkness of the dots, not of the texture blobs of their size
+                best, out = weight, (size * f,
+                                     float(np.median(pk[pk >= 0.5 * np.percentile(pk, 90)])))
         level *= 2.0
     return out
 
@@ -642,7 +654,7 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
         rows_xy.append(np.column_stack([cen.x, cen.y]) * k)
         rows_err.append(np.column_stack([cen.x_err, cen.y_err]) * k)
         rows_c.append(cen.contrast / ref_c)
-        rows_noise.append(np.nanmedian(cen.noise) if np.isfinite(cen.noise).any() else np.nan)
+        rows_noise.append(cen.noise)
         rows_full.append(full)
         idx_f.append(fr.index)
         t_f.append(fr.t_s)
@@ -668,14 +680,20 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
         "strain": strain.ravel(), "strain_stderr": stderr.ravel(), "d_px": d_px.ravel(),
         "found": np.isfinite(d_px).ravel(),
         "full_search": np.repeat(np.asarray(rows_full), n_cells),
-        "contrast": np.nanmin(con, axis=2).ravel() if np.isfinite(con).any()
-        else np.full(n_t * n_cells, np.nan),
-        "noise": np.repeat(np.asarray(rows_noise), n_cells),
+        "contrast": np.fmin(con[..., 0], con[..., 1]).ravel(),
+        "noise": np.repeat(_row_median(np.stack(rows_noise)), n_cells),
         "xa": a[..., 0].ravel(), "ya": a[..., 1].ravel(),
         "xb": b[..., 0].ravel(), "yb": b[..., 1].ravel(),
     })
     out.attrs.update(diameter_px=d * k, stderr_scale=scale, method=method)
     return out
+
+
+def _row_median(a: np.ndarray) -> np.ndarray:
+    """Median of the finite values of each row (NaN for a row without any)."""
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmedian(a, axis=1)
 
 
 def _plausible(c: Centres, ref_contrast: np.ndarray, ref_radius: np.ndarray, d: float,

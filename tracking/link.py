@@ -2,9 +2,11 @@
 
 Cells and pairs come from the dot cloud of one frame: its principal axis is the strip's long
 axis; dots sorted along it pair up two by two, each pair's joining line roughly perpendicular
-to the axis. Cell 1 is the end nearest the image's left edge when the strip runs more
-horizontally than vertically, the end nearest the top edge otherwise; at exactly 45 degrees
-(|axis_x| = |axis_y| within 1e-9) the strip counts as horizontal, so cell 1 is the left end.
+to the axis; the line through the pairs' mid-points is then the axis that numbers the cells.
+Cell 1 is the end nearest the image's left edge when the strip runs more horizontally than
+vertically, the end nearest the top edge otherwise. At 45 degrees the strip counts as
+horizontal (cell 1 the left end), and so does anything within TIE_DEG = 0.5 degrees of 45:
+a measured axis is never exactly 45 degrees, and its noise must not flip the numbering.
 
 Linking keeps one identity per dot for the whole clip (the strip carries a fixed number of
 dots): a constant-velocity prediction from the dot's last two sightings places the search
@@ -26,20 +28,30 @@ class PairingError(ValueError):
     """The dot cloud cannot be split into cells of two dots across the strip's axis."""
 
 
-def strip_axis(xy: np.ndarray) -> np.ndarray:
-    """Unit vector (2,) of the dot cloud's principal axis, oriented towards higher cell numbers.
+TIE_DEG = 0.5  # strips within this of 45 degrees count as horizontal
 
-    Horizontal strips (|u_x| >= |u_y|, ties included) point right (+x), vertical ones down (+y,
-    image rows grow downwards), so cell 1 is the left or the top end.
+
+def _orient(u: np.ndarray) -> np.ndarray:
+    """``u`` or ``-u``: right for a horizontal strip, down for a vertical one (DESIGN 4)."""
+    horizontal = np.degrees(np.arctan2(abs(u[1]), abs(u[0]))) <= 45.0 + TIE_DEG
+    if (horizontal and u[0] < 0) or (not horizontal and u[1] < 0):
+        u = -u
+    return u
+
+
+def strip_axis(xy: np.ndarray) -> np.ndarray:
+    """Unit vector (2,) of the principal axis of the points ``xy`` (n, 2), oriented towards
+    higher cell numbers.
+
+    Horizontal strips (axis at most 45.5 degrees from the image's x axis: within TIE_DEG of 45
+    counts as horizontal, so that the noise of a measured axis cannot flip the numbering of a
+    45 degree strip) point right (+x), the others down (+y, image rows grow downwards), so cell
+    1 is the left or the top end.
     """
     xy = np.asarray(xy, dtype=float)
     c = xy - xy.mean(0)
     w, v = np.linalg.eigh(c.T @ c)
-    u = v[:, np.argmax(w)]
-    horizontal = abs(u[1]) <= abs(u[0]) + 1e-9
-    if (horizontal and u[0] < 0) or (not horizontal and u[1] < 0):
-        u = -u
-    return u
+    return _orient(v[:, np.argmax(w)])
 
 
 def assign_cells(xy: np.ndarray, n_cells: int, *, max_tilt_deg: float = 40.0) -> np.ndarray:
@@ -65,7 +77,12 @@ def assign_cells(xy: np.ndarray, n_cells: int, *, max_tilt_deg: float = 40.0) ->
         k = int(np.argmax(tilt)) + 1
         raise PairingError(f"cell {k}: its two dots are joined at {tilt[k - 1]:.0f} deg from "
                            f"the perpendicular of the strip axis (at most {max_tilt_deg:g})")
+    # The cells' mid-points lie on the axis itself, whatever the strains: number along it.
+    mid = 0.5 * (xy[pairs[:, 0]] + xy[pairs[:, 1]])
+    u = strip_axis(mid)
+    pairs = pairs[np.argsort(mid @ u, kind="stable")]
     # Within a pair, the dot on the axis' left (negative p) first: a fixed, documented order.
+    p = (xy - xy.mean(0)) @ np.array([-u[1], u[0]])
     flip = p[pairs[:, 0]] > p[pairs[:, 1]]
     pairs[flip] = pairs[flip][:, ::-1]
     return pairs

@@ -96,7 +96,8 @@ def strip_truth(n_cells: int, strain: np.ndarray, *, centre, angle_deg: float, p
     counter-clockwise from the image's +x as seen on screen. Returns (xy, cell_of_pair) where
     pair k (dots 2k, 2k+1, in geometric order along the axis) is cell cell_of_pair[k]; the
     numbering is restated from DESIGN section 4: from the left end, or from the top end when
-    the strip runs more vertically than horizontally (45 degrees counts as horizontal).
+    the strip runs more vertically than horizontally (45 degrees, and anything within half a
+    degree of it, counts as horizontal: tracking.link.TIE_DEG).
     """
     a = np.radians(angle_deg)
     u = np.array([np.cos(a), -np.sin(a)])
@@ -110,7 +111,7 @@ def strip_truth(n_cells: int, strain: np.ndarray, *, centre, angle_deg: float, p
     xy[:, 1::2] = c[None] + half[..., None] * v
     if drift is not None:
         xy += drift[:, None, :]
-    horizontal = abs(np.cos(a)) >= abs(np.sin(a)) - 1e-9
+    horizontal = abs(np.sin(a)) <= np.tan(np.radians(45.5)) * abs(np.cos(a))
     key = c[:, 0] if horizontal else c[:, 1]
     cell_of_pair = np.empty(n_cells, int)
     cell_of_pair[np.argsort(key)] = np.arange(1, n_cells + 1)

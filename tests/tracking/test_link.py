@@ -15,7 +15,8 @@ from tracking.link import (
 )
 
 
-@pytest.mark.parametrize("angle", [0, 10, 30, 44.9, 45, 45.1, 60, 80, 90, -20, 135, 170])
+@pytest.mark.parametrize("angle", [0, 10, 30, 44.9, 45, 45.1, 45.4, 45.7, 46, 60, 80, 90, -20,
+                                   135, 170])
 def test_cells_numbered_from_left_or_top_end(angle):
     rng = np.random.default_rng(int(abs(angle) * 10))
     n = 7
@@ -40,6 +41,17 @@ def test_exactly_45_degrees_counts_as_horizontal():
         assert u[0] > 0 and np.isclose(abs(u[0]), abs(u[1]))
         pairs = assign_cells(xy, 4)
         assert xy[pairs[0]].mean(0)[0] == pytest.approx(0.0)  # cell 1 at the left end
+
+
+def test_noisy_45_degree_strip_is_numbered_from_the_left():
+    # the measured axis of a 45 degree strip wobbles by hundredths of a degree with the noise
+    # and the strains; the numbering must not
+    for seed in range(20):
+        rng = np.random.default_rng(seed)
+        strain = rng.uniform(-0.1, 0.05, (1, 8))
+        xy, _ = strip_truth(8, strain, centre=(300, 300), angle_deg=45.0, pitch=50, width=35)
+        pairs = assign_cells(xy[0] + rng.normal(0, 0.3, xy[0].shape), 8)
+        assert xy[0][pairs[0]].mean(0)[0] < xy[0][pairs[-1]].mean(0)[0]
 
 
 def test_wrong_count_and_skewed_pairs_are_refused():
