@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from warnings import catch_warnings, simplefilter
 
 import lmfit
 import numpy as np
@@ -180,10 +181,16 @@ def fit_chain(
     if data.jump == 0.0 or snapped.size == 0:
         warnings.append("no cell snapped (no strain jump above the noise): nothing to fit")
         return result
-    if snapped.size < 3 or data.speed is None or data.width is None:
-        cells = ", ".join(str(c + 1) for c in snapped)
-        warnings.append(f"pinned strip: only cell(s) {cells} snapped, so there is no kink whose "
-                        "speed and width would fix L and tau; chain fit skipped")
+    cells = ", ".join(str(c + 1) for c in snapped)
+    if snapped.size < 3:
+        warnings.append(f"pinned strip: only cell(s) {cells} reached half of the jump "
+                        f"({data.jump:.3g}), so no kink ran whose speed and width would fix L "
+                        "and tau; chain fit skipped")
+        return result
+    if data.speed is None or data.width is None:
+        warnings.append(f"cells {cells} snapped, but their snap times do not grow with the "
+                        "distance from the touched cell over the interior: no travelling kink "
+                        "for the chain to explain; chain fit skipped")
         return result
 
     # chi-square has local minima along beta (see the module docstring): rank a grid of starts,
@@ -246,7 +253,10 @@ def _kink_speed_width(cross: np.ndarray, n: int) -> tuple[float | None, float | 
     The speed is fitting.kink's over the interior cells (DESIGN section 4), the width the median
     over the same cells of the 20-80 % duration times that speed.
     """
-    kink = fit_kink(np.arange(n, dtype=float), cross[1], n_cells=n)
+    try:
+        kink = fit_kink(np.arange(n, dtype=float), cross[1], n_cells=n)
+    except np.linalg.LinAlgError:  # fit_kink, all interior cells at one distance: no speed
+        return None, None, np.zeros(n, dtype=bool)
     if kink.speed_mm_s is None or not kink.speed_mm_s > 0:
         return None, None, kink.used
     widths = (cross[2] - cross[0])[kink.used]
@@ -304,14 +314,25 @@ def _prepare(t_s, y, sigma, touched_cell, stride, warnings) -> _Data:
 # model
 
 
+def _solve(beta, L, h, n, touched, t_eval, rtol, atol, **options):
+    """simulate_chain (touched 0-based), or None when it fails: a fit steps through parameters
+    where the solver may give up, which it must survive (scipy's own warning is silenced; the
+    failure is handled here)."""
+    try:
+        with catch_warnings():
+            simplefilter("ignore", UserWarning)
+            sol = simulate_chain(beta, L, n, t_eval, h=h, touched=(touched + 1,), rtol=rtol,
+                                 atol=atol, **options)
+    except (ValueError, ArithmeticError):
+        return None
+    return sol if sol.success else None
+
+
 def _model_u(beta, L, h, n, touched, t_bar, rtol, atol):
     """U (len(t_bar), n) of the chain, or None when the solver fails."""
     t_eval = t_bar if t_bar[0] == 0.0 else np.concatenate(([0.0], t_bar))
-    try:
-        sol = simulate_chain(beta, L, n, t_eval, h=h, touched=(touched + 1,), rtol=rtol, atol=atol)
-    except (ValueError, ArithmeticError):
-        return None
-    if not sol.success or not np.all(np.isfinite(sol.u)):
+    sol = _solve(beta, L, h, n, touched, t_eval, rtol, atol)
+    if sol is None or not np.all(np.isfinite(sol.u)):
         return None
     return sol.u if t_bar[0] == 0.0 else sol.u[1:]
 
@@ -422,14 +443,9 @@ def _dense_u(data: _Data, beta, L, h, t_bar, rtol, atol) -> np.ndarray | None:
     key = (beta, L, h, rtol, atol)
     dense = data.solutions.get(key)
     if dense is None or dense.t_end < t_bar[-1]:
-        n = data.y.shape[1]
-        try:
-            sol = simulate_chain(beta, L, n, [0.0, 1.2 * float(t_bar[-1])], h=h,
-                                 touched=(data.touched + 1,), rtol=rtol, atol=atol,
-                                 dense_output=True)
-        except (ValueError, ArithmeticError):
-            return None
-        if not sol.success:
+        sol = _solve(beta, L, h, data.y.shape[1], data.touched, [0.0, 1.2 * float(t_bar[-1])],
+                     rtol, atol, dense_output=True)
+        if sol is None:
             return None
         dense = sol.dense
         if len(data.solutions) >= _CACHE_SIZE:
@@ -526,13 +542,9 @@ def _model_speed_fn(data: _Data, tau0: float, rtol, atol):
         key = (beta, L, h)
         if key not in cache:
             u_down, _, u_up = roots(beta)
-            try:
-                sol = simulate_chain(beta, L, n, [0.0, horizon], h=h, touched=(data.touched + 1,),
-                                     level=u_up + _LEVELS[1] * (u_down - u_up), rtol=rtol,
-                                     atol=atol)
-                cache[key] = sol.crossing_times if sol.success else None
-            except (ValueError, ArithmeticError):
-                cache[key] = None
+            sol = _solve(beta, L, h, n, data.touched, [0.0, horizon], rtol, atol,
+                         level=u_up + _LEVELS[1] * (u_down - u_up))
+            cache[key] = None if sol is None else sol.crossing_times
         return cache[key]
 
     def speed(v: dict) -> float:
@@ -555,7 +567,8 @@ def _finish(result: ChainFitResult, data: _Data, fit, pitch_mm, rtol, atol, sigm
     result.n_points = int(fit.ndata)
     result.aic, result.bic = float(fit.aic), float(fit.bic)
     w.extend(fit_warnings(fit))
-    if not _acceptable(fit, sigma_estimated):
+    acceptable = _acceptable(fit, sigma_estimated)
+    if not acceptable:
         w.append(f"reduced chi-square {fit.redchi:.3f}: the chain does not explain the data "
                  "to the noise level (or sigma is too small)")
     names = list(fit.var_names)
@@ -580,7 +593,6 @@ def _finish(result: ChainFitResult, data: _Data, fit, pitch_mm, rtol, atol, sigm
     result.line_aic, result.line_bic = float(line.aic), float(line.bic)
     result.line_redchi = float(line.redchi)
     result.preferred = "chain" if result.bic <= result.line_bic else "line"
-    per_cell = np.zeros(n)
     r = np.zeros(data.mask.shape)
     r[data.mask] = line_resid(line.params)
     per_cell = (r**2).sum(axis=0) / np.maximum(data.mask.sum(axis=0), 1)
@@ -593,9 +605,19 @@ def _finish(result: ChainFitResult, data: _Data, fit, pitch_mm, rtol, atol, sigm
             f"{worst} most (chi-square per sample {per_cell[worst - 1]:.2f}); the chain has the "
             "creep before the first snap, the snap shape set by the coupling and the speed "
             "change at the touched cell and the free ends")
-    else:
+    elif acceptable:
         result.explanation = (
             f"BIC favours the constant-speed line by {-d_bic:.1f} (reduced chi-square "
             f"{result.line_redchi:.3f} against {result.redchi:.3f} for the chain): the data do "
             "not resolve what the chain adds, so its parameters are weakly constrained")
         w.append("the constant-speed kink line explains the data as well as the chain (BIC)")
+    else:
+        result.explanation = (
+            f"BIC favours the constant-speed line by {-d_bic:.1f} (reduced chi-square "
+            f"{result.line_redchi:.3f} against {result.redchi:.3f} for the chain): the chain "
+            "misfits beyond the noise and the simpler line does better, so the chain does not "
+            "describe these data")
+        w.append("the chain does not describe these data (the constant-speed line fits better "
+                 "by BIC and the chain misfits beyond the noise): no chain parameters reported")
+        result.params, result.quantities, result.model_strain = None, {}, None
+        result.kink_speed_mm_s = result.kink_speed_stderr_mm_s = None

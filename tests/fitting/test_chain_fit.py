@@ -151,7 +151,7 @@ def test_gaps_unsnapped_cells_and_estimated_sigma():
     assert fit.n_points == int(np.isfinite(y).sum())
 
 
-def test_pinned_strip_and_noise_only_give_warnings_not_numbers():
+def test_no_kink_gives_warnings_not_numbers():
     pinned = _truth(L=math.sqrt(0.08), h=6.0)  # below the pinning threshold L_c^2 = 0.127
     t, y = bench.synthetic_strip(pinned, seed=0)
     fit = fit_chain(t, y, sigma=SIGMA, touched_cell=1)
@@ -161,7 +161,18 @@ def test_pinned_strip_and_noise_only_give_warnings_not_numbers():
     fit = fit_chain(t, noise)
     assert not fit.fitted and fit.values() == {}
     assert any("no cell snapped" in w for w in fit.warnings)
-    assert "not fitted" in fit.report() or "warnings" in fit.report()
+    # no bistable snap: every cell drifts linearly to 0.1; the chain cannot describe it
+    drift = np.outer(t / t[-1], np.full(12, 0.1)) + noise
+    fit = fit_chain(t, drift, sigma=SIGMA, max_nfev=100)
+    assert not fit.fitted and fit.values() == {} and fit.kink_speed_mm_s is None
+    assert any("does not describe" in w or "no travelling kink" in w for w in fit.warnings)
+    # snaps in random order: no travelling kink
+    order = np.random.default_rng(3).permutation(12)
+    steps = 0.12 / (1 + np.exp(-(t[:, None] - 20.0 - 9.0 * order[None, :]) / 2.0)) + noise
+    fit = fit_chain(t, steps, sigma=SIGMA)
+    assert not fit.fitted and fit.values() == {}
+    assert any("does not describe" in w or "no travelling kink" in w for w in fit.warnings)
+    assert "warnings" in fit.report()
 
 
 def test_constant_speed_line_wins_on_line_data():
