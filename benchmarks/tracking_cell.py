@@ -19,7 +19,8 @@ it was not tuned to. ``tables(quick)`` returns:
   always picks the right IPPE solution as the floor): RMS and max error, sign errors where
   |psi| > 2 degrees, coverage of the 95 % interval, frames per second (tracking only).
 - ``cell_knobs``: speed against error over the knobs of ``track_markers`` (corner refinement,
-  region search on or off, downscaling) on the 1080p clip, decode included.
+  region search on or off, downscaling) on the 1080p clip, decode included, each run's ratio
+  against a plain decode measured just before it.
 - ``cell_corners``: corner error of each refinement method against the projected truth over
   marker sizes and blur: the measurement behind the default (``edges``).
 
@@ -200,9 +201,10 @@ def cell_knobs(path: Path, truth: np.ndarray, k: np.ndarray, *, quick: bool) -> 
              for roi in (True, False)]
     if quick:
         grid = [g for g in grid if g["refinement"] in ("edges", "subpix")]
-    plain, _ = _best_rate(lambda: _plain_decode(path), n, 1)
     rows = []
     for options in grid:
+        # the reference decode right before each run: the machine's load drifts
+        plain, _ = _best_rate(lambda: _plain_decode(path), n, 1)
         rate, table = _best_rate(lambda o=options: ours(open_frames(path), k, PAIRS, **o), n, 1)
         rows.append({"refinement": options["refinement"], "roi": options["roi"],
                      "downscale": options.get("downscale", 1.0), "fps": rate,
