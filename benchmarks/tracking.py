@@ -11,7 +11,8 @@ test on a look it was not tuned to. Tables (``tables(quick)`` returns them all, 
 tables of ``benchmarks/tracking_cell.py`` when that file is present):
 
 - ``strip_throughput``: plain decode of a 720p H.264 strip clip against ``track_strip`` on the
-  same file (decode included), alternated in one run; the ratio is the bar (>= 0.67).
+  same file (decode included), back to back in each repeat; the median of the per-repeat
+  ratios is the bar (>= 0.67).
 - ``strip_knobs``: speed against error over the knobs of ``track_strip`` (centre method, window
   search on or off, downscaling) on that clip.
 - ``strip_conditions``: strain error and the coverage of the 95 % interval over strip angles,
@@ -187,27 +188,38 @@ def _decode(path: Path) -> int:
     return n
 
 
-def strip_throughput(clip_path: Path, truth: np.ndarray, *, repeats: int = 3) -> pd.DataFrame:
-    """Plain decode against tracking on one H.264 clip, alternated, best of ``repeats``."""
-    dec, trk, df = [], [], None
+def _against_decode(clip_path: Path, track, repeats: int) -> tuple[float, float, object]:
+    """(median of the per-repeat ratios decode time / track time, best track time, the last
+    track result): each repeat times a plain decode and then the tracker back to back, so
+    both see the same load of the shared machine."""
+    ratios, best, out = [], np.inf, None
     for _ in range(repeats):
         t0 = time.perf_counter()
-        n = _decode(clip_path)
-        dec.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        df = track_strip(clip_path, n_cells=N_CELLS)
-        trk.append(time.perf_counter() - t0)
+        _decode(clip_path)
+        t1 = time.perf_counter()
+        out = track()
+        t2 = time.perf_counter()
+        ratios.append((t1 - t0) / (t2 - t1))
+        best = min(best, t2 - t1)
+    return float(np.median(ratios)), best, out
+
+
+def strip_throughput(clip_path: Path, truth: np.ndarray, *, repeats: int = 5) -> pd.DataFrame:
+    """Plain decode against track_strip (decode included) on one H.264 clip."""
+    t0 = time.perf_counter()
+    n = _decode(clip_path)
+    t_dec = time.perf_counter() - t0
+    ratio, t_trk, df = _against_decode(
+        clip_path, lambda: track_strip(clip_path, n_cells=N_CELLS), repeats)
     h, w = next(iter(open_frames(clip_path))).image.shape[:2]
-    row = {"clip": f"{w}x{h} H.264, {n} frames, {N_CELLS} cells",
-           "decode_fps": n / min(dec), "track_fps": n / min(trk),
-           "ratio": min(dec) / min(trk), "ratio_median": float(np.median(dec) / np.median(trk)),
+    row = {"clip": f"{w}x{h} H.264, {n} frames, {N_CELLS} cells", "decode_fps": n / t_dec,
+           "track_fps": n / t_trk, "ratio_median": ratio, "repeats": repeats,
            **score(df, truth)}
     return pd.DataFrame([row])
 
 
-def strip_knobs(clip_path: Path, truth: np.ndarray, *, repeats: int = 2) -> pd.DataFrame:
+def strip_knobs(clip_path: Path, truth: np.ndarray, *, repeats: int = 3) -> pd.DataFrame:
     """Speed against error over method, window search and downscaling (decode included)."""
-    dec, _ = _timed(lambda: _decode(clip_path), repeats)
     n = len(truth)
     rows = []
     for method in ("centroid", "radial", "fit"):
@@ -215,11 +227,12 @@ def strip_knobs(clip_path: Path, truth: np.ndarray, *, repeats: int = 2) -> pd.D
             for k in (1.0, 2.0):
                 if method != "centroid" and (not window or k != 1.0):
                     continue  # the other knobs are measured with the default method
-                t, df = _timed(lambda m=method, w=window, k=k: track_strip(
-                    clip_path, n_cells=N_CELLS, method=m, window_search=w, downscale=k),
-                    repeats)
+                ratio, t, df = _against_decode(clip_path, lambda m=method, w=window, k=k:
+                                               track_strip(clip_path, n_cells=N_CELLS,
+                                                           method=m, window_search=w,
+                                                           downscale=k), repeats)
                 rows.append({"method": method, "window_search": window, "downscale": k,
-                             "fps": n / t, "ratio_to_decode": dec / t, **score(df, truth)})
+                             "fps": n / t, "ratio_to_decode": ratio, **score(df, truth)})
     return pd.DataFrame(rows)
 
 
@@ -253,7 +266,8 @@ def strip_conditions(*, n_frames: int = 60, size=(960, 540), quick: bool = False
         frames, truth, pairs = strip_clip(100 + k, **kw)
         if crf is not None:
             frames = decompressed(frames, crf, tmp)
-        row = {"condition": name}
+        d_ref = float(np.linalg.norm(pairs[0, :, 1] - pairs[0, :, 0], axis=1).mean())
+        row = {"condition": name, "d_ref_px": d_ref}
         for method in ("centroid", "fit"):
             try:
                 s = score(track_strip(frames, n_cells=N_CELLS, method=method), truth)
@@ -354,8 +368,8 @@ def strip_tables(quick: bool = False) -> dict[str, pd.DataFrame]:
         frames, truth, pairs = strip_clip(1, dot_px=dot_px, n_frames=n_frames)
         clip = write_h264(frames, tmp / "strip720.mp4", crf=18)
         out = {
-            "strip_throughput": strip_throughput(clip, truth, repeats=2 if quick else 3),
-            "strip_knobs": strip_knobs(clip, truth, repeats=1 if quick else 2),
+            "strip_throughput": strip_throughput(clip, truth, repeats=2 if quick else 5),
+            "strip_knobs": strip_knobs(clip, truth, repeats=1 if quick else 3),
             "strip_trackpy": strip_trackpy(frames, clip, truth, pairs, dot_px,
                                            20 if quick else 40),
             "strip_conditions": strip_conditions(n_frames=40 if quick else 60, quick=quick,
