@@ -44,10 +44,17 @@ _COARSE = (1e-6, 1e-8)  # ODE tolerances for starting values only; the fit itsel
 
 @dataclass
 class ChainFitResult:
-    """Outcome of :func:`fit_chain`.
+    """Outcome of :func:`fit_chain`.  Speeds in mm/s, times in seconds, ``sigma`` in strain.
 
-    ``params`` is the lmfit ``Parameters`` of the fit (None when the chain was not fitted, the
-    reason is then in ``warnings``).  Speeds are in mm/s, times in seconds, ``sigma`` in strain.
+    ``params``: lmfit ``Parameters`` of the fit (beta, L, tau_s, h, jump), None when the chain
+    was not fitted or does not describe the data (the reason is in ``warnings``);
+    ``values()``: beta, L, tau_s, h, g as ``{"value", "stderr"}``; ``model_strain`` (n_t,
+    n_cells) the fitted kymograph at every input frame; ``kink_speed_mm_s`` the fitted chain's
+    steady kink speed (with stderr) beside ``measured_kink_speed_mm_s`` from the data's
+    half-jump crossings; ``aic``/``bic`` of the chain and ``line_aic``/``line_bic`` of the
+    constant-speed kink line on the same samples, ``preferred`` ("chain" or "line") by BIC and
+    ``explanation`` why; ``correlations`` between fitted parameters; ``success`` whether
+    least squares converged; ``redchi`` the reduced chi-square.
     """
 
     params: lmfit.Parameters | None
