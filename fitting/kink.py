@@ -237,6 +237,12 @@ def fit_kink(
         return result(direction=direction, **common)
 
     du, tu = d[used], t[used]
+    if np.unique(du).size < 2:
+        warnings.append(
+            "the interior cells that snapped all lie at one distance from the origin: no "
+            "steady speed"
+        )
+        return result(direction=direction, **common)
     known = sig is not None and bool(np.all(np.isfinite(sig[used]) & (sig[used] > 0)))
     if sig is not None and not known:
         warnings.append("some snap-time stderr missing or zero: fit weighted by the scatter")

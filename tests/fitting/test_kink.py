@@ -149,3 +149,12 @@ def test_subset_of_cells_and_bad_shapes():
         fit_kink(x, t[:-1])
     with pytest.raises(ValueError, match="cells"):
         fit_kink(x, t, cells=cells[:-1])
+
+
+def test_interior_cells_at_one_distance_give_no_speed():
+    # a V from cell 5 of 9 where only its two neighbours count as interior: one distance, no line
+    x = np.arange(9) * 13.0
+    t = np.array([np.nan, np.nan, np.nan, 20.0, 0.0, 20.0, np.nan, np.nan, np.nan])
+    res = fit_kink(x, t, np.full(9, 0.1))
+    assert res.speed_mm_s is None and res.stderr is None
+    assert any("one distance" in w for w in res.warnings)
