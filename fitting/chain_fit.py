@@ -260,10 +260,7 @@ def _kink_speed_width(cross: np.ndarray, n: int) -> tuple[float | None, float | 
     The speed is fitting.kink's over the interior cells (DESIGN section 4), the width the median
     over the same cells of the 20-80 % duration times that speed.
     """
-    try:
-        kink = fit_kink(np.arange(n, dtype=float), cross[1], n_cells=n)
-    except np.linalg.LinAlgError:  # fit_kink, all interior cells at one distance: no speed
-        return None, None, np.zeros(n, dtype=bool)
+    kink = fit_kink(np.arange(n, dtype=float), cross[1], n_cells=n)
     if kink.speed_mm_s is None or not kink.speed_mm_s > 0:
         return None, None, kink.used
     widths = (cross[2] - cross[0])[kink.used]
