@@ -3,7 +3,7 @@
     python -m benchmarks.fitting            # every table, markdown on stdout
     python -m benchmarks.fitting --quick    # fewer seeds and truths (a smoke run)
 
-Tables (each a pandas DataFrame from its function):
+Tables (each a pandas DataFrame from its function; ``tables(quick)`` returns them all):
 
 - ``chain_options``: the chain fit on the bar case (12 cells, 1500 frames, tau 6 s, 10 fps,
   L^2 = 1, beta = 0.05, h = 3, touched cell 1, jump 0.12, sigma 0.002) over the options it
@@ -22,21 +22,23 @@ Times are wall-clock seconds on a shared machine: compare ratios within one run.
 
 from __future__ import annotations
 
-import argparse
 import math
-import platform
+import os
 import sys
 import time
 
-import lmfit
 import numpy as np
 import pandas as pd
-import scipy
 
-from fitting.chain_fit import chain_strain, fit_chain
-from models.chain import simulate_chain
-from models.fronts import nucleation_threshold
-from models.truss import roots, snap_trajectory
+if __package__ in (None, ""):  # run as a script: make the checkout importable
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+from benchmarks._common import main as run_main  # noqa: E402
+from fitting.chain_fit import chain_strain, fit_chain  # noqa: E402
+from models.chain import simulate_chain  # noqa: E402
+from models.fronts import nucleation_threshold  # noqa: E402
+from models.truss import roots, snap_trajectory  # noqa: E402
 
 N_CELLS = 12
 N_FRAMES = 1500
@@ -111,23 +113,26 @@ def _timed_fit(t, y, truth, **kw):
     return fit, time.perf_counter() - t0, time.process_time() - c0
 
 
-def chain_options(n_seeds: int = 3) -> pd.DataFrame:
+OPTIONS = (  # the first is the default, the reference of cpu_ratio
+    {},
+    {"rtol": 1e-9, "atol": 1e-11},
+    {"rtol": 1e-10, "atol": 1e-12},
+    {"stride": 2},
+    {"stride": 5},
+    {"stride": 10},
+    {"method": "least_squares"},
+    {"n_fits": 2},
+    {"beta_grid": (0.02, 0.06, 0.12)},
+)
+QUICK_OPTIONS = (OPTIONS[0], OPTIONS[4])
+
+
+def chain_options(n_seeds: int = 3, options: tuple[dict, ...] = OPTIONS) -> pd.DataFrame:
     """Fit time against parameter error over rtol, stride and method on the bar case: per
     option the mean wall and CPU time over ``n_seeds`` noise seeds, the CPU ratio to the default,
     the RMS error of each parameter over the seeds and the largest |error| / stderr."""
     truth = bar_truth()
     data = [synthetic_strip(truth, seed=seed) for seed in range(n_seeds)]
-    options = [
-        {},
-        {"rtol": 1e-9, "atol": 1e-11},
-        {"rtol": 1e-10, "atol": 1e-12},
-        {"stride": 2},
-        {"stride": 5},
-        {"stride": 10},
-        {"method": "least_squares"},
-        {"n_fits": 2},
-        {"beta_grid": (0.02, 0.06, 0.12)},
-    ]
     rows = []
     ref = None
     for opt in options:
@@ -231,40 +236,28 @@ def _summary_truths(df: pd.DataFrame) -> str:
             f"{df['cpu_s'].median():.2f} s CPU; max {df['cpu_s'].max():.2f} s CPU")
 
 
-def markdown(df: pd.DataFrame) -> str:
-    """A DataFrame as a markdown table (4 significant digits)."""
-    def cell(v):
-        if isinstance(v, float | np.floating):
-            return f"{v:.4g}"
-        return str(v)
-    head = "| " + " | ".join(map(str, df.columns)) + " |"
-    rule = "| " + " | ".join("---" for _ in df.columns) + " |"
-    body = ["| " + " | ".join(cell(v) for v in row) + " |" for row in df.itertuples(index=False)]
-    return "\n".join([head, rule, *body])
+def tables(quick: bool = False) -> dict[str, pd.DataFrame]:
+    """Every fitting table by name, full or quick sizes (quick: one seed or two, the options
+    that matter most; the same columns)."""
+    if quick:
+        frames = {"chain_options": chain_options(1, options=QUICK_OPTIONS),
+                  "chain_seeds": chain_seeds(2), "chain_truths": chain_truths(2),
+                  "truss_options": truss_options(1)}
+    else:
+        frames = {"chain_options": chain_options(3), "chain_seeds": chain_seeds(20),
+                  "chain_truths": chain_truths(50), "truss_options": truss_options(5)}
+    n_opt = 1 if quick else 3
+    frames["chain_options"].attrs["problem"] = f"bar case, mean over {n_opt} noise seeds"
+    frames["chain_seeds"].attrs["problem"] = "bar case"
+    frames["chain_seeds"].attrs["summary"] = _summary_seeds(frames["chain_seeds"])
+    frames["chain_truths"].attrs["summary"] = _summary_truths(frames["chain_truths"])
+    frames["truss_options"].attrs["problem"] = "beta 0.05, tau 6 s, delta 1e-3, 1 % noise"
+    return frames
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run every table and print them as markdown."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="fewer seeds and truths")
-    args = parser.parse_args(argv)
-    n_opt, n_seeds, n_truths = (1, 3, 5) if args.quick else (3, 20, 50)
-    print(f"python {platform.python_version()}, numpy {np.__version__}, scipy "
-          f"{scipy.__version__}, lmfit {lmfit.__version__}, {platform.machine()}, "
-          f"{platform.processor() or 'unknown cpu'}\n")
-    print(f"### chain fit: options (bar case, mean over {n_opt} noise seeds)\n")
-    print(markdown(chain_options(n_opt)), "\n")
-    seeds = chain_seeds(n_seeds)
-    print(f"### chain fit: {n_seeds} noise seeds (bar case)\n")
-    print(markdown(seeds), "\n")
-    print(_summary_seeds(seeds), "\n")
-    truths = chain_truths(n_truths)
-    print(f"### chain fit: {n_truths} random truths\n")
-    print(markdown(truths), "\n")
-    print(_summary_truths(truths), "\n")
-    print("### truss fit: options (beta 0.05, tau 6 s, delta 1e-3, 1 % noise)\n")
-    print(markdown(truss_options()), "\n")
-    return 0
+    return run_main(argv, name="fitting", doc=__doc__, tables=tables, packages=("lmfit",))
 
 
 if __name__ == "__main__":

@@ -37,15 +37,10 @@ import os
 # not the method. Only effective when this module is the first to load numpy (``python -m``).
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import argparse  # noqa: E402
-import platform  # noqa: E402
 import sys  # noqa: E402
-import time  # noqa: E402
-from collections.abc import Callable  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
-import scipy  # noqa: E402
 from scipy.integrate import solve_ivp  # noqa: E402
 from scipy.linalg import lapack  # noqa: E402
 from scipy.optimize import brentq  # noqa: E402
@@ -53,6 +48,8 @@ from scipy.optimize import brentq  # noqa: E402
 if __package__ in (None, ""):  # run as a script: make the checkout importable
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from benchmarks._common import main as run_main  # noqa: E402
+from benchmarks._common import timed  # noqa: E402
 from models.chain import METHODS, chain_jacobian, chain_rhs, simulate_chain  # noqa: E402
 from models.fronts import (  # noqa: E402
     continuum_speed,
@@ -62,31 +59,6 @@ from models.fronts import (  # noqa: E402
 from models.truss import roots, snap_crossing_time, snap_trajectory  # noqa: E402
 
 BETA = 0.05
-
-
-def machine() -> str:
-    """One line naming the machine, its load and the versions the timings depend on."""
-    cpu = platform.processor() or "cpu unknown"
-    try:
-        with open("/proc/cpuinfo") as fh:
-            cpu = next(line.split(":", 1)[1].strip() for line in fh if "model name" in line)
-    except (OSError, StopIteration):
-        pass
-    load = f", load {os.getloadavg()[0]:.1f}" if hasattr(os, "getloadavg") else ""
-    threads = os.environ.get("OPENBLAS_NUM_THREADS", "default")
-    return (f"{platform.node()} {platform.machine()} ({cpu}, {os.cpu_count()} cores{load}), "
-            f"python {platform.python_version()}, numpy {np.__version__}, scipy "
-            f"{scipy.__version__}, pandas {pd.__version__}, OPENBLAS_NUM_THREADS={threads}")
-
-
-def _timed(fn: Callable[[], object], repeat: int = 1) -> tuple[float, object]:
-    """(best wall time of ``repeat`` runs, result of the last run)."""
-    best, out = np.inf, None
-    for _ in range(repeat):
-        start = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - start)
-    return best, out
 
 
 # --- chain: work against precision ------------------------------------------------------------
@@ -120,13 +92,13 @@ def _peer(name: str, prob: dict, rtol: float) -> tuple[float, np.ndarray]:
     rhs = chain_rhs(BETA, L, np.zeros(n))
     kwargs: dict = {"method": "RK45"} if name == "RK45" else {
         "method": "BDF", "jac": chain_jacobian(BETA, L, n, form="dense")}
-    seconds, sol = _timed(lambda: solve_ivp(rhs, (0.0, prob["t_end"]), prob["u0"], rtol=rtol,
+    seconds, sol = timed(lambda: solve_ivp(rhs, (0.0, prob["t_end"]), prob["u0"], rtol=rtol,
                                             atol=rtol * 1e-2, dense_output=True, **kwargs))
     return seconds, _crossings_from_dense(sol, prob["cells"], roots(BETA)[1], prob["t_end"])
 
 
 def _ours(method: str, prob: dict, rtol: float, repeat: int = 1) -> tuple[float, np.ndarray, int]:
-    seconds, sol = _timed(lambda: simulate_chain(
+    seconds, sol = timed(lambda: simulate_chain(
         BETA, prob["L"], prob["n"], [0.0, prob["t_end"]], touched=(), u0=prob["u0"],
         rtol=rtol, atol=rtol * 1e-2, method=method), repeat)
     return seconds, sol.crossing_times[prob["cells"] - 1], sol.n_steps
@@ -181,7 +153,7 @@ def chain_cost_vs_n(sizes: tuple = (1_000, 10_000, 100_000), t_end: float = 20.0
     for method in methods:
         prev = None
         for n in sizes:
-            seconds, sol = _timed(lambda n=n, m=method: simulate_chain(
+            seconds, sol = timed(lambda n=n, m=method: simulate_chain(
                 BETA, 1.0, n, [0.0, t_end], h=3.0, method=m), repeat)
             rows.append({"method": method, "n_cells": n, "seconds": seconds,
                          "steps": sol.n_steps, "us_per_cell_step": 1e6 * seconds /
@@ -205,7 +177,7 @@ def chain_fit_size(rtols: tuple = (1e-6, 1e-8), repeat: int = 5) -> pd.DataFrame
         v_ref = kink_speed_from_crossings(ref.crossing_times[cells - 1], cells)
         for method in METHODS:
             for rtol in rtols:
-                seconds, sol = _timed(lambda L=L, m=method, r=rtol: simulate_chain(
+                seconds, sol = timed(lambda L=L, m=method, r=rtol: simulate_chain(
                     BETA, L, 12, t, h=3.0, method=m, rtol=r, atol=r * 1e-2), repeat)
                 v = kink_speed_from_crossings(sol.crossing_times[cells - 1], cells)
                 rows.append({"L2": L2, "method": method, "rtol": rtol, "ms": 1e3 * seconds,
@@ -228,7 +200,7 @@ def truss_closed_form(deltas: tuple = (1e-2, 1e-9), n_t: int = 1500,
     for delta in deltas:
         t_snap = snap_crossing_time(BETA, delta, 0.5 * (u_down + u_mid))
         t = np.linspace(0.0, 2.0 * t_snap, n_t)
-        t_closed, exact = _timed(lambda t=t, d=delta: snap_trajectory(t, BETA, d), repeat)
+        t_closed, exact = timed(lambda t=t, d=delta: snap_trajectory(t, BETA, d), repeat)
         rows.append({"delta": delta, "solver": "closed form", "rtol": np.nan,
                      "ms": 1e3 * t_closed, "speedup_of_closed_form": 1.0, "max_rel_err": 0.0})
 
@@ -239,7 +211,7 @@ def truss_closed_form(deltas: tuple = (1e-2, 1e-9), n_t: int = 1500,
 
         for method, rtol in (("DOP853", 1e-6), ("DOP853", 1e-9), ("DOP853", 1e-12),
                              ("LSODA", 1e-9), ("Radau", 1e-9)):
-            seconds, sol = _timed(lambda t=t, d=delta, m=method, r=rtol: solve_ivp(
+            seconds, sol = timed(lambda t=t, d=delta, m=method, r=rtol: solve_ivp(
                 rhs, (0.0, t[-1]), [-d], method=m, rtol=r, atol=r * 1e-6 * d, t_eval=t),
                 max(1, repeat // 5))
             err = np.max(np.abs(u_mid + sol.y[0] - exact) / np.abs(exact))
@@ -268,9 +240,9 @@ def implicit_stage_floor(sizes: tuple = (12, 100_000), t_end: float = 20.0) -> p
             return u + 0.3 * x - 0.1 * k
 
         number = 2000 if n < 1000 else 20
-        stage_s, _ = _timed(lambda stage=stage, number=number: [stage() for _ in range(number)],
+        stage_s, _ = timed(lambda stage=stage, number=number: [stage() for _ in range(number)],
                             5)
-        step_s, sol = _timed(lambda n=n: simulate_chain(BETA, 1.0, n, [0.0, t_end], h=3.0), 3)
+        step_s, sol = timed(lambda n=n: simulate_chain(BETA, 1.0, n, [0.0, t_end], h=3.0), 3)
         per_step = step_s / sol.n_steps
         per_stage = stage_s / number
         rows.append({"n_cells": n, "lsoda_us_per_step": 1e6 * per_step,
@@ -302,36 +274,8 @@ def tables(quick: bool = False) -> dict[str, pd.DataFrame]:
     }
 
 
-def to_markdown(frames: dict[str, pd.DataFrame], command: str) -> str:
-    """The tables as a markdown section (the one that goes under "## models" in RESULTS.md)."""
-    lines = [f"Command: `{command}`", "", f"Machine: {machine()}", ""]
-    for name, frame in frames.items():
-        lines += [f"### {name}", ""]
-        if "problem" in frame.attrs:
-            lines += [f"Problem: {frame.attrs['problem']}", ""]
-        lines += [_markdown_table(frame), ""]
-    return "\n".join(lines)
-
-
-def _markdown_table(frame: pd.DataFrame) -> str:
-    def fmt(v):
-        if isinstance(v, float | np.floating):
-            return "" if np.isnan(v) else f"{v:.4g}"
-        return str(v)
-
-    head = "| " + " | ".join(frame.columns) + " |"
-    rule = "| " + " | ".join("---" for _ in frame.columns) + " |"
-    body = ["| " + " | ".join(fmt(v) for v in row) + " |" for row in frame.itertuples(False)]
-    return "\n".join([head, rule, *body])
-
-
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="benchmarks.models", description=__doc__.split("\n")[0])
-    parser.add_argument("--quick", action="store_true", help="smaller sizes (a smoke run)")
-    args = parser.parse_args(argv)
-    command = "python -m benchmarks.models" + (" --quick" if args.quick else "")
-    print(to_markdown(tables(quick=args.quick), command))
-    return 0
+    return run_main(argv, name="models", doc=__doc__, tables=tables)
 
 
 if __name__ == "__main__":

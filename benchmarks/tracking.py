@@ -30,7 +30,6 @@ Times are wall-clock on a shared machine: compare ratios within one run.
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import os
 import sys
@@ -47,8 +46,8 @@ if __package__ in (None, ""):  # run as a script: make the checkout importable
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import tracking.dots as dots  # noqa: E402
-from benchmarks.models import _markdown_table, _timed  # noqa: E402
-from benchmarks.models import machine as models_machine  # noqa: E402
+from benchmarks._common import main as run_main  # noqa: E402
+from benchmarks._common import timed, write_h264  # noqa: E402
 from slowkinks.render.sensor import flicker_gains  # noqa: E402
 from slowkinks.render.strip import StripLayout, draw_strip_frame, strip_background  # noqa: E402
 from tracking.dots import refine_centres, track_strip  # noqa: E402
@@ -56,15 +55,6 @@ from tracking.frames import open_frames  # noqa: E402
 
 N_CELLS = 12
 PITCH_MM = 13.0
-
-
-def machine() -> str:
-    """One line naming the machine, its load and the versions the timings depend on."""
-    import imageio_ffmpeg
-    import trackpy
-
-    return (f"{models_machine()}, opencv {cv2.__version__}, trackpy {trackpy.__version__}, "
-            f"ffmpeg {imageio_ffmpeg.get_ffmpeg_version()}")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -108,21 +98,6 @@ def strip_clip(seed: int, *, size=(1280, 720), dot_px: float = 14.0, rotation: f
     truth = np.stack(truth)
     dist = np.linalg.norm(truth[:, :, 1] - truth[:, :, 0], axis=2)
     return np.stack(frames), dist / dist[0] - 1, truth
-
-
-def write_h264(frames: np.ndarray, path: Path, *, crf: int = 18, fps: float = 30.0) -> Path:
-    import imageio_ffmpeg
-
-    h, w = frames.shape[1:]
-    gen = imageio_ffmpeg.write_frames(str(path), (w, h), fps=fps, codec="libx264",
-                                      pix_fmt_in="gray", pix_fmt_out="yuv420p", quality=None,
-                                      macro_block_size=1, ffmpeg_log_level="error",
-                                      output_params=["-crf", str(crf), "-preset", "fast"])
-    gen.send(None)
-    for f in frames:
-        gen.send(np.ascontiguousarray(f))
-    gen.close()
-    return path
 
 
 def decompressed(frames: np.ndarray, crf: int, tmp: Path) -> np.ndarray:
@@ -292,9 +267,9 @@ def strip_trackpy(frames: np.ndarray, clip_path: Path, truth: np.ndarray, pairs:
                   dot_px: float, n_frames: int) -> pd.DataFrame:
     """trackpy.locate beside track_strip on the first ``n_frames`` of the 720p clip."""
     sub = frames[:n_frames]
-    t_dec, _ = _timed(lambda: sum(1 for _ in open_frames(clip_path).iter_range(0, n_frames)),
+    t_dec, _ = timed(lambda: sum(1 for _ in open_frames(clip_path).iter_range(0, n_frames)),
                       2)
-    t_ours, df = _timed(lambda: track_strip(open_frames(clip_path).iter_range(0, n_frames),
+    t_ours, df = timed(lambda: track_strip(open_frames(clip_path).iter_range(0, n_frames),
                                             n_cells=N_CELLS), 2)
     tp, tp_fps = trackpy_strain(sub, dot_px, pairs[:n_frames])
     err = (tp - truth[:n_frames])[1:]
@@ -379,26 +354,17 @@ def strip_tables(quick: bool = False) -> dict[str, pd.DataFrame]:
     return out
 
 
-def to_markdown(frames: dict[str, pd.DataFrame], command: str) -> str:
-    """The tables as markdown (for the tracking sections of RESULTS.md)."""
-    lines = [f"Command: `{command}`", "", f"Machine: {machine()}", ""]
-    for name, frame in frames.items():
-        lines += [f"### {name}", "", _markdown_table(frame), ""]
-    return "\n".join(lines)
+PACKAGES = ("opencv", "trackpy", "ffmpeg")  # the versions the tracking timings depend on
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="benchmarks.tracking",
-                                     description=__doc__.split("\n")[0])
-    parser.add_argument("--quick", action="store_true", help="smaller clips (a smoke run)")
-    parser.add_argument("--part", choices=("strip", "cell"), action="append",
-                        help="only the strip or the cell tables (repeatable; default both)")
-    args = parser.parse_args(argv)
-    parts = tuple(args.part or ("strip", "cell"))
-    command = ("python -m benchmarks.tracking" + (" --quick" if args.quick else "")
-               + "".join(f" --part {p}" for p in args.part or ()))
-    print(to_markdown(tables(quick=args.quick, parts=parts), command))
-    return 0
+    def configure(parser):
+        parser.add_argument("--part", choices=("strip", "cell"), action="append",
+                            help="only the strip or the cell tables (repeatable; default both)")
+
+    return run_main(argv, name="tracking", doc=__doc__, tables=tables, packages=PACKAGES,
+                    configure=configure,
+                    options=lambda args: {"parts": tuple(args.part or ("strip", "cell"))})
 
 
 if __name__ == "__main__":

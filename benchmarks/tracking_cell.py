@@ -29,7 +29,6 @@ Times are wall-clock on a shared machine: compare ratios within one run.
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import tempfile
@@ -43,7 +42,8 @@ import pandas as pd
 if __package__ in (None, ""):  # run as a script: make the checkout importable
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from benchmarks.tracking import to_markdown, write_h264  # noqa: E402
+from benchmarks._common import main as run_main  # noqa: E402
+from benchmarks._common import timed, write_h264  # noqa: E402
 from slowkinks.render.cell import (  # noqa: E402
     camera_pose,
     cell_background,
@@ -152,12 +152,9 @@ def _plain_decode(path: Path) -> int:
 
 
 def _best_rate(fn, n_frames: int, repeats: int) -> tuple[float, object]:
-    best, out = np.inf, None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t0)
-    return n_frames / best, out
+    """(frames per second of the best of ``repeats`` runs, the last run's result)."""
+    seconds, out = timed(fn, repeats)
+    return n_frames / seconds, out
 
 
 PAIRS = [(0, 1), (2, 3)]
@@ -334,13 +331,8 @@ def tables(quick: bool = False) -> dict[str, pd.DataFrame]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="benchmarks.tracking_cell",
-                                     description=__doc__.split("\n")[0])
-    parser.add_argument("--quick", action="store_true", help="smaller clips (a smoke run)")
-    args = parser.parse_args(argv)
-    command = "python -m benchmarks.tracking_cell" + (" --quick" if args.quick else "")
-    print(to_markdown(tables(quick=args.quick), command))
-    return 0
+    return run_main(argv, name="tracking_cell", doc=__doc__, tables=tables,
+                    packages=("opencv", "ffmpeg"))
 
 
 if __name__ == "__main__":

@@ -8,11 +8,9 @@ it to ``DIR/<benchmark>_<table>.csv``.
 from __future__ import annotations
 
 import importlib
-import platform
 import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import pandas as pd
@@ -21,35 +19,23 @@ from slowkinks.errors import InputError
 from slowkinks.io import atomic_write
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-@dataclass(frozen=True)
-class Table:
-    """One table: ``function`` of ``benchmarks/<benchmark>.py`` and its arguments in a full and
-    a quick run; ``quick`` None leaves the table out of a quick run (no small size exists)."""
-
-    function: str
-    full: dict = field(default_factory=dict)
-    quick: dict | None = field(default_factory=dict)
-
-
 BENCHMARKS = ("models", "tracking", "fitting")
-# The table functions of the benchmarks that have no ``tables(quick)`` of their own.
-TABLES: dict[str, tuple[Table, ...]] = {
-    "fitting": (
-        Table("chain_options", quick=None),
-        Table("chain_seeds", {"n_seeds": 20}, {"n_seeds": 2}),
-        Table("chain_truths", {"n_truths": 50}, {"n_truths": 2}),
-        Table("truss_options", {"n_seeds": 5}, {"n_seeds": 2}),
-    ),
-}
+# Where the benchmarks are found, for ``slowkinks bench --help`` and the error outside a checkout.
+WHERE = ("the benchmarks live in the benchmarks/ folder of a source checkout of slowkinks (they "
+         "are not installed with the package): run `slowkinks bench` from an editable install "
+         "of a checkout; elsewhere it stops with one error line and exit status 2")
 
 
 def _module(name: str):
+    """The benchmark module ``benchmarks.<name>`` of the checkout (InputError outside one)."""
+    return _load(name)
+
+
+def _load(name: str):
     if not (ROOT / "benchmarks" / f"{name}.py").is_file():
         raise InputError(
             f"{ROOT / 'benchmarks' / (name + '.py')}: not found; `slowkinks bench` runs from a "
-            "source checkout of slowkinks (the benchmarks are not installed)"
+            "source checkout of slowkinks (the benchmarks are not installed with the package)"
         )
     if str(ROOT) not in sys.path:
         sys.path.insert(0, str(ROOT))
@@ -58,15 +44,7 @@ def _module(name: str):
 
 def machine() -> str:
     """One line naming the machine and the versions the timings depend on."""
-    import cv2
-    import numpy
-    import scipy
-
-    return (
-        f"{platform.node()} {platform.machine()} ({platform.processor() or 'cpu unknown'}), "
-        f"python {platform.python_version()}, numpy {numpy.__version__}, scipy "
-        f"{scipy.__version__}, pandas {pd.__version__}, opencv {cv2.__version__}"
-    )
+    return _load("_common").machine(("opencv", "ffmpeg", "trackpy", "lmfit"))
 
 
 def run_benchmarks(
@@ -83,7 +61,7 @@ def run_benchmarks(
     results: dict[str, pd.DataFrame] = {}
     for name in only or BENCHMARKS:
         start = time.perf_counter()
-        for table, frame in _tables(_module(name), name, quick, say):
+        for table, frame in _module(name).tables(quick=quick).items():
             key = f"{name}_{table}"
             results[key] = frame
             with atomic_write(out / f"{key}.csv", newline="") as fh:
@@ -92,17 +70,3 @@ def run_benchmarks(
             say(frame.to_string(index=False, float_format=lambda v: f"{v:.4g}"))
         say(f"\n({name}: {time.perf_counter() - start:.0f} s)")
     return results
-
-
-def _tables(module, name: str, quick: bool, say: Callable[[str], None]
-            ) -> Iterator[tuple[str, pd.DataFrame]]:
-    """(table name, table) of one benchmark: its own ``tables(quick)`` when it has one."""
-    if name not in TABLES:
-        yield from module.tables(quick=quick).items()
-        return
-    for table in TABLES[name]:
-        kwargs = table.quick if quick else table.full
-        if kwargs is None:
-            say(f"\n## {name}.{table.function}: left out of a quick run")
-            continue
-        yield table.function, getattr(module, table.function)(**kwargs)
