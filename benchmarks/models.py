@@ -105,13 +105,15 @@ def _ours(method: str, prob: dict, rtol: float, repeat: int = 1) -> tuple[float,
 
 
 def chain_work_precision(L: float = 20.0, rtols: tuple = (1e-4, 1e-6, 1e-8, 1e-10),
-                         peer_rtols: tuple = (1e-4, 1e-6, 1e-8), repeat: int = 3) -> pd.DataFrame:
+                         peer_rtols: tuple = (1e-4, 1e-6, 1e-8), repeat: int = 3,
+                         ref_rtol: float = 1e-12) -> pd.DataFrame:
     """Wall time against front-speed error, our methods and scipy's peers, in one run.
 
-    Our times are the best of ``repeat`` runs; the peers (10 to 100 times slower) run once."""
+    Our times are the best of ``repeat`` runs; the peers (10 to 100 times slower) run once.
+    The reference is Radau at ``ref_rtol``."""
     prob = _front_problem(L)
     cells = prob["cells"]
-    _, ref_ct, _ = _ours("Radau", prob, 1e-12)
+    _, ref_ct, _ = _ours("Radau", prob, ref_rtol)
     v_ref = kink_speed_from_crossings(ref_ct, cells)
     v_cont = L * continuum_speed(BETA)
     rows = []
@@ -138,7 +140,8 @@ def chain_work_precision(L: float = 20.0, rtols: tuple = (1e-4, 1e-6, 1e-8, 1e-1
         frame["time_ratio_to_default"] = frame["seconds"] / float(base["seconds"].iloc[0])
     frame.attrs["problem"] = (f"beta={BETA}, L={L}, {prob['n']} cells, window cells "
                               f"{cells[0]}..{cells[-1]}, t_end={prob['t_end']:.1f}, "
-                              f"L c = {v_cont:.6f}, reference speed {v_ref:.8f}")
+                              f"L c = {v_cont:.6f}, reference speed {v_ref:.8f} (Radau, rtol "
+                              f"{ref_rtol:g})")
     return frame
 
 
@@ -166,14 +169,17 @@ def chain_cost_vs_n(sizes: tuple = (1_000, 10_000, 100_000), t_end: float = 20.0
 # --- chain: one evaluation of a 12-cell fit ----------------------------------------------------
 
 
-def chain_fit_size(rtols: tuple = (1e-6, 1e-8), repeat: int = 5) -> pd.DataFrame:
-    """Cost of one 12-cell, 1500-sample evaluation per method and tolerance, and its error."""
+def chain_fit_size(rtols: tuple = (1e-6, 1e-8), repeat: int = 5, L2s: tuple = (0.3, 1.0),
+                   ref_rtol: float = 1e-12) -> pd.DataFrame:
+    """Cost of one 12-cell, 1500-sample evaluation per method and tolerance, and its error
+    against Radau at ``ref_rtol``."""
     t = np.linspace(0.0, 120.0, 1500)
     cells = np.arange(4, 10)
     rows = []
-    for L2 in (0.3, 1.0):
+    for L2 in L2s:
         L = float(np.sqrt(L2))
-        ref = simulate_chain(BETA, L, 12, t, h=3.0, method="Radau", rtol=1e-12, atol=1e-14)
+        ref = simulate_chain(BETA, L, 12, t, h=3.0, method="Radau", rtol=ref_rtol,
+                             atol=ref_rtol * 1e-2)
         v_ref = kink_speed_from_crossings(ref.crossing_times[cells - 1], cells)
         for method in METHODS:
             for rtol in rtols:
@@ -254,14 +260,17 @@ def implicit_stage_floor(sizes: tuple = (12, 100_000), t_end: float = 20.0) -> p
 
 
 def tables(quick: bool = False) -> dict[str, pd.DataFrame]:
-    """Every table of this benchmark, full or quick sizes, by name."""
+    """Every table of this benchmark, full or quick sizes, by name. Quick: one tolerance per
+    method against a reference at rtol 1e-10 (not 1e-12), shorter runs, one repeat."""
     if quick:
         return {
-            "chain_work_precision": chain_work_precision(L=5.0, rtols=(1e-6, 1e-8),
-                                                         peer_rtols=(1e-6,), repeat=1),
+            "chain_work_precision": chain_work_precision(L=5.0, rtols=(1e-8,),
+                                                         peer_rtols=(1e-6,), repeat=1,
+                                                         ref_rtol=1e-10),
             "chain_cost_vs_n": chain_cost_vs_n(sizes=(1_000, 10_000), t_end=5.0,
                                                methods=("LSODA",), repeat=1),
-            "chain_fit_size": chain_fit_size(rtols=(1e-8,), repeat=2),
+            "chain_fit_size": chain_fit_size(rtols=(1e-8,), repeat=1, L2s=(1.0,),
+                                             ref_rtol=1e-10),
             "truss_closed_form": truss_closed_form(deltas=(1e-9,), repeat=5),
             "implicit_stage_floor": implicit_stage_floor(sizes=(12, 10_000), t_end=5.0),
         }

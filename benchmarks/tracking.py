@@ -12,7 +12,7 @@ tables of ``benchmarks/tracking_cell.py`` when that file is present):
 
 - ``strip_throughput``: plain decode of a 720p H.264 strip clip against ``track_strip`` on the
   same file (decode included), back to back in each repeat; the median of the per-repeat
-  ratios is the bar (>= 0.67).
+  ratios is the bar (>= 0.67). (``--quick``: a 360p clip of 30 frames, one repeat.)
 - ``strip_knobs``: speed against error over the knobs of ``track_strip`` (centre method, window
   search on or off, downscaling) on that clip.
 - ``strip_conditions``: strain error and the coverage of the 95 % interval over strip angles,
@@ -231,11 +231,15 @@ CONDITIONS = [  # name, strip_clip keyword arguments, H.264 crf (None: uncompres
 ]
 
 
+QUICK_CONDITIONS = [CONDITIONS[0], CONDITIONS[2], CONDITIONS[-2]]
+
+
 def strip_conditions(*, n_frames: int = 60, size=(960, 540), quick: bool = False,
-                     tmp: Path | None = None) -> pd.DataFrame:
-    """Strain error of track_strip (centroid and fit) and of trackpy over conditions."""
+                     tmp: Path | None = None, trackpy_frames: int = 20) -> pd.DataFrame:
+    """Strain error of track_strip (centroid and fit) and of trackpy (on the first
+    ``trackpy_frames`` frames) over conditions; quick: three of them."""
     rows = []
-    conds = CONDITIONS[:4] + CONDITIONS[-2:-1] if quick else CONDITIONS
+    conds = QUICK_CONDITIONS if quick else CONDITIONS
     for k, (name, kw, crf) in enumerate(conds):
         kw = {"size": size, "n_frames": n_frames, **kw}
         frames, truth, pairs = strip_clip(100 + k, **kw)
@@ -255,22 +259,23 @@ def strip_conditions(*, n_frames: int = 60, size=(960, 540), quick: bool = False
                 row["centroid_max"] = s["max_abs_strain"]
                 row["cover95"] = s["cover95"]
                 row["found"] = s["found"]
-        # trackpy takes about a second a frame here: its first 20 frames
-        tp, _ = trackpy_strain(frames[:20], kw.get("dot_px", 14.0), pairs[:20])
-        err = (tp - truth[:20])[1:]
+        # trackpy takes about a second a frame here: its first frames only
+        m = trackpy_frames
+        tp, _ = trackpy_strain(frames[:m], kw.get("dot_px", 14.0), pairs[:m])
+        err = (tp - truth[:m])[1:]
         row["trackpy_rms"] = float(np.sqrt(np.nanmean(err**2)))
         rows.append(row)
     return pd.DataFrame(rows)
 
 
 def strip_trackpy(frames: np.ndarray, clip_path: Path, truth: np.ndarray, pairs: np.ndarray,
-                  dot_px: float, n_frames: int) -> pd.DataFrame:
+                  dot_px: float, n_frames: int, *, repeats: int = 2) -> pd.DataFrame:
     """trackpy.locate beside track_strip on the first ``n_frames`` of the 720p clip."""
     sub = frames[:n_frames]
     t_dec, _ = timed(lambda: sum(1 for _ in open_frames(clip_path).iter_range(0, n_frames)),
-                      2)
+                     repeats)
     t_ours, df = timed(lambda: track_strip(open_frames(clip_path).iter_range(0, n_frames),
-                                            n_cells=N_CELLS), 2)
+                                           n_cells=N_CELLS), repeats)
     tp, tp_fps = trackpy_strain(sub, dot_px, pairs[:n_frames])
     err = (tp - truth[:n_frames])[1:]
     ours = score(df, truth[:n_frames])
@@ -334,22 +339,26 @@ def tables(quick: bool = False, parts: tuple[str, ...] = ("strip", "cell")
 
 
 def strip_tables(quick: bool = False) -> dict[str, pd.DataFrame]:
-    """The strip (dark dots, strain) tables by name."""
-    n_frames = 60 if quick else 150
+    """The strip (dark dots, strain) tables by name. Quick: a 640x360 clip of 30 frames with
+    10 px dots in place of 1280x720, 150 frames, 14 px; one repeat; three conditions of 15
+    frames (trackpy on 4 of them); one frame per centroid case."""
+    if quick:
+        size, dot_px, n_frames, repeats = (640, 360), 10.0, 30, 1
+    else:
+        size, dot_px, n_frames, repeats = (1280, 720), 14.0, 150, 5
     with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         tmp = Path(tmp)
-        dot_px = 14.0
-        frames, truth, pairs = strip_clip(1, dot_px=dot_px, n_frames=n_frames)
-        clip = write_h264(frames, tmp / "strip720.mp4", crf=18)
+        frames, truth, pairs = strip_clip(1, size=size, dot_px=dot_px, n_frames=n_frames)
+        clip = write_h264(frames, tmp / "strip.mp4", crf=18)
         out = {
-            "strip_throughput": strip_throughput(clip, truth, repeats=2 if quick else 5),
+            "strip_throughput": strip_throughput(clip, truth, repeats=repeats),
             "strip_knobs": strip_knobs(clip, truth, repeats=1 if quick else 3),
             "strip_trackpy": strip_trackpy(frames, clip, truth, pairs, dot_px,
-                                           20 if quick else 40),
-            "strip_conditions": strip_conditions(n_frames=40 if quick else 60, quick=quick,
-                                                 tmp=tmp),
-            "centroid_level": centroid_level(n_frames=2 if quick else 6),
+                                           5 if quick else 40, repeats=1 if quick else 2),
+            "strip_conditions": strip_conditions(n_frames=15 if quick else 60, quick=quick,
+                                                 tmp=tmp, trackpy_frames=4 if quick else 20),
+            "centroid_level": centroid_level(n_frames=1 if quick else 6),
         }
     return out
 

@@ -236,7 +236,7 @@ def long_lens_corners(seed: int, n: int = 240, noise: float = 0.3, px: float = 1
 
 
 def cell_peers(*, quick: bool) -> pd.DataFrame:
-    n = 24 if quick else 48
+    n = 8 if quick else 48
     size = (960, 540)
     conditions = {
         "frontal, f 1400, 85 px": dict(f=1400.0, px=85, tilt=0.0),
@@ -263,7 +263,7 @@ def cell_peers(*, quick: bool) -> pd.DataFrame:
                 rows.append({"condition": name, "method": method, **score(table, truth),
                              "fps": rate})
     for seed in range(1 if quick else 3):
-        k, (frame, marker, corners), truth, oracle = long_lens_corners(seed)
+        k, (frame, marker, corners), truth, oracle = long_lens_corners(seed, 60 if quick else 240)
         name = f"corners: face-on, f 6000, 100 px, 0.3 px noise, seed {seed}"
         t0 = time.perf_counter()
         table = pair_psi(poses_from_corners(frame, marker, corners, marker_mm=MM,
@@ -286,7 +286,7 @@ def cell_corners(*, quick: bool) -> pd.DataFrame:
     rng = np.random.default_rng(5)
     tiles = [marker_tile(cv2.aruco.DICT_4X4_50, i, MM) for i in range(2)]
     rows = []
-    n_views = 3 if quick else 8
+    n_views = 1 if quick else 8
     for px in (40.0, 80.0, 150.0):
         for blur in (0.0, 1.0, 1.5):
             err = {m: [] for m in ("edges", "subpix", "contour", "apriltag", "none")}
@@ -317,13 +317,16 @@ def cell_corners(*, quick: bool) -> pd.DataFrame:
 
 
 def tables(quick: bool = False) -> dict[str, pd.DataFrame]:
-    """Every cell table by name."""
-    n = 60 if quick else 150
+    """Every cell table by name. Quick: a 960x540 clip of 20 frames (f 1100 px, 45 px markers)
+    in place of 1920x1080, 150 frames (f 2200 px, 90 px); one repeat; 8 frames per peer
+    condition; one view per corner case."""
+    n = 20 if quick else 150
+    view = dict(size=(960, 540), f=1100.0, px=45.0) if quick else {}
     with tempfile.TemporaryDirectory() as tmp:
-        frames, truth, k = cell_clip(snap_psi(n), seed=0)
+        frames, truth, k = cell_clip(snap_psi(n), seed=0, **view)
         path = write_h264(frames, Path(tmp) / "cell1080.mp4", crf=18)
         del frames
-        out = {"cell_throughput": cell_throughput(path, truth, k, repeats=2 if quick else 3),
+        out = {"cell_throughput": cell_throughput(path, truth, k, repeats=1 if quick else 3),
                "cell_knobs": cell_knobs(path, truth, k, quick=quick)}
     out["cell_peers"] = cell_peers(quick=quick)
     out["cell_corners"] = cell_corners(quick=quick)
