@@ -12,18 +12,20 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-
-import pandas as pd
+from typing import TYPE_CHECKING
 
 from slowkinks.errors import InputError
 from slowkinks.io import atomic_write
 
+if TYPE_CHECKING:
+    import pandas as pd
+
 ROOT = Path(__file__).resolve().parent.parent
 BENCHMARKS = ("models", "tracking", "fitting")
-# Where the benchmarks are found, for ``slowkinks bench --help`` and the error outside a checkout.
-WHERE = ("the benchmarks live in the benchmarks/ folder of a source checkout of slowkinks (they "
-         "are not installed with the package): run `slowkinks bench` from an editable install "
-         "of a checkout; elsewhere it stops with one error line and exit status 2")
+# For ``slowkinks bench --help`` (cheap to import: pandas is loaded only by the benchmarks).
+WHERE = ("Runs only from a source checkout of slowkinks: the benchmarks live in its benchmarks/ "
+         "folder, which is not installed with the package; elsewhere it stops with one error "
+         "line and exit status 2.")
 
 
 def _module(name: str):
