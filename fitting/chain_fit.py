@@ -31,7 +31,14 @@ from models.truss import roots
 
 from ._stats import nan_moving_mean, noise_sigma
 from .kink import fit_kink
-from .report import derived_stderr, fit_warnings, format_report, param_quantities, quantity
+from .report import (
+    derived_stderr,
+    fit_warnings,
+    format_report,
+    inflate_covariance,
+    param_quantities,
+    quantity,
+)
 
 BETA_MAX = 4.0 / 27.0
 _BETA_BOUNDS = (1e-3, BETA_MAX * (1.0 - 1e-4))
@@ -54,7 +61,11 @@ class ChainFitResult:
     half-jump crossings; ``aic``/``bic`` of the chain and ``line_aic``/``line_bic`` of the
     constant-speed kink line on the same samples, ``preferred`` ("chain" or "line") by BIC and
     ``explanation`` why; ``correlations`` between fitted parameters; ``success`` whether
-    least squares converged; ``redchi`` the reduced chi-square.
+    least squares converged; ``redchi`` the reduced chi-square; ``offsets`` the fitted per-cell
+    strain offsets (``{"value", "stderr"}`` each, cell order; empty without ``offset_sigma``);
+    ``stderr_scale`` the factor applied to the stderr when the given sigma was too small for
+    the residuals (None when not scaled); ``stderr_lag_frames`` the bandwidth (frames of the
+    fit) of the correlated-noise covariance when it was used (None: white residuals).
     """
 
     params: lmfit.Parameters | None
@@ -76,6 +87,9 @@ class ChainFitResult:
     correlations: dict[tuple[str, str], float] = field(default_factory=dict)
     quantities: dict[str, dict[str, float | None]] = field(default_factory=dict)
     success: bool = False
+    offsets: list[dict[str, float | None]] = field(default_factory=list)
+    stderr_scale: float | None = None
+    stderr_lag_frames: int | None = None
     nfev: int = 0
     n_starts: int = 0
     n_points: int = 0
@@ -131,6 +145,7 @@ class _Data:
     used: np.ndarray         # bool, the interior cells of the steady speed (DESIGN section 4)
     speed: float | None      # measured kink speed in cells/s
     width: float | None      # measured 20-80 % width of a snap in cells
+    offset_sd: np.ndarray | None = None  # (n_cells,) prior sd of each cell's offset, 0 = none
     solutions: dict = field(default_factory=dict)  # (beta, L, h, rtol, atol) -> dense solution
 
 
@@ -149,6 +164,7 @@ def fit_chain(
     method: str = "leastsq",
     max_nfev: int = 1000,
     progress: bool = False,
+    offset_sigma: float | np.ndarray | None = None,
 ) -> ChainFitResult:
     """Fit the kymograph ``strain`` (n_t, n_cells; NaN = masked) to the discrete chain.
 
@@ -160,7 +176,15 @@ def fit_chain(
     capped at 1e-8).  ``beta_grid``: the beta values at which starting values are built; the
     ``n_fits`` best of them (by chi-square) are fitted and the lowest chi-square wins.
     ``method``: "leastsq" (MINPACK Levenberg-Marquardt) or "least_squares" (scipy's
-    trust-region reflective).  ``progress``: a tqdm bar over the starts and fits.  Never raises
+    trust-region reflective).  ``progress``: a tqdm bar over the starts and fits.
+    ``offset_sigma`` (scalar or one per cell, strain): the standard error of each cell's zero,
+    common to all its samples -- a strain measured against one reference frame carries that
+    frame's error in every sample (tracks.csv's ``strain_ref_stderr``).  Each cell with a
+    positive value then gets a strain offset fitted beside the chain, with that sd as a
+    Gaussian prior (one extra residual per cell), so the chain parameters' stderr include
+    what the offsets leave uncertain.  When ``sigma`` is given and the reduced chi-square
+    exceeds its expectation by more than three standard deviations, the covariance is scaled
+    by the reduced chi-square (with a warning); it is never scaled down.  Never raises
     on hard data (nothing snapped, a pinned strip, gaps): the result then says why in
     ``warnings``.
     """
@@ -180,6 +204,10 @@ def fit_chain(
     rtol = min(rtol, 1e-8)
     warnings: list[str] = []
     data = _prepare(t_s, y, sigma, touched_cell, stride, warnings)
+    if offset_sigma is not None:
+        sd = np.broadcast_to(np.asarray(offset_sigma, dtype=float), (y.shape[1],)).copy()
+        sd[~(np.isfinite(sd) & (sd > 0))] = 0.0
+        data.offset_sd = sd if np.any(sd > 0) else None
     result = ChainFitResult(params=None, touched_cell=data.touched + 1, model_strain=None,
                             sigma=data.sigma, sigma_estimated=sigma is None, warnings=warnings)
     if data.speed is not None:
@@ -217,7 +245,7 @@ def fit_chain(
         return result
     best = None
     for start in sorted(starts, key=lambda s: _chi2(data, s))[:n_fits]:
-        fit = _fit(data, start, rtol, atol, method, max_nfev)
+        fit = _fit(data, start, rtol, atol, method, max_nfev, sigma is None)
         bar.update()
         if best is None or fit.chisqr < best.chisqr:
             best = fit
@@ -463,10 +491,31 @@ def _residual(params, data: _Data, rtol, atol):
     v = params.valuesdict()
     y = data.y[data.idx]
     u = _dense_u(data, v["beta"], v["L"], v["h"], data.t[data.idx] / v["tau_s"], rtol, atol)
+    off, prior = _offsets(v, data)
     if u is None:  # solver failure: a large but finite residual steers the fit away
-        return (-y / data.sigma)[data.mask]
-    model = _g(v) * (u - roots(v["beta"])[2])
-    return ((model - y) / data.sigma)[data.mask]
+        r = (-y / data.sigma)[data.mask]
+    else:
+        model = _g(v) * (u - roots(v["beta"])[2]) + off
+        r = ((model - y) / data.sigma)[data.mask]
+    return r if prior is None else np.concatenate([r, prior])
+
+
+def _offset_names(data: _Data) -> list[str]:
+    if data.offset_sd is None:
+        return []
+    return [f"offset_{j + 1}" for j in np.flatnonzero(data.offset_sd > 0)]
+
+
+def _offsets(v: dict, data: _Data) -> tuple[np.ndarray | float, np.ndarray | None]:
+    """Per-cell strain offsets (n_cells,) and their prior residuals (offset / sd), or 0 and
+    None without offsets."""
+    if data.offset_sd is None:
+        return 0.0, None
+    off = np.zeros(data.y.shape[1])
+    cells = np.flatnonzero(data.offset_sd > 0)
+    for j in cells:
+        off[j] = v.get(f"offset_{j + 1}", 0.0)
+    return off, off[cells] / data.offset_sd[cells]
 
 
 def _chi2(data: _Data, start: dict) -> float:
@@ -484,17 +533,105 @@ def _params(start: dict, data: _Data) -> lmfit.Parameters:
     p.add("tau_s", value=start["tau_s"], min=0.0)
     p.add("h", value=start["h"], min=0.0)
     p.add("jump", value=start["jump"])
+    for name in _offset_names(data):
+        p.add(name, value=0.0)
     return p
 
 
-def _fit(data: _Data, start: dict, rtol, atol, method, max_nfev):
-    mini = lmfit.Minimizer(_residual, _params(start, data),
-                           fcn_args=(data, rtol, atol))
+def _fit(data: _Data, start: dict, rtol, atol, method, max_nfev, sigma_estimated):
+    # a given sigma is the noise: the covariance is scaled afterwards only when chi-square says
+    # sigma is too small (inflate_covariance), never down; an estimated one scales as lmfit does
+    mini = lmfit.Minimizer(_residual, _params(start, data), fcn_args=(data, rtol, atol),
+                           scale_covar=sigma_estimated)
     # finite-difference steps well above the ODE's own error (rtol), else the Jacobian is noise
     if method == "leastsq":
         return mini.minimize(method="leastsq", epsfcn=1e-9, max_nfev=max_nfev)
     return mini.minimize(method="least_squares", diff_step=3e-4, x_scale="jac",
                          max_nfev=max_nfev)
+
+
+def _residual_acf(r: np.ndarray, max_lag: int) -> np.ndarray:
+    """Pooled autocorrelation over cells of the residual grid r (n_t, n; 0 where masked)."""
+    r0 = float(np.sum(r * r))
+    if not r0 > 0:
+        return np.zeros(max_lag + 1)
+    return np.array([1.0] + [float(np.sum(r[k:] * r[:-k])) / r0 for k in range(1, max_lag + 1)])
+
+
+def _correlated_noise_covariance(fit, data: _Data, rtol, atol) -> int | None:
+    """Replace the fit's covariance by a Newey-West (Bartlett) one when its residuals are
+    correlated in time; returns the bandwidth in fitted frames, or None (white residuals or
+    no covariance).
+
+    The white-noise covariance (J^T J)^-1 counts every sample as independent. Compression, the
+    tracker's slow errors and a misfit make neighbouring frames' residuals alike, so the data
+    hold fewer independent samples. The sandwich B M B with B = (J^T J)^-1 and M the sum
+    over cells of the scores' autocovariances (lags up to the bandwidth, Bartlett weights)
+    allows for that; the bandwidth is twice the first lag at which the residuals' pooled
+    autocorrelation falls below 0.1 (at most a quarter of the frames).  Each stderr is the
+    larger of the two estimates (this never makes one smaller), the correlations those of the
+    sandwich.
+    """
+    if not getattr(fit, "errorbars", False) or fit.covar is None:
+        return None
+    n_t, n = data.mask.shape
+    r_grid = np.zeros(data.mask.shape)
+    resid = _residual(fit.params, data, rtol, atol)
+    n_data = int(data.mask.sum())
+    r_grid[data.mask] = resid[:n_data]
+    max_lag = max(n_t // 4, 1)
+    acf = _residual_acf(r_grid, max_lag)
+    low = np.flatnonzero(acf[1:] < 0.1)
+    first = int(low[0]) + 1 if low.size else max_lag
+    if first <= 1:
+        return None
+    band = min(2 * first, max_lag)
+    names = list(fit.var_names)
+    k = len(names)
+    jac = np.zeros((resid.size, k))
+    params = fit.params.copy()
+    for i, name in enumerate(names):
+        p = params[name]
+        x = float(p.value)
+        sd = p.stderr if p.stderr is not None and p.stderr > 0 else 1e-6 * max(abs(x), 1e-8)
+        h = max(1e-3 * sd, 3e-5 * abs(x), 1e-12)
+        hi, lo = min(x + h, p.max), max(x - h, p.min)
+        if not hi > lo:
+            return None
+        p.value = hi
+        r_hi = _residual(params, data, rtol, atol)
+        p.value = lo
+        r_lo = _residual(params, data, rtol, atol)
+        p.value = x
+        if r_hi.shape != resid.shape or r_lo.shape != resid.shape:
+            return None
+        jac[:, i] = (r_hi - r_lo) / (hi - lo)
+    if not np.all(np.isfinite(jac)):
+        return None
+    try:
+        bread = np.linalg.inv(jac.T @ jac)
+    except np.linalg.LinAlgError:
+        return None
+    scores = np.zeros((n_t, n, k))
+    scores[data.mask] = jac[:n_data] * resid[:n_data, None]
+    meat = np.einsum("tjk,tjm->km", scores, scores)
+    for lag in range(1, band + 1):
+        g = np.einsum("tjk,tjm->km", scores[lag:], scores[:-lag])
+        meat += (1.0 - lag / (band + 1.0)) * (g + g.T)
+    prior = jac[n_data:]
+    meat += prior.T @ prior  # the offsets' prior residuals are independent by construction
+    sandwich = bread @ meat @ bread
+    d_hac = np.diag(sandwich)
+    if not (np.all(np.isfinite(sandwich)) and np.all(d_hac > 0)):
+        return None
+    old = np.asarray(fit.covar)
+    sd = np.sqrt(np.maximum(d_hac, np.diag(old)))
+    corr = sandwich / np.sqrt(np.outer(d_hac, d_hac))
+    fit.covar = corr * np.outer(sd, sd)
+    for i, name in enumerate(names):
+        fit.params[name].stderr = float(sd[i])
+        fit.params[name].correl = {m: float(corr[i, j]) for j, m in enumerate(names) if j != i}
+    return band
 
 
 def _acceptable(fit, sigma_estimated: bool) -> bool:
@@ -568,8 +705,19 @@ def _finish(result: ChainFitResult, data: _Data, fit, pitch_mm, rtol, atol, sigm
     result.success = bool(fit.success)
     result.nfev = int(fit.nfev)
     result.redchi = float(fit.redchi)
-    result.n_points = int(fit.ndata)
+    result.n_points = int(data.mask.sum())
     result.aic, result.bic = float(fit.aic), float(fit.bic)
+    result.stderr_scale = inflate_covariance(fit, sigma_estimated=sigma_estimated)
+    if result.stderr_scale is not None:
+        w.append(f"reduced chi-square {fit.redchi:.3g} with the given sigma: the chain misses "
+                 "features of the data or sigma is too small; stderr scaled up by "
+                 f"{result.stderr_scale:.3g}")
+    hac = _correlated_noise_covariance(fit, data, rtol, atol)
+    if hac is not None:
+        result.stderr_lag_frames = hac
+        w.append(f"the fit's residuals are correlated in time over about {hac} frames "
+                 "(compression, slow tracking errors or misfit): stderr from a covariance "
+                 "robust to that (Newey-West, per cell), where larger than the white-noise one")
     w.extend(fit_warnings(fit))
     acceptable = _acceptable(fit, sigma_estimated)
     if not acceptable:
@@ -579,7 +727,8 @@ def _finish(result: ChainFitResult, data: _Data, fit, pitch_mm, rtol, atol, sigm
     covar = None if fit.covar is None else np.asarray(fit.covar)
     for i, a in enumerate(names):
         for b, c in (fit.params[a].correl or {}).items():
-            if names.index(b) > i:
+            if names.index(b) > i and a in _PARAM_NAMES[:4] + ("jump",) \
+                    and b in _PARAM_NAMES[:4] + ("jump",):
                 result.correlations[(a, b)] = float(c)
     v = fit.params.valuesdict()
     result.quantities = param_quantities(fit.params, _PARAM_NAMES[:4])
@@ -587,6 +736,12 @@ def _finish(result: ChainFitResult, data: _Data, fit, pitch_mm, rtol, atol, sigm
     result.model_strain = chain_strain(
         data.t, beta=v["beta"], L=v["L"], tau_s=v["tau_s"], h=v["h"], g=_g(v), n_cells=n,
         touched_cell=data.touched + 1, rtol=rtol, atol=atol)
+    if data.offset_sd is not None:
+        off, _ = _offsets(v, data)
+        if result.model_strain is not None:
+            result.model_strain = result.model_strain + off
+        result.offsets = [param_quantities(fit.params, [f"offset_{j + 1}"])[f"offset_{j + 1}"]
+                          if data.offset_sd[j] > 0 else quantity(0.0) for j in range(n)]
     model_speed = _model_speed_fn(data, v["tau_s"], rtol, atol)
     speed, stderr = derived_stderr(lambda p: pitch_mm * model_speed(p), fit.params, covar, names)
     if math.isfinite(speed):
@@ -624,4 +779,5 @@ def _finish(result: ChainFitResult, data: _Data, fit, pitch_mm, rtol, atol, sigm
         w.append("the chain does not describe these data (the constant-speed line fits better "
                  "by BIC and the chain misfits beyond the noise): no chain parameters reported")
         result.params, result.quantities, result.model_strain = None, {}, None
+        result.offsets = []
         result.kink_speed_mm_s = result.kink_speed_stderr_mm_s = None

@@ -190,3 +190,32 @@ def format_report(
     lines.append("[warnings]" if warnings else "[warnings] none")
     lines.extend(f"  - {w}" for w in warnings)
     return "\n".join(lines)
+
+
+def inflate_covariance(
+    result: lmfit.minimizer.MinimizerResult, *, sigma_estimated: bool, dof: int | None = None
+) -> float | None:
+    """Scale `result`'s covariance and stderr by the reduced chi-square when a *given* sigma is
+    too small for the residuals: reduced chi-square above 1 + 3 sqrt(2 / dof), three standard
+    deviations of its expectation (dof: degrees of freedom, default the result's nfree).
+
+    The fit must have run with ``scale_covar=False`` when sigma was given (lmfit's default
+    scales always, also down when the reduced chi-square is below 1, which would shrink an
+    honest stderr). Returns the factor sqrt(redchi) applied to the stderr, or None when
+    nothing was scaled (sigma estimated, chi-square consistent with the noise, or no
+    covariance). The caller says so in its warnings.
+    """
+    if sigma_estimated or result.redchi is None or not math.isfinite(result.redchi):
+        return None
+    nu = max(int(result.nfree if dof is None else dof), 1)
+    if not result.redchi > 1.0 + 3.0 * math.sqrt(2.0 / nu):
+        return None
+    if not getattr(result, "errorbars", False) or result.covar is None:
+        return None
+    result.covar = np.asarray(result.covar) * result.redchi
+    factor = math.sqrt(result.redchi)
+    for name in result.var_names:
+        p = result.params[name]
+        if p.stderr is not None:
+            p.stderr *= factor
+    return factor

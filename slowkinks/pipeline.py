@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING
+from warnings import catch_warnings, simplefilter
 
 import numpy as np
 import pandas as pd
@@ -29,6 +30,7 @@ if TYPE_CHECKING:
 log = logging.getLogger("slowkinks")
 
 TRACKS, EVENTS, FIT = "tracks.csv", "events.csv", "fit.json"
+REF_STDERR = "strain_ref_stderr"  # optional tracks.csv column (strip): see Series.ref_stderr
 PLOTS = {
     "strip": ("kymograph.png", "strain.png", "snap_times.png"),
     "cell": ("psi.png",),
@@ -86,7 +88,9 @@ def _read_csv(path: Path, columns: Sequence[str], stage: str) -> pd.DataFrame:
 @dataclass(frozen=True)
 class Series:
     """Tracks in wide form: ``t_s`` (n_t,), ``frames`` (n_t,), ``labels`` (n,) cell or pair
-    numbers, ``values`` (n_t, n) strain or psi (NaN where missing), ``stderr`` (n_t, n) or None.
+    numbers, ``values`` (n_t, n) strain or psi (NaN where missing), ``stderr`` (n_t, n) or None;
+    ``ref_stderr`` (n_t, n) or None: the part of a strain's stderr from the reference frame
+    (tracks.csv's optional ``strain_ref_stderr``), an offset common to all frames of a cell.
     """
 
     t_s: np.ndarray
@@ -94,6 +98,7 @@ class Series:
     labels: np.ndarray
     values: np.ndarray
     stderr: np.ndarray | None
+    ref_stderr: np.ndarray | None = None
 
 
 def read_tracks(out: Path, scene: Scene) -> Series:
@@ -129,7 +134,13 @@ def read_tracks(out: Path, scene: Scene) -> Series:
     if err in tracks.columns:
         stderr = tracks.pivot(index="frame", columns=label, values=err)
         stderr = stderr.reindex(index=wide.index, columns=expected).to_numpy(float)
-    return Series(t_s, wide.index.to_numpy(int), expected, wide.to_numpy(float), stderr)
+    ref_stderr = None
+    if scene.kind == "strip" and REF_STDERR in tracks.columns:
+        if pd.api.types.is_numeric_dtype(tracks[REF_STDERR]):
+            ref_stderr = tracks.pivot(index="frame", columns=label, values=REF_STDERR)
+            ref_stderr = ref_stderr.reindex(index=wide.index, columns=expected).to_numpy(float)
+    return Series(t_s, wide.index.to_numpy(int), expected, wide.to_numpy(float), stderr,
+                  ref_stderr)
 
 
 def _noise_level(series: Series) -> np.ndarray | None:
@@ -139,6 +150,17 @@ def _noise_level(series: Series) -> np.ndarray | None:
     with np.errstate(all="ignore"):
         level = np.nanmedian(series.stderr, axis=0)
     return np.where(np.isfinite(level) & (level > 0), level, np.nan)
+
+
+def _reference_offset(series: Series) -> np.ndarray | float:
+    """Per-series stderr of the strain's zero (the reference frame's error, common to every
+    frame of a cell; median over frames), 0 where the tracks do not report it."""
+    if series.ref_stderr is None:
+        return 0.0
+    with np.errstate(all="ignore"), catch_warnings():
+        simplefilter("ignore", RuntimeWarning)
+        level = np.nanmedian(series.ref_stderr, axis=0)
+    return np.where(np.isfinite(level) & (level > 0), level, 0.0)
 
 
 # --- stage 1: track ---------------------------------------------------------------------------
@@ -224,7 +246,7 @@ def events(out: str | Path, scene: Scene) -> Path:
             )
         found = detect_snaps(
             series.t_s, series.values, threshold=scene.strip.snap_threshold,
-            reference_index=int(ref[0]), sigma=sigma,
+            reference_index=int(ref[0]), sigma=sigma, offset_sigma=_reference_offset(series),
         )
     else:
         found = detect_snaps(series.t_s, series.values, level=0.0, sigma=sigma)

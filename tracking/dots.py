@@ -579,6 +579,8 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
     fraction of its first-frame darkness counts as lost (hidden or partly covered).
 
     Returns one row per frame and cell: frame, t_s, cell (1-based), strain, strain_stderr,
+    strain_ref_stderr (the part of strain_stderr from the reference frame's distance: common
+    to all frames of a cell, so an offset of the whole series, not frame-to-frame noise),
     d_px (image px), found (both dots located), full_search (a full-frame search was needed),
     contrast (the fainter dot's darkness relative to the first frame), noise (grey levels),
     xa, ya, xb, yb (px). Where a dot is lost, strain, strain_stderr and d_px are NaN.
@@ -669,7 +671,8 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
     xy, err = np.stack(rows_xy), np.stack(rows_err)
     if not np.isfinite(xy[ref]).all():
         raise DotError(f"frame {reference_frame}: a dot is missing in the reference frame")
-    d_px, strain, stderr, scale = cell_strain(xy, err, np.arange(n_dots).reshape(n_cells, 2), ref)
+    d_px, strain, stderr, scale, ref_err = cell_strain(
+        xy, err, np.arange(n_dots).reshape(n_cells, 2), ref, reference_part=True)
     n_t = len(idx_f)
     con = np.stack(rows_c).reshape(n_t, n_cells, 2)
     a, b = xy[:, 0::2], xy[:, 1::2]
@@ -677,7 +680,8 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
         "frame": np.repeat(idx_f, n_cells),
         "t_s": np.repeat(np.asarray(t_f, float), n_cells),
         "cell": np.tile(np.arange(1, n_cells + 1), n_t),
-        "strain": strain.ravel(), "strain_stderr": stderr.ravel(), "d_px": d_px.ravel(),
+        "strain": strain.ravel(), "strain_stderr": stderr.ravel(),
+        "strain_ref_stderr": ref_err.ravel(), "d_px": d_px.ravel(),
         "found": np.isfinite(d_px).ravel(),
         "full_search": np.repeat(np.asarray(rows_full), n_cells),
         "contrast": np.fmin(con[..., 0], con[..., 1]).ravel(),

@@ -175,7 +175,8 @@ def jitter_scale(d: np.ndarray, var_d: np.ndarray) -> float:
     return float(max(1.0, *ratios)) if ratios else 1.0
 
 
-def cell_strain(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray, ref: int):
+def cell_strain(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray, ref: int, *,
+                reference_part: bool = False):
     """Distances, strains and their standard errors per frame and cell.
 
     xy, err: (n_t, n_dots, 2) positions and their standard errors (px, NaN where a dot was
@@ -183,7 +184,11 @@ def cell_strain(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray, ref: int):
     Returns d_px, strain, strain_stderr, each (n_t, n_cells), and the jitter_scale applied to
     the errors. strain = d / d_ref - 1; its error combines the frame's and the reference
     frame's centroid errors (exactly 0 in the reference frame, whose strain is 0 by
-    definition).
+    definition). With ``reference_part`` a fifth array (n_t, n_cells) follows: the part of
+    strain_stderr that comes from d_ref alone, (d / d_ref) sd(d_ref) / d_ref. That part is
+    common to every frame of a cell (one offset per cell, fully correlated in time), unlike
+    the rest, which is independent from frame to frame; it is also reported in the reference
+    frame itself.
     """
     a, b = xy[:, pairs[:, 0]], xy[:, pairs[:, 1]]
     sep = b - a
@@ -197,4 +202,7 @@ def cell_strain(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray, ref: int):
     strain = d / d_ref - 1.0
     var = (var_d + (d / d_ref) ** 2 * var_ref) / d_ref**2
     var[ref] = 0.0
-    return d, strain, np.sqrt(var), scale
+    if not reference_part:
+        return d, strain, np.sqrt(var), scale
+    ref_part = np.abs(d / d_ref) * np.sqrt(var_ref) / d_ref
+    return d, strain, np.sqrt(var), scale, ref_part
