@@ -247,9 +247,10 @@ def tables(quick: bool = False) -> dict[str, pd.DataFrame]:
         frames = {"chain_options": chain_options(3), "chain_seeds": chain_seeds(20),
                   "chain_truths": chain_truths(50), "truss_options": truss_options(5)}
     n_opt = 1 if quick else 3
-    frames["chain_options"].attrs["problem"] = f"bar case, mean over {n_opt} noise seeds"
-    frames["chain_seeds"].attrs["problem"] = "bar case"
+    frames["chain_options"].attrs["problem"] = f"bar case, mean over {n_opt} noise seed(s)"
+    frames["chain_seeds"].attrs["problem"] = f"bar case, {len(frames['chain_seeds'])} noise seeds"
     frames["chain_seeds"].attrs["summary"] = _summary_seeds(frames["chain_seeds"])
+    frames["chain_truths"].attrs["problem"] = f"{len(frames['chain_truths'])} random truths"
     frames["chain_truths"].attrs["summary"] = _summary_truths(frames["chain_truths"])
     frames["truss_options"].attrs["problem"] = "beta 0.05, tau 6 s, delta 1e-3, 1 % noise"
     return frames
