@@ -17,6 +17,7 @@ import traceback
 from pathlib import Path
 
 from slowkinks import __version__
+from slowkinks.bench import WHERE as BENCH_WHERE
 from slowkinks.errors import InputError
 from slowkinks.scene import CODECS
 
@@ -262,7 +263,7 @@ def build_parser() -> argparse.ArgumentParser:
         "bench",
         "speed-against-error tables of the models, tracking and fitting",
         "Run the models, tracking and fitting benchmarks; print their tables and write them as "
-        "CSV into DIR.",
+        "CSV into DIR. " + BENCH_WHERE,
     )
     p.add_argument("--out", default="bench-results", metavar="DIR",
                    help="folder for the CSV tables (default ./bench-results)")
