@@ -47,6 +47,7 @@ _ATANH_06 = math.atanh(0.6)
 _PARAM_NAMES = ("beta", "L", "tau_s", "h", "g")
 _CACHE_SIZE = 8  # dense solutions kept: one Jacobian's worth, so tau and jump reuse them
 _COARSE = (1e-6, 1e-8)  # ODE tolerances for starting values only; the fit itself uses rtol <= 1e-8
+_HAC_BANDWIDTH = 4  # Newey-West bandwidth in lags where the residual autocorrelation is 0.1
 
 
 @dataclass
@@ -567,7 +568,7 @@ def _correlated_noise_covariance(fit, data: _Data, rtol, atol) -> int | None:
     tracker's slow errors and a misfit make neighbouring frames' residuals alike, so the data
     hold fewer independent samples. The sandwich B M B with B = (J^T J)^-1 and M the sum
     over cells of the scores' autocovariances (lags up to the bandwidth, Bartlett weights)
-    allows for that; the bandwidth is twice the first lag at which the residuals' pooled
+    allows for that; the bandwidth is four times the first lag at which the residuals' pooled
     autocorrelation falls below 0.1 (at most a quarter of the frames).  Each stderr is the
     larger of the two estimates (this never makes one smaller), the correlations those of the
     sandwich.
@@ -585,7 +586,7 @@ def _correlated_noise_covariance(fit, data: _Data, rtol, atol) -> int | None:
     first = int(low[0]) + 1 if low.size else max_lag
     if first <= 1:
         return None
-    band = min(2 * first, max_lag)
+    band = min(_HAC_BANDWIDTH * first, max_lag)
     names = list(fit.var_names)
     k = len(names)
     jac = np.zeros((resid.size, k))

@@ -197,3 +197,68 @@ def test_bad_input_raises_clearly():
         fit_chain(t, np.zeros((10, 3)), touched_cell=7)
     with pytest.raises(ValueError, match="increasing"):
         fit_chain(t[::-1], np.zeros((10, 3)))
+
+
+def _ar1(shape, rho, sd, seed):
+    """AR(1) noise along axis 0 with marginal sd ``sd`` (correlated in time like compressed
+    video's tracking errors)."""
+    rng = np.random.default_rng(seed)
+    e = rng.standard_normal(shape)
+    out = np.empty(shape)
+    out[0] = e[0]
+    for i in range(1, shape[0]):
+        out[i] = rho * out[i - 1] + math.sqrt(1 - rho**2) * e[i]
+    return sd * out
+
+
+def test_time_correlated_noise_widens_the_stderr():
+    # noise correlated over ~20 frames (AR(1), rho 0.9) with its marginal sd given as sigma:
+    # white-noise stderr is ~4x too small (seeds 0, 1: truth up to 3.3 and 7.0 stderr off).
+    # With the Newey-West covariance (8 seeds: 75-100 % within 2 stderr per parameter, the
+    # misses at 2.1-2.4), over 4 seeds: 3 of 4 z within 2 pooled, the median z of each
+    # parameter at most 2, none beyond 3; stderr 3x too small fails this
+    truth = _truth()
+    z = []
+    for seed in range(4):
+        t, y = bench.synthetic_strip(truth, sigma=0.0, n_cells=8, n_frames=900)
+        y = y + _ar1(y.shape, 0.9, SIGMA, seed)
+        fit = fit_chain(t, y, sigma=SIGMA, touched_cell=1)
+        assert fit.fitted and fit.stderr_lag_frames is not None and fit.stderr_lag_frames > 5
+        assert any("correlated in time" in w for w in fit.warnings)
+        v = fit.values()
+        z.append([abs(v[n]["value"] - truth[n]) / v[n]["stderr"] for n in (*NAMES, "h")])
+    z = np.array(z)
+    assert (z <= 2.0).mean() >= 0.75, z
+    assert np.all(np.median(z, axis=0) <= 2.0), z
+    assert np.all(z <= 3.0), z
+
+
+def test_given_sigma_too_small_scales_the_stderr_up():
+    truth = _truth()
+    t, y = bench.synthetic_strip(truth, seed=2, n_cells=8, n_frames=900)
+    honest = fit_chain(t, y, sigma=SIGMA, touched_cell=1)
+    small = fit_chain(t, y, sigma=SIGMA / 2, touched_cell=1)
+    assert honest.stderr_scale is None
+    assert small.stderr_scale is not None and abs(small.stderr_scale - 2.0) < 0.1
+    assert any("stderr scaled up" in w for w in small.warnings)
+    for name in NAMES:
+        a, b = honest.values()[name]["stderr"], small.values()[name]["stderr"]
+        assert abs(b / a - 1) < 0.05, (name, a, b)
+
+
+def test_per_cell_offsets_with_a_prior():
+    # every cell's zero off by a constant (the reference frame's error, sd 3 sigma here):
+    # the offsets are fitted back within their stderr and the chain stays within 5 %
+    truth = _truth()
+    t, y = bench.synthetic_strip(truth, seed=5, n_cells=8, n_frames=900)
+    sd = 3 * SIGMA
+    off = sd * np.random.default_rng(9).standard_normal(8)
+    fit = fit_chain(t, y + off, sigma=SIGMA, touched_cell=1, offset_sigma=sd)
+    assert fit.fitted and len(fit.offsets) == 8
+    got = np.array([o["value"] for o in fit.offsets])
+    err = np.array([o["stderr"] for o in fit.offsets])
+    assert np.sum(np.abs(got - off) <= 2 * err) >= 7, (got, off, err)
+    for name in NAMES:
+        assert abs(fit.values()[name]["value"] / truth[name] - 1) < 0.05
+    assert set(fit.values()) == {"beta", "L", "tau_s", "h", "g"}
+    assert np.allclose(fit.model_strain[0], got, atol=5e-4)  # the model includes the offsets

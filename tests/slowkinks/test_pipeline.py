@@ -144,3 +144,30 @@ def test_strip_that_never_snapped(tmp_path):
         assert (tmp_path / name).stat().st_size > 5_000
     text = pipeline.summary(report, tmp_path)
     assert "kink speed" not in text and "warning: kink: not fitted" in text
+
+
+def test_reference_error_widens_the_snap_stderr(tmp_path):
+    """tracks.csv's strain_ref_stderr (an offset common to a cell's frames) reaches
+    detect_snaps as offset_sigma: t_snap_stderr_s covers a zero that is off by that much."""
+    (tmp_path / "strip.toml").write_text(STRIP_SCENE)
+    scene = load_scene(tmp_path / "strip.toml")
+    t = np.arange(600) / 10.0
+    rng = np.random.default_rng(4)
+    frames, cells = np.meshgrid(np.arange(t.size), np.arange(1, 7), indexing="ij")
+    t_snap = 10.0 + 7.0 * (cells - 1)
+    strain = 0.12 / (1 + np.exp(-(t[frames] - t_snap) / 3.0)) - 0.12 / (1 + np.exp(t_snap / 3))
+    table = pd.DataFrame({"frame": frames.ravel(), "t_s": t[frames.ravel()],
+                          "cell": cells.ravel(),
+                          "strain": (strain + rng.normal(0.0, 0.0005, strain.shape)).ravel(),
+                          "strain_stderr": 0.0005})
+    table.to_csv(tmp_path / "tracks.csv", index=False)
+    pipeline.events(tmp_path, scene)
+    plain = pd.read_csv(tmp_path / "events.csv")
+    table["strain_ref_stderr"] = 0.002
+    table.to_csv(tmp_path / "tracks.csv", index=False)
+    pipeline.events(tmp_path, scene)
+    wide = pd.read_csv(tmp_path / "events.csv")
+    assert np.allclose(wide["t_snap_s"], plain["t_snap_s"])  # the times do not move
+    slope = 0.12 / 12.0  # at the 0.06 threshold (mid-step) the logistic rises by jump / 4w
+    expect = np.hypot(plain["t_snap_stderr_s"], 0.002 / slope)
+    assert np.allclose(wide["t_snap_stderr_s"], expect, rtol=0.05)

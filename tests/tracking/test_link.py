@@ -106,3 +106,22 @@ def test_jitter_scale_finds_underestimated_errors():
     assert jitter_scale(d, np.full_like(d, 0.05**2)) == pytest.approx(1.0, abs=0.1)
     assert jitter_scale(d, np.full_like(d, 0.025**2)) == pytest.approx(2.0, rel=0.1)
     assert jitter_scale(d, np.full_like(d, 0.1**2)) == 1.0  # never shrinks
+
+
+def test_reference_part_of_the_strain_error():
+    # the part of strain_stderr from d_ref alone: common to every frame of the cell, also in
+    # the reference frame; the rest is the frame's own error
+    n_t = 4
+    xy = np.zeros((n_t, 2, 2))
+    d = np.array([50.0, 51.0, 52.0, np.nan])
+    xy[:, 1, 1] = d
+    err = np.full((n_t, 2, 2), 0.2)
+    *plain, = cell_strain(xy, err, np.array([[0, 1]]), ref=1)
+    d_px, strain, se, scale, ref_se = cell_strain(xy, err, np.array([[0, 1]]), ref=1,
+                                                  reference_part=True)
+    assert len(plain) == 4 and np.allclose(plain[2], se, equal_nan=True)
+    var_d = 2 * 0.2**2
+    assert np.allclose(ref_se[:, 0], (d / 51) * np.sqrt(var_d) / 51, equal_nan=True)
+    own = np.sqrt(var_d) / 51
+    assert np.allclose(se[[0, 2], 0] ** 2, own**2 + ref_se[[0, 2], 0] ** 2)
+    assert np.isnan(ref_se[3, 0])
