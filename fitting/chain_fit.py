@@ -559,10 +559,10 @@ def _residual_acf(r: np.ndarray, max_lag: int) -> np.ndarray:
     return np.array([1.0] + [float(np.sum(r[k:] * r[:-k])) / r0 for k in range(1, max_lag + 1)])
 
 
-def _correlated_noise_covariance(fit, data: _Data, rtol, atol) -> int | None:
+def _correlated_noise_covariance(fit, data: _Data, rtol, atol) -> tuple[int, int] | None:
     """Replace the fit's covariance by a Newey-West (Bartlett) one when its residuals are
-    correlated in time; returns the bandwidth in fitted frames, or None (white residuals or
-    no covariance).
+    correlated in time; returns (first lag with autocorrelation below 0.1, bandwidth) in fitted
+    frames, or None (white residuals or no covariance).
 
     The white-noise covariance (J^T J)^-1 counts every sample as independent. Compression, the
     tracker's slow errors and a misfit make neighbouring frames' residuals alike, so the data
@@ -632,7 +632,7 @@ def _correlated_noise_covariance(fit, data: _Data, rtol, atol) -> int | None:
     for i, name in enumerate(names):
         fit.params[name].stderr = float(sd[i])
         fit.params[name].correl = {m: float(corr[i, j]) for j, m in enumerate(names) if j != i}
-    return band
+    return first, band
 
 
 def _acceptable(fit, sigma_estimated: bool) -> bool:
@@ -715,13 +715,14 @@ def _finish(result: ChainFitResult, data: _Data, fit, pitch_mm, rtol, atol, sigm
                  f"{result.stderr_scale:.3g}")
     hac = _correlated_noise_covariance(fit, data, rtol, atol)
     if hac is not None:
-        result.stderr_lag_frames = hac
-        w.append(f"the fit's residuals are correlated in time over about {hac} frames "
-                 "(compression, slow tracking errors or misfit): stderr from a covariance "
-                 "robust to that (Newey-West, per cell), where larger than the white-noise one")
+        lag, result.stderr_lag_frames = hac
+        w.append(f"the fit's residuals are correlated in time (autocorrelation above 0.1 out "
+                 f"to {lag} fitted frames: compression, slow tracking errors or misfit): stderr "
+                 f"from a covariance robust to that (Newey-West over {hac[1]} frames, per "
+                 "cell), where larger than the white-noise one")
     w.extend(fit_warnings(fit))
     acceptable = _acceptable(fit, sigma_estimated)
-    if not acceptable:
+    if not acceptable and result.stderr_scale is None:
         w.append(f"reduced chi-square {fit.redchi:.3f}: the chain does not explain the data "
                  "to the noise level (or sigma is too small)")
     names = list(fit.var_names)
