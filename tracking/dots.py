@@ -583,7 +583,8 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
     to all frames of a cell, so an offset of the whole series, not frame-to-frame noise),
     d_px (image px), found (both dots located), full_search (a full-frame search was needed),
     contrast (the fainter dot's darkness relative to the first frame), noise (grey levels),
-    xa, ya, xb, yb (px). Where a dot is lost, strain, strain_stderr and d_px are NaN.
+    xa, ya, xb, yb (px). Where a dot is lost, strain, strain_stderr, strain_ref_stderr and d_px
+    are NaN.
     Raises DotError when the first frame does not show 2 n_cells dots in pairs, or a dot is
     missing in the reference frame.
     """
