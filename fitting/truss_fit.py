@@ -38,6 +38,7 @@ from .report import (
     derived_stderr,
     fit_warnings,
     format_report,
+    inflate_covariance,
     information_criteria,
     param_quantities,
     quantity,
@@ -521,14 +522,9 @@ def _fit(
     chi2 = float(np.sum(resid(out.params) ** 2))
     k = int(out.nvarys)
     dof = max(n_data - k, 1)
-    inflated = not sig_est and out.redchi > 1.0 + 3.0 * math.sqrt(2.0 / dof)
-    if inflated and getattr(out, "errorbars", False):
-        # The given sigma is too small for these residuals (or the model misses a feature):
-        # scale the covariance by the reduced chi-square rather than report stderr too small.
-        out.covar = out.covar * out.redchi
-        for name in out.var_names:
-            if out.params[name].stderr is not None:
-                out.params[name].stderr *= math.sqrt(out.redchi)
+    # a given sigma too small for these residuals (or a feature the model misses): stderr
+    # scaled up by sqrt(reduced chi-square) rather than reported too small
+    inflated = inflate_covariance(out, sigma_estimated=sig_est, dof=dof)
     aic, bic = information_criteria(chi2, n_data, k)
     logistic, l_chi2 = [], 0.0
     for s, d in zip(series, data, strict=True):
@@ -571,10 +567,10 @@ def _fit(
                 "only through the ratio of escape to relaxation rate; fix A or B from a "
                 "calibration or fit several trajectories jointly"
             )
-    if inflated:
+    if inflated is not None:
         warnings.append(f"reduced chi-square {out.redchi:.3g} with the given sigma: the model "
                         "misses features of the data or sigma is too small; stderr scaled up "
-                        f"by {math.sqrt(out.redchi):.3g}")
+                        f"by {inflated:.3g}")
     return TrussFitResult(
         params=out.params, snap=snap, verdict=verdict, n_series=n_series, n_data=n_data,
         n_varys=k, chi2=chi2, chi2_red=float(out.redchi), aic=aic, bic=bic,
