@@ -459,8 +459,12 @@ def analyze(
 
 
 def _pm(q: dict, fmt: str = ".4g", unit: str = "") -> str:
-    err = "" if q["stderr"] is None else f" +- {q['stderr']:{fmt}}"
-    return f"{q['value']:{fmt}}{err}{unit}"
+    """``value +- stderr`` with the stderr to two significant digits and the value to match."""
+    value, err = q["value"], q["stderr"]
+    if err is None or not math.isfinite(err) or err <= 0:
+        return f"{value:{fmt}}{unit}"
+    decimals = max(0, 1 - math.floor(math.log10(err)))
+    return f"{value:.{decimals}f} +- {err:.{decimals}f}{unit}"
 
 
 def summary(report: dict, out: Path) -> str:

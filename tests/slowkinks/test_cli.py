@@ -90,8 +90,10 @@ def test_summary_printed_without_quiet(scene, tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(pipeline, "analyze", lambda *a, **k: report)
     assert main(["analyze", "x.mp4", "--scene", str(scene), "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
-    assert "kink speed 12.5 +- 0.1 mm/s towards higher cells, from cell 1 at 3 s" in out
-    assert "beta 0.05 +- 0.001" in out and "L 1 +- 0.01" in out and "tau 6 +- 0.05 s" in out
+    # stderr to two significant digits, the value to the same decimals
+    assert "kink speed 12.50 +- 0.10 mm/s towards higher cells, from cell 1 at 3 s" in out
+    assert "beta 0.0500 +- 0.0010" in out and "L 1.000 +- 0.010" in out
+    assert "tau 6.000 +- 0.050 s" in out
     assert "warning: kink.onset_s: stderr could not be estimated" in out
 
 
