@@ -144,11 +144,16 @@ def read_tracks(out: Path, scene: Scene) -> Series:
 
 
 def _noise_level(series: Series) -> np.ndarray | None:
-    """Per-series noise from the tracker's own stderr (median over frames), or None."""
+    """Per-series frame-to-frame noise from the tracker's own stderr (median over frames), or
+    None. The reference frame's part (``ref_stderr``, inside ``strain_stderr``) is taken out:
+    it is an offset common to every frame, passed on separately by ``_reference_offset``."""
     if series.stderr is None:
         return None
+    var = series.stderr**2
+    if series.ref_stderr is not None:
+        var = var - np.nan_to_num(series.ref_stderr) ** 2
     with np.errstate(all="ignore"):
-        level = np.nanmedian(series.stderr, axis=0)
+        level = np.sqrt(np.nanmedian(var, axis=0))
     return np.where(np.isfinite(level) & (level > 0), level, np.nan)
 
 

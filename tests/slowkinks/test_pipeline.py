@@ -163,11 +163,27 @@ def test_reference_error_widens_the_snap_stderr(tmp_path):
     table.to_csv(tmp_path / "tracks.csv", index=False)
     pipeline.events(tmp_path, scene)
     plain = pd.read_csv(tmp_path / "events.csv")
+    # as the tracker writes it: strain_stderr holds the reference part too
     table["strain_ref_stderr"] = 0.002
+    table["strain_stderr"] = np.hypot(0.0005, 0.002)
     table.to_csv(tmp_path / "tracks.csv", index=False)
     pipeline.events(tmp_path, scene)
     wide = pd.read_csv(tmp_path / "events.csv")
-    assert np.allclose(wide["t_snap_s"], plain["t_snap_s"])  # the times do not move
+    # the times do not move: the frame-to-frame noise seen by the events is still 0.0005
+    assert np.allclose(wide["t_snap_s"], plain["t_snap_s"])
     slope = 0.12 / 12.0  # at the 0.06 threshold (mid-step) the logistic rises by jump / 4w
     expect = np.hypot(plain["t_snap_stderr_s"], 0.002 / slope)
     assert np.allclose(wide["t_snap_stderr_s"], expect, rtol=0.05)
+
+
+def test_noise_level_leaves_the_reference_part_to_the_offset():
+    """strain_stderr holds the reference frame's error too; counted as frame-to-frame noise it
+    would be counted twice (once as noise, once as offset_sigma)."""
+    n_t = 50
+    stderr = np.full((n_t, 2), np.hypot(0.0005, 0.002))
+    ref = np.column_stack([np.full(n_t, 0.002), np.full(n_t, np.nan)])  # cell 2: not reported
+    stderr[:, 1] = 0.0007
+    series = pipeline.Series(np.arange(n_t) / 10.0, np.arange(n_t), np.array([1, 2]),
+                             np.zeros((n_t, 2)), stderr, ref)
+    assert np.allclose(pipeline._noise_level(series), [0.0005, 0.0007])
+    assert np.allclose(pipeline._reference_offset(series), [0.002, 0.0])
