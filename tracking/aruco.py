@@ -348,8 +348,6 @@ class MarkerDetector:
         self._full_interval = 1
         self._verified = -(10**9)
         self.verify_every = int(verify_every)
-        self.full_searches = 0
-        self.tracked_frames = 0
 
     def _detect(self, grey: NDArray, offset: tuple[int, int]) -> dict[int, NDArray]:
         s = self.downscale
@@ -395,7 +393,6 @@ class MarkerDetector:
             full = len(found) < len(self.ids) and frame_index >= self._next_full
         if full:
             patch, origin = _grey(image), (0, 0)
-            self.full_searches += 1
             found = self._detect(patch, origin)
             if len(found) < len(self.ids):
                 self._next_full = frame_index + self._full_interval
@@ -452,8 +449,6 @@ class MarkerDetector:
         found = None
         if self.refinement == "edges" and self.roi:
             found = self._follow(image, frame_index)
-            if found is not None:
-                self.tracked_frames += 1
         if found is None:
             detection = self.detect(image, frame_index)
             corners, valid, cov = self.refine(detection)

@@ -103,10 +103,6 @@ class StripLayout:
         """Position of each cell's centre along the axis, mm from the strip's middle (n_cells,)."""
         return (np.arange(self.n_cells) - (self.n_cells - 1) / 2) * self.pitch_mm
 
-    def d_ref_px(self) -> float:
-        """Dot separation in the reference state, px."""
-        return self.dot_gap_mm * self.px_per_mm
-
     def dot_centres(self, strain: ArrayLike, offset_px: ArrayLike = (0.0, 0.0)
                     ) -> NDArray[np.float64]:
         """Dot centres (n_cells, 2, 2) [cell, dot, (x, y)] for lateral strains ``strain``.
