@@ -715,11 +715,14 @@ def _finish(result: ChainFitResult, data: _Data, fit, pitch_mm, rtol, atol, sigm
                  f"{result.stderr_scale:.3g}")
     hac = _correlated_noise_covariance(fit, data, rtol, atol)
     if hac is not None:
-        lag, result.stderr_lag_frames = hac
-        w.append(f"the fit's residuals are correlated in time (autocorrelation above 0.1 out "
-                 f"to {lag} fitted frames: compression, slow tracking errors or misfit): stderr "
-                 f"from a covariance robust to that (Newey-West over {hac[1]} frames, per "
-                 "cell), where larger than the white-noise one")
+        lag, band = hac
+        result.stderr_lag_frames = band
+        # the bandwidth is capped; a lag at the cap means the correlation never fell below 0.1
+        reach = f"out to {lag}" if lag < band else f"beyond {lag} (the longest lag examined)"
+        w.append(f"the fit's residuals are correlated in time (autocorrelation above 0.1 {reach} "
+                 "fitted frames: compression, slow tracking errors or misfit): stderr from a "
+                 f"covariance robust to that (Newey-West over {band} frames, per cell), where "
+                 "larger than the white-noise one")
     w.extend(fit_warnings(fit))
     acceptable = _acceptable(fit, sigma_estimated)
     if not acceptable and result.stderr_scale is None:
