@@ -31,6 +31,7 @@ log = logging.getLogger("slowkinks")
 
 TRACKS, EVENTS, FIT = "tracks.csv", "events.csv", "fit.json"
 REF_STDERR = "strain_ref_stderr"  # optional tracks.csv column (strip): see Series.ref_stderr
+KEYFRAME = "keyframe"  # optional tracks.csv column: see Series.keyframe
 PLOTS = {
     "strip": ("kymograph.png", "strain.png", "snap_times.png"),
     "cell": ("psi.png",),
@@ -90,7 +91,9 @@ class Series:
     """Tracks in wide form: ``t_s`` (n_t,), ``frames`` (n_t,), ``labels`` (n,) cell or pair
     numbers, ``values`` (n_t, n) strain or psi (NaN where missing), ``stderr`` (n_t, n) or None;
     ``ref_stderr`` (n_t, n) or None: the part of a strain's stderr from the reference frame
-    (tracks.csv's optional ``strain_ref_stderr``), an offset common to all frames of a cell.
+    (tracks.csv's optional ``strain_ref_stderr``), an offset common to all frames of a cell;
+    ``keyframe`` (n_t,) bool or None: the frame was coded on its own (tracks.csv's optional
+    ``keyframe``; the other frames of a lossy video lag behind slow motion).
     """
 
     t_s: np.ndarray
@@ -99,6 +102,7 @@ class Series:
     values: np.ndarray
     stderr: np.ndarray | None
     ref_stderr: np.ndarray | None = None
+    keyframe: np.ndarray | None = None
 
 
 def read_tracks(out: Path, scene: Scene) -> Series:
@@ -139,8 +143,13 @@ def read_tracks(out: Path, scene: Scene) -> Series:
         if pd.api.types.is_numeric_dtype(tracks[REF_STDERR]):
             ref_stderr = tracks.pivot(index="frame", columns=label, values=REF_STDERR)
             ref_stderr = ref_stderr.reindex(index=wide.index, columns=expected).to_numpy(float)
+    keyframe = None
+    if KEYFRAME in tracks.columns:
+        flags = tracks.groupby("frame")[KEYFRAME].first().reindex(wide.index)
+        if flags.notna().all() and flags.isin([0, 1, True, False]).all():
+            keyframe = flags.to_numpy(bool)
     return Series(t_s, wide.index.to_numpy(int), expected, wide.to_numpy(float), stderr,
-                  ref_stderr)
+                  ref_stderr, keyframe)
 
 
 def _noise_level(series: Series) -> np.ndarray | None:
@@ -223,6 +232,8 @@ def track(
     if frames.skipped:
         log.warning("%s: %d frames failed to decode (first: %d)", path, len(frames.skipped),
                     frames.skipped[0])
+    # which frames were coded on their own: the events stage measures the codec's lag there
+    tracks[KEYFRAME] = frames.keyframes[tracks["frame"].to_numpy(int)]
     columns = list(TRACK_COLUMNS[scene.kind])
     tracks = tracks[columns + [c for c in tracks.columns if c not in columns]]
     target = out / TRACKS
@@ -237,7 +248,7 @@ def track(
 
 def events(out: str | Path, scene: Scene) -> Path:
     """Snap time of every cell or pair in ``out/tracks.csv`` into ``out/events.csv``."""
-    from fitting.events import detect_snaps
+    from fitting.compression import compensated_snaps
 
     out = Path(out)
     series = read_tracks(out, scene)
@@ -249,12 +260,15 @@ def events(out: str | Path, scene: Scene) -> Path:
                 f"{scene.path}: strip.reference_frame = {scene.strip.reference_frame} is past "
                 f"the last frame {series.frames[-1]} of {out / TRACKS}"
             )
-        found = detect_snaps(
-            series.t_s, series.values, threshold=scene.strip.snap_threshold,
+        found, lag = compensated_snaps(
+            series.t_s, series.values, series.keyframe, threshold=scene.strip.snap_threshold,
             reference_index=int(ref[0]), sigma=sigma, offset_sigma=_reference_offset(series),
         )
     else:
-        found = detect_snaps(series.t_s, series.values, level=0.0, sigma=sigma)
+        found, lag = compensated_snaps(series.t_s, series.values, series.keyframe, level=0.0,
+                                       sigma=sigma)
+    if lag is not None and lag.gop_frames > 1:
+        log.info("%s: %s", out / TRACKS, lag.message)
     label = _SERIES[scene.kind][0]
     table = pd.DataFrame({label: series.labels})
     if scene.kind == "strip":

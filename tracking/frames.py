@@ -65,14 +65,19 @@ class FrameSource:
 
     ``len()`` is the number of frames in the source (decodable or not), ``skipped`` the numbers
     of the frames that failed to decode in the latest iteration, ``fps`` the nominal rate (the
-    caller's, else the container's, else None), ``times_s`` the time of every frame (n,).
+    caller's, else the container's, else None), ``times_s`` the time of every frame (n,),
+    ``keyframes`` (n,) bool: the frame is coded on its own (an intra frame of a video; every
+    image or array frame). A video's other frames are predicted from earlier ones, and lossy
+    codecs leave slow motion behind in them (fitting.compression measures that lag).
     """
 
     def __init__(self, name: str, n_frames: int, times_s: np.ndarray, fps: float | None,
-                 progress: bool):
+                 progress: bool, keyframes: np.ndarray | None = None):
         self.name = name
         self.fps = fps
         self.times_s = times_s
+        self.keyframes = (np.ones(n_frames, dtype=bool) if keyframes is None
+                          else np.asarray(keyframes, dtype=bool))
         self.skipped: list[int] = []
         self._n = n_frames
         self._progress = progress
@@ -148,7 +153,7 @@ class _ImageFrames(FrameSource):
 
 class _VideoFrames(FrameSource):
     def __init__(self, path: Path, fps: float | None, progress: bool):
-        pts_ms = _packet_times_ms(path)
+        pts_ms, keyframes = _packets(path)
         if pts_ms.size == 0:
             raise FrameSourceError(f"{path}: no video frames could be read")
         self._pts_ms = pts_ms
@@ -158,7 +163,7 @@ class _VideoFrames(FrameSource):
         n = pts_ms.size
         times = _clock(n, fps) if fps is not None else (pts_ms - pts_ms[0]) / 1000.0
         nominal = fps if fps is not None else (container_fps if container_fps > 0 else None)
-        super().__init__(str(path), n, times, nominal, progress)
+        super().__init__(str(path), n, times, nominal, progress, keyframes)
         # decoding releases the GIL: decode the next frames while the caller works on this one
         self._read_ahead = True
         # a reported stamp identifies a frame when it is nearer to it than to its neighbours
@@ -270,18 +275,21 @@ def _read_ahead(frames: Iterator[Frame], depth: int = 4) -> Iterator[Frame]:
         worker.join()
 
 
-def _packet_times_ms(path: Path) -> np.ndarray:
-    """Presentation times (ms) of every video packet, sorted, read by demuxing alone."""
+def _packets(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Presentation times (ms, sorted) of every video packet and whether each is a keyframe,
+    read by demuxing alone (no decoding)."""
     cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG, [cv2.CAP_PROP_FORMAT, -1])
     if not cap.isOpened():
         raise FrameSourceError(f"{path}: cannot be opened as a video")
     try:
-        stamps = []
+        stamps, key = [], []
         while cap.grab():
             stamps.append(cap.get(cv2.CAP_PROP_POS_MSEC))
+            key.append(cap.get(cv2.CAP_PROP_LRF_HAS_KEY_FRAME) > 0)
     finally:
         cap.release()
-    return np.unique(np.asarray(stamps, dtype=float))
+    stamps_ms, first = np.unique(np.asarray(stamps, dtype=float), return_index=True)
+    return stamps_ms, np.asarray(key, dtype=bool)[first]
 
 
 def _clock(n: int, fps: float | None) -> np.ndarray:

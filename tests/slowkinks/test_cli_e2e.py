@@ -112,6 +112,12 @@ def test_strip_values_match_the_truth(demo):
     events = pd.read_csv(demo / "events.csv")
     true_t = np.array([e["t_snap_s"] for e in truth["events"]])
     assert np.array_equal(np.argsort(events["t_snap_s"].to_numpy()), np.argsort(true_t))
+    # the sample is H.264 (crf 23, keyframes 250 frames apart), whose inter frames leave the
+    # slow snaps 2.7 frames late; measured at the keyframes and taken out, the lag is gone
+    late = (events["t_snap_s"].to_numpy() - true_t) * truth["fps"]
+    assert abs(late.mean()) < 1.0
+    assert np.mean(np.abs(late) < 2 * events["t_snap_stderr_s"].to_numpy() * truth["fps"]) >= 0.8
+    assert events["message"].str.contains("compression lag").all()
 
 
 def test_cell_outputs_and_values(cell):

@@ -182,6 +182,30 @@ def test_image_folder_natural_order_depths_and_broken_files(tmp_path):
     np.testing.assert_allclose([f.t_s for f in timed], [0.0, 0.1, 0.2, 0.3, 0.5])
 
 
+@pytest.mark.parametrize("ext", ["mp4", "mkv", "ts"])
+def test_keyframes_are_the_intra_coded_frames(tmp_path, ext):
+    """H.264 with B-frames, a keyframe every 8 frames and no scene-cut keyframes: flags in
+    presentation order, whatever the container."""
+    exe = ffmpeg()
+    raw = b"".join(coded(i).tobytes() for i in range(40))
+    clip = tmp_path / f"gop8.{ext}"
+    subprocess.run([exe, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "bgr24",
+                    "-s", f"{W}x{H}", "-r", "25", "-i", "-", "-c:v", "libx264", "-pix_fmt",
+                    "yuv420p", "-bf", "3", "-g", "8", "-sc_threshold", "0", str(clip)],
+                   input=raw, check=True)
+    source = open_frames(clip)
+    assert len(source) == 40
+    assert np.flatnonzero(source.keyframes).tolist() == list(range(0, 40, 8))
+
+
+def test_images_and_arrays_are_all_keyframes(tmp_path):
+    grey = np.stack([coded(i)[..., 0] for i in range(4)])
+    assert open_frames(grey).keyframes.tolist() == [True] * 4
+    for i in range(3):
+        cv2.imwrite(str(tmp_path / f"f{i}.png"), coded(i))
+    assert open_frames(tmp_path).keyframes.tolist() == [True] * 3
+
+
 def test_numpy_frames_grey_and_colour():
     grey = np.stack([coded(i)[..., 0] for i in range(5)])
     source = open_frames(grey, fps=50.0)

@@ -1,0 +1,202 @@
+"""The lag of lossy inter-frame video behind the scene, measured at its keyframes, and snap
+times freed of it.
+
+H.264 (like MPEG-4 and HEVC) codes most frames as corrections to earlier ones, and at the rates
+lab cameras use, the correction for a slow motion is partly quantised away: a dot that moves
+0.01 to 0.05 px per frame is drawn where it was a few frames before until the encoder catches
+up. A keyframe is coded from scratch and shows the scene where it is. So at every keyframe a
+moving series jumps ahead by (delay x velocity): the line through the frames before the
+keyframe, extrapolated to it, falls short of the keyframe's own sample by that much. The
+regression of those jumps on the series' velocities there measures the delay, from the clip
+itself, whatever the encoder and its settings.
+
+Measured on rendered 12-cell strips (dots moving about 0.03 px per frame, libx264 with keyframes
+250 frames apart): snap times late by 1.2 frames at crf 18 and 2.7 to 4.5 frames at crf 23
+(with and without B-frames, deblocking, zerolatency tuning), while an all-intra encode of the
+same frames is unbiased (-0.2 frames). The delay builds up over the first few frames after each
+keyframe and then holds; where keyframes come so often that it never settles (every 10 frames
+at crf 23: the delay grows by a frame per frame) the snaps are timed from the keyframes alone.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import NamedTuple
+
+import numpy as np
+
+from ._stats import noise_sigma
+from .events import SnapEvent, detect_snaps
+
+__all__ = ["KeyframeJumps", "CompressionLag", "keyframe_jumps", "measure_lag",
+           "compensated_snaps"]
+
+# Frames before a keyframe that the extrapolated line uses (3 s at 10 fps: short enough to
+# follow a snap, long enough that the line's own noise stays below the frame noise).
+_WINDOW = 30
+_MIN_SAMPLES = 8
+# A series counts as moving at a keyframe when its velocity is this many standard errors from 0.
+_MOVING_SIGMAS = 3.0
+_MIN_JUMPS = 3
+# Time the snaps from keyframes alone when keyframes come less than this many delays apart: the
+# delay is then still building up at most frames, and no single value describes it.
+_KEYFRAMES_ONLY_GOP_IN_DELAYS = 4.0
+_MIN_KEYFRAMES = 16
+
+
+class KeyframeJumps(NamedTuple):
+    """Per keyframe and series with a usable line before it, arrays (m,): ``frame`` (index of
+    the keyframe), ``series`` (column), ``jump`` (the keyframe's sample minus the line's value
+    there, series units), ``jump_var`` (its variance), ``velocity`` (the line's slope, units per
+    second) and ``velocity_stderr``."""
+
+    frame: np.ndarray
+    series: np.ndarray
+    jump: np.ndarray
+    jump_var: np.ndarray
+    velocity: np.ndarray
+    velocity_stderr: np.ndarray
+
+
+@dataclass(frozen=True)
+class CompressionLag:
+    """Delay of the inter-coded frames behind the scene.
+
+    ``lag_s`` the mean delay (s; NaN when it cannot be measured), ``stderr_s`` its standard
+    error, ``spread_s`` the scatter of single snaps' delays about it (the part of the delay that
+    changes from snap to snap), ``n_jumps`` the keyframe jumps of moving series that measured
+    it, ``gop_frames`` the median spacing of keyframes (1 for intra-only video),
+    ``keyframes_only`` True when snaps should be timed from the keyframes alone, and ``message``
+    one line for the report.
+    """
+
+    lag_s: float
+    stderr_s: float
+    spread_s: float
+    n_jumps: int
+    gop_frames: float
+    keyframes_only: bool
+    message: str
+
+    @property
+    def measured(self) -> bool:
+        return bool(np.isfinite(self.lag_s))
+
+
+def keyframe_jumps(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
+                   sigma: float | np.ndarray, window: int = _WINDOW) -> KeyframeJumps:
+    """The jump of every series at every keyframe past the first: the keyframe's sample minus a
+    straight line fitted to the inter-coded frames among the ``window`` frames before it,
+    extrapolated to it. Where keyframes come more often than ``window``, the line runs through
+    several keyframe intervals and the jump measures the delay averaged over them.
+
+    t_s (n,) seconds, Y (n, k), keyframe (n,) bool, sigma: noise of each series (scalar or (k,)).
+    """
+    t = np.asarray(t_s, dtype=float)
+    Y = np.asarray(Y, dtype=float)
+    key = np.flatnonzero(np.asarray(keyframe, dtype=bool))
+    sig = np.broadcast_to(np.asarray(sigma, dtype=float), (Y.shape[1],))
+    inter = ~np.asarray(keyframe, dtype=bool)
+    rows = []
+    for k in key[1:]:
+        lo = max(k - window, 0)
+        if not np.isfinite(t[k]):
+            continue
+        dt = t[lo:k] - t[k]
+        for j in np.flatnonzero(np.isfinite(Y[k]) & np.isfinite(sig) & (sig > 0)):
+            good = np.isfinite(Y[lo:k, j]) & np.isfinite(dt) & inter[lo:k]
+            if np.count_nonzero(good) < _MIN_SAMPLES:
+                continue
+            # a line: its miss of a snap's curvature changes sign at the snap's inflection and
+            # cancels over the jumps (a quadratic was tried: noisier, worse on the encodes)
+            design = np.column_stack([np.ones(np.count_nonzero(good)), dt[good]])
+            coef = np.linalg.lstsq(design, Y[lo:k, j][good], rcond=None)[0]
+            cov = np.linalg.inv(design.T @ design) * sig[j] ** 2
+            rows.append((k, j, Y[k, j] - coef[0], sig[j] ** 2 + cov[0, 0], coef[1],
+                         math.sqrt(cov[1, 1])))
+    cols = np.array(rows, dtype=float).reshape(-1, 6).T
+    return KeyframeJumps(cols[0].astype(int), cols[1].astype(int), *cols[2:])
+
+
+def measure_lag(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
+                sigma: float | np.ndarray, window: int = _WINDOW) -> CompressionLag:
+    """The delay (s) of the non-key frames of ``Y`` (n, k) behind the scene, from the jumps of
+    the moving series at the keyframes (see the module's text). sigma: noise of each series."""
+    t = np.asarray(t_s, dtype=float)
+    key = np.asarray(keyframe, dtype=bool)
+    n_key = int(np.count_nonzero(key))
+    if n_key == key.size:
+        return CompressionLag(0.0, 0.0, 0.0, 0, 1.0, False, "every frame is a keyframe")
+    gop = float(np.median(np.diff(np.flatnonzero(key)))) if n_key > 1 else float(key.size)
+    unmeasured = ("inter-coded video with {} keyframes: its compression lag cannot be measured "
+                  "and snap times may be late by a few frames")
+    if n_key < 2:
+        return CompressionLag(math.nan, math.nan, math.nan, 0, gop, False,
+                              unmeasured.format(n_key))
+    jumps = keyframe_jumps(t, Y, key, sigma=sigma, window=window)
+    moving = np.abs(jumps.velocity) > _MOVING_SIGMAS * jumps.velocity_stderr
+    if np.count_nonzero(moving) < _MIN_JUMPS:
+        return CompressionLag(math.nan, math.nan, math.nan, int(np.count_nonzero(moving)), gop,
+                              False, unmeasured.format(n_key))
+    jump, var, v = jumps.jump[moving], jumps.jump_var[moving], jumps.velocity[moving]
+    w = 1.0 / var
+    info = float(np.sum(w * v * v))
+    lag = float(np.sum(w * jump * v)) / info
+    resid = jump - lag * v
+    n = resid.size
+    chi2_red = float(np.sum(w * resid**2)) / (n - 1) if n > 1 else 1.0
+    stderr = math.sqrt(max(chi2_red, 1.0) / info)
+    # delays that differ from jump to jump add (delay scatter x velocity)^2 to each variance;
+    # this also takes in the keyframes' own extra noise (an intra frame is quantised otherwise),
+    # which errs on the safe side: 0.97 of 72 snaps on six encodes within 2 stderr
+    spread = math.sqrt(max(float(np.sum(resid**2 - var)) / float(np.sum(v * v)), 0.0))
+    frame_s = float(np.nanmedian(np.diff(t)))
+    only = bool(gop <= _KEYFRAMES_ONLY_GOP_IN_DELAYS * max(lag, 0.0) / frame_s
+                and n_key >= _MIN_KEYFRAMES)
+    message = (f"compression lag {lag:.3g} +- {stderr:.2g} s ({lag / frame_s:.2g} frames) from "
+               f"{n} keyframe jumps, keyframes every {gop:.0f} frames")
+    return CompressionLag(lag, stderr, spread, n, gop, only, message)
+
+
+def compensated_snaps(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray | None, *,
+                      sigma: float | np.ndarray | None = None, reference_index: int = 0,
+                      **detect: object) -> tuple[list[SnapEvent], CompressionLag | None]:
+    """``detect_snaps`` on series from lossy video, freed of the codec's lag.
+
+    keyframe (n,) bool marks the intra-coded frames (None: not known, plain detect_snaps).
+    When the lag builds up over most of each keyframe interval, the snaps are timed from the
+    keyframes alone; otherwise each snap time is moved back by the measured lag and its stderr
+    widened by the lag's stderr and spread. ``detect``: detect_snaps' other keywords
+    (threshold, level, offset_sigma). Returns the events (``index`` into the full arrays) and
+    the lag (None when keyframe is None).
+    """
+    t = np.asarray(t_s, dtype=float)
+    Y = np.asarray(Y, dtype=float)
+    if keyframe is None:
+        return detect_snaps(t, Y, sigma=sigma, reference_index=reference_index, **detect), None
+    key = np.asarray(keyframe, dtype=bool)
+    noise = sigma
+    if noise is None or not np.isfinite(noise).any():
+        noise = np.array([noise_sigma(Y[:, j]) for j in range(Y.shape[1])])
+    lag = measure_lag(t, Y, key, sigma=noise)
+    if lag.keyframes_only:
+        rows = np.flatnonzero(key)
+        found = detect_snaps(t[rows], Y[rows], sigma=sigma,
+                             reference_index=int(np.count_nonzero(rows < reference_index)),
+                             **detect)
+        note = f"timed from the keyframes alone ({lag.message})"
+        return [replace(ev, index=int(rows[ev.index]) if ev.index is not None else None,
+                        message=_joined(ev.message, note)) for ev in found], lag
+    found = detect_snaps(t, Y, sigma=sigma, reference_index=reference_index, **detect)
+    if not lag.measured or lag.gop_frames == 1.0:
+        return found, lag
+    note = f"moved back by the {lag.message}"
+    return [replace(ev, t_snap=ev.t_snap - lag.lag_s,
+                    stderr=math.sqrt(ev.stderr**2 + lag.stderr_s**2 + lag.spread_s**2),
+                    message=_joined(ev.message, note)) if ev.snapped else ev
+            for ev in found], lag
+
+
+def _joined(message: str, note: str) -> str:
+    return f"{message}; {note}" if message else note

@@ -1,0 +1,110 @@
+"""fitting.compression: the codec's lag measured at keyframes, and snap times freed of it.
+
+The decoded series is modelled the way libx264 treats slow motion (measured on rendered strips,
+see the module's text): intra frames show the scene where it is; the frames after one fall
+behind by a delay that builds up over a few frames and then holds (sparse keyframes), or never
+catch up at all before the next keyframe (dense keyframes: a pure hold).
+"""
+
+import numpy as np
+import pytest
+
+from fitting.compression import compensated_snaps, keyframe_jumps, measure_lag
+from fitting.events import detect_snaps
+
+FPS = 10.0
+N = 1500
+THRESHOLD = 0.06
+T_SNAP = np.linspace(20.0, 130.0, 12)  # s
+SIGMA = 3e-4
+
+
+def true_strain(t: np.ndarray) -> np.ndarray:
+    """Twelve logistic snaps (n, 12) reaching -THRESHOLD at T_SNAP, 0.0004 per frame there."""
+    return -2 * THRESHOLD / (1.0 + np.exp(-(t[:, None] - T_SNAP[None, :]) / 7.5))
+
+
+def decoded(gop: int, delay_frames: float | None, seed: int) -> tuple[np.ndarray, ...]:
+    """Times, the decoded series and keyframe flags: keyframes every ``gop`` frames; the delay
+    builds up to ``delay_frames`` over 8 frames after each one (None: a hold until the next)."""
+    t = np.arange(N) / FPS
+    key = np.arange(N) % gop == 0
+    phase = np.arange(N) - np.flatnonzero(key)[np.searchsorted(np.flatnonzero(key),
+                                                               np.arange(N), "right") - 1]
+    delay = phase if delay_frames is None else delay_frames * np.minimum(1.0, phase / 8.0)
+    y = true_strain(t - delay / FPS)
+    y = y + np.random.default_rng(seed).normal(0.0, SIGMA, y.shape)
+    return t, y, key
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_lag_measured_at_sparse_keyframes(seed):
+    t, y, key = decoded(250, 3.0, seed)
+    lag = measure_lag(t, y, key, sigma=SIGMA)
+    assert lag.measured and not lag.keyframes_only
+    assert lag.gop_frames == 250
+    assert abs(lag.lag_s - 0.3) < 3 * lag.stderr_s
+    assert lag.stderr_s < 0.1
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_snaps_within_a_frame_after_the_correction(seed):
+    t, y, key = decoded(250, 3.0, seed)
+    plain = np.array([e.t_snap for e in detect_snaps(t, y, threshold=THRESHOLD, sigma=SIGMA)])
+    assert np.mean(plain - T_SNAP) * FPS > 2.0  # the lag the correction must take out
+    events, lag = compensated_snaps(t, y, key, threshold=THRESHOLD, sigma=SIGMA)
+    t_snap = np.array([e.t_snap for e in events])
+    stderr = np.array([e.stderr for e in events])
+    assert abs(np.mean(t_snap - T_SNAP)) * FPS < 0.5
+    assert np.sqrt(np.mean((t_snap - T_SNAP) ** 2)) * FPS < 1.0
+    assert np.mean(np.abs(t_snap - T_SNAP) < 2 * stderr) >= 10 / 12
+    assert all("compression lag" in e.message for e in events)
+
+
+def test_dense_keyframes_time_the_snaps_from_keyframes_alone():
+    t, y, key = decoded(10, None, 4)
+    events, lag = compensated_snaps(t, y, key, threshold=THRESHOLD, sigma=SIGMA)
+    assert lag.keyframes_only
+    t_snap = np.array([e.t_snap for e in events])
+    assert np.sqrt(np.mean((t_snap - T_SNAP) ** 2)) * FPS < 1.0
+    assert all(key[e.index] for e in events)  # indices into the full arrays, at keyframes
+
+
+def test_intra_only_video_is_left_alone():
+    t, y, key = decoded(1, 0.0, 5)
+    events, lag = compensated_snaps(t, y, key, threshold=THRESHOLD, sigma=SIGMA)
+    assert lag.lag_s == 0.0 and lag.gop_frames == 1.0
+    plain = detect_snaps(t, y, threshold=THRESHOLD, sigma=SIGMA)
+    assert [e.t_snap for e in events] == [e.t_snap for e in plain]
+
+
+def test_no_keyframe_information_is_plain_detection():
+    t, y, _ = decoded(250, 3.0, 6)
+    events, lag = compensated_snaps(t, y, None, threshold=THRESHOLD, sigma=SIGMA)
+    assert lag is None
+    assert [e.t_snap for e in events] == [
+        e.t_snap for e in detect_snaps(t, y, threshold=THRESHOLD, sigma=SIGMA)]
+
+
+def test_one_keyframe_cannot_measure_and_says_so():
+    t, y, _ = decoded(250, 3.0, 7)
+    key = np.zeros(N, dtype=bool)
+    key[0] = True
+    lag = measure_lag(t, y, key, sigma=SIGMA)
+    assert not lag.measured and "cannot be measured" in lag.message
+    events, _ = compensated_snaps(t, y, key, threshold=THRESHOLD, sigma=SIGMA)
+    assert all(e.snapped for e in events)  # timed as they are, not dropped
+
+
+def test_jumps_are_delay_times_velocity():
+    """Noise-free: the jumps regress on the velocities with the slope of the delay (a line's
+    miss of the curvature cancels over the snap's two sides), and each one is near it."""
+    t = np.arange(N) / FPS
+    key = np.arange(N) % 100 == 0
+    y = np.where(key[:, None], true_strain(t), true_strain(t - 0.3))
+    jumps = keyframe_jumps(t, y, key, sigma=1e-6)
+    moving = np.abs(jumps.velocity) > 1e-3
+    assert moving.sum() >= 20
+    np.testing.assert_allclose(jumps.jump[moving] / jumps.velocity[moving], 0.3, rtol=0.6)
+    lag = measure_lag(t, y, key, sigma=SIGMA)
+    assert lag.lag_s == pytest.approx(0.3, rel=0.05)
