@@ -32,6 +32,7 @@ log = logging.getLogger("slowkinks")
 TRACKS, EVENTS, FIT = "tracks.csv", "events.csv", "fit.json"
 REF_STDERR = "strain_ref_stderr"  # optional tracks.csv column (strip): see Series.ref_stderr
 KEYFRAME = "keyframe"  # optional tracks.csv column: see Series.keyframe
+LAG_STDERR = "lag_stderr"  # optional tracks.csv column: see Series.lag_stderr
 PLOTS = {
     "strip": ("kymograph.png", "strain.png", "snap_times.png"),
     "cell": ("psi.png",),
@@ -93,7 +94,9 @@ class Series:
     ``ref_stderr`` (n_t, n) or None: the part of a strain's stderr from the reference frame
     (tracks.csv's optional ``strain_ref_stderr``), an offset common to all frames of a cell;
     ``keyframe`` (n_t,) bool or None: the frame was coded on its own (tracks.csv's optional
-    ``keyframe``; the other frames of a lossy video lag behind slow motion).
+    ``keyframe``; the other frames of a lossy video lag behind slow motion); ``lag_stderr``
+    (n_t, n) or None: the part of the stderr from that lag (tracks.csv's optional
+    ``lag_stderr``), large only while the series moves.
     """
 
     t_s: np.ndarray
@@ -103,6 +106,7 @@ class Series:
     stderr: np.ndarray | None
     ref_stderr: np.ndarray | None = None
     keyframe: np.ndarray | None = None
+    lag_stderr: np.ndarray | None = None
 
 
 def read_tracks(out: Path, scene: Scene) -> Series:
@@ -138,29 +142,32 @@ def read_tracks(out: Path, scene: Scene) -> Series:
     if err in tracks.columns:
         stderr = tracks.pivot(index="frame", columns=label, values=err)
         stderr = stderr.reindex(index=wide.index, columns=expected).to_numpy(float)
-    ref_stderr = None
-    if scene.kind == "strip" and REF_STDERR in tracks.columns:
-        if pd.api.types.is_numeric_dtype(tracks[REF_STDERR]):
-            ref_stderr = tracks.pivot(index="frame", columns=label, values=REF_STDERR)
-            ref_stderr = ref_stderr.reindex(index=wide.index, columns=expected).to_numpy(float)
+    parts = {}
+    for column in (REF_STDERR, LAG_STDERR):
+        if column in tracks.columns and pd.api.types.is_numeric_dtype(tracks[column]):
+            part = tracks.pivot(index="frame", columns=label, values=column)
+            parts[column] = part.reindex(index=wide.index, columns=expected).to_numpy(float)
+    ref_stderr = parts.get(REF_STDERR) if scene.kind == "strip" else None
     keyframe = None
     if KEYFRAME in tracks.columns:
         flags = tracks.groupby("frame")[KEYFRAME].first().reindex(wide.index)
         if flags.notna().all() and flags.isin([0, 1, True, False]).all():
             keyframe = flags.to_numpy(bool)
     return Series(t_s, wide.index.to_numpy(int), expected, wide.to_numpy(float), stderr,
-                  ref_stderr, keyframe)
+                  ref_stderr, keyframe, parts.get(LAG_STDERR))
 
 
 def _noise_level(series: Series) -> np.ndarray | None:
     """Per-series frame-to-frame noise from the tracker's own stderr (median over frames), or
     None. The reference frame's part (``ref_stderr``, inside ``strain_stderr``) is taken out:
-    it is an offset common to every frame, passed on separately by ``_reference_offset``."""
+    it is an offset common to every frame, passed on separately by ``_reference_offset``; so is
+    the codec lag's part (``lag_stderr``), which the events take out themselves."""
     if series.stderr is None:
         return None
     var = series.stderr**2
-    if series.ref_stderr is not None:
-        var = var - np.nan_to_num(series.ref_stderr) ** 2
+    for part in (series.ref_stderr, series.lag_stderr):
+        if part is not None:
+            var = var - np.nan_to_num(part) ** 2
     with np.errstate(all="ignore"):
         level = np.sqrt(np.nanmedian(var, axis=0))
     return np.where(np.isfinite(level) & (level > 0), level, np.nan)
@@ -232,8 +239,7 @@ def track(
     if frames.skipped:
         log.warning("%s: %d frames failed to decode (first: %d)", path, len(frames.skipped),
                     frames.skipped[0])
-    # which frames were coded on their own: the events stage measures the codec's lag there
-    tracks[KEYFRAME] = frames.keyframes[tracks["frame"].to_numpy(int)]
+    tracks = _with_lag_stderr(tracks, frames.keyframes, scene.kind)
     columns = list(TRACK_COLUMNS[scene.kind])
     tracks = tracks[columns + [c for c in tracks.columns if c not in columns]]
     target = out / TRACKS
@@ -241,6 +247,37 @@ def track(
     _remove_derived(out, "track", scene.kind)
     log.info("wrote %s", target)
     return target
+
+
+def _with_lag_stderr(tracks: pd.DataFrame, keyframes: np.ndarray, kind: str) -> pd.DataFrame:
+    """``tracks`` with the ``keyframe`` column (the frame was coded on its own) and, for lossy
+    inter-coded video, the codec lag's part of the stderr (``lag_stderr``, measured at the
+    keyframes by fitting.compression) folded into the stderr column."""
+    from fitting.compression import lag_stderr, measure_lag
+
+    label, value, err = _SERIES[kind]
+    tracks = tracks.copy()
+    tracks[KEYFRAME] = keyframes[tracks["frame"].to_numpy(int)]
+    if keyframes.all() or err not in tracks.columns or tracks.empty:
+        return tracks
+    wide = tracks.pivot(index="frame", columns=label, values=value)
+    noise_var = tracks.pivot(index="frame", columns=label, values=err) ** 2
+    if REF_STDERR in tracks.columns:
+        noise_var -= tracks.pivot(index="frame", columns=label, values=REF_STDERR) ** 2
+    t_s = tracks.groupby("frame")["t_s"].first().reindex(wide.index).to_numpy(float)
+    key = keyframes[wide.index.to_numpy(int)]
+    with catch_warnings():
+        simplefilter("ignore", RuntimeWarning)
+        sigma = np.sqrt(np.nanmedian(noise_var.to_numpy(float), axis=0))
+    if not np.all(np.isfinite(t_s)):
+        return tracks
+    lag = measure_lag(t_s, wide.to_numpy(float), key, sigma=sigma)
+    log.info("%s", lag.message)
+    extra = pd.DataFrame(lag_stderr(t_s, wide.to_numpy(float), key, lag), index=wide.index,
+                         columns=wide.columns).stack().rename(LAG_STDERR)
+    tracks = tracks.join(extra, on=["frame", label])
+    tracks[err] = np.hypot(tracks[err], tracks[LAG_STDERR].fillna(0.0))
+    return tracks
 
 
 # --- stage 2: events --------------------------------------------------------------------------

@@ -9,7 +9,14 @@ catch up at all before the next keyframe (dense keyframes: a pure hold).
 import numpy as np
 import pytest
 
-from fitting.compression import compensated_snaps, keyframe_jumps, measure_lag
+from fitting.compression import (
+    CompressionLag,
+    compensated_snaps,
+    keyframe_jumps,
+    lag_stderr,
+    local_velocity,
+    measure_lag,
+)
 from fitting.events import detect_snaps
 
 FPS = 10.0
@@ -108,3 +115,24 @@ def test_jumps_are_delay_times_velocity():
     np.testing.assert_allclose(jumps.jump[moving] / jumps.velocity[moving], 0.3, rtol=0.6)
     lag = measure_lag(t, y, key, sigma=SIGMA)
     assert lag.lag_s == pytest.approx(0.3, rel=0.05)
+
+
+def test_local_velocity_of_ramps_with_gaps():
+    t = np.arange(200) / FPS
+    y = np.column_stack([0.002 * t, -0.01 * t + 1.0])
+    y[50:55, 0] = np.nan
+    v = local_velocity(t, y)
+    np.testing.assert_allclose(v[:, 0], 0.002, rtol=1e-9)
+    np.testing.assert_allclose(v[:, 1], -0.01, rtol=1e-9)
+
+
+def test_lag_stderr_is_the_lag_times_the_velocity_at_inter_frames():
+    t = np.arange(300) / FPS
+    y = np.column_stack([0.004 * t, np.zeros_like(t)])
+    key = np.arange(300) % 100 == 0
+    lag = CompressionLag(0.3, 0.04, 0.0, 30, 100.0, False, "")
+    extra = lag_stderr(t, y, key, lag)
+    assert np.all(extra[key] == 0.0) and np.all(extra[:, 1] == 0.0)
+    np.testing.assert_allclose(extra[~key, 0], np.hypot(0.3, 0.04) * 0.004, rtol=1e-9)
+    unmeasured = CompressionLag(np.nan, np.nan, np.nan, 0, 250.0, False, "")
+    assert not lag_stderr(t, y, key, unmeasured).any()

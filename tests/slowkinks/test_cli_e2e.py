@@ -120,6 +120,20 @@ def test_strip_values_match_the_truth(demo):
     assert events["message"].str.contains("compression lag").all()
 
 
+def test_strip_strain_stderr_covers_the_truth_on_h264(demo):
+    """The tracked strain's 95 % interval, widened at the inter-coded frames by the codec lag
+    (lag_stderr), covers the rendered truth (0.82 without the lag's part)."""
+    tracks = pd.read_csv(demo / "tracks.csv")
+    true = pd.read_csv(SAMPLES / "strip12_truth_tracks.csv")
+    both = tracks.merge(true, on=["frame", "cell"], suffixes=("", "_true"))
+    both = both[both["frame"] > 0]  # the reference frame is exact by construction
+    z = (both["strain"] - both["strain_true"]) / both["strain_stderr"]
+    assert 0.93 <= np.mean(np.abs(z) < 1.96) <= 0.99
+    assert tracks.loc[tracks["frame"] == 0, "keyframe"].all()
+    assert (tracks.loc[tracks["keyframe"], "lag_stderr"] == 0).all()
+    assert tracks["lag_stderr"].max() > 0.0005
+
+
 def test_cell_outputs_and_values(cell):
     assert {"tracks.csv", "events.csv", "fit.json", "psi.png"} <= set(_files(cell))
     tracks = pd.read_csv(cell / "tracks.csv")
