@@ -32,7 +32,14 @@ import pandas as pd
 from numpy.typing import ArrayLike, NDArray
 
 from tracking.frames import open_frames
-from tracking.pose import pose_candidates, psi_deg, psi_gradient, viterbi
+from tracking.pose import (
+    line_pose_candidates,
+    pose_candidates,
+    psi_deg,
+    psi_gradient,
+    smooth_series,
+    viterbi,
+)
 
 __all__ = ["MarkerError", "REFINEMENTS", "Detection", "Found", "MarkerDetector", "edge_corners",
            "marker_bits", "get_dictionary", "track_markers", "poses_from_corners", "pair_psi"]
@@ -146,6 +153,28 @@ _MIN_EDGE_SCATTER_PX = 0.02
 _N_ACROSS = 13  # samples per profile
 
 
+def _edge_offsets(image: NDArray[np.float32], shift: NDArray, base: NDArray, normal: NDArray,
+                  half: NDArray) -> tuple[NDArray, NDArray]:
+    """Where a straight edge crosses intensity profiles: base (..., 2) frame points near the
+    edge, normal (..., 2) unit vectors from its dark to its bright side, half (...) the
+    profiles' half-widths px; image a float patch whose top-left pixel is ``shift`` in the
+    frame. The edge lies where the area under the profile splits between the dark and bright
+    levels at its two ends (a symmetric blur leaves that in place). Returns the offsets (...)
+    along ``normal`` and the contrasts (...) bright minus dark."""
+    offsets = half[..., None] * np.linspace(-1.0, 1.0, _N_ACROSS)
+    pts = base[..., None, :] + offsets[..., None] * normal[..., None, :] - shift
+    maps = pts.reshape(-1, _N_ACROSS, 2).astype(np.float32)
+    prof = cv2.remap(image, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+    prof = prof.reshape(offsets.shape)
+    dark, bright = prof[..., :2].mean(axis=-1), prof[..., -2:].mean(axis=-1)
+    step = 2.0 * half / (_N_ACROSS - 1)
+    area = step * (prof.sum(axis=-1) - 0.5 * (prof[..., 0] + prof[..., -1]))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        e = (area - half * (dark + bright)) / (dark - bright)
+    return e, bright - dark
+
+
 def edge_corners(grey: NDArray[np.uint8], corners: NDArray, *, bits: int,
                  camera_matrix: NDArray, distortion: NDArray | None = None,
                  origin: tuple[int, int] = (0, 0), iterations: int = 2,
@@ -163,13 +192,35 @@ def edge_corners(grey: NDArray[np.uint8], corners: NDArray, *, bits: int,
     of the profiles show a clean edge, or the lines do not meet; and the corners' covariance
     (n, 8, 8) in px^2 from the scatter of the edge points about the lines.
     """
+    fit = _edge_fit(grey, corners, bits=bits, camera_matrix=camera_matrix,
+                    distortion=distortion, origin=origin, iterations=iterations,
+                    min_good=min_good)
+    return fit.corners, fit.valid, fit.cov
+
+
+@dataclass
+class _EdgeFit:
+    """What :func:`_edge_fit` measured: corners (n, 4, 2), valid (n,), cov (n, 8, 8) as
+    edge_corners returns them, and the outer edge points (n, 4, N_ALONG, 2) undistorted px
+    with their weights (n, 4, N_ALONG) (0 where rejected) and contrast (n,) grey levels."""
+
+    corners: NDArray
+    valid: NDArray
+    cov: NDArray
+    points: NDArray
+    weight: NDArray
+    contrast: NDArray
+
+
+def _edge_fit(grey: NDArray[np.uint8], corners: NDArray, *, bits: int,
+              camera_matrix: NDArray, distortion: NDArray | None = None,
+              origin: tuple[int, int] = (0, 0), iterations: int = 2,
+              min_good: float = 0.3) -> _EdgeFit:
     raw = np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2)
     n = len(raw)
     lengths = np.linalg.norm(np.roll(raw, -1, axis=1) - raw, axis=2)
     # profiles reach just under half a cell each way: inside the black border, out on the tile
     half = np.clip(0.45 * lengths.mean(axis=1) / bits, 1.5, 6.0)  # (n,)
-    unit = np.linspace(-1.0, 1.0, _N_ACROSS)
-    offsets = half[:, None] * unit  # (n, P)
     along = np.linspace(0.12, 0.88, _N_ALONG)
     # a float copy of just the markers' surroundings
     pad = int(np.ceil(half.max())) + 3
@@ -187,20 +238,9 @@ def edge_corners(grey: NDArray[np.uint8], corners: NDArray, *, bits: int,
         outward = np.sign(np.sum((base.mean(axis=2) - raw.mean(axis=1, keepdims=True))
                                  * normal, axis=2))
         normal *= np.where(outward == 0, 1.0, outward)[..., None]
-        pts = (base[:, :, :, None, :]
-               + offsets[:, None, None, :, None] * normal[:, :, None, None, :]) - shift
-        maps = pts.reshape(-1, _N_ACROSS, 2).astype(np.float32)
-        prof = cv2.remap(image, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
-        prof = prof.reshape(n, 4, _N_ALONG, _N_ACROSS)
-        inner = prof[..., :2].mean(axis=-1)
-        outer = prof[..., -2:].mean(axis=-1)
-        contrast = outer - inner
-        step = (offsets[:, 1] - offsets[:, 0])[:, None, None]
-        area = step * (prof.sum(axis=-1) - 0.5 * (prof[..., 0] + prof[..., -1]))
-        hw = half[:, None, None]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            e = (area - hw * (inner + outer)) / (inner - outer)
+        hw = np.broadcast_to(half[:, None, None], base.shape[:-1])
+        e, contrast = _edge_offsets(image, shift, base,
+                                    np.broadcast_to(normal[:, :, None, :], base.shape), hw)
         good = (contrast > 0.5 * np.median(contrast, axis=2, keepdims=True)) & \
             (contrast > 5.0) & (np.abs(e) < 0.7 * hw)
         edge = base + np.where(good, e, 0.0)[..., None] * normal[:, :, None, :]
@@ -234,7 +274,109 @@ def edge_corners(grey: NDArray[np.uint8], corners: NDArray, *, bits: int,
             break
     with np.errstate(invalid="ignore", divide="ignore"):
         cov = _corner_covariance(edge, weight, centre, direction, result)
-    return result, valid, cov
+    return _EdgeFit(result, valid, cov, edge, weight, np.median(contrast, axis=(1, 2)))
+
+
+_FACE_ALONG = np.array([0.3, 0.5, 0.7])  # profiles per cell boundary, clear of its ends
+
+
+def _cell_boundaries(code: NDArray[np.bool_]) -> NDArray[np.float64]:
+    """The boundaries between black and white cells inside a marker whose cells (with the
+    border, True white) are ``code`` (bits, bits): rows (K, 5) of axis (0: a line u = value,
+    1: v = value, in cells from the top-left corner), value, the other coordinate's start,
+    and the unit normal (du, dv) from the black cell to the white one."""
+    rows = []
+    bits = len(code)
+    for j in range(1, bits):
+        for r in range(bits):
+            if code[r, j - 1] != code[r, j]:  # between columns j - 1 and j
+                rows.append((0, j, r, 1.0 if code[r, j] else -1.0, 0.0))
+            if code[j - 1, r] != code[j, r]:  # between rows j - 1 and j
+                rows.append((1, j, r, 0.0, 1.0 if code[j, r] else -1.0))
+    return np.array(rows, dtype=np.float64).reshape(-1, 5)
+
+
+@dataclass
+class FaceEdges:
+    """Sub-pixel edge points of one marker on known lines of its face: ``points`` (M, 2)
+    undistorted px, each on the line ``axis`` (M,) (0: u = ``value``, 1: v = ``value``, in
+    cells from the marker's top-left corner, u to the right, v down), ``weight`` (M,) 0 or 1,
+    ``cluster`` (M,) the cell-long segment it was sampled on."""
+
+    points: NDArray
+    axis: NDArray
+    value: NDArray
+    weight: NDArray
+    cluster: NDArray
+
+    def lines_mm(self, marker_mm: float) -> NDArray[np.float64]:
+        """The lines (M, 3) ``a x + b y + c = 0`` in the marker's frame (mm, y up)."""
+        bits = float(np.max(self.value))  # the outer sides are at 0 and bits
+        cell, h = marker_mm / bits, marker_mm / 2.0
+        out = np.zeros((len(self.axis), 3))
+        u = self.axis == 0
+        out[u, 0], out[u, 2] = 1.0, h - self.value[u] * cell  # x = -h + u cell
+        out[~u, 1], out[~u, 2] = 1.0, self.value[~u] * cell - h  # y = h - v cell
+        return out
+
+
+def _homography_apply(hom: NDArray, points: NDArray) -> NDArray[np.float64]:
+    p = np.concatenate([points, np.ones(points.shape[:-1] + (1,))], -1) @ hom.T
+    return p[..., :2] / p[..., 2:]
+
+
+def _face_edges(grey: NDArray, origin: tuple[int, int], raw: NDArray, fit: _EdgeFit,
+                boundaries: list[NDArray], bits: int, camera_matrix: NDArray,
+                distortion: NDArray | None) -> list[FaceEdges]:
+    """Edge points of markers (raw corners (n, 4, 2) in the image ``grey`` whose top-left
+    pixel is ``origin``) on their outer sides (from ``fit``) and on the boundaries between
+    their cells (``boundaries`` per marker, from :func:`_cell_boundaries`)."""
+    n = len(raw)
+    n_along = fit.points.shape[2]
+    along = np.linspace(0.12, 0.88, n_along)
+    # outer sides: 0 top (v = 0), 1 right (u = bits), 2 bottom (v = bits), 3 left (u = 0)
+    side_axis = np.repeat([1, 0, 1, 0], n_along)
+    side_value = np.repeat([0.0, bits, bits, 0.0], n_along)
+    side_cell = np.repeat(np.arange(4), n_along) * bits + np.tile(
+        np.floor(along * bits), 4)
+    square = np.array([[0, 0], [bits, 0], [bits, bits], [0, bits]], np.float64)
+    lengths = np.linalg.norm(np.roll(raw, -1, axis=1) - raw, axis=2).mean(axis=1)
+    half = np.clip(0.45 * lengths / bits, 1.5, 6.0)
+    pad = int(np.ceil(half.max())) + 3
+    lo = np.maximum(np.floor(raw.reshape(-1, 2).min(axis=0)).astype(int) - pad - origin, 0)
+    hi = np.ceil(raw.reshape(-1, 2).max(axis=0)).astype(int) + pad + 1 - origin
+    image = grey[lo[1]:max(hi[1], lo[1] + 1), lo[0]:max(hi[0], lo[0] + 1)].astype(np.float32)
+    shift = np.asarray(origin, dtype=np.float64) + lo
+    out = []
+    for i in range(n):
+        cells = boundaries[i]
+        a, v, s0 = cells[:, 0], cells[:, 1], cells[:, 2]
+        t = s0[:, None] + _FACE_ALONG[None, :]  # (K, P) along the boundary, in cells
+        fixed = np.broadcast_to(v[:, None], t.shape)
+        vertical = (a == 0)[:, None, None]
+        uv = np.where(vertical, np.stack([fixed, t], -1), np.stack([t, fixed], -1))
+        hom = cv2.getPerspectiveTransform(square.astype(np.float32), raw[i].astype(np.float32))
+        base = _homography_apply(hom, uv)
+        # image normal: across the image of the boundary, from the black cell to the white one
+        tangent = _homography_apply(hom, uv + np.where(vertical, [0.0, 0.01], [0.01, 0.0]))
+        tangent -= base
+        normal = np.stack([tangent[..., 1], -tangent[..., 0]], -1)
+        normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
+        towards = _homography_apply(hom, uv + 0.01 * cells[:, None, 3:5]) - base
+        normal *= np.sign(np.sum(normal * towards, axis=-1, keepdims=True))
+        hw = np.full(t.shape, half[i])
+        e, contrast = _edge_offsets(image, shift, base, normal, hw)
+        good = (contrast > 0.5 * fit.contrast[i]) & (np.abs(e) < 0.7 * hw)
+        pts = base + np.where(good, e, 0.0)[..., None] * normal
+        pts = _undistort(pts.reshape(-1, 2), camera_matrix, distortion)
+        n_k = len(cells)
+        out.append(FaceEdges(
+            np.concatenate([fit.points[i].reshape(-1, 2), pts]),
+            np.concatenate([side_axis, np.repeat(a, len(_FACE_ALONG))]),
+            np.concatenate([side_value, np.repeat(v, len(_FACE_ALONG))]),
+            np.concatenate([fit.weight[i].ravel(), good.ravel().astype(float)]),
+            np.concatenate([side_cell, 4 * bits + np.repeat(np.arange(n_k), len(_FACE_ALONG))])))
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -297,6 +439,7 @@ class Found:
     raw: NDArray
     cov: NDArray | None = None  # (n, 8, 8) px^2 when the refinement measures it
     tracked: bool = False
+    edges: list[FaceEdges] | None = None  # per marker, edge refinement only
 
 
 class MarkerDetector:
@@ -343,6 +486,7 @@ class MarkerDetector:
             code[1:-1, 1:-1] = cv2.aruco.Dictionary.getBitsFromByteList(
                 self.dictionary.bytesList[i:i + 1], size).astype(bool)
             self._codes[i] = code
+        self._boundaries = {i: _cell_boundaries(c) for i, c in self._codes.items()}
         self._seen: dict[int, _Seen] = {}
         self._next_full = 0
         self._full_interval = 1
@@ -424,12 +568,11 @@ class MarkerDetector:
         if x1 - x0 < 16 or y1 - y0 < 16:
             return None
         patch = _grey(image[y0:y1, x0:x1])
-        corners, valid, cov = edge_corners(patch, pred, bits=self._bits,
-                                      camera_matrix=self.camera_matrix,
-                                      distortion=self.distortion, origin=(int(x0), int(y0)),
-                                      min_good=0.8)
-        if not valid.all():
+        fit = _edge_fit(patch, pred, bits=self._bits, camera_matrix=self.camera_matrix,
+                        distortion=self.distortion, origin=(int(x0), int(y0)), min_good=0.8)
+        if not fit.valid.all():
             return None
+        corners, cov = fit.corners, fit.cov
         raw = _distort(corners.reshape(-1, 2), self.camera_matrix,
                        self.distortion).reshape(-1, 4, 2)
         # a clean edge where predicted, not a neighbouring one: a small correction only
@@ -442,7 +585,10 @@ class MarkerDetector:
             if max(wrong) > 1 or np.min(contrast) < 10.0:
                 return None
             self._verified = frame_index
-        return Found(list(self.ids), corners, raw, cov, tracked=True)
+        edges = _face_edges(patch, (int(x0), int(y0)), raw, fit,
+                            [self._boundaries[i] for i in self.ids], self._bits,
+                            self.camera_matrix, self.distortion)
+        return Found(list(self.ids), corners, raw, cov, tracked=True, edges=edges)
 
     def find(self, image: NDArray, frame_index: int) -> Found:
         """The requested markers in ``image`` (BGR or grey) with refined corners."""
@@ -451,12 +597,19 @@ class MarkerDetector:
             found = self._follow(image, frame_index)
         if found is None:
             detection = self.detect(image, frame_index)
-            corners, valid, cov = self.refine(detection)
+            corners, valid, cov, fit = self._refine(detection)
             ids = [i for i, ok in zip(detection.ids, valid, strict=True) if ok]
             corners = corners[valid]
             raw = _distort(corners.reshape(-1, 2), self.camera_matrix,
                            self.distortion).reshape(-1, 4, 2)
-            found = Found(ids, corners, raw, None if cov is None else cov[valid])
+            edges = None
+            if fit is not None:
+                kept = _EdgeFit(*(getattr(fit, f)[valid] for f in
+                                  ("corners", "valid", "cov", "points", "weight", "contrast")))
+                edges = _face_edges(detection.patch, detection.origin, raw, kept,
+                                    [self._boundaries[i] for i in ids], self._bits,
+                                    self.camera_matrix, self.distortion)
+            found = Found(ids, corners, raw, None if cov is None else cov[valid], edges=edges)
             self._verified = frame_index
         self._remember(found.ids, found.raw, frame_index)
         return found
@@ -464,13 +617,17 @@ class MarkerDetector:
     def refine(self, detection: Detection) -> tuple[NDArray, NDArray, NDArray | None]:
         """Undistorted refined corners (n, 4, 2) of a detection, a validity mask (n,) and the
         corners' covariance (n, 8, 8) px^2 where the refinement measures it (else None)."""
+        return self._refine(detection)[:3]
+
+    def _refine(self, detection: Detection):
         corners = detection.corners
         if not len(corners):
-            return corners, np.zeros(0, dtype=bool), None
+            return corners, np.zeros(0, dtype=bool), None, None
         if self.refinement == "edges":
-            return edge_corners(detection.patch, corners, bits=self._bits,
-                                camera_matrix=self.camera_matrix, distortion=self.distortion,
-                                origin=detection.origin)
+            fit = _edge_fit(detection.patch, corners, bits=self._bits,
+                            camera_matrix=self.camera_matrix, distortion=self.distortion,
+                            origin=detection.origin)
+            return fit.corners, fit.valid, fit.cov, fit
         if self.downscale > 1 and self.refinement != "none":
             # detection ran on a small image: polish the corners on the full one
             size = np.ptp(corners, axis=1).max()
@@ -480,7 +637,7 @@ class MarkerDetector:
                              (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
             corners = pts.reshape(-1, 4, 2).astype(np.float64) + np.asarray(detection.origin)
         out = _undistort(corners.reshape(-1, 2), self.camera_matrix, self.distortion)
-        return out.reshape(-1, 4, 2), np.ones(len(corners), dtype=bool), None
+        return out.reshape(-1, 4, 2), np.ones(len(corners), dtype=bool), None, None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -495,7 +652,7 @@ _COV_INDEX = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 def track_markers(frames, *, dictionary, marker_mm: float, camera_matrix: ArrayLike,
                   distortion: ArrayLike | None = None, ids: Sequence[int],
                   refinement: str = "edges", roi: bool = True, downscale: float = 1.0,
-                  progress: bool = False) -> pd.DataFrame:
+                  lines: bool = True, progress: bool = False) -> pd.DataFrame:
     """Pose of every requested marker in every frame.
 
     frames: a FrameSource, anything open_frames takes (then ``progress`` shows a bar), or an
@@ -525,9 +682,15 @@ def track_markers(frames, *, dictionary, marker_mm: float, camera_matrix: ArrayL
         frame_times[frame.index] = frame.t_s
         found = detector.find(frame.image, frame.index)
         covs = [None] * len(found.ids) if found.cov is None else found.cov
-        for marker, corners, raw, cov in zip(found.ids, found.corners, found.raw, covs,
-                                             strict=True):
-            cands = pose_candidates(corners, k, marker_mm, corner_cov=cov)
+        edges = [None] * len(found.ids) if found.edges is None else found.edges
+        for marker, corners, raw, cov, face in zip(found.ids, found.corners, found.raw, covs,
+                                                   edges, strict=True):
+            if face is None or not lines:
+                cands = pose_candidates(corners, k, marker_mm, corner_cov=cov)
+            else:
+                cands = line_pose_candidates(corners, face.points, face.lines_mm(marker_mm),
+                                             face.weight, face.cluster, k, marker_mm,
+                                             corner_cov=cov)
             if cands[0].tvec[2] <= 0:
                 continue
             records.append((frame.index, marker, raw, cands))
@@ -755,7 +918,8 @@ def _hinge_cost(cand_a: list[tuple], cand_b: list[tuple], states: NDArray) -> ND
     return resid**2 / (2.0 * (var[..., 0] + rho**2 * var[..., 1] + shared) + 1e-12)
 
 
-def _pair_series(ra: pd.DataFrame, rb: pd.DataFrame, frames: NDArray) -> dict[str, NDArray]:
+def _pair_series(ra: pd.DataFrame, rb: pd.DataFrame, frames: NDArray,
+                 smooth: bool = True) -> dict[str, NDArray]:
     """psi, its stderr and quality of one pair over the frames where both markers were found
     (rows of the poses table indexed by frame)."""
     cand_a, cand_b = _candidates(ra), _candidates(rb)
@@ -766,32 +930,49 @@ def _pair_series(ra: pd.DataFrame, rb: pd.DataFrame, frames: NDArray) -> dict[st
                       data)
     psi_all = np.stack([psi_deg(cand_a[i][0], cand_b[j][0], cand_a[i][3], cand_b[j][3])
                         for i, j in states], axis=1)
+    var_all = np.empty_like(psi_all)
+    for s, (i, j) in enumerate(states):
+        (n_a, _, cov_a, c_a, _), (n_b, _, cov_b, c_b, _) = cand_a[i], cand_b[j]
+        g_a, g_b = psi_gradient(n_a, n_b, c_a, c_b)
+        var_all[:, s] = (np.einsum("ti,tij,tj->t", g_a, cov_a, g_a)
+                         + np.einsum("ti,tij,tj->t", g_b, cov_b, g_b))
     rows = np.arange(len(frames))
     state = choice[:, 0] * 2 + choice[:, 1]  # index into _joint_states(2)
-
-    def pick(cands, which, item):
-        return np.stack([cands[0][item], cands[1][item]], axis=1)[rows, which]
-
-    n_a, c_a, cov_a = (pick(cand_a, choice[:, 0], k) for k in (0, 3, 2))
-    n_b, c_b, cov_b = (pick(cand_b, choice[:, 1], k) for k in (0, 3, 2))
-    psi = psi_all[rows, state]
-    g_a, g_b = psi_gradient(n_a, n_b, c_a, c_b)
-    var = (np.einsum("ti,tij,tj->t", g_a, cov_a, g_a)
-           + np.einsum("ti,tij,tj->t", g_b, cov_b, g_b))
     # where the frame alone cannot tell the combinations apart (near face-on), their spread
     # adds to the variance in proportion to how likely each is from this frame's data
     like = np.exp(-(data - data.min(axis=1, keepdims=True)))
     weight = like / like.sum(axis=1, keepdims=True)
-    var = var + np.sum(weight * (psi_all - psi[:, None]) ** 2, axis=1)
-    sse = [np.where(choice[:, m] == 0, r["reproj_px"], r["alt_reproj_px"]) ** 2
+
+    def spread(st):
+        return var_all[rows, st] + np.sum(weight * (psi_all - psi_all[rows, st][:, None]) ** 2,
+                                          axis=1)
+
+    psi, var = psi_all[rows, state], spread(state)
+    frame_psi, frame_sd = psi, np.sqrt(var)
+    if smooth and len(frames) >= 4:
+        # the trend of the clip through the frames the data alone leave uncertain (tiles
+        # face-on to a long lens): its stiffness from the values given their combinations (a
+        # wrong combination stands out of the trend and is down-weighted), each frame's
+        # combination chosen again against it, then the chosen values smoothed with their
+        # full variance (that of the other combinations included)
+        mean, sd, q = smooth_series(frames, psi, np.sqrt(var_all[rows, state]))
+        cost = data + (psi_all - mean[:, None]) ** 2 / (2.0 * (var_all + sd[:, None] ** 2))
+        state = np.argmin(cost, axis=1)
+        frame_psi, var = psi_all[rows, state], spread(state)
+        frame_sd = np.sqrt(var)
+        psi, sd, _ = smooth_series(frames, frame_psi, frame_sd, q=q)
+        var = sd**2
+    sse = [np.where(states[state, m] == 0, r["reproj_px"], r["alt_reproj_px"]) ** 2
            for m, r in enumerate((ra, rb))]
     return {"psi_deg": psi, "psi_stderr_deg": np.sqrt(var),
+            "psi_frame_deg": frame_psi, "psi_frame_stderr_deg": frame_sd,
             "reproj_px": np.sqrt(np.maximum(*sse)),
             "size_px": np.minimum(ra["size_px"].to_numpy(), rb["size_px"].to_numpy()),
             "ambiguity": 1.0 - weight[rows, state]}
 
 
-def pair_psi(poses: pd.DataFrame, pairs: Sequence[Sequence[int]]) -> pd.DataFrame:
+def pair_psi(poses: pd.DataFrame, pairs: Sequence[Sequence[int]], *, smooth: bool = True
+             ) -> pd.DataFrame:
     """psi per pair per frame (DESIGN section 4) from the table of :func:`track_markers`.
 
     pairs: [(a, b), ...] marker ids; pair numbers are 1-based in this order. Each pair's
@@ -807,7 +988,8 @@ def pair_psi(poses: pd.DataFrame, pairs: Sequence[Sequence[int]]) -> pd.DataFram
     tables = []
     frames = np.sort(poses["frame"].unique())
     times = poses.groupby("frame")["t_s"].first().reindex(frames).to_numpy()
-    columns = ("psi_deg", "psi_stderr_deg", "reproj_px", "size_px", "ambiguity")
+    columns = ("psi_deg", "psi_stderr_deg", "reproj_px", "size_px", "ambiguity",
+               "psi_frame_deg", "psi_frame_stderr_deg")
     for number, (a, b) in enumerate(pairs, start=1):
         out = pd.DataFrame({"frame": frames, "t_s": times, "pair": number})
         for name in columns:
@@ -818,11 +1000,12 @@ def pair_psi(poses: pd.DataFrame, pairs: Sequence[Sequence[int]]) -> pd.DataFram
         rb = poses[(poses["marker"] == b) & poses["found"]].set_index("frame")
         both = np.intersect1d(ra.index.to_numpy(), rb.index.to_numpy())
         if len(both):
-            series = _pair_series(ra.loc[both], rb.loc[both], both)
+            series = _pair_series(ra.loc[both], rb.loc[both], both, smooth)
             idx = np.searchsorted(frames, both)
             for name in columns:
                 out.loc[idx, name] = series[name]
             out.loc[idx, "found"] = True
         tables.append(out[["frame", "t_s", "pair", "psi_deg", "psi_stderr_deg", "found",
-                           "reproj_px", "size_px", "ambiguity", "marker_a", "marker_b"]])
+                           "reproj_px", "size_px", "ambiguity", "marker_a", "marker_b",
+                           "psi_frame_deg", "psi_frame_stderr_deg"]])
     return pd.concat(tables, ignore_index=True)

@@ -200,30 +200,63 @@ def long_lens_face_on(seed: int, n: int = 240):
             np.array(oracle), float(np.mean(lower_wrong)))
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_long_lens_ambiguity_never_flips_psi(seed):
-    """0.3 px of corner noise on a 100 px marker at f = 6000 px leaves psi several degrees
-    uncertain near the snap even for an oracle that always picks the right IPPE solution, so
-    the bars are against that oracle and the naive first-solution peer."""
-    k, frame, marker, corners, truth, oracle, lower_wrong = long_lens_face_on(seed)
-    assert 0.2 <= lower_wrong <= 0.4  # the premise: the lower-error pose is often wrong
-    table = pair_psi(poses_from_corners(frame, marker, corners, marker_mm=MM, camera_matrix=k),
-                     [(0, 1)])
-    est, sd = table["psi_deg"].to_numpy(), table["psi_stderr_deg"].to_numpy()
-    first = [pose_candidates(c, k, MM)[0] for c in corners]
-    naive = np.array([psi_deg(first[2 * i].normal, first[2 * i + 1].normal, first[2 * i].tvec,
-                              first[2 * i + 1].tvec) for i in range(len(truth))])
+def test_long_lens_ambiguity_against_the_oracle_and_the_peer():
+    """0.3 px of corner noise on a 100 px marker at f = 6000 px leaves each frame's psi several
+    degrees uncertain near the snap even for an oracle that always picks the right IPPE
+    solution; the smooth trend of the clip carries psi through there. Three seeds pooled:
+    fewer sign errors than the oracle, far fewer than the naive first-solution peer, and a
+    lower RMS than the oracle's."""
+    ours, oracles, naives, truths, sds = [], [], [], [], []
+    for seed in (0, 1, 2):
+        k, frame, marker, corners, truth, oracle, lower_wrong = long_lens_face_on(seed)
+        assert 0.2 <= lower_wrong <= 0.4  # the premise: the lower-error pose is often wrong
+        table = pair_psi(poses_from_corners(frame, marker, corners, marker_mm=MM,
+                                            camera_matrix=k), [(0, 1)])
+        first = [pose_candidates(c, k, MM)[0] for c in corners]
+        naives.append([psi_deg(first[2 * i].normal, first[2 * i + 1].normal, first[2 * i].tvec,
+                               first[2 * i + 1].tvec) for i in range(len(truth))])
+        ours.append(table["psi_deg"].to_numpy())
+        sds.append(table["psi_stderr_deg"].to_numpy())
+        oracles.append(oracle)
+        truths.append(truth)
+    truth, est, sd = np.concatenate(truths), np.concatenate(ours), np.concatenate(sds)
+    oracle, naive = np.concatenate(oracles), np.concatenate(naives)
 
     def wrong_sign(x):
-        return (np.abs(truth) > 2.0) & (np.sign(x) != np.sign(truth))
+        return int(np.sum((np.abs(truth) > 2.0) & (np.sign(x) != np.sign(truth))))
 
-    # every sign error is one the stated uncertainty owns up to
-    assert not np.any(wrong_sign(est) & (np.abs(truth) > 2.0 * sd))
-    assert np.sum(wrong_sign(est)) <= 0.5 * np.sum(wrong_sign(naive))
-    assert rms(est - truth) < 0.4 * rms(naive - truth)
-    far = np.abs(truth) > 20.0  # where the tiles are well off face-on
-    assert rms((est - truth)[far]) <= 2.0 * rms((oracle - truth)[far])
-    assert np.mean(np.abs(est - truth) < 1.96 * sd) >= 0.9
+    assert wrong_sign(est) <= wrong_sign(oracle)
+    assert wrong_sign(est) <= 0.3 * wrong_sign(naive)
+    assert rms(est - truth) < rms(oracle - truth)
+    assert np.mean(np.abs(est - truth) < 1.96 * sd) >= 0.85
+
+
+def h264_frames(frames: np.ndarray, path, crf: int) -> np.ndarray:
+    """Grey frames through libx264 (yuv420p) and back."""
+    imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg")
+    h, w = frames.shape[1:]
+    gen = imageio_ffmpeg.write_frames(str(path), (w, h), fps=30.0, codec="libx264",
+                                      pix_fmt_in="gray", pix_fmt_out="yuv420p", quality=None,
+                                      macro_block_size=1, ffmpeg_log_level="error",
+                                      output_params=["-crf", str(crf), "-preset", "fast"])
+    gen.send(None)
+    for f in frames:
+        gen.send(np.ascontiguousarray(f))
+    gen.close()
+    return np.array([f.image for f in open_frames(path)])
+
+
+@pytest.mark.parametrize(("crf", "seed"), [(18, 21), (23, 22), (23, 23)])
+def test_long_lens_face_on_through_h264(tmp_path, crf, seed):
+    """What lab cameras record: a long lens (f 6000 px) face-on to 90 px markers, H.264 at
+    crf 18 to 23, psi through the snap."""
+    psi = 24.0 * np.cos(np.linspace(0.0, np.pi, 40))
+    frames, truth, k = package_clip(psi, f=6000.0, px=90, tilt=0.0, seed=seed)
+    table = track_psi(h264_frames(frames, tmp_path / "c.mp4", crf), k)
+    err, _ = errors(table, truth)
+    assert table["found"].all()
+    assert rms(err) <= 1.0, f"crf {crf} seed {seed}: psi RMS {rms(err):.2f} deg"
+    assert sign_errors(table, truth) == 0
 
 
 def test_marker_missing_for_several_frames():

@@ -6,7 +6,15 @@ import cv2
 import numpy as np
 import pytest
 
-from tracking.pose import pose_candidates, psi_deg, psi_gradient, square_points, viterbi
+from tracking.pose import (
+    line_pose_candidates,
+    pose_candidates,
+    psi_deg,
+    psi_gradient,
+    smooth_series,
+    square_points,
+    viterbi,
+)
 
 
 def test_pose_candidates_recover_an_exact_pose_and_its_mirror():
@@ -68,3 +76,53 @@ def test_viterbi_takes_the_cheapest_path():
             assert cost(other) >= cost(path) - 1e-12
     for _ in range(200):
         assert cost(rng.integers(0, 3, 30)) >= cost(path) - 1e-12
+
+
+def test_line_pose_candidates_recover_a_pose_from_points_on_lines():
+    """Points on the images of a marker's outer sides and two inner lines: both minima found,
+    the better one at the true pose, its covariance from the points' scatter."""
+    k = np.array([[3000.0, 0, 320], [0, 3000.0, 240], [0, 0, 1]])
+    rvec, tvec = np.array([0.3, -0.2, 0.1]), np.array([5.0, -3.0, 400.0])
+    rot = cv2.Rodrigues(rvec)[0]
+    h = 6.0
+    rng = np.random.default_rng(1)
+    lines, pts, cluster = [], [], []
+    # marker-plane lines a x + b y + c = 0 with a parameter along each
+    for c_id, (a, b, c) in enumerate([(0, 1, -h), (1, 0, -h), (0, 1, h), (1, 0, h), (1, 0, -2.0),
+                                      (0, 1, 1.0)]):
+        t = np.linspace(-0.8 * h, 0.8 * h, 20)
+        fixed = -c * np.ones_like(t)
+        xy = np.column_stack([fixed, t]) if a else np.column_stack([t, fixed])
+        world = np.column_stack([xy, np.zeros(len(t))]) @ rot.T + tvec
+        img = world @ k.T
+        pts.append(img[:, :2] / img[:, 2:] + rng.normal(0, 0.02, (len(t), 2)))
+        lines.append(np.tile([a, b, c], (len(t), 1)))
+        cluster.append(np.full(len(t), c_id))
+    corners = cv2.projectPoints(square_points(12.0), rvec, tvec, k, None)[0].reshape(4, 2)
+    cands = line_pose_candidates(corners, np.vstack(pts), np.vstack(lines).astype(float),
+                                 np.ones(120), np.concatenate(cluster), k, 12.0)
+    assert len(cands) == 2
+    best = cands[0]
+    true_normal = rot[:, 2]
+    assert np.degrees(np.arccos(best.normal @ true_normal)) < 0.5
+    assert np.allclose(best.tvec, tvec, atol=0.5)
+    sd = np.sqrt(np.trace(best.normal_cov))
+    assert 0.0 < sd < 0.02
+
+
+def test_smooth_series_follows_a_trend_through_uninformative_samples():
+    """A smooth curve with precise samples except a stretch of vague ones: the posterior runs
+    through the stretch, its 95 % interval covers the truth, and q comes from the data."""
+    rng = np.random.default_rng(3)
+    frame = np.arange(200)
+    truth = 20.0 * np.cos(np.linspace(0.0, np.pi, 200))
+    sd = np.full(200, 0.3)
+    sd[90:110] = 8.0
+    y = truth + rng.normal(0.0, sd)
+    y[95] = 60.0  # an outlier against its stated error
+    sd[95] = 0.3
+    mean, post, q = smooth_series(frame, y, sd)
+    assert np.isfinite(q) and q > 0
+    assert np.sqrt(np.mean((mean - truth)[90:110] ** 2)) < 1.0
+    assert np.mean(np.abs(mean - truth) < 1.96 * post) >= 0.9
+    assert np.all(post[90:110] < 8.0)
