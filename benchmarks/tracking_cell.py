@@ -135,11 +135,11 @@ def score(table: pd.DataFrame, truth: np.ndarray) -> dict:
     return out
 
 
-def ours(source, k: np.ndarray, pairs, **options) -> pd.DataFrame:
+def ours(source, k: np.ndarray, pairs, *, smooth: bool = True, **options) -> pd.DataFrame:
     ids = sorted({m for p in pairs for m in p})
     poses = track_markers(source, dictionary=DICT, marker_mm=MM, camera_matrix=k, ids=ids,
                           **options)
-    return pair_psi(poses, pairs)
+    return pair_psi(poses, pairs, smooth=smooth)
 
 
 def _plain_decode(path: Path) -> int:
@@ -196,6 +196,10 @@ def cell_knobs(path: Path, truth: np.ndarray, k: np.ndarray, *, quick: bool) -> 
                                                    "none") for roi in (True, False)]
     grid += [dict(refinement=r, roi=roi, downscale=2.0) for r in ("edges", "subpix")
              for roi in (True, False)]
+    # the face's inner edges in the pose fit, the smoothing along the clip
+    grid += [dict(refinement="edges", roi=True, lines=False),
+             dict(refinement="edges", roi=True, smooth=False),
+             dict(refinement="edges", roi=True, lines=False, smooth=False)]
     if quick:
         grid = [g for g in grid if g["refinement"] in ("edges", "subpix")]
     rows = []
@@ -204,7 +208,9 @@ def cell_knobs(path: Path, truth: np.ndarray, k: np.ndarray, *, quick: bool) -> 
         plain, _ = _best_rate(lambda: _plain_decode(path), n, 1)
         rate, table = _best_rate(lambda o=options: ours(open_frames(path), k, PAIRS, **o), n, 1)
         rows.append({"refinement": options["refinement"], "roi": options["roi"],
-                     "downscale": options.get("downscale", 1.0), "fps": rate,
+                     "downscale": options.get("downscale", 1.0),
+                     "lines": options.get("lines", options["refinement"] == "edges"),
+                     "smooth": options.get("smooth", True), "fps": rate,
                      "ratio_to_decode": rate / plain, **score(table, truth)})
     return pd.DataFrame(rows)
 
@@ -243,20 +249,31 @@ def cell_peers(*, quick: bool) -> pd.DataFrame:
         "40 deg, f 1400, 80 px": dict(f=1400.0, px=80, tilt=40.0, azimuth=30.0, blur=1.0),
         "20 deg, f 900, 50 px": dict(f=900.0, px=50, tilt=20.0, azimuth=-40.0),
         "face-on, f 6000, 90 px": dict(f=6000.0, px=90, tilt=0.0),
-        "face-on, f 6000, 90 px, H.264 crf 28": dict(f=6000.0, px=90, tilt=0.0, crf=28),
+        "face-on, f 6000, 90 px, H.264 crf 18": dict(f=6000.0, px=90, tilt=0.0, crf=18,
+                                                     seeds=(11, 12, 13)),
+        "face-on, f 6000, 90 px, H.264 crf 23": dict(f=6000.0, px=90, tilt=0.0, crf=23,
+                                                     seeds=(11, 12, 13)),
+        "face-on, f 6000, 90 px, H.264 crf 28": dict(f=6000.0, px=90, tilt=0.0, crf=28,
+                                                     seeds=(11, 12, 13)),
     }
     rows = []
     psi = 24.0 * np.cos(np.linspace(0, np.pi, n))
     with tempfile.TemporaryDirectory() as tmp:
-        for seed, (name, kw) in enumerate(conditions.items()):
-            kw = dict(kw)
+        runs = [(name, kw, seed) for i, (name, kw) in enumerate(conditions.items())
+                for seed in kw.get("seeds", (i + 1,))[:1 if quick else None]]
+        for name, kw, seed in runs:
+            kw = {key: v for key, v in kw.items() if key != "seeds"}
             crf = kw.pop("crf", None)
-            frames, truth, k = cell_clip(psi, size=size, seed=seed + 1, **kw)
+            frames, truth, k = cell_clip(psi, size=size, seed=seed, **kw)
             if crf is not None:
                 path = write_h264(frames, Path(tmp) / f"peer{seed}.mp4", crf=crf)
                 frames = np.array([f.image for f in open_frames(path)])
+            if "seeds" in conditions[name]:
+                name = f"{name}, seed {seed}"
             for method, run in (("ours", lambda fr=frames, k_=k: ours(
                     open_frames(fr), k_, [(0, 1)])),
+                                ("ours, per frame (no smoothing)", lambda fr=frames, k_=k: ours(
+                                    open_frames(fr), k_, [(0, 1)], smooth=False)),
                                 ("naive first IPPE", lambda fr=frames, k_=k: naive_psi(
                                     open_frames(fr), k_, [(0, 1)]))):
                 rate, table = _best_rate(run, n, 1)
@@ -270,6 +287,10 @@ def cell_peers(*, quick: bool) -> pd.DataFrame:
                                             camera_matrix=k), [(0, 1)])
         rate = len(truth) / (time.perf_counter() - t0)
         rows.append({"condition": name, "method": "ours", **score(table, truth), "fps": rate})
+        per_frame = pair_psi(poses_from_corners(frame, marker, corners, marker_mm=MM,
+                                                camera_matrix=k), [(0, 1)], smooth=False)
+        rows.append({"condition": name, "method": "ours, per frame (no smoothing)",
+                     **score(per_frame, truth), "fps": np.nan})
         first = [pose_candidates(c, k, MM)[0] for c in corners]
         naive = [psi_deg(first[2 * i].normal, first[2 * i + 1].normal, first[2 * i].tvec,
                          first[2 * i + 1].tvec) for i in range(len(truth))]
