@@ -33,6 +33,7 @@ TRACKS, EVENTS, FIT = "tracks.csv", "events.csv", "fit.json"
 REF_STDERR = "strain_ref_stderr"  # optional tracks.csv column (strip): see Series.ref_stderr
 KEYFRAME = "keyframe"  # optional tracks.csv column: see Series.keyframe
 LAG_STDERR = "lag_stderr"  # optional tracks.csv column: see Series.lag_stderr
+LAG_CORRECTION = "lag_correction"  # optional tracks.csv column: see _undo_codec_lag
 PLOTS = {
     "strip": ("kymograph.png", "strain.png", "snap_times.png"),
     "cell": ("psi.png",),
@@ -96,7 +97,8 @@ class Series:
     ``keyframe`` (n_t,) bool or None: the frame was coded on its own (tracks.csv's optional
     ``keyframe``; the other frames of a lossy video lag behind slow motion); ``lag_stderr``
     (n_t, n) or None: the part of the stderr from that lag (tracks.csv's optional
-    ``lag_stderr``), large only while the series moves.
+    ``lag_stderr``; the track stage has already taken the lag out of the values), large only
+    while the series moves.
     """
 
     t_s: np.ndarray
@@ -239,7 +241,7 @@ def track(
     if frames.skipped:
         log.warning("%s: %d frames failed to decode (first: %d)", path, len(frames.skipped),
                     frames.skipped[0])
-    tracks = _with_lag_stderr(tracks, frames.keyframes, scene.kind)
+    tracks = _undo_codec_lag(tracks, frames.keyframes, scene.kind)
     columns = list(TRACK_COLUMNS[scene.kind])
     tracks = tracks[columns + [c for c in tracks.columns if c not in columns]]
     target = out / TRACKS
@@ -249,11 +251,13 @@ def track(
     return target
 
 
-def _with_lag_stderr(tracks: pd.DataFrame, keyframes: np.ndarray, kind: str) -> pd.DataFrame:
+def _undo_codec_lag(tracks: pd.DataFrame, keyframes: np.ndarray, kind: str) -> pd.DataFrame:
     """``tracks`` with the ``keyframe`` column (the frame was coded on its own) and, for lossy
-    inter-coded video, the codec lag's part of the stderr (``lag_stderr``, measured at the
-    keyframes by fitting.compression) folded into the stderr column."""
-    from fitting.compression import lag_stderr, measure_lag
+    inter-coded video, the codec's lag (fitting.compression, measured at the keyframes) taken
+    out of the values: ``lag_correction`` is what was added, ``lag_stderr`` its uncertainty,
+    folded into the stderr column. The image measurements (d_px, the dot positions) stay as
+    they were."""
+    from fitting.compression import lag_correction, measure_lag
 
     label, value, err = _SERIES[kind]
     tracks = tracks.copy()
@@ -265,18 +269,21 @@ def _with_lag_stderr(tracks: pd.DataFrame, keyframes: np.ndarray, kind: str) -> 
     if REF_STDERR in tracks.columns:
         noise_var -= tracks.pivot(index="frame", columns=label, values=REF_STDERR) ** 2
     t_s = tracks.groupby("frame")["t_s"].first().reindex(wide.index).to_numpy(float)
+    if not np.all(np.isfinite(t_s)):
+        return tracks
     key = keyframes[wide.index.to_numpy(int)]
     with catch_warnings():
         simplefilter("ignore", RuntimeWarning)
         sigma = np.sqrt(np.nanmedian(noise_var.to_numpy(float), axis=0))
-    if not np.all(np.isfinite(t_s)):
-        return tracks
     lag = measure_lag(t_s, wide.to_numpy(float), key, sigma=sigma)
     log.info("%s", lag.message)
-    extra = pd.DataFrame(lag_stderr(t_s, wide.to_numpy(float), key, lag), index=wide.index,
-                         columns=wide.columns).stack().rename(LAG_STDERR)
-    tracks = tracks.join(extra, on=["frame", label])
-    tracks[err] = np.hypot(tracks[err], tracks[LAG_STDERR].fillna(0.0))
+    parts = lag_correction(t_s, wide.to_numpy(float), key, lag)
+    for name, part in zip((LAG_CORRECTION, LAG_STDERR), parts, strict=True):
+        long = pd.DataFrame(part, index=wide.index, columns=wide.columns).stack()
+        tracks = tracks.join(long.rename(name), on=["frame", label])
+        tracks[name] = tracks[name].fillna(0.0)
+    tracks[value] = tracks[value] + tracks[LAG_CORRECTION]
+    tracks[err] = np.hypot(tracks[err], tracks[LAG_STDERR])
     return tracks
 
 

@@ -13,7 +13,7 @@ from fitting.compression import (
     CompressionLag,
     compensated_snaps,
     keyframe_jumps,
-    lag_stderr,
+    lag_correction,
     local_velocity,
     measure_lag,
 )
@@ -126,13 +126,29 @@ def test_local_velocity_of_ramps_with_gaps():
     np.testing.assert_allclose(v[:, 1], -0.01, rtol=1e-9)
 
 
-def test_lag_stderr_is_the_lag_times_the_velocity_at_inter_frames():
+def test_lag_correction_is_the_lag_times_the_velocity_at_inter_frames():
     t = np.arange(300) / FPS
     y = np.column_stack([0.004 * t, np.zeros_like(t)])
     key = np.arange(300) % 100 == 0
-    lag = CompressionLag(0.3, 0.04, 0.0, 30, 100.0, False, "")
-    extra = lag_stderr(t, y, key, lag)
-    assert np.all(extra[key] == 0.0) and np.all(extra[:, 1] == 0.0)
-    np.testing.assert_allclose(extra[~key, 0], np.hypot(0.3, 0.04) * 0.004, rtol=1e-9)
+    lag = CompressionLag(0.3, 0.04, 0.03, 30, 100.0, False, "")
+    correction, stderr = lag_correction(t, y, key, lag)
+    for part in (correction, stderr):
+        assert np.all(part[key] == 0.0) and np.all(part[:, 1] == 0.0)
+    np.testing.assert_allclose(correction[~key, 0], 0.3 * 0.004, rtol=1e-9)
+    np.testing.assert_allclose(stderr[~key, 0], 0.05 * 0.004, rtol=1e-9)
     unmeasured = CompressionLag(np.nan, np.nan, np.nan, 0, 250.0, False, "")
-    assert not lag_stderr(t, y, key, unmeasured).any()
+    assert not np.any(lag_correction(t, y, key, unmeasured))
+
+
+def test_corrected_series_measure_no_lag_and_keep_their_snaps():
+    """Undoing the measured lag in the samples leaves no lag to measure, and the snaps of the
+    corrected series come out as the compensated snaps of the raw ones."""
+    t, y, key = decoded(250, 3.0, 8)
+    lag = measure_lag(t, y, key, sigma=SIGMA)
+    correction, _ = lag_correction(t, y, key, lag)
+    again = measure_lag(t, y + correction, key, sigma=SIGMA)
+    assert abs(again.lag_s) < 2 * again.stderr_s + 0.01
+    direct = detect_snaps(t, y + correction, threshold=THRESHOLD, sigma=SIGMA)
+    compensated, _ = compensated_snaps(t, y, key, threshold=THRESHOLD, sigma=SIGMA)
+    dt = np.array([a.t_snap - b.t_snap for a, b in zip(direct, compensated, strict=True)])
+    assert np.sqrt(np.mean(dt**2)) * FPS < 0.5
