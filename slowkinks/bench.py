@@ -21,7 +21,7 @@ if TYPE_CHECKING:
     import pandas as pd
 
 ROOT = Path(__file__).resolve().parent.parent
-BENCHMARKS = ("models", "tracking", "fitting")
+BENCHMARKS = ("models", "tracking", "fitting", "compression")
 # For ``slowkinks bench --help`` (cheap to import: pandas is loaded only by the benchmarks).
 WHERE = ("Runs only from a source checkout of slowkinks: the benchmarks live in its benchmarks/ "
          "folder, which is not installed with the package; elsewhere it stops with one error "

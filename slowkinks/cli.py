@@ -17,6 +17,7 @@ import traceback
 from pathlib import Path
 
 from slowkinks import __version__
+from slowkinks.bench import BENCHMARKS
 from slowkinks.bench import WHERE as BENCH_WHERE
 from slowkinks.errors import InputError
 from slowkinks.scene import CODECS
@@ -262,13 +263,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = command(
         "bench",
         "speed-against-error tables of the models, tracking and fitting",
-        "Run the models, tracking and fitting benchmarks; print their tables and write them as "
+        "Run the models, tracking, fitting and codec-lag (compression) benchmarks; print their "
+        "tables and write them as "
         "CSV into DIR. " + BENCH_WHERE,
     )
     p.add_argument("--out", default="bench-results", metavar="DIR",
                    help="folder for the CSV tables (default ./bench-results)")
     p.add_argument("--quick", action="store_true", help="small sizes: a minute or two")
-    p.add_argument("--only", action="append", choices=("models", "tracking", "fitting"),
+    p.add_argument("--only", action="append", choices=BENCHMARKS,
                    help="run only this benchmark (repeatable)")
     p.set_defaults(func=_cmd_bench)
 
