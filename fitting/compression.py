@@ -122,11 +122,18 @@ def keyframe_jumps(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
 
 
 def measure_lag(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
-                sigma: float | np.ndarray, window: int = _WINDOW) -> CompressionLag:
+                sigma: float | np.ndarray | None = None, window: int = _WINDOW
+                ) -> CompressionLag:
     """The delay (s) of the non-key frames of ``Y`` (n, k) behind the scene, from the jumps of
-    the moving series at the keyframes (see the module's text). sigma: noise of each series."""
+    the moving series at the keyframes (see the module's text). sigma: noise of each series
+    (scalar or (k,); None or NaN: estimated from the series' second differences)."""
     t = np.asarray(t_s, dtype=float)
+    Y = np.asarray(Y, dtype=float)
     key = np.asarray(keyframe, dtype=bool)
+    noise = np.broadcast_to(np.asarray(np.nan if sigma is None else sigma, dtype=float),
+                            (Y.shape[1],)).copy()
+    unknown = ~np.isfinite(noise)
+    noise[unknown] = [noise_sigma(Y[:, j]) for j in np.flatnonzero(unknown)]
     n_key = int(np.count_nonzero(key))
     if n_key == key.size:
         return CompressionLag(0.0, 0.0, 0.0, 0, 1.0, False, "every frame is a keyframe")
@@ -136,7 +143,7 @@ def measure_lag(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
     if n_key < 2:
         return CompressionLag(math.nan, math.nan, math.nan, 0, gop, False,
                               unmeasured.format(n_key))
-    jumps = keyframe_jumps(t, Y, key, sigma=sigma, window=window)
+    jumps = keyframe_jumps(t, Y, key, sigma=noise, window=window)
     moving = np.abs(jumps.velocity) > _MOVING_SIGMAS * jumps.velocity_stderr
     if np.count_nonzero(moving) < _MIN_JUMPS:
         return CompressionLag(math.nan, math.nan, math.nan, int(np.count_nonzero(moving)), gop,
@@ -218,10 +225,7 @@ def compensated_snaps(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray | Non
     if keyframe is None:
         return detect_snaps(t, Y, sigma=sigma, reference_index=reference_index, **detect), None
     key = np.asarray(keyframe, dtype=bool)
-    noise = sigma
-    if noise is None or not np.isfinite(noise).any():
-        noise = np.array([noise_sigma(Y[:, j]) for j in range(Y.shape[1])])
-    lag = measure_lag(t, Y, key, sigma=noise)
+    lag = measure_lag(t, Y, key, sigma=sigma)
     if lag.keyframes_only:
         rows = np.flatnonzero(key)
         found = detect_snaps(t[rows], Y[rows], sigma=sigma,

@@ -453,6 +453,7 @@ def fit(out: str | Path, scene: Scene, *, progress: bool = False) -> dict:
     table = read_events(out, scene)
     log.info("fitting %s", out)
     report: dict = {"kind": scene.kind, "warnings": []}
+    _codec_warning(series, report["warnings"])
     if scene.kind == "strip":
         models = _fit_strip(series, table, scene, report, progress)
     else:
@@ -463,6 +464,18 @@ def fit(out: str | Path, scene: Scene, *, progress: bool = False) -> dict:
         fh.write("\n")
     log.info("wrote %s", out / FIT)
     return report
+
+
+def _codec_warning(series: Series, warnings: list[str]) -> None:
+    """Say so when the video is inter-coded and its codec's lag could not be measured (too few
+    keyframes): the snap times are then as late as the codec left them."""
+    from fitting.compression import measure_lag
+
+    if series.keyframe is None or series.keyframe.all():
+        return
+    lag = measure_lag(series.t_s, series.values, series.keyframe, sigma=_noise_level(series))
+    if not lag.measured:
+        warnings.append(f"codec: {lag.message}")
 
 
 def _json_ready(obj):

@@ -187,3 +187,42 @@ def test_noise_level_leaves_the_reference_part_to_the_offset():
                              np.zeros((n_t, 2)), stderr, ref)
     assert np.allclose(pipeline._noise_level(series), [0.0005, 0.0007])
     assert np.allclose(pipeline._reference_offset(series), [0.002, 0.0])
+
+
+def _lagged_strip(tmp_path, gop: int):
+    """tracks.csv of six logistic snaps seen through a codec that holds its inter frames 0.3 s
+    behind the scene, with a keyframe every ``gop`` frames; the scene and the true times."""
+    (tmp_path / "strip.toml").write_text(STRIP_SCENE)
+    scene = load_scene(tmp_path / "strip.toml")
+    t = np.arange(1500) / 10.0
+    frames, cells = np.meshgrid(np.arange(t.size), np.arange(1, 7), indexing="ij")
+    t_snap = 20.0 + 20.0 * (cells[0] - 1)
+    key = np.arange(t.size) % gop == 0
+    seen = np.where(key, t, t - 0.3)[:, None]
+    strain = -0.12 / (1 + np.exp(-(seen - t_snap) / 7.5))
+    strain = strain + np.random.default_rng(5).normal(0.0, 3e-4, strain.shape)
+    pd.DataFrame({"frame": frames.ravel(), "t_s": t[frames.ravel()], "cell": cells.ravel(),
+                  "strain": strain.ravel(), "strain_stderr": 3e-4,
+                  "keyframe": key[frames.ravel()]}).to_csv(tmp_path / "tracks.csv", index=False)
+    return scene, t_snap
+
+
+def test_events_take_out_the_codec_lag(tmp_path):
+    scene, t_snap = _lagged_strip(tmp_path, 250)
+    pipeline.events(tmp_path, scene)
+    events = pd.read_csv(tmp_path / "events.csv")
+    late = events["t_snap_s"].to_numpy() - t_snap
+    assert np.abs(late).max() < 0.1  # 3 frames late without the correction
+    assert events["message"].str.contains("compression lag").all()
+    warnings: list[str] = []
+    pipeline._codec_warning(pipeline.read_tracks(tmp_path, scene), warnings)
+    assert warnings == []
+
+
+def test_fit_warns_when_the_codec_lag_cannot_be_measured(tmp_path):
+    """(fit writes these warnings into fit.json; the chain fit itself is tested elsewhere)"""
+    scene, _ = _lagged_strip(tmp_path, 10_000)  # one keyframe: nothing to measure at
+    warnings: list[str] = []
+    pipeline._codec_warning(pipeline.read_tracks(tmp_path, scene), warnings)
+    assert len(warnings) == 1 and warnings[0].startswith("codec:")
+    assert "cannot be measured" in warnings[0]
