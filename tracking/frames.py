@@ -151,6 +151,9 @@ class _ImageFrames(FrameSource):
             yield Frame(i, float(self.times_s[i]), image)
 
 
+_INTRA_ONLY = {"ffv1", "mjpg", "hfyu", "ffvh", "utvd", "png "}
+
+
 class _VideoFrames(FrameSource):
     def __init__(self, path: Path, fps: float | None, progress: bool):
         pts_ms, keyframes = _packets(path)
@@ -159,7 +162,11 @@ class _VideoFrames(FrameSource):
         self._pts_ms = pts_ms
         cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
         container_fps = cap.get(cv2.CAP_PROP_FPS) if cap.isOpened() else 0.0
+        fourcc = int(cap.get(cv2.CAP_PROP_FOURCC)) if cap.isOpened() else 0
         cap.release()
+        if fourcc.to_bytes(4, "little").decode("latin-1").lower() in _INTRA_ONLY:
+            # these code every frame on its own; their "keyframes" only reset entropy contexts
+            keyframes = np.ones_like(keyframes)
         n = pts_ms.size
         times = _clock(n, fps) if fps is not None else (pts_ms - pts_ms[0]) / 1000.0
         nominal = fps if fps is not None else (container_fps if container_fps > 0 else None)

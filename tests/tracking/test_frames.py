@@ -236,3 +236,16 @@ def test_progress_bar_only_on_a_terminal(monkeypatch):
     monkeypatch.setattr(sys, "stderr", err)
     list(open_frames(frames, progress=False))
     assert err.getvalue() == ""
+
+
+def test_intra_only_codecs_are_all_keyframes(tmp_path):
+    """FFV1 marks a "keyframe" every few frames (an entropy-context reset) but codes every frame
+    on its own: no frame of it is predicted from another."""
+    path = tmp_path / "lossless.mkv"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"FFV1"), 10.0, (W, H), True)
+    if not writer.isOpened():
+        pytest.skip("OpenCV cannot write FFV1 here")
+    for i in range(30):
+        writer.write(coded(i))
+    writer.release()
+    assert open_frames(path).keyframes.all()
