@@ -321,7 +321,9 @@ class FaceEdges:
 
 
 def _homography_apply(hom: NDArray, points: NDArray) -> NDArray[np.float64]:
-    p = np.concatenate([points, np.ones(points.shape[:-1] + (1,))], -1) @ hom.T
+    """Points (..., P, 2) through homographies (..., 3, 3) (broadcast)."""
+    p = np.concatenate([points, np.ones(points.shape[:-1] + (1,))], -1) @ np.swapaxes(hom, -1,
+                                                                                      -2)
     return p[..., :2] / p[..., 2:]
 
 
@@ -347,35 +349,39 @@ def _face_edges(grey: NDArray, origin: tuple[int, int], raw: NDArray, fit: _Edge
     hi = np.ceil(raw.reshape(-1, 2).max(axis=0)).astype(int) + pad + 1 - origin
     image = grey[lo[1]:max(hi[1], lo[1] + 1), lo[0]:max(hi[0], lo[0] + 1)].astype(np.float32)
     shift = np.asarray(origin, dtype=np.float64) + lo
+    # every boundary of every marker at once: (K, 6) rows with the marker's index last
+    cells = np.vstack([np.column_stack([c, np.full(len(c), i)])
+                       for i, c in enumerate(boundaries)])
+    owner = cells[:, 5].astype(int)
+    a, v = cells[:, 0], cells[:, 1]
+    t = cells[:, 2, None] + _FACE_ALONG[None, :]  # (K, P) along the boundary, in cells
+    fixed = np.broadcast_to(v[:, None], t.shape)
+    vertical = (a == 0)[:, None, None]
+    uv = np.where(vertical, np.stack([fixed, t], -1), np.stack([t, fixed], -1))
+    hom = np.array([cv2.getPerspectiveTransform(square.astype(np.float32), c.astype(np.float32))
+                    for c in raw])[owner]  # (K, 3, 3)
+    base = _homography_apply(hom, uv)
+    # image normal: across the image of the boundary, from the black cell to the white one
+    tangent = _homography_apply(hom, uv + np.where(vertical, [0.0, 0.01], [0.01, 0.0])) - base
+    normal = np.stack([tangent[..., 1], -tangent[..., 0]], -1)
+    normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
+    towards = _homography_apply(hom, uv + 0.01 * cells[:, None, 3:5]) - base
+    normal *= np.sign(np.sum(normal * towards, axis=-1, keepdims=True))
+    hw = np.broadcast_to(half[owner][:, None], t.shape)
+    e, contrast = _edge_offsets(image, shift, base, normal, hw)
+    good = (contrast > 0.5 * fit.contrast[owner][:, None]) & (np.abs(e) < 0.7 * hw)
+    pts = base + np.where(good, e, 0.0)[..., None] * normal
+    pts = _undistort(pts.reshape(-1, 2), camera_matrix, distortion).reshape(t.shape + (2,))
     out = []
+    n_p = len(_FACE_ALONG)
     for i in range(n):
-        cells = boundaries[i]
-        a, v, s0 = cells[:, 0], cells[:, 1], cells[:, 2]
-        t = s0[:, None] + _FACE_ALONG[None, :]  # (K, P) along the boundary, in cells
-        fixed = np.broadcast_to(v[:, None], t.shape)
-        vertical = (a == 0)[:, None, None]
-        uv = np.where(vertical, np.stack([fixed, t], -1), np.stack([t, fixed], -1))
-        hom = cv2.getPerspectiveTransform(square.astype(np.float32), raw[i].astype(np.float32))
-        base = _homography_apply(hom, uv)
-        # image normal: across the image of the boundary, from the black cell to the white one
-        tangent = _homography_apply(hom, uv + np.where(vertical, [0.0, 0.01], [0.01, 0.0]))
-        tangent -= base
-        normal = np.stack([tangent[..., 1], -tangent[..., 0]], -1)
-        normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
-        towards = _homography_apply(hom, uv + 0.01 * cells[:, None, 3:5]) - base
-        normal *= np.sign(np.sum(normal * towards, axis=-1, keepdims=True))
-        hw = np.full(t.shape, half[i])
-        e, contrast = _edge_offsets(image, shift, base, normal, hw)
-        good = (contrast > 0.5 * fit.contrast[i]) & (np.abs(e) < 0.7 * hw)
-        pts = base + np.where(good, e, 0.0)[..., None] * normal
-        pts = _undistort(pts.reshape(-1, 2), camera_matrix, distortion)
-        n_k = len(cells)
+        mine = owner == i
         out.append(FaceEdges(
-            np.concatenate([fit.points[i].reshape(-1, 2), pts]),
-            np.concatenate([side_axis, np.repeat(a, len(_FACE_ALONG))]),
-            np.concatenate([side_value, np.repeat(v, len(_FACE_ALONG))]),
-            np.concatenate([fit.weight[i].ravel(), good.ravel().astype(float)]),
-            np.concatenate([side_cell, 4 * bits + np.repeat(np.arange(n_k), len(_FACE_ALONG))])))
+            np.concatenate([fit.points[i].reshape(-1, 2), pts[mine].reshape(-1, 2)]),
+            np.concatenate([side_axis, np.repeat(a[mine], n_p)]),
+            np.concatenate([side_value, np.repeat(v[mine], n_p)]),
+            np.concatenate([fit.weight[i].ravel(), good[mine].ravel().astype(float)]),
+            np.concatenate([side_cell, 4 * bits + np.repeat(np.arange(mine.sum()), n_p)])))
     return out
 
 
@@ -681,16 +687,15 @@ def track_markers(frames, *, dictionary, marker_mm: float, camera_matrix: ArrayL
     for frame in frames:
         frame_times[frame.index] = frame.t_s
         found = detector.find(frame.image, frame.index)
-        covs = [None] * len(found.ids) if found.cov is None else found.cov
-        edges = [None] * len(found.ids) if found.edges is None else found.edges
-        for marker, corners, raw, cov, face in zip(found.ids, found.corners, found.raw, covs,
-                                                   edges, strict=True):
-            if face is None or not lines:
-                cands = pose_candidates(corners, k, marker_mm, corner_cov=cov)
-            else:
-                cands = line_pose_candidates(corners, face.points, face.lines_mm(marker_mm),
-                                             face.weight, face.cluster, k, marker_mm,
-                                             corner_cov=cov)
+        if found.edges is not None and lines and found.ids:
+            candidates = line_pose_candidates(
+                found.corners, [(e.points, e.lines_mm(marker_mm), e.weight, e.cluster)
+                                for e in found.edges], k, marker_mm, corner_cov=found.cov)
+        else:
+            covs = [None] * len(found.ids) if found.cov is None else found.cov
+            candidates = [pose_candidates(c, k, marker_mm, corner_cov=cov)
+                          for c, cov in zip(found.corners, covs, strict=True)]
+        for marker, raw, cands in zip(found.ids, found.raw, candidates, strict=True):
             if cands[0].tvec[2] <= 0:
                 continue
             records.append((frame.index, marker, raw, cands))
@@ -952,7 +957,7 @@ def _pair_series(ra: pd.DataFrame, rb: pd.DataFrame, frames: NDArray,
     if smooth and len(frames) >= 4:
         # the trend of the clip through the frames the data alone leave uncertain (tiles
         # face-on to a long lens): its stiffness from the values given their combinations (a
-        # wrong combination stands out of the trend and is down-weighted), each frame's
+        # wrong combination stands out of the trend and is down-weighted); each frame's
         # combination chosen again against it, then the chosen values smoothed with their
         # full variance (that of the other combinations included)
         mean, sd, q = smooth_series(frames, psi, np.sqrt(var_all[rows, state]))

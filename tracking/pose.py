@@ -10,6 +10,7 @@ angles in radians unless a name ends in ``_deg``.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -142,92 +143,120 @@ def viterbi(data_cost: NDArray, trans_cost: NDArray) -> NDArray[np.int64]:
     return path
 
 
-def _rodrigues(rvec: NDArray) -> NDArray[np.float64]:
-    """Rotation matrices (..., 3, 3) of rotation vectors (..., 3)."""
-    theta = np.linalg.norm(rvec, axis=-1)[..., None, None]
-    safe = np.where(theta < 1e-12, 1.0, theta)
-    kx, ky, kz = np.moveaxis(rvec / safe[..., 0], -1, 0)
-    zero = np.zeros_like(kx)
-    k = np.stack([np.stack([zero, -kz, ky], -1), np.stack([kz, zero, -kx], -1),
-                  np.stack([-ky, kx, zero], -1)], -2)
-    eye = np.broadcast_to(np.eye(3), k.shape)
-    return eye + np.sin(theta) * k + (1.0 - np.cos(theta)) * (k @ k)
+# generators of rotations about x, y, z: R (I + d [e_k]x) turns R by d about its own axis k
+_GENERATORS = np.array([[[0, 0, 0], [0, 0, -1], [0, 1, 0]], [[0, 0, 1], [0, 0, 0], [-1, 0, 0]],
+                        [[0, -1, 0], [1, 0, 0], [0, 0, 0]]], dtype=np.float64)
+_STEP_ROT, _STEP_MM = 1e-6, 1e-4  # finite-difference steps: rad, mm
 
 
-def _line_residuals(params: NDArray, points: NDArray, lines: NDArray, k: NDArray) -> NDArray:
-    """Signed distances (..., M) px of image points (..., M, 2) from the images of marker-plane
-    lines (..., M, 3) (``a x + b y + c = 0``, mm) under poses ``params`` (..., 6) (rvec, tvec)."""
-    rot = _rodrigues(params[..., :3])
-    h = k @ np.stack([rot[..., :, 0], rot[..., :, 1], params[..., 3:]], axis=-1)
-    image_lines = np.einsum("...ji,...mj->...mi", np.linalg.inv(h), lines)
-    norm = np.linalg.norm(image_lines[..., :2], axis=-1)
-    return (np.sum(image_lines[..., :2] * points, axis=-1) + image_lines[..., 2]) / norm
+def _line_residuals(rot: NDArray, tvec: NDArray, points: NDArray, lines: NDArray, k: NDArray
+                    ) -> tuple[NDArray, NDArray]:
+    """Signed distances (B, M) px of image points (B, M, 2) from the images of marker-plane
+    lines (B, M, 3) (``a x + b y + c = 0``, mm) under poses ``rot`` (B, 3, 3), ``tvec`` (B, 3),
+    and their derivatives (B, 6, M) by the rotation about the marker's own axes and by tvec."""
+    n_b = len(rot)
+    # homographies of the pose and of its 6 small perturbations: (B, 7, 3, 3)
+    r_probe = np.concatenate([rot[:, None], rot[:, None] + _STEP_ROT * rot[:, None] @ _GENERATORS,
+                              np.broadcast_to(rot[:, None], (n_b, 3, 3, 3))], axis=1)
+    t_probe = np.concatenate([tvec[:, None], np.broadcast_to(tvec[:, None], (n_b, 3, 3)),
+                              tvec[:, None] + _STEP_MM * np.eye(3)], axis=1)
+    h = k @ np.stack([r_probe[..., :, 0], r_probe[..., :, 1], t_probe], axis=-1)
+    image_lines = lines[:, None] @ np.linalg.inv(h)  # l_i = sum_j L_j Hinv_ji: (B, 7, M, 3)
+    a, b, c = image_lines[..., 0], image_lines[..., 1], image_lines[..., 2]
+    res = (a * points[:, None, :, 0] + b * points[:, None, :, 1] + c) / np.sqrt(a * a + b * b)
+    step = np.array([_STEP_ROT] * 3 + [_STEP_MM] * 3)
+    return res[:, 0], (res[:, 1:] - res[:, :1]) / step[None, :, None]
 
 
-def line_pose_candidates(corners_px: NDArray, points: NDArray, lines: NDArray,
-                         weight: NDArray, cluster: NDArray, camera_matrix: NDArray,
+def line_pose_candidates(corners_px: NDArray, edges: Sequence[tuple], camera_matrix: NDArray,
                          marker_mm: float, *, corner_cov: NDArray | None = None,
-                         iterations: int = 4) -> list[MarkerPose]:
-    """Both poses of one marker fitted to sub-pixel edge points on known lines of its face.
+                         iterations: int = 2) -> list[list[MarkerPose]]:
+    """Both poses of markers fitted to sub-pixel edge points on known lines of their faces.
 
-    corners_px (4, 2) undistorted corners (for the IPPE starting poses and ``sse_px2``);
-    points (M, 2) undistorted px, each on the image of the marker-plane line ``lines`` (M, 3)
-    (``a x + b y + c = 0`` in the marker's frame, mm: its outer sides and the boundaries
-    between its black and white cells); weight (M,) 0 or 1; cluster (M,) the segment each
-    point was sampled on. Each IPPE solution is polished by Gauss-Newton on the point-to-line
-    distances, so the two planar-ambiguity solutions become the two minima of the cost of all
-    the edges. The noise per point is the better solution's residual variance, scaled up
-    where the residuals are correlated within segments (an edge that compression has moved
-    moves all its points together): the covariances are in absolute terms, ``chi2`` is each
-    solution's excess cost over the better one in units of that noise (0 for the better), and
-    ``sse_px2`` the squared residual of the pose's projected corners against ``corners_px``.
-    Sorted by ``chi2``.
+    corners_px (N, 4, 2) undistorted corners (for the IPPE starting poses, their ``chi2`` and
+    ``sse_px2``); edges: per marker (points (M, 2) undistorted px, each on the image of the
+    marker-plane line of ``lines`` (M, 3) (``a x + b y + c = 0`` in the marker's frame, mm:
+    its outer sides and the boundaries between its black and white cells), weight (M,) 0 or
+    1, cluster (M,) the segment each point was sampled on); corner_cov (N, 8, 8) px^2 or None.
+    Each IPPE solution is polished by Gauss-Newton on the point-to-line distances, so the two
+    planar-ambiguity solutions become the two minima of the cost of all the edges. The noise
+    per point is the better solution's residual variance, scaled up where the residuals are
+    correlated within segments (an edge that compression has moved moves all its points
+    together), and the covariances are in absolute terms; ``chi2`` is the corners' (as
+    :func:`pose_candidates` gives it), ``sse_px2`` the squared residual of the pose's
+    projected corners. Per marker, its solutions sorted by ``sse_px2``.
     """
     k = np.asarray(camera_matrix, dtype=np.float64)
-    starts = pose_candidates(corners_px, k, marker_mm, corner_cov=corner_cov)
-    use = np.asarray(weight) > 0
-    pts, lns = np.asarray(points)[use], np.asarray(lines)[use]
-    _, groups = np.unique(np.asarray(cluster)[use], return_inverse=True)
-    params = np.array([np.concatenate([s.rvec, s.tvec]) for s in starts])
-    step = np.array([1e-6] * 3 + [1e-4] * 3)
-    probes = np.vstack([np.zeros(6), np.diag(step)])[None]
-
-    def linearise(p):
-        res = _line_residuals(p[:, None, :] + probes, pts, lns, k)  # (S, 7, M)
-        return res[:, 0], (res[:, 1:] - res[:, :1]) / step[None, :, None]  # (S, M), (S, 6, M)
-
+    corners_px = np.asarray(corners_px, dtype=np.float64).reshape(-1, 4, 2)
+    covs = [None] * len(corners_px) if corner_cov is None else corner_cov
+    starts = [pose_candidates(c, k, marker_mm, corner_cov=cv, refine=False)
+              for c, cv in zip(corners_px, covs, strict=True)]
+    owner = np.concatenate([[m] * len(s) for m, s in enumerate(starts)])
+    flat = [p for s in starts for p in s]
+    uses = [np.asarray(e[2]) > 0 for e in edges]
+    m_max = max(int(u.sum()) for u in uses)
+    n_b = len(flat)
+    pts = np.zeros((n_b, m_max, 2))
+    lns = np.tile([1.0, 0.0, 0.0], (n_b, m_max, 1))  # padding: any line, weight 0
+    wts = np.zeros((n_b, m_max))
+    for b, m in enumerate(owner):
+        use = uses[m]
+        count = int(use.sum())
+        pts[b, :count], lns[b, :count] = np.asarray(edges[m][0])[use], np.asarray(edges[m][1])[use]
+        wts[b, :count] = 1.0
+    rot = np.array([cv2.Rodrigues(p.rvec)[0] for p in flat])
+    tvec = np.array([p.tvec for p in flat])
     for _ in range(iterations):
-        r0, jac = linearise(params)
+        r0, jac = _line_residuals(rot, tvec, pts, lns, k)
+        r0, jac = r0 * wts, jac * wts[:, None]
         jtj = jac @ np.swapaxes(jac, 1, 2)
         delta = np.linalg.solve(jtj + 1e-9 * np.eye(6), -(jac @ r0[..., None]))[..., 0]
-        params = params + delta
-        if np.abs(delta[:, :3]).max() < 1e-8:
+        rot = rot @ _rotation_matrices(delta[:, :3])
+        tvec = tvec + delta[:, 3:]
+        # the residuals after the step, to first order (Gauss-Newton from IPPE's closed
+        # form settles in two steps; the last one is a small correction)
+        r0 = r0 + np.einsum("bkm,bk->bm", jac, delta)
+        if np.abs(delta[:, :3]).max() < 1e-6:  # rad: a ten-thousandth of a degree
             break
-    r0, jac = linearise(params)
     sse = np.sum(r0**2, axis=1)
-    best = int(np.argmin(sse))
-    s2 = max(float(sse[best]) / max(len(pts) - 6, 1), 1e-8)
-    bread = np.linalg.pinv(jac @ np.swapaxes(jac, 1, 2))  # (S, 6, 6)
-    # clustered (sandwich) covariance of the better solution against the iid one: how much
-    # the segments' shared errors inflate the noise
-    score = np.zeros((groups.max() + 1, 6))
-    np.add.at(score, groups, (jac[best] * r0[best]).T)
-    n_g = len(score)
-    clustered = bread[best] @ (score.T @ score) @ bread[best] * n_g / max(n_g - 6, 1)
-    inflate = max(np.trace(clustered) / max(s2 * np.trace(bread[best]), 1e-300), 1.0)
-    noise = s2 * inflate
+    bread = np.linalg.pinv(jac @ np.swapaxes(jac, 1, 2))  # (B, 6, 6)
     obj = square_points(marker_mm)
     out = []
-    for s in range(len(params)):
-        rvec, tvec = params[s, :3].copy(), params[s, 3:].copy()
-        proj, _ = cv2.projectPoints(obj, rvec, tvec, k, None)
-        corner_sse = float(np.sum((proj.reshape(4, 2) - corners_px) ** 2))
-        normal, jn = _normal_and_jacobian(rvec.reshape(3, 1))
-        cov = noise * bread[s]
-        out.append(MarkerPose(rvec, tvec, normal, corner_sse, starts[s].chi2,
-                              jn @ cov[:3, :3] @ jn.T, cov[3:, 3:]))
-    out.sort(key=lambda p: p.sse_px2)
+    for m in range(len(starts)):
+        rows = np.flatnonzero(owner == m)
+        best = rows[int(np.argmin(sse[rows]))]
+        n_pts = int(uses[m].sum())
+        s2 = max(float(sse[best]) / max(n_pts - 6, 1), 1e-8)
+        # clustered (sandwich) covariance of the better solution against the iid one: how
+        # much the segments' shared errors inflate the noise
+        _, groups = np.unique(np.asarray(edges[m][3])[uses[m]], return_inverse=True)
+        score = np.zeros((groups.max() + 1, 6))
+        np.add.at(score, groups, (jac[best, :, :n_pts] * r0[best, :n_pts]).T)
+        n_g = len(score)
+        clustered = bread[best] @ (score.T @ score) @ bread[best] * n_g / max(n_g - 6, 1)
+        noise = s2 * max(np.trace(clustered) / max(s2 * np.trace(bread[best]), 1e-300), 1.0)
+        poses = []
+        for b in rows:
+            rvec = cv2.Rodrigues(rot[b])[0].ravel()
+            proj, _ = cv2.projectPoints(obj, rvec, tvec[b], k, None)
+            corner_sse = float(np.sum((proj.reshape(4, 2) - corners_px[m]) ** 2))
+            # the normal R e_z turned about the marker's axes x, y, z: -R e_y, R e_x, 0
+            jn = np.column_stack([-rot[b][:, 1], rot[b][:, 0], np.zeros(3)])
+            cov = noise * bread[b]
+            poses.append(MarkerPose(rvec, tvec[b].copy(), rot[b][:, 2].copy(), corner_sse,
+                                    flat[b].chi2, jn @ cov[:3, :3] @ jn.T, cov[3:, 3:]))
+        poses.sort(key=lambda p: p.sse_px2)
+        out.append(poses)
     return out
+
+
+def _rotation_matrices(rvec: NDArray) -> NDArray[np.float64]:
+    """Rotation matrices (B, 3, 3) of rotation vectors (B, 3) (Rodrigues' formula)."""
+    theta = np.linalg.norm(rvec, axis=1)[:, None, None]
+    axis = rvec / np.maximum(theta[:, 0], 1e-300)
+    cross = np.einsum("kij,bk->bij", _GENERATORS, axis)
+    return (np.eye(3) + np.sin(theta) * cross
+            + (1.0 - np.cos(theta)) * (cross @ cross))
 
 
 def smooth_series(frame: NDArray, y: NDArray, sd: NDArray, *, q: float | None = None,

@@ -99,8 +99,9 @@ def test_line_pose_candidates_recover_a_pose_from_points_on_lines():
         lines.append(np.tile([a, b, c], (len(t), 1)))
         cluster.append(np.full(len(t), c_id))
     corners = cv2.projectPoints(square_points(12.0), rvec, tvec, k, None)[0].reshape(4, 2)
-    cands = line_pose_candidates(corners, np.vstack(pts), np.vstack(lines).astype(float),
-                                 np.ones(120), np.concatenate(cluster), k, 12.0)
+    edges = (np.vstack(pts), np.vstack(lines).astype(float), np.ones(120),
+             np.concatenate(cluster))
+    (cands,) = line_pose_candidates(corners[None], [edges], k, 12.0)
     assert len(cands) == 2
     best = cands[0]
     true_normal = rot[:, 2]
