@@ -178,12 +178,22 @@ def _common_size(cand: _Candidates, idx: np.ndarray) -> float:
     return float(np.exp(np.median(ls[np.abs(ls - centre) < np.log(1.2)])))
 
 
+def _population(peak: np.ndarray) -> float:
+    """Darkness of the dots among candidates of peak darkness ``peak``: the median of the
+    darkest ones (within 0.6 of the 98th percentile). Dots are the darkest round things of
+    their size in view, and a plain median would sink towards the clutter (bench texture,
+    screw heads) when that outnumbers them."""
+    return float(np.median(peak[peak >= 0.6 * np.percentile(peak, 98)]))
+
+
 def _select(cand: _Candidates, d: float | None, max_axis_ratio: float,
-            min_fill: float) -> tuple[np.ndarray, float]:
+            min_fill: float, n_expected: int | None = None) -> tuple[np.ndarray, float]:
     """Indices of the candidates that are dots, and the dots' common diameter (``d`` if given).
 
     A dot is round and solid, off the image border, of the common size, and about as round
-    and as dark as the others (the dots of a strip are printed alike).
+    and as dark as the others (the dots of a strip are printed alike). With ``n_expected``
+    (the strip's dot count) and more candidates than that, the ones least like the dots'
+    darkness and size go first.
     """
     shape_ok = (cand.axis_ratio <= max_axis_ratio) & (cand.fill >= min_fill)
     shape_ok &= cand.size >= 2.5
@@ -193,10 +203,17 @@ def _select(cand: _Candidates, d: float | None, max_axis_ratio: float,
     d = _common_size(cand, idx) if d is None else float(d)
     idx = idx[(cand.size[idx] > 0.7 * d) & (cand.size[idx] < 1.45 * d)]
     if idx.size:
-        ar = cand.axis_ratio[idx]
-        idx = idx[ar <= min(max_axis_ratio, max(1.3, 1.25 * float(np.median(ar))))]
+        ref = _population(cand.peak[idx])
+        idx = idx[(cand.peak[idx] >= 0.6 * ref) & (cand.peak[idx] <= 1.7 * ref)]
     if idx.size:
-        idx = idx[cand.peak[idx] >= 0.6 * np.median(cand.peak[idx])]
+        ar = cand.axis_ratio[idx]
+        dark = cand.peak[idx] >= 0.8 * ref
+        idx = idx[ar <= min(max_axis_ratio, max(1.3, 1.25 * float(np.median(ar[dark]))))]
+    if n_expected is not None and idx.size > n_expected:
+        size = float(np.median(cand.size[idx][cand.peak[idx] >= 0.8 * ref]))
+        unlike = (np.abs(np.log(cand.peak[idx] / ref)) + np.abs(np.log(cand.size[idx] / size))
+                  + np.log(cand.axis_ratio[idx]))
+        idx = np.sort(idx[np.argsort(unlike, kind="stable")[:n_expected]])
     return idx, d
 
 
@@ -206,9 +223,9 @@ def _dot_scale(gray: np.ndarray, min_contrast: float, d: float | None = None
 
     Works at a generous background scale. Thresholds double from the noise floor: at too low
     a level dots merge with shadows, texture and slits, at too high a level faint dots vanish.
-    The level whose round candidates of one common size weigh most (each by its darkness
-    squared: dots are the darkest round things in view, darker than a textured bench beside
-    a bright plate) wins, and gives that size and darkness.
+    The level whose round candidates of one common size weigh most (each by its squared
+    darkness times diameter, a matched filter's signal-to-noise ratio: dots are the darkest
+    round things of their size in view) wins, and gives that size and darkness.
     """
     # Large frames are searched at half size: dots of 6 px and more still show, at a quarter
     # of the cost.
@@ -230,18 +247,19 @@ def _dot_scale(gray: np.ndarray, min_contrast: float, d: float | None = None
             size = _common_size(cand, rnd) if d is None else float(d)
             member = rnd[np.abs(np.log(cand.size[rnd] / size)) < np.log(1.25)]
             pk = cand.peak[member]
-            weight = float((pk**2).sum())
+            # each by its squared signal-to-noise ratio (darkness times diameter): specks of
+            # texture at a low level outnumber the dots but weigh less
+            weight = float(((pk * cand.size[member]) ** 2).sum())
             if weight > best:
                 # the darkness of the dots, not of the texture blobs of their size
-                best, out = weight, (size * f,
-                                     float(np.median(pk[pk >= 0.5 * np.percentile(pk, 90)])))
+                best, out = weight, (size * f, _population(pk))
         level *= 2.0
     return out
 
 
 def _detect(gray: np.ndarray, diameter_px: float | None, *, min_contrast: float,
-            max_axis_ratio: float, min_fill: float, darkness: float | None = None
-            ) -> tuple[_Candidates, np.ndarray, float]:
+            max_axis_ratio: float, min_fill: float, darkness: float | None = None,
+            n_expected: int | None = None) -> tuple[_Candidates, np.ndarray, float]:
     """Candidates, the indices of the dots among them, and the dots' diameter.
 
     darkness: the dots' peak relative darkness when known (a tracker's reference), else it is
@@ -258,7 +276,7 @@ def _detect(gray: np.ndarray, diameter_px: float | None, *, min_contrast: float,
     c, noise = _contrast(gray, kernel, max(0.8, d / 10))
     thr = max(min_contrast, 5.0 * noise, 0.4 * darkness)
     cand = _candidates(c, thr, open_px=int(round(0.5 * d)), max_area=kernel**2)
-    idx, _ = _select(cand, d, max_axis_ratio, min_fill)
+    idx, _ = _select(cand, d, max_axis_ratio, min_fill, n_expected)
     # A dot split in two by noise or a crossing line: keep its stronger half.
     if idx.size > 1:
         xy = np.column_stack([cand.x[idx], cand.y[idx]])
@@ -272,13 +290,16 @@ def _detect(gray: np.ndarray, diameter_px: float | None, *, min_contrast: float,
 
 def locate_dots(image: np.ndarray, *, diameter_px: float | None = None,
                 method: str = "centroid", min_contrast: float = 0.04,
-                max_axis_ratio: float = 2.2, min_fill: float = 0.8) -> pd.DataFrame:
+                max_axis_ratio: float = 2.2, min_fill: float = 0.8,
+                n_expected: int | None = None) -> pd.DataFrame:
     """Find the dark round dots of one frame.
 
     image: grey or BGR uint8 (h, w[, 3]). diameter_px: optional hint of the dots' diameter
     (otherwise estimated from the frame). method: sub-pixel centre estimator, one of
     "centroid", "fit", "radial". min_contrast: least relative darkness (bg - I) / bg of a dot;
     max_axis_ratio and min_fill: shape limits (slits are long, clamps and blots are irregular).
+    n_expected: the number of dots in view when known (a strip's 2 n_cells): of more
+    candidates, those least like the dots in darkness, size and roundness are dropped.
 
     Returns one row per dot: x, y (px, pixel centres at integers), x_err, y_err (px, standard
     errors), mass (integrated darkness, grey levels px^2), size (diameter px at half darkness),
@@ -288,7 +309,8 @@ def locate_dots(image: np.ndarray, *, diameter_px: float | None = None,
     _check_method(method)
     gray = to_gray(image)
     cand, idx, d = _detect(gray, diameter_px, min_contrast=min_contrast,
-                           max_axis_ratio=max_axis_ratio, min_fill=min_fill)
+                           max_axis_ratio=max_axis_ratio, min_fill=min_fill,
+                           n_expected=n_expected)
     cols = ["x", "y", "x_err", "y_err", "mass", "size", "contrast", "axis_ratio", "fill"]
     if idx.size == 0:
         out = pd.DataFrame({k: np.zeros(0) for k in cols})
@@ -607,7 +629,7 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
             g = cv2.resize(g, None, fx=1 / k, fy=1 / k, interpolation=cv2.INTER_AREA)
         if linker is None:
             det = locate_dots(g, diameter_px=None if diameter_px is None else diameter_px / k,
-                              method=method)
+                              method=method, n_expected=n_dots)
             if len(det) != n_dots:
                 raise DotError(f"frame {fr.index}: found {len(det)} dots, expected {n_dots} "
                                f"({n_cells} cells x 2)")

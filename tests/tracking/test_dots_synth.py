@@ -132,3 +132,225 @@ def test_truth_numbering_follows_the_contract():
     assert list(cells) == [1, 2, 3]  # axis points right: left end first
     _, cells = strip_truth(3, strain, centre=(100, 100), angle_deg=80, pitch=30, width=20)
     assert list(cells) == [3, 2, 1]  # axis points up: the top end is the far one
+
+
+# ----------------------------------------------------------------------------------------------
+# A lab camera's look, made another way: a tilted strip plane seen through a pinhole camera
+# with barrel distortion, every pixel cast back onto the plane (cv2.undistortPoints, then the
+# ray-plane intersection), dots as 4 x 4 supersampled disc tests in plane millimetres (tilted
+# dots come out elliptical), colour, vignetting, mains flicker, exposure-time motion blur,
+# signal-dependent noise and a gamma curve, encoded by libx264 as a lab camera would.
+
+
+@dataclass
+class LabScene:
+    """A strip seen by a lab camera (px, mm, degrees; colours BGR 0..1)."""
+
+    width: int = 640
+    height: int = 360
+    n_cells: int = 6
+    dot_px: float = 14.0  # dot diameter in the image (at the image centre)
+    pitch_dots: float = 3.2  # cell pitch in dot diameters (shrunk to fit the frame)
+    gap_dots: float = 3.4  # distance of a cell's two dots in dot diameters
+    angle_deg: float = 20.0  # strip axis in the plane, counter-clockwise on screen
+    tilt_deg: float = 0.0  # plane tilt about the image x axis (elliptical dots)
+    k1: float = 0.0  # OpenCV radial distortion (negative: barrel)
+    focal_px: float | None = None  # default: the image width
+    colour: bool = True
+    plate_bgr: tuple = (0.80, 0.86, 0.90)
+    ink_bgr: tuple = (0.10, 0.09, 0.08)
+    bench_bgr: tuple = (0.30, 0.36, 0.28)
+    slit_depth: float = 0.7
+    clamps: bool = True  # dark clamp blocks over both ends of the plate, screws included
+    exposure: float = 200.0  # grey level of the plate's white before the gamma curve
+    vignette: float = 0.3  # relative loss of light in the corners
+    gradient: float = 0.2
+    flicker: float = 0.02  # mains flicker amplitude (relative)
+    blur: float = 1.0
+    read_noise: float = 1.5  # grey levels
+    shot: float = 0.08  # shot-noise variance per grey level of signal
+    texture: float = 0.04
+    motion_frames: float = 0.0  # exposure time in frames: motion blur of the moving dots
+    drift_px: tuple = (0.3, 0.1)  # per frame
+    stretch: float = 0.002  # axial stretch of the strip per 100 frames (dots move along it)
+    seed: int = 0
+
+
+def _pose(sc: LabScene, px_per_mm: float):
+    f = float(sc.focal_px or sc.width)
+    K = np.array([[f, 0, (sc.width - 1) / 2], [0, f, (sc.height - 1) / 2], [0, 0, 1.0]])
+    t = np.radians(sc.tilt_deg)
+    R = np.array([[1, 0, 0], [0, np.cos(t), -np.sin(t)], [0, np.sin(t), np.cos(t)]])
+    tvec = np.array([0.0, 0.0, f / px_per_mm])  # the plane's origin on the optical axis
+    dist = np.array([sc.k1, 0.0, 0.0, 0.0, 0.0])
+    return K, R, tvec, dist
+
+
+def _plane_maps(sc: LabScene, K, R, tvec, dist):
+    """Plane coordinates (mm) seen by every pixel centre: two float32 maps (h, w)."""
+    yy, xx = np.mgrid[0:sc.height, 0:sc.width].astype(np.float64)
+    pts = np.column_stack([xx.ravel(), yy.ravel()])[:, None, :]
+    und = cv2.undistortPoints(pts, K, dist, criteria=(cv2.TERM_CRITERIA_COUNT
+                                                      | cv2.TERM_CRITERIA_EPS, 40, 1e-10))
+    rays = np.column_stack([und[:, 0, :], np.ones(len(und))]) @ R  # R^T ray, in the world
+    centre = -R.T @ tvec
+    lam = -centre[2] / rays[:, 2]
+    world = centre + lam[:, None] * rays
+    return (world[:, 0].reshape(sc.height, sc.width).astype(np.float32),
+            world[:, 1].reshape(sc.height, sc.width).astype(np.float32))
+
+
+def lab_clip(sc: LabScene, strain: np.ndarray, *, hidden=None):
+    """Frames (n, h, w, 3) BGR uint8 (grey (n, h, w) when not ``sc.colour``) of a strip with
+    lateral strains ``strain`` (n, n_cells), and the truth.
+
+    Returns (frames, truth strain (n, n_cells) and dot centres (n, n_cells, 2, 2) image px, both
+    in the contract's cell order). hidden: (cell, dot, first, last), cell 1-based in the
+    contract's numbering: a dot not drawn in those frames.
+    """
+    rng = np.random.default_rng(sc.seed)
+    n_t, n = strain.shape
+    a = np.radians(sc.angle_deg)
+    dot_mm = 3.0
+    # scale: dots of dot_px; pitch shrunk until the plate fits the frame's tighter direction
+    px_per_mm = sc.dot_px / dot_mm
+    ext = (n + 1.6) * np.abs([np.cos(a), np.sin(a)]) + (sc.gap_dots + 2.2) / sc.pitch_dots * \
+        np.abs([np.sin(a), np.cos(a)])
+    room = np.array([sc.width, sc.height]) * 0.9 - np.abs(sc.drift_px) * n_t
+    pitch_px = min(sc.pitch_dots * sc.dot_px, float(np.min(room / ext)))
+    pitch_mm, gap_mm = pitch_px / px_per_mm, sc.gap_dots * dot_mm
+    K, R, tvec, dist = _pose(sc, px_per_mm)
+    rvec = cv2.Rodrigues(R)[0]
+    X, Y = _plane_maps(sc, K, R, tvec, dist)
+    u = np.array([np.cos(a), -np.sin(a)])  # counter-clockwise on screen (image y down)
+    v = np.array([-u[1], u[0]])
+    frames_i = np.arange(n_t)
+    drift = frames_i[:, None] * np.asarray(sc.drift_px, float)[None] / px_per_mm
+    s_cell = (np.arange(n) - (n - 1) / 2) * pitch_mm
+    stretch = 1.0 + sc.stretch * frames_i / 100.0
+
+    def centres_mm(tf: float, k: int) -> np.ndarray:
+        """Plane positions (n, 2, 2) at (fractional) frame tf with the strains of frame k."""
+        st = np.interp(tf, frames_i, stretch)
+        dr = np.array([np.interp(tf, frames_i, drift[:, j]) for j in (0, 1)])
+        half = 0.5 * gap_mm * (1 + strain[k])
+        c = (s_cell * st)[:, None] * u + dr
+        return np.stack([c - half[:, None] * v, c + half[:, None] * v], axis=1)
+
+    def project(c_mm: np.ndarray) -> np.ndarray:
+        w3 = np.column_stack([c_mm.reshape(-1, 2), np.zeros(c_mm.size // 2)])
+        return cv2.projectPoints(w3, rvec, tvec, K, dist)[0].reshape(c_mm.shape)
+
+    cen = np.stack([project(centres_mm(k, k)) for k in range(n_t)])  # geometric pair order
+    order = _contract_order(cen[0])
+    skip = None if hidden is None else (int(order[hidden[0] - 1]), hidden[1], *hidden[2:])
+    tex_bench = make_texture((sc.height, sc.width), 0.15, rng).astype(np.float32)
+    tex_plate = make_texture((sc.height, sc.width), sc.texture, rng).astype(np.float32)
+    yy, xx = np.mgrid[0:sc.height, 0:sc.width].astype(np.float32)
+    rr = ((xx - sc.width / 2) ** 2 + (yy - sc.height / 2) ** 2) / (
+        (sc.width / 2) ** 2 + (sc.height / 2) ** 2)
+    light = (1 - sc.vignette * rr) * (1 + sc.gradient * (xx / sc.width - 0.5))
+    mm_px = 1.0 / px_per_mm
+
+    def edge(dist_mm):  # anti-aliased inside-ness of a signed distance (mm, > 0 inside)
+        return np.clip(dist_mm / mm_px + 0.5, 0, 1)
+
+    L = (n - 1) * pitch_mm / 2 + 0.8 * pitch_mm
+    W = gap_mm / 2 + 1.1 * dot_mm
+    ss = (np.arange(4) + 0.5) / 4 - 0.5
+    sub_t = np.linspace(-0.5, 0.5, 5) * sc.motion_frames if sc.motion_frames else np.zeros(1)
+    hw = int(np.ceil(0.9 * sc.dot_px + sc.motion_frames * np.abs(sc.drift_px).max())) + 3
+    frames = []
+    for k in range(n_t):
+        px, py = X - drift[k, 0], Y - drift[k, 1]
+        s_ax = (px * u[0] + py * u[1]) / stretch[k]
+        p_ax = px * v[0] + py * v[1]
+        plate = edge(W - np.abs(p_ax)) * edge(L - np.abs(s_ax))
+        slit = np.zeros_like(plate)
+        for j in range(n - 1):  # brick pattern: a central slit, then two from the edges
+            sj = (j - (n - 2) / 2) * pitch_mm
+            span = edge(0.6 * W - np.abs(p_ax)) if j % 2 == 0 else edge(np.abs(p_ax) - 0.45 * W)
+            slit = np.maximum(slit, edge(0.25 - np.abs(s_ax - sj)) * span)
+        shift = np.float32([[1, 0, drift[k, 0] * px_per_mm], [0, 1, drift[k, 1] * px_per_mm]])
+        ptex = cv2.warpAffine(tex_plate, shift, (sc.width, sc.height),
+                              borderMode=cv2.BORDER_REFLECT)
+        refl = [sc.bench_bgr[c] * tex_bench * (1 - plate)
+                + sc.plate_bgr[c] * ptex * plate * (1 - sc.slit_depth * slit) for c in range(3)]
+        if sc.clamps:  # dark blocks over the ends; bright screw heads with a dark socket
+            block = edge(np.abs(s_ax) - L + 0.3 * pitch_mm) * edge(
+                L + 1.5 * pitch_mm - np.abs(s_ax)) * edge(W + 2 * dot_mm - np.abs(p_ax))
+            head = np.zeros_like(block)
+            socket = np.zeros_like(block)
+            for sx in (-L - 0.4 * pitch_mm, L + 0.4 * pitch_mm):
+                for sy in (-0.6 * W, 0.6 * W):
+                    r = np.hypot(s_ax - sx, p_ax - sy)
+                    head = np.maximum(head, edge(0.8 * dot_mm - r))
+                    socket = np.maximum(socket, edge(0.3 * dot_mm - r))
+            level = 0.1 + 0.6 * head * (1 - socket)
+            refl = [r_ * (1 - block) + level * block for r_ in refl]
+        cov = np.zeros((sc.height, sc.width), np.float32)
+        for tf in sub_t:  # time samples over the exposure: motion blur
+            cm = centres_mm(k + tf, k).reshape(-1, 2)
+            for j in range(2 * n):
+                if skip is not None and skip[2] <= k <= skip[3] and divmod(j, 2) == skip[:2]:
+                    continue
+                ix, iy = np.rint(cen[k].reshape(-1, 2)[j]).astype(int)
+                x0, x1 = max(ix - hw, 0), min(ix + hw + 1, sc.width)
+                y0, y1 = max(iy - hw, 0), min(iy + hw + 1, sc.height)
+                if x1 <= x0 or y1 <= y0:
+                    continue
+                gx, gy = np.broadcast_arrays(
+                    np.arange(x0, x1)[None, :, None, None] + ss[None, None, None, :],
+                    np.arange(y0, y1)[:, None, None, None] + ss[None, None, :, None])
+                gx = gx.reshape(y1 - y0, -1).astype(np.float32)
+                gy = gy.reshape(y1 - y0, -1).astype(np.float32)
+                mx = cv2.remap(X, gx, gy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+                my = cv2.remap(Y, gx, gy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+                inside = (mx - cm[j, 0]) ** 2 + (my - cm[j, 1]) ** 2 <= (dot_mm / 2) ** 2
+                cov[y0:y1, x0:x1] += inside.reshape(y1 - y0, x1 - x0, 4, 4).mean((2, 3)) / \
+                    len(sub_t)
+        cov = np.minimum(cov, 1.0)
+        gain = sc.exposure * (1 + sc.flicker * np.sin(2 * np.pi * 0.37 * k)
+                              + 0.3 * sc.flicker * rng.standard_normal())
+        chans = []
+        for c in range(3):
+            lin = (gain * light * (refl[c] * (1 - cov) + sc.ink_bgr[c] * cov)).astype(np.float32)
+            if sc.blur > 0:
+                lin = cv2.GaussianBlur(lin, (0, 0), sc.blur)
+            lin = lin + np.sqrt(sc.read_noise**2 + sc.shot * np.maximum(lin, 0)) * \
+                rng.standard_normal(lin.shape).astype(np.float32)
+            chans.append(255.0 * np.clip(lin / 255.0, 0, 1) ** (1 / 2.2))  # gamma curve
+        img = np.clip(np.rint(np.stack(chans, -1)), 0, 255).astype(np.uint8)
+        frames.append(img if sc.colour else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))
+    cen = cen[:, order]
+    dist_px = np.linalg.norm(cen[:, :, 1] - cen[:, :, 0], axis=2)
+    return np.stack(frames), dist_px / dist_px[0] - 1, cen
+
+
+def _contract_order(c0: np.ndarray) -> np.ndarray:
+    """Pair indices in the order of DESIGN section 4 (cell 1 first) from frame-0 centres
+    (pairs, 2, 2), restated here: by x, or by y when the strip runs more vertically (within
+    half a degree of 45 counts as horizontal)."""
+    mid = c0.mean(1)
+    span = mid[-1] - mid[0]
+    horizontal = abs(span[1]) <= np.tan(np.radians(45.5)) * abs(span[0])
+    return np.argsort(mid[:, 0] if horizontal else mid[:, 1])
+
+
+def encode_h264(frames: np.ndarray, path, *, fps: float = 30.0, crf: int = 23,
+                keyint_s: float = 2.0, preset: str = "veryfast"):
+    """Frames (n, h, w[, 3]) as H.264 (yuv420p, B-frames, a keyframe every ``keyint_s``)."""
+    import imageio_ffmpeg
+
+    h, w = frames.shape[1:3]
+    fmt = "bgr24" if frames.ndim == 4 else "gray"
+    gen = imageio_ffmpeg.write_frames(
+        str(path), (w, h), fps=fps, codec="libx264", pix_fmt_in=fmt, pix_fmt_out="yuv420p",
+        quality=None, macro_block_size=1, ffmpeg_log_level="error",
+        output_params=["-crf", str(crf), "-preset", preset, "-g", str(max(1, round(keyint_s
+                                                                                 * fps)))])
+    gen.send(None)
+    for f in frames:
+        gen.send(np.ascontiguousarray(f))
+    gen.close()
+    return path
