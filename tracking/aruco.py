@@ -3,9 +3,11 @@
 Pipeline per frame: follow the markers seen in the previous frame by refining their predicted
 corners (their cells are read every few frames to confirm their ids), else detect them in a
 predicted region around their last positions, else in the full frame; refine the corners,
-remove lens distortion, and solve both IPPE_SQUARE poses of every marker with their
-covariances. After the last frame the planar ambiguity is resolved over the whole series at
-once (a Viterbi path over the candidate solutions), from
+remove lens distortion, and solve both IPPE_SQUARE poses of every marker; with edge refinement
+each pose is then fitted to every black/white edge of the marker's face (its outer sides and
+the boundaries between its cells, known from the decoded id), which gives the pose several
+times the evidence of the four corners. After the last frame the planar ambiguity is resolved
+over the whole series at once (a Viterbi path over the candidate solutions), from
 
 - the reprojection errors of the candidates, as a likelihood under the corner noise (measured
   from the edge fits, or estimated from the pose residuals of the whole clip);
@@ -13,6 +15,12 @@ once (a Viterbi path over the candidate solutions), from
 - for a pair, the rigid geometry of two hinged tiles: the height of b's centre above a's plane
   and of a's above b's keep the fixed ratio of their distances to the hinge (at any fold), so a
   combination with one flipped solution is inconsistent.
+
+Then psi is smoothed along the clip (a local linear trend whose stiffness the data choose, see
+tracking.pose.smooth_series): where both tiles face a long lens, one frame cannot pin psi down
+(even the right IPPE solution is degrees off), and the trend through the neighbouring frames
+carries it; each frame's combination is chosen again against that trend. The per-frame values
+stay in the table as ``psi_frame_deg``.
 
 Corner refinement ``"edges"`` (the default, chosen by measurement: benchmarks/RESULTS.md) fits
 straight lines to sub-pixel edge points along the four sides of each marker's black square
@@ -41,8 +49,9 @@ from tracking.pose import (
     viterbi,
 )
 
-__all__ = ["MarkerError", "REFINEMENTS", "Detection", "Found", "MarkerDetector", "edge_corners",
-           "marker_bits", "get_dictionary", "track_markers", "poses_from_corners", "pair_psi"]
+__all__ = ["MarkerError", "REFINEMENTS", "Detection", "Found", "FaceEdges", "MarkerDetector",
+           "edge_corners", "marker_bits", "get_dictionary", "track_markers",
+           "poses_from_corners", "pair_psi"]
 
 REFINEMENTS = ("edges", "subpix", "contour", "apriltag", "none")
 _OPENCV_REFINE = {"edges": cv2.aruco.CORNER_REFINE_NONE, "none": cv2.aruco.CORNER_REFINE_NONE,
@@ -438,7 +447,8 @@ class Found:
     """Refined markers of one frame: ``ids`` (n,), ``corners`` (n, 4, 2) undistorted px (for
     the pose), ``raw`` (n, 4, 2) the same in the image, ``cov`` their covariance (edge
     refinement only); ``tracked`` when they were followed from the previous frame without a
-    detection."""
+    detection; ``edges`` their face's edge points (:class:`FaceEdges`, edge refinement
+    only)."""
 
     ids: list[int]
     corners: NDArray
@@ -664,7 +674,9 @@ def track_markers(frames, *, dictionary, marker_mm: float, camera_matrix: ArrayL
     frames: a FrameSource, anything open_frames takes (then ``progress`` shows a bar), or an
     iterable of Frame; dictionary: ArUco dictionary name or id; marker_mm: side of the black
     square; camera_matrix (3, 3) px and distortion (OpenCV order k1 k2 p1 p2 k3) of the camera;
-    ids: marker ids to track; refinement, roi, downscale: see MarkerDetector.
+    ids: marker ids to track; refinement, roi, downscale: see MarkerDetector; lines: with edge
+    refinement, fit each pose to every black/white edge of the marker's face (False: to its
+    four corners only).
     Returns one row per frame and marker: ``frame, t_s, marker, found, cx, cy, cz`` (centre, mm,
     camera coordinates), ``nx, ny, nz`` (unit normal, the marker's +z axis), ``reproj_px`` (RMS
     corner residual), ``chi2`` (residual against the corner noise), ``size_px`` (longest side
@@ -982,13 +994,18 @@ def pair_psi(poses: pd.DataFrame, pairs: Sequence[Sequence[int]], *, smooth: boo
 
     pairs: [(a, b), ...] marker ids; pair numbers are 1-based in this order. Each pair's
     solutions are chosen jointly (reprojection likelihood, continuity of both normals, hinge
-    geometry). Returns ``frame, t_s, pair, psi_deg, psi_stderr_deg, found, reproj_px,
-    size_px, ambiguity, marker_a, marker_b``: found is True when both markers were found
-    (psi and the rest are NaN otherwise); psi_stderr_deg is propagated from the corner noise
-    through the poses, plus the spread of the other solution combinations where a frame
-    alone cannot rule them out; ambiguity is the probability of those others from the frame's
-    own data (before continuity is used), reproj_px the larger marker's RMS corner residual,
-    size_px the smaller marker's size.
+    geometry), then, with ``smooth``, again against the smooth trend of psi along the clip.
+    Returns ``frame, t_s, pair, psi_deg, psi_stderr_deg, found, reproj_px, size_px,
+    ambiguity, marker_a, marker_b, psi_frame_deg, psi_frame_stderr_deg``: found is True when
+    both markers were found (psi and the rest are NaN otherwise). psi_frame_deg is each
+    frame's own psi and psi_frame_stderr_deg its standard error, propagated from the corner
+    noise through the poses, plus the spread of the other solution combinations where a
+    frame alone cannot rule them out; psi_deg and psi_stderr_deg are the same after
+    smoothing (tracking.pose.smooth_series: the posterior of a local linear trend through the
+    per-frame values; their errors are then correlated from frame to frame, most where a
+    frame alone says little), or equal to the per-frame ones without ``smooth``. ambiguity is
+    the probability of the other combinations from the frame's own data, reproj_px the
+    larger marker's RMS corner residual, size_px the smaller marker's size.
     """
     tables = []
     frames = np.sort(poses["frame"].unique())

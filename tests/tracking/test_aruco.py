@@ -231,19 +231,22 @@ def test_long_lens_ambiguity_against_the_oracle_and_the_peer():
     assert np.mean(np.abs(est - truth) < 1.96 * sd) >= 0.85
 
 
-def h264_frames(frames: np.ndarray, path, crf: int) -> np.ndarray:
-    """Grey frames through libx264 (yuv420p) and back."""
+def encode_h264(frames: np.ndarray, path, crf: int, *, colour: bool = False):
+    """Grey frames (n, h, w) to a libx264 file (yuv420p, 30 fps), as grey or BGR input."""
     imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg")
     h, w = frames.shape[1:]
-    gen = imageio_ffmpeg.write_frames(str(path), (w, h), fps=30.0, codec="libx264",
-                                      pix_fmt_in="gray", pix_fmt_out="yuv420p", quality=None,
-                                      macro_block_size=1, ffmpeg_log_level="error",
-                                      output_params=["-crf", str(crf), "-preset", "fast"])
-    gen.send(None)
-    for f in frames:
-        gen.send(np.ascontiguousarray(f))
-    gen.close()
-    return np.array([f.image for f in open_frames(path)])
+    data = (cv2.cvtColor(f, cv2.COLOR_GRAY2BGR) if colour else f for f in frames)
+    subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-y", "-loglevel", "error", "-f",
+                    "rawvideo", "-pix_fmt", "bgr24" if colour else "gray", "-s", f"{w}x{h}",
+                    "-r", "30", "-i", "-", "-c:v", "libx264", "-crf", str(crf), "-preset",
+                    "fast", "-pix_fmt", "yuv420p", str(path)],
+                   input=b"".join(np.ascontiguousarray(f).tobytes() for f in data), check=True)
+    return path
+
+
+def h264_frames(frames: np.ndarray, path, crf: int) -> np.ndarray:
+    """Grey frames through libx264 and back."""
+    return np.array([f.image for f in open_frames(encode_h264(frames, path, crf))])
 
 
 H264_CASES = [(crf, seed) for crf in (18, 23) for seed in (21, 22, 23)]
@@ -351,16 +354,10 @@ def test_lens_distortion_is_removed():
 
 
 def test_h264_colour_video(tmp_path):
-    imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg")
     psi = np.linspace(20.0, -20.0, 20)
     frames, truth, k = package_clip(psi, f=1400.0, px=85, tilt=40.0, azimuth=-30.0, seed=10,
                                     noise=2.0)
-    path = tmp_path / "cell.mp4"
-    raw = b"".join(cv2.cvtColor(f, cv2.COLOR_GRAY2BGR).tobytes() for f in frames)
-    subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-y", "-loglevel", "error", "-f",
-                    "rawvideo", "-pix_fmt", "bgr24", "-s", f"{SIZE[0]}x{SIZE[1]}", "-r", "30",
-                    "-i", "-", "-c:v", "libx264", "-crf", "23", "-pix_fmt", "yuv420p",
-                    str(path)], input=raw, check=True)
+    path = encode_h264(frames, tmp_path / "cell.mp4", 23, colour=True)
     source = open_frames(path)
     table = track_psi(source, k)
     assert len(table) == 20 and table["found"].all()
