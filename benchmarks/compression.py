@@ -2,7 +2,7 @@
 without the lag measured at keyframes (fitting.compression) taken out.
 
     python -m benchmarks.compression            # the shipped sample's scene, seven encodes
-    python -m benchmarks.compression --quick    # a small 6-cell strip, two encodes
+    python -m benchmarks.compression --quick    # a small 6-cell strip, three encodes
 
 Table ``codec_lag``: per encode (libx264 settings, keyframe spacing), the lag the pipeline
 measured (frames, with stderr); snap-time error against the render's truth in frames (mean, RMS,
@@ -43,7 +43,7 @@ ENCODES = {
     "crf 23, zerolatency": ["-crf", "23", "-tune", "zerolatency"],
     "crf 23, all intra": ["-crf", "23", "-g", "1"],
 }
-QUICK_ENCODES = ("crf 23", "crf 23, keyframe every 10")
+QUICK_ENCODES = ("crf 23", "crf 23, keyframe every 10", "crf 23, all intra")
 QUICK_SCENE = {"cells": "6", "width": "480", "height": "270", "dot_px": "10.0", "fps": "5.0"}
 
 
@@ -116,8 +116,10 @@ def codec_lag(quick: bool = False) -> pd.DataFrame:
             series = pipeline.read_tracks(out, scene)
             key = series.keyframe
             # the lag's measurement and correction alone, timed on the plain series
-            raw = series.values - tracks.pivot(index="frame", columns="cell",
-                                               values="lag_correction").to_numpy(float)
+            raw = series.values
+            if "lag_correction" in tracks:  # absent when every frame is a keyframe
+                raw = raw - tracks.pivot(index="frame", columns="cell",
+                                         values="lag_correction").to_numpy(float)
             sigma = pipeline._noise_level(series)
             from fitting.compression import lag_correction, measure_lag
 
