@@ -202,17 +202,27 @@ def _select(cand: _Candidates, d: float | None, max_axis_ratio: float,
         return idx, float(np.nan if d is None else d)
     d = _common_size(cand, idx) if d is None else float(d)
     idx = idx[(cand.size[idx] > 0.7 * d) & (cand.size[idx] < 1.45 * d)]
-    if idx.size:
-        ref = _population(cand.peak[idx])
-        idx = idx[(cand.peak[idx] >= 0.6 * ref) & (cand.peak[idx] <= 1.7 * ref)]
+    if idx.size == 0:
+        return idx, d
+    many = n_expected is not None and idx.size > n_expected
+    if many:
+        # The darkest of the roundest n_expected set the dots' darkness and size: clutter of
+        # the dots' size (bench texture, screw sockets) may be as dark, but is rarely as round.
+        roundness = np.log(cand.axis_ratio[idx]) + (1.0 - cand.fill[idx])
+        seed = idx[np.argsort(roundness, kind="stable")[:n_expected]]
+        ref = _population(cand.peak[seed])
+        size = float(np.median(cand.size[seed][cand.peak[seed] >= 0.8 * ref]))
+    else:
+        ref, size = _population(cand.peak[idx]), d
+    idx = idx[cand.peak[idx] >= 0.6 * ref]
     if idx.size:
         ar = cand.axis_ratio[idx]
         dark = cand.peak[idx] >= 0.8 * ref
-        idx = idx[ar <= min(max_axis_ratio, max(1.3, 1.25 * float(np.median(ar[dark]))))]
-    if n_expected is not None and idx.size > n_expected:
-        size = float(np.median(cand.size[idx][cand.peak[idx] >= 0.8 * ref]))
+        typical = float(np.median(ar[dark])) if dark.any() else 1.0
+        idx = idx[ar <= min(max_axis_ratio, max(1.3, 1.25 * typical))]
+    if many and idx.size > n_expected:
         unlike = (np.abs(np.log(cand.peak[idx] / ref)) + np.abs(np.log(cand.size[idx] / size))
-                  + np.log(cand.axis_ratio[idx]))
+                  + 3.0 * np.log(cand.axis_ratio[idx]))
         idx = np.sort(idx[np.argsort(unlike, kind="stable")[:n_expected]])
     return idx, d
 
