@@ -171,10 +171,11 @@ def _common_size(cand: _Candidates, idx: np.ndarray) -> float:
     rnd = idx[(cand.axis_ratio[idx] <= 1.3) & (cand.fill[idx] >= 0.9)]
     rnd = rnd if rnd.size else idx
     ls = np.log(cand.size[rnd])
-    # Each candidate votes, by its darkness, for the sizes within 20 % of its own: the printed
-    # dots share one size, specks of texture and pieces of slits do not.
+    # Each candidate votes, by its squared signal-to-noise ratio (darkness times diameter), for
+    # the sizes within 20 % of its own: the printed dots share one size, specks of texture and
+    # pieces of slits do not, and a few small dark screw sockets do not outweigh them.
     near = np.abs(ls[:, None] - ls[None, :]) < np.log(1.2)
-    centre = ls[np.argmax(near @ cand.peak[rnd])]
+    centre = ls[np.argmax(near @ (cand.peak[rnd] * cand.size[rnd]) ** 2)]
     return float(np.exp(np.median(ls[np.abs(ls - centre) < np.log(1.2)])))
 
 
@@ -222,20 +223,22 @@ def _select(cand: _Candidates, d: float | None, max_axis_ratio: float,
         idx = idx[ar <= min(max_axis_ratio, max(1.3, 1.25 * typical))]
     if many and idx.size > n_expected:
         unlike = (np.abs(np.log(cand.peak[idx] / ref)) + np.abs(np.log(cand.size[idx] / size))
-                  + 3.0 * np.log(cand.axis_ratio[idx]))
+                  + 3.0 * (np.log(cand.axis_ratio[idx]) + 1.0 - cand.fill[idx]))
         idx = np.sort(idx[np.argsort(unlike, kind="stable")[:n_expected]])
     return idx, d
 
 
-def _dot_scale(gray: np.ndarray, min_contrast: float, d: float | None = None
-               ) -> tuple[float, float]:
+def _dot_scale(gray: np.ndarray, min_contrast: float, d: float | None = None,
+               n_expected: int | None = None) -> tuple[float, float]:
     """The dots' diameter (px; ``d`` if given) and darkness, NaN if no dot is seen.
 
     Works at a generous background scale. Thresholds double from the noise floor: at too low
     a level dots merge with shadows, texture and slits, at too high a level faint dots vanish.
     The level whose round candidates of one common size weigh most (each by its squared
     darkness times diameter, a matched filter's signal-to-noise ratio: dots are the darkest
-    round things of their size in view) wins, and gives that size and darkness.
+    round things of their size in view) wins, and gives that size and darkness. With
+    ``n_expected``, a level's group counts only its n_expected heaviest members, scaled down
+    when it has fewer.
     """
     # Large frames are searched at half size: dots of 6 px and more still show, at a quarter
     # of the cost.
@@ -259,7 +262,12 @@ def _dot_scale(gray: np.ndarray, min_contrast: float, d: float | None = None
             pk = cand.peak[member]
             # each by its squared signal-to-noise ratio (darkness times diameter): specks of
             # texture at a low level outnumber the dots but weigh less
-            weight = float(((pk * cand.size[member]) ** 2).sum())
+            w = np.sort((pk * cand.size[member]) ** 2)[::-1]
+            if n_expected:
+                # a group that cannot supply the strip's dots (screw sockets at the clamps)
+                # is not the strip, however dark
+                w = w[:n_expected] * min(1.0, w.size / n_expected)
+            weight = float(w.sum())
             if weight > best:
                 # the darkness of the dots, not of the texture blobs of their size
                 best, out = weight, (size * f, _population(pk))
@@ -277,7 +285,7 @@ def _detect(gray: np.ndarray, diameter_px: float | None, *, min_contrast: float,
     """
     d = diameter_px
     if d is None or darkness is None:
-        d, darkness = _dot_scale(gray, min_contrast, d)
+        d, darkness = _dot_scale(gray, min_contrast, d, n_expected)
         if not np.isfinite(d):
             return _candidates(np.zeros((3, 3), np.float32), 1.0), np.zeros(0, int), d
     # A kernel just wider than a blurred dot: the background follows soft shadows. The level,
@@ -615,8 +623,9 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
     to all frames of a cell, so an offset of the whole series, not frame-to-frame noise),
     d_px (image px), found (both dots located), full_search (a full-frame search was needed),
     contrast (the fainter dot's darkness relative to the first frame), noise (grey levels),
-    xa, ya, xb, yb (px). Where a dot is lost, strain, strain_stderr, strain_ref_stderr and d_px
-    are NaN.
+    xa, ya, xb, yb (px), decoded (False for a frame of the source that failed to decode: its
+    rows are there, every measurement empty). Where a dot is lost, strain, strain_stderr,
+    strain_ref_stderr and d_px are NaN.
     Raises DotError when the first frame does not show 2 n_cells dots in pairs, or a dot is
     missing in the reference frame.
     """
@@ -695,7 +704,26 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
         t_f.append(fr.t_s)
     if linker is None:
         raise DotError("no frame to track: the source is empty")
-    idx_f = np.asarray(idx_f)
+    # Frames that failed to decode get rows too, with every measurement empty.
+    skipped = sorted(set(getattr(src, "skipped", ())) - set(idx_f))
+    times = getattr(src, "times_s", None)
+    nan2 = np.full((n_dots, 2), np.nan)
+    for j in skipped:
+        rows_xy.append(nan2)
+        rows_err.append(nan2)
+        rows_c.append(nan2[:, 0])
+        rows_noise.append(nan2[:, 0])
+        rows_full.append(False)
+        idx_f.append(j)
+        t_f.append(float(times[j]) if times is not None and j < len(times) else np.nan)
+    order = np.argsort(idx_f, kind="stable")
+    rows_xy, rows_err, rows_c, rows_noise, rows_full, t_f = (
+        [rows[i] for i in order] for rows in (rows_xy, rows_err, rows_c, rows_noise, rows_full,
+                                              t_f))
+    idx_f = np.asarray(idx_f)[order]
+    decoded = ~np.isin(idx_f, skipped)
+    if reference_frame in skipped:
+        raise DotError(f"frame {reference_frame}: the reference frame failed to decode")
     where = np.flatnonzero(idx_f == reference_frame)
     if where.size == 0:
         raise DotError(f"frame {reference_frame}: the reference frame is not in the clip "
@@ -717,6 +745,7 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
         "strain_ref_stderr": ref_err.ravel(), "d_px": d_px.ravel(),
         "found": np.isfinite(d_px).ravel(),
         "full_search": np.repeat(np.asarray(rows_full), n_cells),
+        "decoded": np.repeat(decoded, n_cells),
         "contrast": np.fmin(con[..., 0], con[..., 1]).ravel(),
         "noise": np.repeat(_row_median(np.stack(rows_noise)), n_cells),
         "xa": a[..., 0].ravel(), "ya": a[..., 1].ravel(),

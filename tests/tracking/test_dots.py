@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from test_dots_synth import Look, make_texture, render, strip_truth
+from test_dots_synth import LabScene, Look, lab_clip, make_texture, render, strip_truth
 
 from tracking.dots import locate_dots, refine_centres
 
@@ -103,3 +103,21 @@ def test_centres_survive_motion_blur():
 def test_unknown_method_is_refused():
     with pytest.raises(ValueError, match="centre method"):
         locate_dots(np.zeros((20, 20), np.uint8), method="gauss")
+
+
+@pytest.mark.parametrize("kw", [
+    {},  # clamps with screw heads whose dark sockets are round, beside the strip's ends
+    {"n_cells": 4, "angle_deg": 0.0, "k1": -0.2},
+    {"ink_bgr": (0.5, 0.5, 0.5), "tilt_deg": 20.0},  # faint ink beside darker bench texture
+    {"n_cells": 30, "dot_px": 8.0, "width": 1280, "height": 720, "angle_deg": 5.0},
+])
+def test_lab_look_first_frame_finds_exactly_the_strip(kw):
+    # another generator's look (tests/tracking/test_dots_synth.lab_clip): colour, gamma,
+    # vignetting, a tilted plane through a barrel lens; the count is what the tracker knows
+    sc = LabScene(seed=3, **kw)
+    frames, _, cen = lab_clip(sc, np.zeros((1, sc.n_cells)))
+    det = locate_dots(frames[0], n_expected=2 * sc.n_cells)
+    truth = cen[0].reshape(-1, 2)
+    assert len(det) == len(truth)
+    err = np.linalg.norm(det[["x", "y"]].to_numpy()[:, None] - truth[None], axis=2).min(1)
+    assert err.max() < 0.5

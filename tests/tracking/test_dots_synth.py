@@ -218,6 +218,9 @@ def lab_clip(sc: LabScene, strain: np.ndarray, *, hidden=None):
         np.abs([np.sin(a), np.cos(a)])
     room = np.array([sc.width, sc.height]) * 0.9 - np.abs(sc.drift_px) * n_t
     pitch_px = min(sc.pitch_dots * sc.dot_px, float(np.min(room / ext)))
+    if pitch_px < 2.0 * sc.dot_px:
+        raise ValueError(f"{n} cells of {sc.dot_px:g} px dots do not fit {sc.width} x "
+                         f"{sc.height} px")
     pitch_mm, gap_mm = pitch_px / px_per_mm, sc.gap_dots * dot_mm
     K, R, tvec, dist = _pose(sc, px_per_mm)
     rvec = cv2.Rodrigues(R)[0]

@@ -148,3 +148,19 @@ def test_clock_and_errors_name_the_frame():
         track_strip(frames, n_cells=N, reference_frame=5)
     with pytest.raises(DotError, match="^frame 40: the reference frame is not in the clip"):
         track_strip(frames, n_cells=N, reference_frame=40)
+
+
+def test_frame_that_fails_to_decode_has_empty_rows(tmp_path):
+    frames, truth = clip(11, n_t=20)
+    for i, f in enumerate(frames):
+        cv2.imwrite(str(tmp_path / f"f{i:03d}.png"), f)
+    (tmp_path / "f007.png").write_bytes(b"broken")
+    df = track_strip(tmp_path, n_cells=N, fps=10.0)
+    assert len(df) == 20 * N and list(df["frame"].unique()) == list(range(20))
+    bad = df[df["frame"] == 7]
+    assert not bad["decoded"].any() and bad["strain"].isna().all()
+    assert bad["t_s"].eq(0.7).all()
+    assert df.loc[df["frame"] != 7, "found"].all()
+    _check(df[df["frame"] != 7], truth[np.arange(20) != 7], 0.001)
+    with pytest.raises(DotError, match="^frame 7: the reference frame failed to decode"):
+        track_strip(tmp_path, n_cells=N, fps=10.0, reference_frame=7)
