@@ -978,7 +978,18 @@ def _pair_series(ra: pd.DataFrame, rb: pd.DataFrame, frames: NDArray,
         frame_psi, var = psi_all[rows, state], spread(state)
         frame_sd = np.sqrt(var)
         psi, sd, _ = smooth_series(frames, frame_psi, frame_sd, q=q)
-        var = sd**2
+        # the trend averages the frames' errors only as far as they are independent from
+        # frame to frame; compression leaves errors that move with the picture for many
+        # frames. The scatter of the frames about the trend shows the independent share of
+        # their stated variance (where the combination is clear); the rest stays in full
+        own = var_all[rows, state]
+        clear = (1.0 - weight[rows, state] < 0.05) & (own > sd**2)
+        white = 1.0
+        if np.count_nonzero(clear) >= 5:
+            ratio = (frame_psi - psi)[clear] ** 2 / (own - sd**2)[clear]
+            # a chi-square mean: independent errors unless clearly below 1 (2 sigma)
+            white = min(float(np.mean(ratio)) + 2.0 * math.sqrt(2.0 / len(ratio)), 1.0)
+        var = sd**2 + (1.0 - white) * own
     sse = [np.where(states[state, m] == 0, r["reproj_px"], r["alt_reproj_px"]) ** 2
            for m, r in enumerate((ra, rb))]
     return {"psi_deg": psi, "psi_stderr_deg": np.sqrt(var),
@@ -1002,8 +1013,10 @@ def pair_psi(poses: pd.DataFrame, pairs: Sequence[Sequence[int]], *, smooth: boo
     noise through the poses, plus the spread of the other solution combinations where a
     frame alone cannot rule them out; psi_deg and psi_stderr_deg are the same after
     smoothing (tracking.pose.smooth_series: the posterior of a local linear trend through the
-    per-frame values; their errors are then correlated from frame to frame, most where a
-    frame alone says little), or equal to the per-frame ones without ``smooth``. ambiguity is
+    per-frame values, plus the share of each frame's own variance that its scatter about the
+    trend shows not to be independent from frame to frame, as compression leaves it; their
+    errors are correlated from frame to frame, most where a frame alone says little), or
+    equal to the per-frame ones without ``smooth``. ambiguity is
     the probability of the other combinations from the frame's own data, reproj_px the
     larger marker's RMS corner residual, size_px the smaller marker's size.
     """
