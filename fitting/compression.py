@@ -195,7 +195,9 @@ def lag_correction(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, lag: Co
     Returns ``correction`` (n, k): the lag times the series' local velocity at the inter-coded
     frames, to be added to Y (a series that trails the scene by ``lag_s`` is brought back to
     it), and ``stderr`` (n, k): the lag's stderr and spread times |velocity|, in Y's units. Both
-    are 0 at keyframes and where the lag is 0 or was not measured.
+    are 0 at keyframes and where the lag is 0 or was not measured. Where the lag never settles
+    between keyframes (``lag.keyframes_only``) the correction is 0 and ``stderr`` holds the
+    whole lag.
 
     Measured on the shipped H.264 sample (crf 23): strain RMS error 0.00065 before, 0.00048
     after; the 95 % interval with the stderr added covers the truth at 0.95 of the samples
@@ -205,6 +207,10 @@ def lag_correction(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, lag: Co
         return np.zeros_like(Y), np.zeros_like(Y)
     inter = ~np.asarray(keyframe, dtype=bool)
     v = local_velocity(t_s, Y) * inter[:, None]
+    if lag.keyframes_only:
+        # the lag is still building up at most frames: no one value undoes it, so the samples
+        # stay as they are, with the whole lag in their stderr (snaps come from the keyframes)
+        return np.zeros_like(Y), math.hypot(lag.lag_s, lag.stderr_s, lag.spread_s) * np.abs(v)
     return lag.lag_s * v, math.hypot(lag.stderr_s, lag.spread_s) * np.abs(v)
 
 

@@ -138,6 +138,10 @@ def test_lag_correction_is_the_lag_times_the_velocity_at_inter_frames():
     np.testing.assert_allclose(stderr[~key, 0], 0.05 * 0.004, rtol=1e-9)
     unmeasured = CompressionLag(np.nan, np.nan, np.nan, 0, 250.0, False, "")
     assert not np.any(lag_correction(t, y, key, unmeasured))
+    unsettled = CompressionLag(0.3, 0.04, 0.0, 30, 10.0, True, "")
+    correction, stderr = lag_correction(t, y, key, unsettled)
+    assert not correction.any()
+    np.testing.assert_allclose(stderr[~key, 0], np.hypot(0.3, 0.04) * 0.004, rtol=1e-9)
 
 
 def test_corrected_series_measure_no_lag_and_keep_their_snaps():
