@@ -98,7 +98,8 @@ class Series:
     ``keyframe``; the other frames of a lossy video lag behind slow motion); ``lag_stderr``
     (n_t, n) or None: the part of the stderr from that lag (tracks.csv's optional
     ``lag_stderr``; the track stage has already taken the lag out of the values), large only
-    while the series moves.
+    while the series moves; ``lag_correction`` (n_t, n) or None: what the track stage added
+    to the values to take that lag out.
     """
 
     t_s: np.ndarray
@@ -109,6 +110,7 @@ class Series:
     ref_stderr: np.ndarray | None = None
     keyframe: np.ndarray | None = None
     lag_stderr: np.ndarray | None = None
+    lag_correction: np.ndarray | None = None
 
 
 def read_tracks(out: Path, scene: Scene) -> Series:
@@ -145,7 +147,7 @@ def read_tracks(out: Path, scene: Scene) -> Series:
         stderr = tracks.pivot(index="frame", columns=label, values=err)
         stderr = stderr.reindex(index=wide.index, columns=expected).to_numpy(float)
     parts = {}
-    for column in (REF_STDERR, LAG_STDERR):
+    for column in (REF_STDERR, LAG_STDERR, LAG_CORRECTION):
         if column in tracks.columns and pd.api.types.is_numeric_dtype(tracks[column]):
             part = tracks.pivot(index="frame", columns=label, values=column)
             parts[column] = part.reindex(index=wide.index, columns=expected).to_numpy(float)
@@ -156,7 +158,7 @@ def read_tracks(out: Path, scene: Scene) -> Series:
         if flags.notna().all() and flags.isin([0, 1, True, False]).all():
             keyframe = flags.to_numpy(bool)
     return Series(t_s, wide.index.to_numpy(int), expected, wide.to_numpy(float), stderr,
-                  ref_stderr, keyframe, parts.get(LAG_STDERR))
+                  ref_stderr, keyframe, parts.get(LAG_STDERR), parts.get(LAG_CORRECTION))
 
 
 def _noise_level(series: Series) -> np.ndarray | None:
@@ -453,7 +455,7 @@ def fit(out: str | Path, scene: Scene, *, progress: bool = False) -> dict:
     table = read_events(out, scene)
     log.info("fitting %s", out)
     report: dict = {"kind": scene.kind, "warnings": []}
-    _codec_warning(series, report["warnings"])
+    _codec_report(series, report)
     if scene.kind == "strip":
         models = _fit_strip(series, table, scene, report, progress)
     else:
@@ -466,16 +468,25 @@ def fit(out: str | Path, scene: Scene, *, progress: bool = False) -> dict:
     return report
 
 
-def _codec_warning(series: Series, warnings: list[str]) -> None:
-    """Say so when the video is inter-coded and its codec's lag could not be measured (too few
-    keyframes): the snap times are then as late as the codec left them."""
+def _codec_report(series: Series, report: dict) -> None:
+    """For inter-coded video, the codec's lag as the track stage found it (``report["codec"]``:
+    ``lag_s`` value and stderr, ``keyframes_every`` in frames, ``removed`` whether it was taken
+    out of the values), or a warning when it could not be measured (too few keyframes), since
+    the snap times are then as late as the codec left them."""
     from fitting.compression import measure_lag
 
     if series.keyframe is None or series.keyframe.all():
         return
-    lag = measure_lag(series.t_s, series.values, series.keyframe, sigma=_noise_level(series))
+    raw = series.values
+    if series.lag_correction is not None:
+        raw = raw - np.nan_to_num(series.lag_correction)
+    lag = measure_lag(series.t_s, raw, series.keyframe, sigma=_noise_level(series))
     if not lag.measured:
-        warnings.append(f"codec: {lag.message}")
+        report["warnings"].append(f"codec: {lag.message}")
+        return
+    removed = bool(series.lag_correction is not None and np.any(series.lag_correction))
+    report["codec"] = {"lag_s": {"value": lag.lag_s, "stderr": lag.stderr_s},
+                       "keyframes_every": lag.gop_frames, "removed": removed}
 
 
 def _json_ready(obj):
@@ -564,6 +575,13 @@ def summary(report: dict, out: Path) -> str:
         lines.append(
             f"truss (pair {c['pair']}): beta {_pm(c['beta'])}, tau {_pm(c['tau_s'], unit=' s')}, "
             f"delta {_pm(c['delta'], '.3g')}"
+        )
+    if "codec" in report:
+        c = report["codec"]
+        lines.append(
+            f"codec lag {_pm(c['lag_s'], unit=' s')} (keyframes every "
+            f"{c['keyframes_every']:.0f} frames), measured at the keyframes and "
+            + ("taken out" if c["removed"] else "in the stderr; snaps timed from keyframes")
         )
     lines += [f"warning: {w}" for w in report["warnings"]] or ["no warnings"]
     lines.append(f"report: {out}/ ({', '.join((FIT, TRACKS, EVENTS, *PLOTS[report['kind']]))})")

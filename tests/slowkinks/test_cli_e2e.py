@@ -118,6 +118,8 @@ def test_strip_values_match_the_truth(demo):
     assert abs(late.mean()) < 1.0
     assert np.mean(np.abs(late) < 2 * events["t_snap_stderr_s"].to_numpy() * truth["fps"]) >= 0.8
     assert events["message"].str.contains("compression lag").all()
+    assert fit["codec"]["removed"] and fit["codec"]["keyframes_every"] == 250
+    assert 0.2 < fit["codec"]["lag_s"]["value"] < 0.45  # 2.7 frames in the truth
 
 
 def test_strip_strain_stderr_covers_the_truth_on_h264(demo):

@@ -214,15 +214,18 @@ def test_events_take_out_the_codec_lag(tmp_path):
     late = events["t_snap_s"].to_numpy() - t_snap
     assert np.abs(late).max() < 0.1  # 3 frames late without the correction
     assert events["message"].str.contains("compression lag").all()
-    warnings: list[str] = []
-    pipeline._codec_warning(pipeline.read_tracks(tmp_path, scene), warnings)
-    assert warnings == []
+    report: dict = {"warnings": []}
+    pipeline._codec_report(pipeline.read_tracks(tmp_path, scene), report)
+    assert report["warnings"] == []
+    assert report["codec"]["lag_s"]["value"] == pytest.approx(0.3, abs=0.1)
+    assert report["codec"]["keyframes_every"] == 250 and not report["codec"]["removed"]
 
 
 def test_fit_warns_when_the_codec_lag_cannot_be_measured(tmp_path):
     """(fit writes these warnings into fit.json; the chain fit itself is tested elsewhere)"""
     scene, _ = _lagged_strip(tmp_path, 10_000)  # one keyframe: nothing to measure at
-    warnings: list[str] = []
-    pipeline._codec_warning(pipeline.read_tracks(tmp_path, scene), warnings)
-    assert len(warnings) == 1 and warnings[0].startswith("codec:")
+    report: dict = {"warnings": []}
+    pipeline._codec_report(pipeline.read_tracks(tmp_path, scene), report)
+    warnings = report["warnings"]
+    assert len(warnings) == 1 and warnings[0].startswith("codec:") and "codec" not in report
     assert "cannot be measured" in warnings[0]
