@@ -241,8 +241,34 @@ def _select(cand: _Candidates, d: float | None, max_axis_ratio: float,
     if many and idx.size > n_expected:
         unlike = (np.abs(np.log(cand.peak[idx] / ref)) + np.abs(np.log(cand.size[idx] / size))
                   + 3.0 * (np.log(cand.axis_ratio[idx]) + 1.0 - cand.fill[idx]))
-        idx = np.sort(idx[np.argsort(unlike, kind="stable")[:n_expected]])
+        idx = _gathered(cand, idx[np.argsort(unlike, kind="stable")], n_expected)
     return idx, d
+
+
+def _gathered(cand: _Candidates, ranked: np.ndarray, n: int) -> np.ndarray:
+    """The ``n`` best of ``ranked`` (candidate indices, best first) that lie together.
+
+    A strip's dots each have a neighbour (the other dot of the cell, or the next cell's) at
+    about the same distance; a round blob of bench texture far from the strip has none. Such
+    a loner is swapped for the best remaining candidate near the others, while one is there.
+    """
+    xy = np.column_stack([cand.x[ranked], cand.y[ranked]])
+    chosen, rest = list(range(n)), list(range(n, len(ranked)))
+    for _ in range(len(ranked)):
+        dist = np.linalg.norm(xy[chosen][:, None] - xy[chosen][None], axis=2)
+        np.fill_diagonal(dist, np.inf)
+        nn = dist.min(1)
+        limit = 2.5 * float(np.median(nn))
+        worst = int(np.argmax(nn))
+        if nn[worst] <= limit:
+            break
+        others = [c for i, c in enumerate(chosen) if i != worst]
+        near = [j for j in rest if np.linalg.norm(xy[others] - xy[j], axis=1).min() <= limit]
+        if not near:
+            break  # nothing better: keep the loner (the pairing judges it)
+        chosen = others + [near[0]]
+        rest.remove(near[0])
+    return np.sort(ranked[chosen])
 
 
 def _dot_scale(gray: np.ndarray, min_contrast: float, d: float | None = None,
