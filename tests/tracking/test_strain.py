@@ -4,7 +4,7 @@ import cv2
 import imageio_ffmpeg
 import numpy as np
 import pytest
-from test_dots_synth import Look, make_texture, render, strip_truth
+from test_dots_synth import LabScene, Look, encode_h264, lab_clip, make_texture, render, strip_truth
 
 from tracking.dots import DotError, track_strip
 
@@ -164,3 +164,37 @@ def test_frame_that_fails_to_decode_has_empty_rows(tmp_path):
     _check(df[df["frame"] != 7], truth[np.arange(20) != 7], 0.001)
     with pytest.raises(DotError, match="^frame 7: the reference frame failed to decode"):
         track_strip(tmp_path, n_cells=N, fps=10.0, reference_frame=7)
+
+
+def _lab_strain(n_t, n, amp=-0.08):
+    t = np.arange(n_t)[:, None]
+    s = 0.5 * amp * (1 + np.tanh((t - 0.2 * n_t - 0.6 * n_t * np.arange(n)[None] / n) / 12.0))
+    return s - s[0]
+
+
+@pytest.mark.parametrize("kw", [
+    {"angle_deg": 0.0, "k1": -0.15, "tilt_deg": 15.0},
+    {"angle_deg": 62.0, "motion_frames": 0.8, "drift_px": (2.0, 0.7), "seed": 1},
+    {"angle_deg": 90.0, "colour": False, "vignette": 0.6, "flicker": 0.08, "seed": 2},
+])
+def test_lab_look_strain_and_numbering(kw):
+    """Another generator's look (colour, gamma, barrel lens, tilted plane, clamps with screws,
+    motion blur): the bar holds and the cells are numbered per the contract."""
+    sc = LabScene(dot_px=12.0, **kw)
+    frames, truth, _ = lab_clip(sc, _lab_strain(30, sc.n_cells))
+    df = track_strip(frames, n_cells=sc.n_cells)
+    assert df["found"].all()
+    _check(df, truth, 0.001, coverage=0.85)
+
+
+def test_lab_look_h264_colour_60fps(tmp_path):
+    sc = LabScene(dot_px=14.0, angle_deg=35.0, k1=-0.1, seed=4)
+    frames, truth, _ = lab_clip(sc, _lab_strain(40, sc.n_cells))
+    path = encode_h264(frames, tmp_path / "lab.mp4", fps=60, crf=20, keyint_s=0.5)
+    df = track_strip(path, n_cells=sc.n_cells)
+    assert df["found"].all() and df["decoded"].all()
+    # Compression costs precision (sweep in benchmarks/RESULTS.md: 0.0012 at crf 18 and 0.0015
+    # at crf 23 over 90 frames). The tracker's own interval under-covers on H.264 (0.76 here):
+    # errors shared by the frames of a group of pictures do not show as scatter; the pipeline
+    # widens it by the codec lag's part (lag_stderr).
+    _check(df, truth, 0.002, coverage=0.7)
