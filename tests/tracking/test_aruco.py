@@ -104,7 +104,8 @@ def rms(x) -> float:
     return float(np.sqrt(np.mean(np.square(x))))
 
 
-SWEEP = np.linspace(24.0, -24.0, 22)  # through zero: the snap
+SWEEP = 24.0 * np.cos(np.linspace(0.0, np.pi, 22))  # through zero (the snap), curved: no
+# straight line that the smoothing would follow exactly
 
 CASES = {
     # name: (clip maker, kwargs, psi RMS bar in degrees)
