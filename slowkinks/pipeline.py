@@ -264,7 +264,10 @@ def _undo_codec_lag(tracks: pd.DataFrame, keyframes: np.ndarray, kind: str) -> p
     label, value, err = _SERIES[kind]
     tracks = tracks.copy()
     tracks[KEYFRAME] = keyframes[tracks["frame"].to_numpy(int)]
-    if keyframes.all() or err not in tracks.columns or tracks.empty:
+    # strip only: a cell's psi is smoothed along the clip by the tracker (which blurs the
+    # keyframe jumps), and the codec's error on psi is a tilt bias, not a delay (shifting the
+    # truth by 0.5 to 4 frames never lowered psi's RMS error on long-lens H.264 clips)
+    if kind != "strip" or keyframes.all() or err not in tracks.columns or tracks.empty:
         return tracks
     wide = tracks.pivot(index="frame", columns=label, values=value)
     noise_var = tracks.pivot(index="frame", columns=label, values=err) ** 2
@@ -310,9 +313,8 @@ def events(out: str | Path, scene: Scene) -> Path:
             series.t_s, series.values, series.keyframe, threshold=scene.strip.snap_threshold,
             reference_index=int(ref[0]), sigma=sigma, offset_sigma=_reference_offset(series),
         )
-    else:
-        found, lag = compensated_snaps(series.t_s, series.values, series.keyframe, level=0.0,
-                                       sigma=sigma)
+    else:  # see _undo_codec_lag: psi's codec error is no delay
+        found, lag = compensated_snaps(series.t_s, series.values, None, level=0.0, sigma=sigma)
     if lag is not None and lag.gop_frames > 1:
         log.info("%s: %s", out / TRACKS, lag.message)
     label = _SERIES[scene.kind][0]
@@ -455,7 +457,7 @@ def fit(out: str | Path, scene: Scene, *, progress: bool = False) -> dict:
     table = read_events(out, scene)
     log.info("fitting %s", out)
     report: dict = {"kind": scene.kind, "warnings": []}
-    _codec_report(series, report)
+    _codec_report(series, report, scene.kind)
     if scene.kind == "strip":
         models = _fit_strip(series, table, scene, report, progress)
     else:
@@ -468,15 +470,15 @@ def fit(out: str | Path, scene: Scene, *, progress: bool = False) -> dict:
     return report
 
 
-def _codec_report(series: Series, report: dict) -> None:
+def _codec_report(series: Series, report: dict, kind: str) -> None:
     """For inter-coded video, the codec's lag as the track stage found it (``report["codec"]``:
     ``lag_s`` value and stderr, ``keyframes_every`` in frames, ``removed`` whether it was taken
     out of the values), or a warning when it could not be measured (too few keyframes), since
     the snap times are then as late as the codec left them."""
     from fitting.compression import measure_lag
 
-    if series.keyframe is None or series.keyframe.all():
-        return
+    if kind != "strip" or series.keyframe is None or series.keyframe.all():
+        return  # (a cell's psi has no codec delay to speak of: see _undo_codec_lag)
     raw = series.values
     if series.lag_correction is not None:
         raw = raw - np.nan_to_num(series.lag_correction)

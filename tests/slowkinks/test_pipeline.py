@@ -215,7 +215,7 @@ def test_events_take_out_the_codec_lag(tmp_path):
     assert np.abs(late).max() < 0.1  # 3 frames late without the correction
     assert events["message"].str.contains("compression lag").all()
     report: dict = {"warnings": []}
-    pipeline._codec_report(pipeline.read_tracks(tmp_path, scene), report)
+    pipeline._codec_report(pipeline.read_tracks(tmp_path, scene), report, "strip")
     assert report["warnings"] == []
     assert report["codec"]["lag_s"]["value"] == pytest.approx(0.3, abs=0.1)
     assert report["codec"]["keyframes_every"] == 250 and not report["codec"]["removed"]
@@ -225,7 +225,7 @@ def test_fit_warns_when_the_codec_lag_cannot_be_measured(tmp_path):
     """(fit writes these warnings into fit.json; the chain fit itself is tested elsewhere)"""
     scene, _ = _lagged_strip(tmp_path, 10_000)  # one keyframe: nothing to measure at
     report: dict = {"warnings": []}
-    pipeline._codec_report(pipeline.read_tracks(tmp_path, scene), report)
+    pipeline._codec_report(pipeline.read_tracks(tmp_path, scene), report, "strip")
     warnings = report["warnings"]
     assert len(warnings) == 1 and warnings[0].startswith("codec:") and "codec" not in report
     assert "cannot be measured" in warnings[0]
