@@ -94,15 +94,18 @@ def to_markdown(frames: dict[str, pd.DataFrame], command: str, machine_line: str
     return "\n".join(lines)
 
 
-def write_h264(frames: np.ndarray, path: Path, *, crf: int = 18, fps: float = 30.0) -> Path:
-    """Grey frames (n, h, w) as a libx264 file (yuv420p, preset fast) at ``path``."""
+def write_h264(frames: np.ndarray, path: Path, *, crf: int = 18, fps: float = 30.0,
+               preset: str = "fast", extra: Sequence[str] = ()) -> Path:
+    """Grey frames (n, h, w) as a libx264 file (yuv420p) at ``path``; ``extra``: more ffmpeg
+    output options (``["-g", "10"]``: a keyframe every 10 frames)."""
     import imageio_ffmpeg
 
     h, w = frames.shape[1:]
     gen = imageio_ffmpeg.write_frames(str(path), (w, h), fps=fps, codec="libx264",
                                       pix_fmt_in="gray", pix_fmt_out="yuv420p", quality=None,
                                       macro_block_size=1, ffmpeg_log_level="error",
-                                      output_params=["-crf", str(crf), "-preset", "fast"])
+                                      output_params=["-crf", str(crf), "-preset", preset,
+                                                     *extra])
     gen.send(None)
     for f in frames:
         gen.send(np.ascontiguousarray(f))

@@ -28,20 +28,22 @@ if __package__ in (None, ""):  # run as a script: make the checkout importable
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from benchmarks._common import main as run_main  # noqa: E402
+from benchmarks._common import write_h264  # noqa: E402
+from fitting.compression import lag_correction, measure_lag  # noqa: E402
 from fitting.events import detect_snaps  # noqa: E402
 from slowkinks import pipeline  # noqa: E402
 from slowkinks.render import prepare  # noqa: E402
 from slowkinks.scene import load_scene  # noqa: E402
 
 SAMPLE = Path(__file__).resolve().parent.parent / "data_samples" / "strip12.toml"
-ENCODES = {
-    "crf 18": ["-crf", "18"],
-    "crf 23": ["-crf", "23"],
-    "crf 28": ["-crf", "28"],
-    "crf 23, no B-frames": ["-crf", "23", "-bf", "0"],
-    "crf 23, keyframe every 10": ["-crf", "23", "-g", "10"],
-    "crf 23, zerolatency": ["-crf", "23", "-tune", "zerolatency"],
-    "crf 23, all intra": ["-crf", "23", "-g", "1"],
+ENCODES = {  # crf and further libx264 options
+    "crf 18": (18, []),
+    "crf 23": (23, []),
+    "crf 28": (28, []),
+    "crf 23, no B-frames": (23, ["-bf", "0"]),
+    "crf 23, keyframe every 10": (23, ["-g", "10"]),
+    "crf 23, zerolatency": (23, ["-tune", "zerolatency"]),
+    "crf 23, all intra": (23, ["-g", "1"]),
 }
 QUICK_ENCODES = ("crf 23", "crf 23, keyframe every 10", "crf 23, all intra")
 QUICK_SCENE = {"cells": "6", "width": "480", "height": "270", "dot_px": "10.0", "fps": "5.0"}
@@ -59,21 +61,6 @@ def _scene(quick: bool, folder: Path):
     path = folder / "scene.toml"
     path.write_text(text)
     return load_scene(path)
-
-
-def _encode(frames: np.ndarray, path: Path, fps: float, params: list[str]) -> Path:
-    import imageio_ffmpeg
-
-    h, w = frames.shape[1:]
-    gen = imageio_ffmpeg.write_frames(str(path), (w, h), fps=fps, codec="libx264",
-                                      pix_fmt_in="gray", pix_fmt_out="yuv420p", quality=None,
-                                      macro_block_size=1, ffmpeg_log_level="error",
-                                      output_params=[*params, "-preset", "medium"])
-    gen.send(None)
-    for f in frames:
-        gen.send(np.ascontiguousarray(f))
-    gen.close()
-    return path
 
 
 def _snap_errors(t_snap: np.ndarray, stderr: np.ndarray, truth: np.ndarray, fps: float) -> dict:
@@ -105,7 +92,9 @@ def codec_lag(quick: bool = False) -> pd.DataFrame:
         truth_t = np.array([e["t_snap_s"] for e in clip.truth["events"]], dtype=float)
         names = QUICK_ENCODES if quick else tuple(ENCODES)
         for name in names:
-            video = _encode(frames, folder / "clip.mp4", clip.fps, ENCODES[name])
+            crf, extra = ENCODES[name]
+            video = write_h264(frames, folder / "clip.mp4", crf=crf, fps=clip.fps,
+                               preset="medium", extra=extra)
             out = folder / "out"
             start = time.perf_counter()
             pipeline.track(video, scene, out)
@@ -121,8 +110,6 @@ def codec_lag(quick: bool = False) -> pd.DataFrame:
                 raw = raw - tracks.pivot(index="frame", columns="cell",
                                          values="lag_correction").to_numpy(float)
             sigma = pipeline._noise_level(series)
-            from fitting.compression import lag_correction, measure_lag
-
             start = time.perf_counter()
             lag = measure_lag(series.t_s, raw, key, sigma=sigma)
             lag_correction(series.t_s, raw, key, lag)
