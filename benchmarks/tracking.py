@@ -10,9 +10,12 @@ different synthetic generator (``tests/tracking/test_dots_synth.py``), so these 
 test on a look it was not tuned to. Tables (``tables(quick)`` returns them all, with the cell
 tables of ``benchmarks/tracking_cell.py`` when that file is present):
 
-- ``strip_throughput``: plain decode of a 720p H.264 strip clip against ``track_strip`` on the
-  same file (decode included), back to back in each repeat; the median of the per-repeat
-  ratios is the bar (>= 0.67). (``--quick``: a 360p clip of 30 frames, one repeat.)
+- ``strip_throughput``: plain decode of a 720p H.264 strip clip (and a 1080p one, crf 23)
+  against ``track_strip`` on the same file (decode included), back to back in each repeat; the
+  median of the per-repeat ratios is the bar (>= 0.67). (``--quick``: a 360p clip of 30
+  frames, one repeat.)
+- ``strip_lab``: strain error and coverage on the tests' independent lab-camera generator
+  (``tests/tracking/test_dots_synth.lab_clip``), raw and through libx264.
 - ``strip_knobs``: speed against error over the knobs of ``track_strip`` (centre method, window
   search on or off, downscaling) on that clip.
 - ``strip_conditions``: strain error and the coverage of the 95 % interval over strip angles,
@@ -291,6 +294,57 @@ def strip_trackpy(frames: np.ndarray, clip_path: Path, truth: np.ndarray, pairs:
     ])
 
 
+LAB_CONDITIONS = [  # name, LabScene keywords, H.264 (crf, keyframe interval s, fps) or None
+    ("lab: 14 px, 20 deg, clamps with screws, colour", {}, None),
+    ("lab: barrel k1 -0.2", {"k1": -0.2}, None),
+    ("lab: plane tilted 25 deg", {"tilt_deg": 25.0}, None),
+    ("lab: 0 deg, 4 cells", {"angle_deg": 0.0, "n_cells": 4}, None),
+    ("lab: 60 deg", {"angle_deg": 60.0}, None),
+    ("lab: 90 deg", {"angle_deg": 90.0}, None),
+    ("lab: 8 px dots", {"dot_px": 8.0}, None),
+    ("lab: 30 px dots", {"dot_px": 30.0}, None),
+    ("lab: faint ink (0.55)", {"ink_bgr": (0.55, 0.55, 0.55)}, None),
+    ("lab: vignetting 0.6, gradient 0.5, flicker 0.1",
+     {"vignette": 0.6, "gradient": 0.5, "flicker": 0.1}, None),
+    ("lab: motion blur, 3 px/frame", {"motion_frames": 1.0, "drift_px": (3.0, 1.0)}, None),
+    ("lab: pitch 2.2, gap 2.4 dots", {"pitch_dots": 2.2, "gap_dots": 2.4}, None),
+    ("lab: 30 cells of 8 px, 1280x720",
+     {"n_cells": 30, "dot_px": 8.0, "width": 1280, "height": 720}, None),
+    ("lab H.264 crf 18, GOP 2 s", {}, (18, 2.0, 30.0)),
+    ("lab H.264 crf 23, GOP 2 s", {}, (23, 2.0, 30.0)),
+    ("lab H.264 crf 28, GOP 2 s", {}, (28, 2.0, 30.0)),
+    ("lab H.264 crf 23, 12 px, GOP 10 s", {"dot_px": 12.0}, (23, 10.0, 30.0)),
+    ("lab H.264 crf 23, 12 px, 60 fps, GOP 1 s", {"dot_px": 12.0}, (23, 1.0, 60.0)),
+    ("lab H.264 crf 23, faint ink (0.45)", {"ink_bgr": (0.45, 0.45, 0.45)}, (23, 2.0, 30.0)),
+]
+
+
+def strip_lab(*, n_frames: int = 60, quick: bool = False, tmp: Path) -> pd.DataFrame:
+    """track_strip on the tests' independent lab-camera generator
+    (``tests/tracking/test_dots_synth.lab_clip``: a tilted plane through a barrel lens, colour,
+    gamma, vignetting, clamps with screw heads, bench texture), 640x360 unless stated, raw or
+    through libx264 (yuv420p, preset veryfast, B-frames)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "tracking"))
+    from test_dots_synth import LabScene, encode_h264, lab_clip
+
+    rows = []
+    conds = [LAB_CONDITIONS[0], LAB_CONDITIONS[14]] if quick else LAB_CONDITIONS
+    for k, (name, kw, h264) in enumerate(conds):
+        sc = LabScene(seed=2, **kw)
+        frames, truth, _ = lab_clip(sc, kink_strain(n_frames, sc.n_cells))
+        src = frames
+        if h264 is not None:
+            crf, gop, fps = h264
+            src = encode_h264(frames, tmp / f"lab{k}.mp4", fps=fps, crf=crf, keyint_s=gop)
+        row = {"condition": name}
+        try:
+            row.update(score(track_strip(src, n_cells=sc.n_cells), truth))
+        except dots.DotError as exc:
+            row["note"] = str(exc)
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
 def centroid_level(*, n_frames: int = 6, levels=(0.0, 0.1, 0.2, 0.3)) -> pd.DataFrame:
     """Centre RMS error (px) of the centroid against its darkness level, on renderer frames."""
     size = (800, 800)
@@ -351,14 +405,20 @@ def strip_tables(quick: bool = False) -> dict[str, pd.DataFrame]:
         tmp = Path(tmp)
         frames, truth, pairs = strip_clip(1, size=size, dot_px=dot_px, n_frames=n_frames)
         clip = write_h264(frames, tmp / "strip.mp4", crf=18)
+        throughput = [strip_throughput(clip, truth, repeats=repeats)]
+        if not quick:  # and a 1080p clip (OpenCV decodes H.264 to 3-channel BGR either way)
+            f2, t2, _ = strip_clip(2, size=(1920, 1080), dot_px=16.0, n_frames=120)
+            throughput.append(strip_throughput(write_h264(f2, tmp / "strip1080.mp4", crf=23),
+                                               t2, repeats=repeats))
         out = {
-            "strip_throughput": strip_throughput(clip, truth, repeats=repeats),
+            "strip_throughput": pd.concat(throughput, ignore_index=True),
             "strip_knobs": strip_knobs(clip, truth, repeats=1 if quick else 3),
             "strip_trackpy": strip_trackpy(frames, clip, truth, pairs, dot_px,
                                            5 if quick else 40, repeats=1 if quick else 2),
             "strip_conditions": strip_conditions(n_frames=15 if quick else 60, quick=quick,
                                                  tmp=tmp, trackpy_frames=4 if quick else 20),
             "centroid_level": centroid_level(n_frames=1 if quick else 6),
+            "strip_lab": strip_lab(n_frames=15 if quick else 60, quick=quick, tmp=tmp),
         }
     return out
 
