@@ -97,24 +97,34 @@ def _fit_window(z_s: np.ndarray, i0: int, band_lo: float, band_hi: float) -> tup
 
 
 def _local_crossing(
-    t: np.ndarray, z: np.ndarray, t_guess: float, sigma: float
+    t: np.ndarray, z: np.ndarray, t_guess: float, sigma: float,
+    sample_sigma: np.ndarray | None = None,
 ) -> tuple[float, float, float, int] | None:
-    """Zero of a least-squares polynomial through (t, z): (time, stderr, dz/dt, degree)."""
+    """Zero of a least-squares polynomial through (t, z): (time, stderr, dz/dt, degree).
+
+    sample_sigma: each sample's own noise (n,); the fit is then weighted by it and the stderr
+    scaled by the weighted residuals, never below what the stated noise gives."""
     n = t.size
     degree = 5 if n >= 24 else 3 if n >= 16 else 2 if n >= 8 else 1
     t_c = 0.5 * (t[0] + t[-1])
     scale = max(0.5 * (t[-1] - t[0]), 1e-12)
     x = (t - t_c) / scale
     x_guess = (t_guess - t_c) / scale
+    weighted = sample_sigma is not None
+    root_w = 1.0 / sample_sigma if weighted else np.ones(n)
     while degree >= 1:
-        design = np.vander(x, degree + 1, increasing=True)
-        coef, *_ = np.linalg.lstsq(design, z, rcond=None)
-        resid = z - design @ coef
+        design = np.vander(x, degree + 1, increasing=True) * root_w[:, None]
+        coef, *_ = np.linalg.lstsq(design, z * root_w, rcond=None)
+        resid = z * root_w - design @ coef
         dof = n - (degree + 1)
-        # With a handful of samples the residual variance is itself too noisy to trust.
-        s2 = float(resid @ resid) / dof if dof >= 5 else sigma**2
-        if not np.isfinite(s2) or s2 <= 0.0:
-            s2 = sigma**2 if np.isfinite(sigma) and sigma > 0 else 0.0
+        if weighted:
+            # residuals in units of the stated noise: their variance scales the covariance
+            s2 = max(float(resid @ resid) / dof, 1.0) if dof >= 5 else 1.0
+        else:
+            # With a handful of samples the residual variance is itself too noisy to trust.
+            s2 = float(resid @ resid) / dof if dof >= 5 else sigma**2
+            if not np.isfinite(s2) or s2 <= 0.0:
+                s2 = sigma**2 if np.isfinite(sigma) and sigma > 0 else 0.0
         roots = np.polynomial.polynomial.polyroots(coef)
         deriv = np.polynomial.polynomial.polyder(coef)
         real = roots[np.abs(roots.imag) < 1e-9].real
@@ -138,10 +148,11 @@ def _local_crossing(
 
 def _oriented_snap(
     t: np.ndarray, z: np.ndarray, sigma: float, orientation: int, offset: int,
-    offset_sigma: float = 0.0,
+    offset_sigma: float = 0.0, sample_sigma: np.ndarray | None = None,
 ) -> SnapEvent:
     """Snap of the series z (rising through 0) with samples t; indices shifted by `offset`;
-    `offset_sigma` is the uncertainty of the series' zero, common to all samples."""
+    `offset_sigma` is the uncertainty of the series' zero, common to all samples;
+    `sample_sigma` (n,) each sample's noise, when it varies along the series."""
     z_s = nan_moving_mean(z, _SMOOTH_WIDTH)
     sigma_s = sigma / math.sqrt(_SMOOTH_WIDTH)
     hysteresis = _HYSTERESIS_SIGMAS * sigma_s
@@ -171,7 +182,8 @@ def _oriented_snap(
     a, b = z_s[i0], z_s[nxt] if nxt < z_s.size else np.nan
     frac = a / (a - b) if np.isfinite(b) and b != a else 0.0
     t_guess = t[i0] + float(np.clip(frac, 0.0, 1.0)) * (t[min(nxt, t.size - 1)] - t[i0])
-    local = _local_crossing(t[keep], z[keep], t_guess, sigma)
+    local = _local_crossing(t[keep], z[keep], t_guess, sigma,
+                            None if sample_sigma is None else sample_sigma[keep])
     if local is None:
         return SnapEvent(
             t_snap=t_guess,
@@ -214,7 +226,7 @@ def detect_snap(
     threshold: float | None = None,
     level: float | None = None,
     reference_index: int = 0,
-    sigma: float | None = None,
+    sigma: float | np.ndarray | None = None,
     offset_sigma: float = 0.0,
 ) -> SnapEvent:
     """Snap time of one series.
@@ -225,7 +237,9 @@ def detect_snap(
     level: cell mode, the value whose crossing is the snap (0.0 for psi); it wins over
       `threshold` when both are given. The crossing's direction is read from the series' start.
     reference_index: samples before it are ignored (the strain's reference frame).
-    sigma: the series' noise level; estimated from second differences when omitted.
+    sigma: the series' noise level; estimated from second differences when omitted. An array
+      (n,) gives each sample's own noise (where it varies along the series, as psi's does
+      near a face-on crossing): the local fit is then weighted by it.
     offset_sigma: uncertainty of the series' zero common to all samples, added to the stderr
       as offset_sigma / |slope|. A strain measured against a single reference frame carries
       that frame's noise in every sample (about the per-frame strain noise): pass it here to
@@ -252,6 +266,16 @@ def detect_snap(
         idx = np.arange(tt.size)
         ok = np.isfinite(tt)
         tt = np.interp(idx, idx[ok], tt[ok])
+    sample_sigma = None
+    if sigma is not None and np.ndim(sigma) == 1:
+        per_sample = np.asarray(sigma, dtype=float)
+        if per_sample.shape != t.shape:
+            raise ValueError(f"sigma per sample must match t, got {per_sample.shape} and {t.shape}")
+        per_sample = per_sample[start:]
+        ok = np.isfinite(per_sample) & (per_sample > 0)
+        sigma = float(np.median(per_sample[ok])) if ok.any() else None
+        if ok.any():
+            sample_sigma = np.where(ok, per_sample, sigma)
     noise = float(sigma) if sigma is not None else noise_sigma(yy)
     if not np.isfinite(noise) or noise <= 0.0:
         noise = 1e-12 * max(float(np.nanmax(np.abs(yy))), 1.0)
@@ -268,12 +292,14 @@ def detect_snap(
             orientation = 1 if np.median(tail) > 0 else -1
         else:
             return _not_snapped(f"never leaves the level {level:g} beyond the noise")
-        return _oriented_snap(tt, orientation * z, noise, orientation, start, offset_sigma)
+        return _oriented_snap(tt, orientation * z, noise, orientation, start, offset_sigma,
+                              sample_sigma)
 
     thr = float(threshold)
     if not thr > 0:
         raise ValueError(f"threshold must be positive, got {threshold}")
-    found = [_oriented_snap(tt, s * yy - thr, noise, s, start, offset_sigma) for s in (1, -1)]
+    found = [_oriented_snap(tt, s * yy - thr, noise, s, start, offset_sigma, sample_sigma)
+             for s in (1, -1)]
     snapped = [ev for ev in found if ev.snapped]
     if not snapped:
         past = [ev.message for ev in found if ev.message.startswith("already")]
@@ -294,14 +320,21 @@ def detect_snaps(
     sigma: float | np.ndarray | None = None,
     offset_sigma: float | np.ndarray = 0.0,
 ) -> list[SnapEvent]:
-    """`detect_snap` for each column of Y (n_t, n_series); sigma and offset_sigma scalar or
-    one per column."""
+    """`detect_snap` for each column of Y (n_t, n_series); sigma scalar, one per column or one
+    per sample (n_t, n_series); offset_sigma scalar or one per column."""
     Y = np.asarray(Y, dtype=float)
     if Y.ndim != 2:
         raise ValueError(f"Y must be (n_t, n_series), got shape {Y.shape}")
-    sigmas = np.broadcast_to(
-        np.asarray(np.nan if sigma is None else sigma, dtype=float), (Y.shape[1],)
-    )
+    if sigma is not None and np.ndim(sigma) == 2:
+        per_sample = np.asarray(sigma, dtype=float)
+        if per_sample.shape != Y.shape:
+            raise ValueError(f"sigma per sample must match Y, got {per_sample.shape}")
+        sigmas = list(per_sample.T)
+    else:
+        levels = np.broadcast_to(
+            np.asarray(np.nan if sigma is None else sigma, dtype=float), (Y.shape[1],)
+        )
+        sigmas = [float(v) if np.isfinite(v) else None for v in levels]
     offsets = np.broadcast_to(np.asarray(offset_sigma, dtype=float), (Y.shape[1],))
     return [
         detect_snap(
@@ -310,7 +343,7 @@ def detect_snaps(
             threshold=threshold,
             level=level,
             reference_index=reference_index,
-            sigma=None if not np.isfinite(sigmas[j]) else float(sigmas[j]),
+            sigma=sigmas[j],
             offset_sigma=float(offsets[j]) if np.isfinite(offsets[j]) else 0.0,
         )
         for j in range(Y.shape[1])

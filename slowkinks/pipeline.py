@@ -34,6 +34,8 @@ REF_STDERR = "strain_ref_stderr"  # optional tracks.csv column (strip): see Seri
 KEYFRAME = "keyframe"  # optional tracks.csv column: see Series.keyframe
 LAG_STDERR = "lag_stderr"  # optional tracks.csv column: see Series.lag_stderr
 LAG_CORRECTION = "lag_correction"  # optional tracks.csv column: see _undo_codec_lag
+# optional cell columns: psi per frame before the tracker's smoothing along the clip
+PSI_FRAME, PSI_FRAME_STDERR = "psi_frame_deg", "psi_frame_stderr_deg"
 PLOTS = {
     "strip": ("kymograph.png", "strain.png", "snap_times.png"),
     "cell": ("psi.png",),
@@ -99,7 +101,10 @@ class Series:
     (n_t, n) or None: the part of the stderr from that lag (tracks.csv's optional
     ``lag_stderr``; the track stage has already taken the lag out of the values), large only
     while the series moves; ``lag_correction`` (n_t, n) or None: what the track stage added
-    to the values to take that lag out.
+    to the values to take that lag out; ``frame_values``, ``frame_stderr`` (n_t, n) or None:
+    a cell's psi per frame before the tracker smoothed it along the clip (tracks.csv's
+    optional ``psi_frame_deg``, ``psi_frame_stderr_deg``), whose errors are independent from
+    frame to frame.
     """
 
     t_s: np.ndarray
@@ -111,6 +116,8 @@ class Series:
     keyframe: np.ndarray | None = None
     lag_stderr: np.ndarray | None = None
     lag_correction: np.ndarray | None = None
+    frame_values: np.ndarray | None = None
+    frame_stderr: np.ndarray | None = None
 
 
 def read_tracks(out: Path, scene: Scene) -> Series:
@@ -147,7 +154,7 @@ def read_tracks(out: Path, scene: Scene) -> Series:
         stderr = tracks.pivot(index="frame", columns=label, values=err)
         stderr = stderr.reindex(index=wide.index, columns=expected).to_numpy(float)
     parts = {}
-    for column in (REF_STDERR, LAG_STDERR, LAG_CORRECTION):
+    for column in (REF_STDERR, LAG_STDERR, LAG_CORRECTION, PSI_FRAME, PSI_FRAME_STDERR):
         if column in tracks.columns and pd.api.types.is_numeric_dtype(tracks[column]):
             part = tracks.pivot(index="frame", columns=label, values=column)
             parts[column] = part.reindex(index=wide.index, columns=expected).to_numpy(float)
@@ -158,7 +165,8 @@ def read_tracks(out: Path, scene: Scene) -> Series:
         if flags.notna().all() and flags.isin([0, 1, True, False]).all():
             keyframe = flags.to_numpy(bool)
     return Series(t_s, wide.index.to_numpy(int), expected, wide.to_numpy(float), stderr,
-                  ref_stderr, keyframe, parts.get(LAG_STDERR), parts.get(LAG_CORRECTION))
+                  ref_stderr, keyframe, parts.get(LAG_STDERR), parts.get(LAG_CORRECTION),
+                  parts.get(PSI_FRAME), parts.get(PSI_FRAME_STDERR))
 
 
 def _noise_level(series: Series) -> np.ndarray | None:
@@ -313,8 +321,16 @@ def events(out: str | Path, scene: Scene) -> Path:
             series.t_s, series.values, series.keyframe, threshold=scene.strip.snap_threshold,
             reference_index=int(ref[0]), sigma=sigma, offset_sigma=_reference_offset(series),
         )
-    else:  # see _undo_codec_lag: psi's codec error is no delay
-        found, lag = compensated_snaps(series.t_s, series.values, None, level=0.0, sigma=sigma)
+    else:
+        # psi per frame with each frame's own error: the smoothed psi's errors are correlated
+        # over tens of frames and grow near a face-on crossing, which one noise level per
+        # series cannot say (long lens, H.264: the crossing's stderr came out 6 to 74 times
+        # too small); no codec lag for psi (see _undo_codec_lag)
+        values, noise = series.values, series.stderr
+        if series.frame_values is not None and series.frame_stderr is not None:
+            values, noise = series.frame_values, series.frame_stderr
+        found, lag = compensated_snaps(series.t_s, values, None, level=0.0,
+                                       sigma=noise if noise is not None else sigma)
     if lag is not None and lag.gop_frames > 1:
         log.info("%s: %s", out / TRACKS, lag.message)
     label = _SERIES[scene.kind][0]

@@ -163,3 +163,23 @@ def test_bad_arguments_raise():
         detect_snap(t, np.zeros(10))
     with pytest.raises(ValueError, match="Y must be"):
         detect_snaps(t, np.zeros(10), threshold=0.06)
+
+
+def test_per_sample_noise_weights_the_crossing_and_covers_it():
+    """psi's error grows near a face-on crossing (30 times here): with each sample's own noise
+    the local fit is weighted by it and its stderr covers the truth (one noise level for the
+    series: 0.83 of 60 seeds within 2 stderr)."""
+    t = np.arange(1000) / 10.0
+    true = -10.0 * np.tanh((t - 50.0) / 8.0)
+    sd = 0.05 + 1.5 * np.exp(-(((t - 50.0) / 4.0) ** 2))
+    covered, errors = [], []
+    for seed in range(60):
+        y = true + np.random.default_rng(seed).normal(0.0, 1.0, t.size) * sd
+        ev = detect_snap(t, y, level=0.0, sigma=sd)
+        covered.append(abs(ev.t_snap - 50.0) < 2 * ev.stderr)
+        errors.append(ev.t_snap - 50.0)
+    assert np.mean(covered) >= 0.9
+    assert np.sqrt(np.mean(np.square(errors))) < 0.25  # s: 2.5 frames at 10 fps
+    Y = np.column_stack([true, true])
+    both = detect_snaps(t, Y, level=0.0, sigma=np.column_stack([sd, sd]))
+    assert both[0].t_snap == both[1].t_snap == detect_snap(t, true, level=0.0, sigma=sd).t_snap

@@ -229,3 +229,18 @@ def test_fit_warns_when_the_codec_lag_cannot_be_measured(tmp_path):
     warnings = report["warnings"]
     assert len(warnings) == 1 and warnings[0].startswith("codec:") and "codec" not in report
     assert "cannot be measured" in warnings[0]
+
+
+def test_cell_events_use_psi_per_frame(cell_run, tmp_path):
+    """With the tracker's per-frame psi in tracks.csv, the snap comes from it (independent
+    errors, each frame's own stderr), not from the smoothed psi_deg."""
+    scene, out, _, _, _ = cell_run
+    tracks = pd.read_csv(out / "tracks.csv")
+    expected = pd.read_csv(out / "events.csv")
+    tracks["psi_frame_deg"] = tracks["psi_deg"]
+    tracks["psi_frame_stderr_deg"] = tracks["psi_stderr_deg"]
+    tracks["psi_deg"] = tracks["psi_deg"] + 3.0  # a smoothed series that is off
+    tracks.to_csv(tmp_path / "tracks.csv", index=False)
+    pipeline.events(tmp_path, scene)
+    events = pd.read_csv(tmp_path / "events.csv")
+    assert events["t_snap_s"][0] == pytest.approx(expected["t_snap_s"][0], abs=1e-6)
