@@ -704,6 +704,13 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
             try:
                 pairs = assign_cells(xy0, n_cells)
             except PairingError as exc:
+                # the expected count picked n_dots of more dots: say how many there are
+                # (a scene with the wrong cell count) rather than how they fail to pair
+                alike = len(locate_dots(g, diameter_px=float(det.attrs["diameter_px"]),
+                                        method=method))
+                if alike != n_dots:
+                    raise DotError(f"frame {fr.index}: found {alike} dots, expected {n_dots} "
+                                   f"({n_cells} cells x 2); {exc}") from None
                 raise DotError(f"frame {fr.index}: {exc}") from None
             d = float(det.attrs["diameter_px"])
             ref_peak = float(det["contrast"].median())
