@@ -261,6 +261,14 @@ def track(
     return target
 
 
+def _psi_per_frame(series: Series) -> tuple[np.ndarray, np.ndarray | None]:
+    """A cell's psi and stderr per frame, as the events and the truss fit take them: the
+    tracker's per-frame values when tracks.csv has them (independent errors), else psi_deg."""
+    if series.frame_values is not None and series.frame_stderr is not None:
+        return series.frame_values, series.frame_stderr
+    return series.values, series.stderr
+
+
 def _undo_codec_lag(tracks: pd.DataFrame, keyframes: np.ndarray, kind: str) -> pd.DataFrame:
     """``tracks`` with the ``keyframe`` column (the frame was coded on its own) and, for lossy
     inter-coded video, the codec's lag (fitting.compression, measured at the keyframes) taken
@@ -326,9 +334,7 @@ def events(out: str | Path, scene: Scene) -> Path:
         # over tens of frames and grow near a face-on crossing, which one noise level per
         # series cannot say (long lens, H.264: the crossing's stderr came out 6 to 74 times
         # too small); no codec lag for psi (see _undo_codec_lag)
-        values, noise = series.values, series.stderr
-        if series.frame_values is not None and series.frame_stderr is not None:
-            values, noise = series.frame_values, series.frame_stderr
+        values, noise = _psi_per_frame(series)
         found, lag = compensated_snaps(series.t_s, values, None, level=0.0,
                                        sigma=noise if noise is not None else sigma)
     if lag is not None and lag.gop_frames > 1:
@@ -446,14 +452,17 @@ def _fit_cell(series: Series, table: pd.DataFrame, scene: Scene, report: dict) -
     # pair 1 is the snappy half (DESIGN section 3); the first snapped pair otherwise
     pair = 1 if 1 in snapped else int(snapped[0])
     j = pair - 1
-    good = np.isfinite(series.values[:, j])
-    sigma = _noise_level(series)
+    values, noise = _psi_per_frame(series)
+    good = np.isfinite(values[:, j])
     t_fit = series.t_s[good] - series.t_s[0]
-    fit = fit_truss(
-        t_fit,
-        series.values[good, j],
-        sigma=None if sigma is None or not np.isfinite(sigma[j]) else float(sigma[j]),
-    )
+    sigma = None
+    if noise is not None and np.isfinite(noise[good, j]).any():
+        # each frame's own error: psi's grows near the face-on crossing, where the snap is
+        # (long lens, H.264: beta's truth at 3.9, 3.5, 11.6 stderr with one noise level on
+        # the smoothed psi; 1.3, 1.7, 0.1 this way)
+        sigma = noise[good, j]
+        sigma = np.where(np.isfinite(sigma) & (sigma > 0), sigma, np.nanmedian(sigma))
+    fit = fit_truss(t_fit, values[good, j], sigma=sigma)
     warnings.extend(f"truss: {w}" for w in fit.warnings)
     values = fit.values()
     if not _fitted(values, ("beta", "tau_s", "delta")):

@@ -231,10 +231,10 @@ def test_fit_warns_when_the_codec_lag_cannot_be_measured(tmp_path):
     assert "cannot be measured" in warnings[0]
 
 
-def test_cell_events_use_psi_per_frame(cell_run, tmp_path):
-    """With the tracker's per-frame psi in tracks.csv, the snap comes from it (independent
-    errors, each frame's own stderr), not from the smoothed psi_deg."""
-    scene, out, _, _, _ = cell_run
+def test_cell_events_and_fit_use_psi_per_frame(cell_run, tmp_path):
+    """With the tracker's per-frame psi in tracks.csv, the snap and the truss fit come from it
+    (independent errors, each frame's own stderr), not from the smoothed psi_deg."""
+    scene, out, report, _, _ = cell_run
     tracks = pd.read_csv(out / "tracks.csv")
     expected = pd.read_csv(out / "events.csv")
     tracks["psi_frame_deg"] = tracks["psi_deg"]
@@ -244,3 +244,6 @@ def test_cell_events_use_psi_per_frame(cell_run, tmp_path):
     pipeline.events(tmp_path, scene)
     events = pd.read_csv(tmp_path / "events.csv")
     assert events["t_snap_s"][0] == pytest.approx(expected["t_snap_s"][0], abs=1e-6)
+    truss = pipeline.fit(tmp_path, scene)["truss"]
+    for name in ("beta", "tau_s", "delta"):
+        assert truss[name]["value"] == pytest.approx(report["truss"][name]["value"], rel=1e-6)
