@@ -31,8 +31,7 @@ from ._stats import noise_sigma
 from .events import SnapEvent, detect_snaps
 
 __all__ = ["KeyframeJumps", "CompressionLag", "keyframe_jumps", "measure_lag", "local_velocity",
-           "lag_correction",
-           "compensated_snaps"]
+           "lag_correction", "compensated_snaps"]
 
 # Frames before a keyframe that the extrapolated line uses (3 s at 10 fps: short enough to
 # follow a snap, long enough that the line's own noise stays below the frame noise).
@@ -130,10 +129,6 @@ def measure_lag(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
     t = np.asarray(t_s, dtype=float)
     Y = np.asarray(Y, dtype=float)
     key = np.asarray(keyframe, dtype=bool)
-    noise = np.broadcast_to(np.asarray(np.nan if sigma is None else sigma, dtype=float),
-                            (Y.shape[1],)).copy()
-    unknown = ~np.isfinite(noise)
-    noise[unknown] = [noise_sigma(Y[:, j]) for j in np.flatnonzero(unknown)]
     n_key = int(np.count_nonzero(key))
     if n_key == key.size:
         return CompressionLag(0.0, 0.0, 0.0, 0, 1.0, False, "every frame is a keyframe")
@@ -143,6 +138,10 @@ def measure_lag(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
     if n_key < 2:
         return CompressionLag(math.nan, math.nan, math.nan, 0, gop, False,
                               unmeasured.format(n_key))
+    noise = np.broadcast_to(np.asarray(np.nan if sigma is None else sigma, dtype=float),
+                            (Y.shape[1],)).copy()
+    unknown = ~np.isfinite(noise)
+    noise[unknown] = [noise_sigma(Y[:, j]) for j in np.flatnonzero(unknown)]
     jumps = keyframe_jumps(t, Y, key, sigma=noise, window=window)
     moving = np.abs(jumps.velocity) > _MOVING_SIGMAS * jumps.velocity_stderr
     if np.count_nonzero(moving) < _MIN_JUMPS:
