@@ -176,11 +176,18 @@ def _noise_level(series: Series) -> np.ndarray | None:
     the codec lag's part (``lag_stderr``), which the events take out themselves."""
     if series.stderr is None:
         return None
-    var = series.stderr**2
-    for part in (series.ref_stderr, series.lag_stderr):
+    return _frame_noise(series.stderr, (series.ref_stderr, series.lag_stderr))
+
+
+def _frame_noise(stderr: np.ndarray, parts: Sequence[np.ndarray | None]) -> np.ndarray:
+    """Median over frames (axis 0) of ``stderr`` with the ``parts`` (same shape, or None) taken
+    out in quadrature; NaN where that is not a positive number."""
+    var = stderr**2
+    for part in parts:
         if part is not None:
             var = var - np.nan_to_num(part) ** 2
-    with np.errstate(all="ignore"):
+    with np.errstate(all="ignore"), catch_warnings():
+        simplefilter("ignore", RuntimeWarning)
         level = np.sqrt(np.nanmedian(var, axis=0))
     return np.where(np.isfinite(level) & (level > 0), level, np.nan)
 
@@ -286,16 +293,14 @@ def _undo_codec_lag(tracks: pd.DataFrame, keyframes: np.ndarray, kind: str) -> p
     if kind != "strip" or keyframes.all() or err not in tracks.columns or tracks.empty:
         return tracks
     wide = tracks.pivot(index="frame", columns=label, values=value)
-    noise_var = tracks.pivot(index="frame", columns=label, values=err) ** 2
-    if REF_STDERR in tracks.columns:
-        noise_var -= tracks.pivot(index="frame", columns=label, values=REF_STDERR) ** 2
     t_s = tracks.groupby("frame")["t_s"].first().reindex(wide.index).to_numpy(float)
     if not np.all(np.isfinite(t_s)):
         return tracks
     key = keyframes[wide.index.to_numpy(int)]
-    with catch_warnings():
-        simplefilter("ignore", RuntimeWarning)
-        sigma = np.sqrt(np.nanmedian(noise_var.to_numpy(float), axis=0))
+    ref = (tracks.pivot(index="frame", columns=label, values=REF_STDERR).to_numpy(float)
+           if REF_STDERR in tracks.columns else None)
+    sigma = _frame_noise(tracks.pivot(index="frame", columns=label, values=err).to_numpy(float),
+                         (ref,))
     lag = measure_lag(t_s, wide.to_numpy(float), key, sigma=sigma)
     log.info("%s", lag.message)
     parts = lag_correction(t_s, wide.to_numpy(float), key, lag)
