@@ -288,8 +288,15 @@ def _undo_codec_lag(tracks: pd.DataFrame, keyframes: np.ndarray, kind: str) -> p
     tracks = tracks.copy()
     tracks[KEYFRAME] = keyframes[tracks["frame"].to_numpy(int)]
     # strip only: a cell's psi is smoothed along the clip by the tracker (which blurs the
-    # keyframe jumps), and the codec's error on psi is a tilt bias, not a delay (shifting the
-    # truth by 0.5 to 4 frames never lowered psi's RMS error on long-lens H.264 clips)
+    # keyframe jumps), and the codec's error on psi is not a delay (shifting the truth by 0.5 to
+    # 4 frames never lowered psi's RMS error on long-lens H.264 clips). Nor can a tilt bias be
+    # measured at the keyframes and taken out: on rendered long-lens face-on cells (crf 23,
+    # seeds 1 to 3, keyframes every 250 or 50 frames) the inter frames' psi_frame_deg is
+    # (1 - eps) x the truth with eps -0.003 to -0.001 (0.02 to 0.07 deg at 20 deg), while the
+    # keyframe jumps give eps 0.000 to +0.003 (+- 0.0015 to 0.004): scaling the inter frames by
+    # it raised psi_frame_deg's RMS error in all six clips. On benchmarks/tracking_cell's clips
+    # (cell_clip: noise 3, psi 24 cos over 300 frames; bias -0.2 deg) the jumps had the wrong
+    # sign in 4 of 6 clips.
     if kind != "strip" or keyframes.all() or err not in tracks.columns or tracks.empty:
         return tracks
     wide = tracks.pivot(index="frame", columns=label, values=value)
