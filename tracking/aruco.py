@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import cv2
 import numpy as np
@@ -184,6 +184,24 @@ def _edge_offsets(image: NDArray[np.float32], shift: NDArray, base: NDArray, nor
     return e, bright - dark
 
 
+_ALONG = np.linspace(0.12, 0.88, _N_ALONG)  # where the profiles cross a side, of its length
+
+
+def _profile_region(grey: NDArray, raw: NDArray, bits: int, origin: tuple[int, int]
+                    ) -> tuple[NDArray, NDArray[np.float32], NDArray]:
+    """For profiles across the edges of markers with corners ``raw`` (n, 4, 2) in ``grey``
+    (whose top-left pixel is ``origin``): their half-widths (n,) px, reaching just under half a
+    cell each way (inside the black border, out on the tile), a float copy of just the
+    markers' surroundings, and the frame position of its top-left pixel (2,)."""
+    lengths = np.linalg.norm(np.roll(raw, -1, axis=1) - raw, axis=2).mean(axis=1)
+    half = np.clip(0.45 * lengths / bits, 1.5, 6.0)
+    pad = int(np.ceil(half.max())) + 3
+    lo = np.maximum(np.floor(raw.reshape(-1, 2).min(axis=0)).astype(int) - pad - origin, 0)
+    hi = np.ceil(raw.reshape(-1, 2).max(axis=0)).astype(int) + pad + 1 - origin
+    image = grey[lo[1]:max(hi[1], lo[1] + 1), lo[0]:max(hi[0], lo[0] + 1)].astype(np.float32)
+    return half, image, np.asarray(origin, dtype=np.float64) + lo
+
+
 def edge_corners(grey: NDArray[np.uint8], corners: NDArray, *, bits: int,
                  camera_matrix: NDArray, distortion: NDArray | None = None,
                  origin: tuple[int, int] = (0, 0), iterations: int = 2,
@@ -227,21 +245,12 @@ def _edge_fit(grey: NDArray[np.uint8], corners: NDArray, *, bits: int,
               min_good: float = 0.3) -> _EdgeFit:
     raw = np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2)
     n = len(raw)
-    lengths = np.linalg.norm(np.roll(raw, -1, axis=1) - raw, axis=2)
-    # profiles reach just under half a cell each way: inside the black border, out on the tile
-    half = np.clip(0.45 * lengths.mean(axis=1) / bits, 1.5, 6.0)  # (n,)
-    along = np.linspace(0.12, 0.88, _N_ALONG)
-    # a float copy of just the markers' surroundings
-    pad = int(np.ceil(half.max())) + 3
-    lo = np.maximum(np.floor(raw.reshape(-1, 2).min(axis=0)).astype(int) - pad - origin, 0)
-    hi = np.ceil(raw.reshape(-1, 2).max(axis=0)).astype(int) + pad + 1 - origin
-    image = grey[lo[1]:max(hi[1], lo[1] + 1), lo[0]:max(hi[0], lo[0] + 1)].astype(np.float32)
-    shift = np.asarray(origin, dtype=np.float64) + lo
+    half, image, shift = _profile_region(grey, raw, bits, origin)
     valid = np.ones(n, dtype=bool)
     result = raw.copy()
     for _ in range(iterations):
         p0, p1 = raw, np.roll(raw, -1, axis=1)
-        base = p0[:, :, None, :] + along[None, None, :, None] * (p1 - p0)[:, :, None, :]
+        base = p0[:, :, None, :] + _ALONG[None, None, :, None] * (p1 - p0)[:, :, None, :]
         d = (p1 - p0) / np.maximum(np.linalg.norm(p1 - p0, axis=2, keepdims=True), 1e-9)
         normal = np.stack([d[..., 1], -d[..., 0]], axis=-1)  # (n, 4, 2)
         outward = np.sign(np.sum((base.mean(axis=2) - raw.mean(axis=1, keepdims=True))
@@ -343,21 +352,12 @@ def _face_edges(grey: NDArray, origin: tuple[int, int], raw: NDArray, fit: _Edge
     pixel is ``origin``) on their outer sides (from ``fit``) and on the boundaries between
     their cells (``boundaries`` per marker, from :func:`_cell_boundaries`)."""
     n = len(raw)
-    n_along = fit.points.shape[2]
-    along = np.linspace(0.12, 0.88, n_along)
     # outer sides: 0 top (v = 0), 1 right (u = bits), 2 bottom (v = bits), 3 left (u = 0)
-    side_axis = np.repeat([1, 0, 1, 0], n_along)
-    side_value = np.repeat([0.0, bits, bits, 0.0], n_along)
-    side_cell = np.repeat(np.arange(4), n_along) * bits + np.tile(
-        np.floor(along * bits), 4)
+    side_axis = np.repeat([1, 0, 1, 0], _N_ALONG)
+    side_value = np.repeat([0.0, bits, bits, 0.0], _N_ALONG)
+    side_cell = np.repeat(np.arange(4), _N_ALONG) * bits + np.tile(np.floor(_ALONG * bits), 4)
     square = np.array([[0, 0], [bits, 0], [bits, bits], [0, bits]], np.float64)
-    lengths = np.linalg.norm(np.roll(raw, -1, axis=1) - raw, axis=2).mean(axis=1)
-    half = np.clip(0.45 * lengths / bits, 1.5, 6.0)
-    pad = int(np.ceil(half.max())) + 3
-    lo = np.maximum(np.floor(raw.reshape(-1, 2).min(axis=0)).astype(int) - pad - origin, 0)
-    hi = np.ceil(raw.reshape(-1, 2).max(axis=0)).astype(int) + pad + 1 - origin
-    image = grey[lo[1]:max(hi[1], lo[1] + 1), lo[0]:max(hi[0], lo[0] + 1)].astype(np.float32)
-    shift = np.asarray(origin, dtype=np.float64) + lo
+    half, image, shift = _profile_region(grey, raw, bits, origin)
     # every boundary of every marker at once: (K, 6) rows with the marker's index last
     cells = np.vstack([np.column_stack([c, np.full(len(c), i)])
                        for i, c in enumerate(boundaries)])
@@ -620,8 +620,7 @@ class MarkerDetector:
                            self.distortion).reshape(-1, 4, 2)
             edges = None
             if fit is not None:
-                kept = _EdgeFit(*(getattr(fit, f)[valid] for f in
-                                  ("corners", "valid", "cov", "points", "weight", "contrast")))
+                kept = _EdgeFit(*(getattr(fit, f.name)[valid] for f in fields(_EdgeFit)))
                 edges = _face_edges(detection.patch, detection.origin, raw, kept,
                                     [self._boundaries[i] for i in ids], self._bits,
                                     self.camera_matrix, self.distortion)

@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 
 __all__ = [
     "MarkerPose", "square_points", "pose_candidates", "psi_deg",
-    "psi_gradient", "viterbi", "line_pose_candidates",
+    "psi_gradient", "viterbi", "line_pose_candidates", "smooth_series",
 ]
 
 
