@@ -66,23 +66,6 @@ def to_gray(image: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(np.ascontiguousarray(image, dtype=np.uint8), code)
 
 
-def _gray_patches(image: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """Grey uint8 patches (n, P, P) of ``image`` (grey or BGR(A) uint8) at the consecutive
-    ``rows`` and ``cols`` (n, P) (clipped to the image), as cv2's grey conversion gives them:
-    the windows of a colour frame without converting all of it."""
-    if image.ndim == 2 or image.shape[2] == 1:
-        return image.reshape(image.shape[:2])[rows[:, :, None], cols[:, None, :]]
-    h, w = image.shape[:2]
-    out = np.empty((len(rows), rows.shape[1], cols.shape[1]), np.uint8)
-    for k in range(len(rows)):
-        r0, r1, c0, c1 = rows[k, 0], rows[k, -1] + 1, cols[k, 0], cols[k, -1] + 1
-        if r1 - r0 == rows.shape[1] and c1 - c0 == cols.shape[1]:
-            out[k] = to_gray(image[r0:r1, c0:c1])
-        else:  # clipped at the image's edge
-            out[k] = to_gray(image[rows[k][:, None], cols[k][None, :]])
-    return out
-
-
 # ----------------------------------------------------------------------------------------------
 # detection
 
@@ -440,7 +423,7 @@ class _Patches:
         self.iy = np.rint(xy[:, 1]).astype(int)
         rows = np.clip(self.iy[:, None] + np.arange(-hw, hw + 1), 0, h - 1)
         cols = np.clip(self.ix[:, None] + np.arange(-hw, hw + 1), 0, w - 1)
-        self.img = _gray_patches(image, rows, cols).astype(np.float32)  # (n, P, P)
+        self.img = image[rows[:, :, None], cols[:, None, :]].astype(np.float32)  # (n, P, P)
         self.inside = ((self.iy - hw >= 0) & (self.iy + hw < h)
                        & (self.ix - hw >= 0) & (self.ix + hw < w))
         self._fit_background(A, AA, A_pinv_t)
@@ -597,9 +580,7 @@ def refine_centres(image: np.ndarray, xy: np.ndarray, diameter_px: float, *,
     """
     _check_method(method)
     with np.errstate(invalid="ignore", divide="ignore"):  # an empty window gives NaN, flagged
-        if image.dtype != np.uint8:
-            image = to_gray(image)
-        return _refine(image, np.asarray(xy, dtype=float).reshape(-1, 2),
+        return _refine(to_gray(image), np.asarray(xy, dtype=float).reshape(-1, 2),
                        float(diameter_px), method)
 
 
@@ -687,13 +668,12 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
     k = float(downscale)
     rows_xy, rows_err, rows_c, rows_noise, rows_full, idx_f, t_f = [], [], [], [], [], [], []
     linker = None
-    for fr in src:
-        # Colour frames stay colour: the windows take their grey pixels themselves, and only a
-        # full search converts the whole frame (at 1080p that conversion costs as much as the
-        # windows).
-        g = fr.image if fr.image.dtype == np.uint8 else to_gray(fr.image)
+    # Grey frames from the source: a video then decodes its luma plane alone (at 1080p the
+    # colour conversion costs as much as the tracker's windows), in its read-ahead thread.
+    for fr in src.iter_range(grey=True) if isinstance(src, FrameSource) else src:
+        g = to_gray(fr.image)
         if k != 1.0:
-            g = cv2.resize(to_gray(g), None, fx=1 / k, fy=1 / k, interpolation=cv2.INTER_AREA)
+            g = cv2.resize(g, None, fx=1 / k, fy=1 / k, interpolation=cv2.INTER_AREA)
         if linker is None:
             det = locate_dots(g, diameter_px=None if diameter_px is None else diameter_px / k,
                               method=method, n_expected=n_dots)
@@ -732,7 +712,7 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
             full = not found.all()
             if full:
                 lost = np.flatnonzero(~found)
-                cand, sel, _ = _detect(to_gray(g), d, min_contrast=0.04, max_axis_ratio=2.2,
+                cand, sel, _ = _detect(g, d, min_contrast=0.04, max_axis_ratio=2.2,
                                        min_fill=0.8, darkness=ref_peak)
                 cxy = np.column_stack([cand.x[sel], cand.y[sel]])
                 if found.any() and len(cxy):

@@ -22,6 +22,7 @@ import re
 import sys
 import threading
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -89,12 +90,20 @@ class FrameSource:
     def __iter__(self) -> Iterator[Frame]:
         return self.iter_range()
 
-    def iter_range(self, start: int = 0, stop: int | None = None) -> Iterator[Frame]:
-        """Frames ``start <= index < stop`` (all to the end when ``stop`` is None)."""
+    def iter_range(self, start: int = 0, stop: int | None = None, *, grey: bool = False
+                   ) -> Iterator[Frame]:
+        """Frames ``start <= index < stop`` (all to the end when ``stop`` is None).
+
+        grey: yield grey (h, w) images, cv2's BGR-to-grey levels. A video whose luma plane
+        maps onto those levels (measured on its first frame) then decodes that plane alone,
+        skipping the colour conversion (a fifth to a third of the decode's time): the levels
+        agree within a fraction of a grey level on average, a few levels at most where the
+        colour conversion clips saturated colours.
+        """
         stop = self._n if stop is None else min(stop, self._n)
         start = max(0, start)
         self.skipped = []
-        frames = self._frames(start, stop)
+        frames = self._frames(start, stop, grey)
         if self._read_ahead:
             frames = _read_ahead(frames)
         seen = start
@@ -113,8 +122,12 @@ class FrameSource:
             return frame
         raise FrameSourceError(f"{self.name}: frame {index} could not be decoded")
 
-    def _frames(self, start: int, stop: int) -> Iterator[Frame]:
+    def _frames(self, start: int, stop: int, grey: bool = False) -> Iterator[Frame]:
         raise NotImplementedError
+
+
+def _grey(image: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
 
 
 class _ArrayFrames(FrameSource):
@@ -130,9 +143,10 @@ class _ArrayFrames(FrameSource):
         super().__init__("array", n, _clock(n, fps), fps, progress)
         self._array = array
 
-    def _frames(self, start: int, stop: int) -> Iterator[Frame]:
+    def _frames(self, start: int, stop: int, grey: bool = False) -> Iterator[Frame]:
         for i in range(start, stop):
-            yield Frame(i, float(self.times_s[i]), self._array[i])
+            image = self._array[i]
+            yield Frame(i, float(self.times_s[i]), _grey(image) if grey else image)
 
 
 class _ImageFrames(FrameSource):
@@ -140,7 +154,7 @@ class _ImageFrames(FrameSource):
         super().__init__(name, len(files), _clock(len(files), fps), fps, progress)
         self.files = files
 
-    def _frames(self, start: int, stop: int) -> Iterator[Frame]:
+    def _frames(self, start: int, stop: int, grey: bool = False) -> Iterator[Frame]:
         for i in range(start, stop):
             # ANYCOLOR keeps grey images grey and scales 16-bit images to 8 bits
             image = cv2.imread(str(self.files[i]), cv2.IMREAD_ANYCOLOR)
@@ -148,7 +162,7 @@ class _ImageFrames(FrameSource):
                 continue
             if image.ndim == 3 and image.shape[2] == 4:
                 image = cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
-            yield Frame(i, float(self.times_s[i]), image)
+            yield Frame(i, float(self.times_s[i]), _grey(image) if grey else image)
 
 
 _INTRA_ONLY = {"ffv1", "mjpg", "hfyu", "ffvh", "utvd", "png "}
@@ -173,6 +187,7 @@ class _VideoFrames(FrameSource):
         super().__init__(str(path), n, times, nominal, progress, keyframes)
         # decoding releases the GIL: decode the next frames while the caller works on this one
         self._read_ahead = True
+        self._luma: tuple | None = None  # (the luma map, or None) once measured
         # a reported stamp identifies a frame when it is nearer to it than to its neighbours
         gaps = np.diff(pts_ms)
         half = np.full(n, np.inf)
@@ -190,20 +205,45 @@ class _VideoFrames(FrameSource):
                 return k
         return after + 1
 
-    def _open(self) -> cv2.VideoCapture:
-        cap = cv2.VideoCapture(str(self.name), cv2.CAP_FFMPEG)
+    def _open(self, luma: bool = False) -> cv2.VideoCapture:
+        """A capture from the start; ``luma``: one that returns the decoded luma plane."""
+        with _quiet_opencv():  # OpenCV warns on every raw open that it is untested
+            cap = cv2.VideoCapture(str(self.name), cv2.CAP_FFMPEG,
+                                   [cv2.CAP_PROP_CONVERT_RGB, 0] if luma else [])
         if not cap.isOpened():
             raise FrameSourceError(f"{self.name}: cannot be opened as a video")
         return cap
 
-    def _seek(self, start: int) -> tuple[cv2.VideoCapture, int, np.ndarray | None]:
+    def _switch_to_luma(self, cap: cv2.VideoCapture, k: int, bgr: np.ndarray
+                        ) -> tuple[cv2.VideoCapture, np.ndarray | None]:
+        """After frame ``k`` (its BGR image ``bgr``) of a grey pass from the start: a capture
+        of the luma plane positioned after frame k and its map to grey levels when the luma
+        plane gives cv2's grey of ``bgr`` (``_luma_map``), else ``cap`` and None. The answer
+        is kept for later passes."""
+        luma = self._open(luma=True)
+        last, y = -1, None
+        while last < k:
+            ok, y = _read(luma, True)
+            if not ok:
+                break
+            last = self._match(luma.get(cv2.CAP_PROP_POS_MSEC), last)
+        lut = _luma_map(bgr, y) if last == k else None
+        self._luma = (lut,)
+        if lut is None:
+            luma.release()
+            return cap, None
+        cap.release()
+        return luma, lut
+
+    def _seek(self, start: int, luma: bool = False
+              ) -> tuple[cv2.VideoCapture, int, np.ndarray | None]:
         """A capture positioned at or before ``start``, the last frame number it read (-1 when
         none) and, if that is ``start``, its image."""
-        cap = self._open()
+        cap = self._open(luma)
         target = start
         while target > 0:
             cap.set(cv2.CAP_PROP_POS_MSEC, float(self._pts_ms[target]))
-            ok, image = cap.read()
+            ok, image = _read(cap, luma)
             if ok:
                 k = self._match(cap.get(cv2.CAP_PROP_POS_MSEC), -1)
                 if k <= start:
@@ -212,17 +252,29 @@ class _VideoFrames(FrameSource):
             target = max(0, target - max(1, start - target + 1) * 2)
         # seeking towards the start is unreliable in some containers (MPEG-TS): reopen
         cap.release()
-        return self._open(), -1, None
+        return self._open(luma), -1, None
 
-    def _frames(self, start: int, stop: int) -> Iterator[Frame]:
-        cap, last, image = self._seek(start) if start > 0 else (self._open(), -1, None)
+    def _frames(self, start: int, stop: int, grey: bool = False) -> Iterator[Frame]:
+        # grey: the luma plane when an earlier pass found that it gives the grey levels; the
+        # first grey pass from the start decodes colour and tries the luma plane on its first
+        # frame (the read-ahead thread does that while the caller works on the frame)
+        measure = grey and self._luma is None and start == 0
+        lut = self._luma[0] if grey and self._luma is not None else None
+
+        def image_of(image: np.ndarray) -> np.ndarray:
+            if lut is not None:
+                return cv2.LUT(image, lut)
+            return _grey(image) if grey else image
+
+        cap, last, image = (self._seek(start, lut is not None) if start > 0
+                            else (self._open(lut is not None), -1, None))
         try:
             if image is not None:
-                yield Frame(last, float(self.times_s[last]), image)
+                yield Frame(last, float(self.times_s[last]), image_of(image))
             # a failed read consumes one frame; the end is near when reads fail past the count
             failures = 0
             while last < stop - 1 and failures <= self._n - last:
-                ok, image = cap.read()
+                ok, image = _read(cap, lut is not None)
                 if not ok:
                     failures += 1
                     continue
@@ -232,9 +284,65 @@ class _VideoFrames(FrameSource):
                     break
                 last = k
                 if start <= k < stop:
-                    yield Frame(k, float(self.times_s[k]), image)
+                    yield Frame(k, float(self.times_s[k]), image_of(image))
+                    if measure:
+                        measure = False
+                        cap, lut = self._switch_to_luma(cap, k, image)
         finally:
             cap.release()
+
+
+@contextmanager
+def _quiet_opencv():
+    """OpenCV's log at errors only, for the duration."""
+    log = cv2.utils.logging
+    level = log.getLogLevel()
+    log.setLogLevel(log.LOG_LEVEL_ERROR)
+    try:
+        yield
+    finally:
+        log.setLogLevel(level)
+
+
+def _read(cap: cv2.VideoCapture, luma: bool) -> tuple[bool, np.ndarray | None]:
+    """``cap.read()``; for a luma capture with OpenCV's log quiet: it warns of the unknown
+    format until a warning gets through."""
+    if not luma:
+        return cap.read()
+    with _quiet_opencv():
+        return cap.read()
+
+
+def _luma_map(bgr: np.ndarray, y: np.ndarray | None) -> np.ndarray | None:
+    """The map (256,) uint8 from the levels of ``y``, a frame's first plane as OpenCV hands it
+    out without colour conversion, to cv2's grey of the same frame decoded to BGR (``bgr``),
+    or None when that plane does not give those levels.
+
+    For 8-bit YUV (4:2:0, 4:2:2, 4:4:4, NV12, limited or full range) and grey streams the first
+    plane is the luma, an affine map of the grey levels (limited range: 255/219 (Y - 16), plus
+    the colour conversion's own rounding); for anything else (10-bit, packed RGB) it is not.
+    So the map is fitted on the frame and kept only when it reproduces the grey levels there:
+    within half a level on average and two at the 99.9th percentile. A frame too flat to fit
+    (a spread of less than 32 levels) keeps the colour decode.
+    """
+    if y is None or bgr.ndim != 3 or y.dtype != np.uint8 or y.shape != bgr.shape[:2]:
+        return None
+    g = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)[::4, ::4].ravel().astype(np.float64)
+    y = y[::4, ::4].ravel()
+    use = (g > 0) & (g < 255)  # clipped levels say nothing of the map
+    if use.sum() < 100:
+        return None
+    lo, hi = np.percentile(y[use], [1, 99])
+    if hi - lo < 32:
+        return None
+    a, b = np.polyfit(y[use].astype(np.float64), g[use], 1)
+    if not 0.95 <= a <= 1.25:  # full range 1, limited 255/219
+        return None
+    lut = np.clip(np.rint(a * np.arange(256) + b), 0, 255).astype(np.uint8)
+    err = np.abs(lut[y].astype(np.float64) - g)
+    if err.mean() > 0.5 or np.percentile(err, 99.9) > 2.0:
+        return None
+    return lut
 
 
 _DONE = object()

@@ -249,3 +249,54 @@ def test_intra_only_codecs_are_all_keyframes(tmp_path):
         writer.write(coded(i))
     writer.release()
     assert open_frames(path).keyframes.all()
+
+
+def _colour_coded(i: int) -> np.ndarray:
+    """coded(i) over smooth colour ramps that move from frame to frame."""
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+    ramps = np.stack([128 + 90 * np.sin(xx / 17 + i / 3), 128 + 80 * np.cos(yy / 11),
+                      120 + 60 * np.sin((xx + yy) / 23 - i / 5)], axis=-1)
+    image = np.clip(ramps, 0, 255).astype(np.uint8)
+    image[:32] = coded(i)[:32]
+    return image
+
+
+@pytest.mark.parametrize("pix_fmt, luma", [("yuv420p", True), ("yuvj420p", True),
+                                           ("yuv444p", True), ("yuv420p10le", False)])
+def test_grey_frames_are_the_colour_decode_converted(tmp_path, pix_fmt, luma):
+    """A grey pass gives cv2's grey of the colour decode: from the luma plane alone for 8-bit
+    YUV in either range (a fraction of a level on average), converted (exactly) where
+    OpenCV's unconverted plane is something else (10-bit); later passes and seeks take the
+    measured path."""
+    exe = ffmpeg()
+    raw = b"".join(_colour_coded(i).tobytes() for i in range(16))
+    clip = tmp_path / f"{pix_fmt}.mp4"
+    subprocess.run([exe, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "bgr24",
+                    "-s", f"{W}x{H}", "-r", "25", "-i", "-", "-c:v", "libx264", "-pix_fmt",
+                    pix_fmt, "-bf", "2", "-g", "6", str(clip)], input=raw, check=True)
+    source = open_frames(clip)
+    colour = [cv2.cvtColor(f.image, cv2.COLOR_BGR2GRAY) for f in source]
+    grey = list(source.iter_range(grey=True))
+    assert (source._luma[0] is not None) is luma  # the fast path is taken where it holds
+    assert [f.index for f in grey] == list(range(16))
+    assert all(f.image.shape == (H, W) and f.image.dtype == np.uint8 for f in grey)
+    assert [code_of(f.image) for f in grey] == list(range(16))
+    err = np.stack([np.abs(f.image.astype(int) - c) for f, c in zip(grey, colour, strict=True)])
+    if luma:  # a few levels at most where the colour conversion clips saturated colours
+        assert err.mean() < 0.3 and np.percentile(err, 99.9) <= 2 and err.max() <= 4
+    else:
+        assert err.max() == 0
+    np.testing.assert_allclose([f.t_s for f in grey], np.arange(16) / 25)
+    again = list(source.iter_range(9, 13, grey=True))
+    assert [f.index for f in again] == [9, 10, 11, 12]
+    assert all(np.array_equal(f.image, grey[f.index].image) for f in again)
+
+
+def test_grey_frames_of_arrays_and_images(tmp_path):
+    colour = np.stack([_colour_coded(i) for i in range(3)])
+    for i in range(3):
+        cv2.imwrite(str(tmp_path / f"f{i}.png"), colour[i])
+    for source in (open_frames(colour), open_frames(tmp_path)):
+        grey = list(source.iter_range(grey=True))
+        assert all(np.array_equal(f.image, cv2.cvtColor(colour[f.index], cv2.COLOR_BGR2GRAY))
+                   for f in grey) and len(grey) == 3
