@@ -46,6 +46,7 @@ from tracking.pose import (
     psi_deg,
     psi_gradient,
     smooth_series,
+    trend_path,
     viterbi,
 )
 
@@ -59,6 +60,7 @@ _OPENCV_REFINE = {"edges": cv2.aruco.CORNER_REFINE_NONE, "none": cv2.aruco.CORNE
                   "contour": cv2.aruco.CORNER_REFINE_CONTOUR,
                   "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG}
 _CHI2_2_MEDIAN = 2.0 * math.log(2.0)  # median of a chi-square with 2 degrees of freedom
+_Q_STEP_OCTAVES = 2.0  # the trend search's grid of process noises
 
 
 class MarkerError(ValueError):
@@ -966,14 +968,12 @@ def _pair_series(ra: pd.DataFrame, rb: pd.DataFrame, frames: NDArray,
     psi, var = psi_all[rows, state], spread(state)
     frame_psi, frame_sd = psi, np.sqrt(var)
     if smooth and len(frames) >= 4:
-        # the trend of the clip through the frames the data alone leave uncertain (tiles
-        # face-on to a long lens): its stiffness from the values given their combinations (a
-        # wrong combination stands out of the trend and is down-weighted); each frame's
-        # combination chosen again against it, then the chosen values smoothed with their
-        # full variance (that of the other combinations included)
-        mean, sd, q = smooth_series(frames, psi, np.sqrt(var_all[rows, state]))
-        cost = data + (psi_all - mean[:, None]) ** 2 / (2.0 * (var_all + sd[:, None] ** 2))
-        state = np.argmin(cost, axis=1)
+        # the combinations of the whole clip at once, against smooth trends of psi and of the
+        # pair's mean normal (both tiles' solutions flipped together is the mirrored clip, a
+        # smooth path of its own; one flipped alone moves the mean normal by the tile's tilt,
+        # which a long lens measures better than psi); then psi smoothed on that path
+        state = _trend_states(frames, cand_a, cand_b, states, psi_all, var_all, data)
+        _, _, q = smooth_series(frames, psi_all[rows, state], np.sqrt(var_all[rows, state]))
         frame_psi, var = psi_all[rows, state], spread(state)
         frame_sd = np.sqrt(var)
         psi, sd, _ = smooth_series(frames, frame_psi, frame_sd, q=q)
@@ -996,6 +996,28 @@ def _pair_series(ra: pd.DataFrame, rb: pd.DataFrame, frames: NDArray,
             "reproj_px": np.sqrt(np.maximum(*sse)),
             "size_px": np.minimum(ra["size_px"].to_numpy(), rb["size_px"].to_numpy()),
             "ambiguity": 1.0 - weight[rows, state]}
+
+
+def _trend_states(frames: NDArray, cand_a: list[tuple], cand_b: list[tuple], states: NDArray,
+                  psi_all: NDArray, var_all: NDArray, data: NDArray) -> NDArray[np.int64]:
+    """The pair's solution combination per frame (T,) that makes the whole clip cheapest:
+    the combinations' own costs ``data`` (T, S) plus the marginal likelihood of psi and of the
+    pair's mean normal under local linear trends (tracking.pose.trend_path), one process noise
+    for both (deg^2 per frame^3), chosen by the same likelihood over a grid."""
+    y = np.empty(psi_all.shape + (3,))
+    r = np.empty_like(y)
+    y[..., 0], r[..., 0] = psi_all, var_all
+    for s, (i, j) in enumerate(states):
+        mean = np.degrees(cand_a[i][0] + cand_b[j][0]) / 2.0
+        cov = (cand_a[i][2] + cand_b[j][2]) * np.degrees(1.0) ** 2 / 4.0
+        y[:, s, 1], y[:, s, 2] = mean[:, 0], mean[:, 1]
+        r[:, s, 1], r[:, s, 2] = cov[:, 0, 0], cov[:, 1, 1]
+    r = np.where(np.isfinite(r) & (r > 0), r, np.nan)
+    scale = float(np.nanmedian(r[..., 0]))
+    grid = scale * 2.0 ** np.arange(-24.0, 4.5, _Q_STEP_OCTAVES)
+    path, cost = trend_path(frames, y, r, data, np.repeat(grid[:, None], 3, axis=1),
+                            key_channels=(1, 2))
+    return path[int(np.argmin(cost))]
 
 
 def pair_psi(poses: pd.DataFrame, pairs: Sequence[Sequence[int]], *, smooth: bool = True

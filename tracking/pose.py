@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 
 __all__ = [
     "MarkerPose", "square_points", "pose_candidates", "psi_deg",
-    "psi_gradient", "viterbi", "line_pose_candidates", "smooth_series",
+    "psi_gradient", "viterbi", "line_pose_candidates", "smooth_series", "trend_path",
 ]
 
 
@@ -298,6 +298,98 @@ def smooth_series(frame: NDArray, y: NDArray, sd: NDArray, *, q: float | None = 
         r = np.where(heavy, r * z2 / 9.0, r)
     mean, var = _rts(frame, y, r, np.array([q]))
     return mean[0], np.sqrt(var[0]), q
+
+
+def trend_path(frame: NDArray, y: NDArray, r: NDArray, data: NDArray, q: NDArray, *,
+               width: int = 128, merge: float = 2.0, key_channels: Sequence[int] | None = None
+               ) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """The cheapest sequence of discrete states under smooth trends, for each process noise.
+
+    frame (T,) ascending frame numbers; y, r (T, S, C): the value and variance of each of C
+    channels per step and state (NaN: no sample); data (T, S) each state's own cost (negative
+    log-likelihood); q (Q, C) the process noise of each channel's local linear trend (as in
+    :func:`smooth_series`), one search per row. The cost of a path is its data cost plus the
+    negative log marginal likelihood of its samples under the trends (each sample's Laplace
+    factor taken out, so a state pays only for what the trend makes of it): a path that bends
+    or jumps pays for it with the innovations of the whole stretch it takes to recover, which
+    a per-step (first-order) transition cost cannot see. Searched by a beam of ``width``
+    hypotheses, each a Kalman filter per channel; hypotheses ending in the same state whose
+    levels (channels ``key_channels``, default all) and first key channel's rate agree within
+    ``merge`` posterior standard deviations are merged (the cheaper kept). Returns the path
+    (Q, T) and its cost (Q,).
+    """
+    frame = np.asarray(frame, dtype=float)
+    n_t, n_s, n_c = y.shape
+    q = np.asarray(q, dtype=float).reshape(-1, n_c)
+    n_q = len(q)
+    keys = list(range(n_c)) if key_channels is None else list(key_channels)
+    # per hypothesis (Q, K, C): level x0, rate x1 and the covariance p00, p01, p11
+    x0 = np.broadcast_to(y[0][None], (n_q, n_s, n_c)).copy()
+    x1 = np.zeros_like(x0)
+    p00 = np.broadcast_to(r[0][None], (n_q, n_s, n_c)).copy()
+    p01 = np.zeros_like(x0)
+    p11 = np.broadcast_to(1e8 * np.nanmax(r[0], axis=0), x0.shape).copy()  # diffuse rate
+    cost = np.broadcast_to(data[0][None], (n_q, n_s)).astype(float).copy()
+    back, states = [], [np.broadcast_to(np.arange(n_s), (n_q, n_s)).copy()]
+    qa = np.arange(n_q)[:, None]
+    qc = q[:, None, :]
+    for t in range(1, n_t):
+        g = frame[t] - frame[t - 1]
+        a00 = p00 + 2 * g * p01 + g * g * p11 + qc * g**3 / 3.0
+        a01 = p01 + g * p11 + qc * g**2 / 2.0
+        a11 = p11 + qc * g
+        rt = r[t][None, None]  # children (Q, K, S, C)
+        innov = y[t][None, None] - (x0 + g * x1)[:, :, None]
+        ok = np.isfinite(innov) & np.isfinite(rt)
+        s = np.where(ok, a00[:, :, None] + rt, 1.0)
+        innov = np.where(ok, innov, 0.0)
+        step = np.broadcast_to(data[t][None, None], s.shape[:3])
+        if t >= 2:  # the first two samples only set the level and the rate
+            step = step + np.sum(np.where(ok, 0.5 * (np.log(s / np.where(ok, rt, 1.0))
+                                                     + innov**2 / s), 0.0), axis=-1)
+        total = (cost[..., None] + step).reshape(n_q, -1)
+        g0 = np.where(ok, a00[:, :, None] / s, 0.0)
+        g1 = np.where(ok, a01[:, :, None] / s, 0.0)
+        shape = (n_q, -1, n_c)
+        lev = ((x0 + g * x1)[:, :, None] + g0 * innov).reshape(shape)
+        rate = (x1[:, :, None] + g1 * innov).reshape(shape)
+        n00 = (a00[:, :, None] * (1.0 - g0)).reshape(shape)
+        n01 = (a01[:, :, None] * (1.0 - g0)).reshape(shape)
+        n11 = (a11[:, :, None] - g1 * a01[:, :, None]).reshape(shape)
+        # merge children in the same state with nearly the same levels: their futures agree
+        n_child = total.shape[1]
+        key = np.broadcast_to(np.arange(n_child) % n_s, (n_q, n_child)).astype(np.int64)
+        for c in keys:
+            cell = merge * np.sqrt(np.median(n00[..., c], axis=1, keepdims=True)) + 1e-300
+            key = key * 1_000_003 + np.floor(lev[..., c] / cell).astype(np.int64)
+        cell = merge * np.sqrt(np.median(n11[..., keys[0]], axis=1, keepdims=True)) + 1e-300
+        key = key * 1_000_003 + np.floor(rate[..., keys[0]] / cell).astype(np.int64)
+        order = np.lexsort((total.ravel(), key.ravel(), np.repeat(np.arange(n_q), n_child)))
+        qs, ks = order // n_child, key.ravel()[order]
+        first = np.ones(len(order), dtype=bool)
+        first[1:] = (qs[1:] != qs[:-1]) | (ks[1:] != ks[:-1])
+        kept = order[first]
+        # the cheapest ``width`` of the merged children of each search
+        kq, kc = kept // n_child, kept % n_child
+        rank = np.lexsort((total[kq, kc], kq))
+        kq, kc = kq[rank], kc[rank]
+        start = np.searchsorted(kq, np.arange(n_q))
+        count = np.diff(np.append(start, len(kq)))
+        pick = start[:, None] + np.minimum(np.arange(width)[None], count[:, None] - 1)
+        keep = kc[pick]  # (Q, width); a search with fewer children repeats its last
+        x0, x1 = lev[qa, keep], rate[qa, keep]
+        p00, p01, p11 = n00[qa, keep], n01[qa, keep], n11[qa, keep]
+        cost = total[qa, keep]
+        back.append(keep // n_s)
+        states.append(keep % n_s)
+    best = np.argmin(cost, axis=1)
+    path = np.empty((n_q, n_t), dtype=np.int64)
+    h, qv = best, np.arange(n_q)
+    for t in range(n_t - 1, -1, -1):
+        path[:, t] = states[t][qv, h]
+        if t > 0:
+            h = back[t - 1][qv, h]
+    return path, cost[qv, best]
 
 
 def _rts(frame: NDArray, y: NDArray, r: NDArray, q: NDArray, *, smooth: bool = True):
