@@ -147,6 +147,9 @@ def viterbi(data_cost: NDArray, trans_cost: NDArray) -> NDArray[np.int64]:
 _GENERATORS = np.array([[[0, 0, 0], [0, 0, -1], [0, 1, 0]], [[0, 0, 1], [0, 0, 0], [-1, 0, 0]],
                         [[0, -1, 0], [1, 0, 0], [0, 0, 0]]], dtype=np.float64)
 _STEP_ROT, _STEP_MM = 1e-6, 1e-4  # finite-difference steps: rad, mm
+# nats: a hypothesis further behind is dropped (the true path of the long-lens stress case
+# falls up to about 60 behind through the snap before the others pay for their bends)
+_BEAM_MARGIN = 150.0
 
 
 def _line_residuals(rot: NDArray, tvec: NDArray, points: NDArray, lines: NDArray, k: NDArray
@@ -369,14 +372,19 @@ def trend_path(frame: NDArray, y: NDArray, r: NDArray, data: NDArray, q: NDArray
         first = np.ones(len(order), dtype=bool)
         first[1:] = (qs[1:] != qs[:-1]) | (ks[1:] != ks[:-1])
         kept = order[first]
+        # and none so far behind its search's best that no later evidence brings it back
+        kept = kept[total.ravel()[kept] <= total.min(axis=1)[kept // n_child] + _BEAM_MARGIN]
         # the cheapest ``width`` of the merged children of each search
         kq, kc = kept // n_child, kept % n_child
         rank = np.lexsort((total[kq, kc], kq))
         kq, kc = kq[rank], kc[rank]
         start = np.searchsorted(kq, np.arange(n_q))
         count = np.diff(np.append(start, len(kq)))
-        pick = start[:, None] + np.minimum(np.arange(width)[None], count[:, None] - 1)
-        keep = kc[pick]  # (Q, width); a search with fewer children repeats its last
+        # as many hypotheses as the widest search has distinct ones (a clear clip keeps few);
+        # a search with fewer repeats its last
+        n_keep = int(min(width, count.max()))
+        pick = start[:, None] + np.minimum(np.arange(n_keep)[None], count[:, None] - 1)
+        keep = kc[pick]
         x0, x1 = lev[qa, keep], rate[qa, keep]
         p00, p01, p11 = n00[qa, keep], n01[qa, keep], n11[qa, keep]
         cost = total[qa, keep]
