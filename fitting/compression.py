@@ -44,6 +44,9 @@ _MIN_JUMPS = 3
 # delay is then still building up at most frames, and no single value describes it.
 _KEYFRAMES_ONLY_GOP_IN_DELAYS = 4.0
 _MIN_KEYFRAMES = 16
+# The plain and the instrumented regressions of the jumps must agree within this many combined
+# standard errors for the lag to be taken out.
+_CONSISTENT_SIGMAS = 3.0
 
 
 class KeyframeJumps(NamedTuple):
@@ -155,6 +158,17 @@ def measure_lag(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
     n = resid.size
     chi2_red = float(np.sum(w * resid**2)) / (n - 1) if n > 1 else 1.0
     stderr = math.sqrt(max(chi2_red, 1.0) / info)
+    check = _instrumented_lag(t, Y, key, jumps)
+    if check is not None and abs(lag - check[0]) > _CONSISTENT_SIGMAS * math.hypot(stderr,
+                                                                                  check[1]):
+        frame_s = float(np.nanmedian(np.diff(t)))
+        return CompressionLag(
+            math.nan, math.nan, math.nan, n, gop, False,
+            f"the keyframe jumps of this inter-coded video disagree on its compression lag "
+            f"({lag / frame_s:.2g} +- {stderr / frame_s:.2g} frames against the lines' slopes, "
+            f"{check[0] / frame_s:.2g} +- {check[1] / frame_s:.2g} against the keyframes' own, "
+            f"keyframes every {gop:.0f} frames): the codec's errors between keyframes swamp "
+            "it, so it is not taken out and snap times may be late by a few frames")
     # delays that differ from jump to jump add (delay scatter x velocity)^2 to each variance;
     # this also takes in the keyframes' own extra noise (an intra frame is quantised otherwise),
     # which errs on the safe side: 0.97 of 72 snaps on six encodes within 2 stderr
@@ -165,6 +179,37 @@ def measure_lag(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
     message = (f"compression lag {lag:.3g} +- {stderr:.2g} s ({lag / frame_s:.2g} frames) from "
                f"{n} keyframe jumps, keyframes every {gop:.0f} frames")
     return CompressionLag(lag, stderr, spread, n, gop, only, message)
+
+
+def _instrumented_lag(t: np.ndarray, Y: np.ndarray, key: np.ndarray, jumps: KeyframeJumps
+                      ) -> tuple[float, float] | None:
+    """The lag (s) and its stderr from the jumps regressed on the lines' slopes with the slope
+    between the keyframes on either side as the instrument; None with too few jumps.
+
+    The line before a keyframe runs through inter-coded frames whose codec error drifts until
+    the keyframe resets it, so its slope and the jump share that drift with opposite signs, and
+    the plain regression is pulled towards negative lags where the drift is large against the
+    motion (a 30 fps lab-look clip at crf 23: -3.9 +- 0.7 frames where the truth is +2.3). The
+    keyframes' own slope is free of that drift: where the two regressions disagree, the lag
+    cannot be trusted. Every jump takes part: choosing the moving series by the lines' slopes
+    would tie the instrument to the drift again. The stderr is robust to unequal variances."""
+    keys = np.flatnonzero(key)
+    pos = np.searchsorted(keys, jumps.frame)
+    prev = keys[np.clip(pos - 1, 0, keys.size - 1)]
+    nxt = keys[np.clip(pos + 1, 0, keys.size - 1)]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        z = (Y[nxt, jumps.series] - Y[prev, jumps.series]) / (t[nxt] - t[prev])
+    take = (pos >= 1) & (pos < keys.size - 1) & np.isfinite(z)
+    if np.count_nonzero(take) < _MIN_JUMPS:
+        return None
+    z, v, jump = z[take], jumps.velocity[take], jumps.jump[take]
+    w = 1.0 / jumps.jump_var[take]
+    cross = float(np.sum(w * v * z))
+    if cross == 0.0:
+        return None
+    lag = float(np.sum(w * jump * z)) / cross
+    stderr = math.sqrt(float(np.sum((w * z * (jump - lag * v)) ** 2))) / abs(cross)
+    return lag, stderr
 
 
 def local_velocity(t_s: np.ndarray, Y: np.ndarray, width: int = 31) -> np.ndarray:

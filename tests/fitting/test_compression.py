@@ -93,6 +93,37 @@ def test_no_keyframe_information_is_plain_detection():
         e.t_snap for e in detect_snaps(t, y, threshold=THRESHOLD, sigma=SIGMA)]
 
 
+def drifting(drift: float, seed: int, fps: float = 30.0, n: int = 4500, gop: int = 60
+             ) -> tuple[np.ndarray, ...]:
+    """A 30 fps series whose inter frames lag by 2 frames (built up over 8) and also drift by a
+    random amount (sd ``drift`` at a keyframe interval's end) that the next keyframe resets:
+    what libx264 does to a lab clip's slow dots at crf 23 (measured on a 30 fps lab-look
+    render: strain errors of 1e-3 wandering between keyframes, against a lag of 0.6e-3)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / fps
+    key = np.arange(n) % gop == 0
+    phase = np.arange(n) % gop
+    y = true_strain(t - 2.0 * np.minimum(1.0, phase / 8.0) / fps)
+    ends = rng.normal(0.0, drift, (n // gop + 1, y.shape[1]))
+    y = y + ends[np.arange(n) // gop] * (phase / gop)[:, None] + rng.normal(0.0, 1e-4, y.shape)
+    return t, y, key
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_lag_swamped_by_drift_between_keyframes_is_not_taken_out(seed):
+    """The plain regression of the jumps reads the drift as a lag of -5 frames here (and 0 at
+    half the drift, where the truth is 2): the keyframes' own slopes disagree, and it says so."""
+    t, y, key = drifting(0.0, seed)
+    clean = measure_lag(t, y, key, sigma=1e-4)
+    assert clean.measured and abs(clean.lag_s * 30.0 - 2.0) < 0.3
+    for drift in (5e-4, 1e-3):
+        t, y, key = drifting(drift, seed)
+        lag = measure_lag(t, y, key, sigma=1e-4)
+        assert not lag.measured and "disagree" in lag.message
+        events, _ = compensated_snaps(t, y, key, threshold=THRESHOLD, sigma=1e-4)
+        assert all(e.snapped and "compression lag" not in e.message for e in events)
+
+
 def test_one_keyframe_cannot_measure_and_says_so():
     t, y, _ = decoded(250, 3.0, 7)
     key = np.zeros(N, dtype=bool)
