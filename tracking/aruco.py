@@ -1014,7 +1014,7 @@ def _trend_states(frames: NDArray, cand_a: list[tuple], cand_b: list[tuple], sta
         r[:, s, 1], r[:, s, 2] = cov[:, 0, 0], cov[:, 1, 1]
     r = np.where(np.isfinite(r) & (r > 0), r, np.nan)
     scale = float(np.nanmedian(r[..., 0]))
-    grid = scale * 2.0 ** np.arange(-24.0, 4.5, _Q_STEP_OCTAVES)
+    grid = scale * 2.0 ** np.arange(-40.0, 16.5, _Q_STEP_OCTAVES)
     path, cost = trend_path(frames, y, r, data, np.repeat(grid[:, None], 3, axis=1),
                             key_channels=(1, 2))
     return path[int(np.argmin(cost))]

@@ -150,6 +150,7 @@ _STEP_ROT, _STEP_MM = 1e-6, 1e-4  # finite-difference steps: rad, mm
 # nats: a hypothesis further behind is dropped (the true path of the long-lens stress case
 # falls up to about 60 behind through the snap before the others pay for their bends)
 _BEAM_MARGIN = 150.0
+_OUTLIER_Z = 5.0  # standard deviations of a sample from the trend's prediction
 
 
 def _line_residuals(rot: NDArray, tvec: NDArray, points: NDArray, lines: NDArray, k: NDArray
@@ -346,10 +347,15 @@ def trend_path(frame: NDArray, y: NDArray, r: NDArray, data: NDArray, q: NDArray
         ok = np.isfinite(innov) & np.isfinite(rt)
         s = np.where(ok, a00[:, :, None] + rt, 1.0)
         innov = np.where(ok, innov, 0.0)
+        z2 = innov**2 / s
         step = np.broadcast_to(data[t][None, None], s.shape[:3])
         if t >= 2:  # the first two samples only set the level and the rate
+            # a sample beyond _OUTLIER_Z of its prediction costs no more than there and
+            # leaves the trend alone: a step or a glitch is not followed by a wrong state
             step = step + np.sum(np.where(ok, 0.5 * (np.log(s / np.where(ok, rt, 1.0))
-                                                     + innov**2 / s), 0.0), axis=-1)
+                                                     + np.minimum(z2, _OUTLIER_Z**2)), 0.0),
+                                 axis=-1)
+            ok &= z2 <= _OUTLIER_Z**2
         total = (cost[..., None] + step).reshape(n_q, -1)
         g0 = np.where(ok, a00[:, :, None] / s, 0.0)
         g1 = np.where(ok, a01[:, :, None] / s, 0.0)

@@ -172,64 +172,72 @@ def test_uncertainty_coverage_with_known_corner_noise():
     assert 0.92 <= coverage <= 0.98, coverage
 
 
-def long_lens_face_on(seed: int, n: int = 240):
+def long_lens_face_on(seed: int, n: int = 240, *, renderer: str = "own"):
     """Corners of a hinged pair of 100 px markers through a long lens (f = 6000 px), nearly
-    face-on, 0.3 px corner noise, folding slowly from +30 through zero to -30 degrees.
+    face-on, 0.3 px corner noise, folding slowly from +30 through zero to -30 degrees; the
+    pair's geometry from the tests' renderer (``"own"``) or the package's (``"package"``: a
+    different tilt, azimuth and roll of the view, the package's hinge gap).
     Returns the camera, the measurements, the true psi, the psi of the oracle that picks
     each marker's IPPE solution nearest the truth, and how often the lower-error one is wrong.
     """
     rng = np.random.default_rng(seed)
     k = camera(6000.0, (1920, 1080))
     psi = 30.0 * np.cos(np.linspace(0.0, np.pi, n))
+    rot0, t0 = camera_pose(distance_mm=720.0, tilt_deg=3.0, azimuth_deg=30.0, roll_deg=10.0)
     frame, marker, corners, truth, oracle, lower_wrong = [], [], [], [], [], []
     for i, p in enumerate(psi):
-        tiles = hinge_pair(p, offset_mm=10.0, view_deg=(3.0, 2.0, 10.0), distance_mm=720.0)
+        if renderer == "own":
+            tiles = hinge_pair(p, offset_mm=10.0, view_deg=(3.0, 2.0, 10.0), distance_mm=720.0)
+            views = [(marker_corners(t, k, MM), t[0][:, 2]) for t in tiles]
+            truth.append(psi_deg(tiles[0][0][:, 2], tiles[1][0][:, 2], tiles[0][1],
+                                 tiles[1][1]))
+        else:
+            tiles = pair_tile_poses([p], 2 * MM, rot0, t0)
+            views = [(project(k, marker_corners_3d(t, MM)), t.normal) for t in tiles]
+            truth.append(pair_psi_deg(*tiles))
         picked = []
-        for m, tile in enumerate(tiles):
-            c = marker_corners(tile, k, MM) + rng.normal(0.0, 0.3, (4, 2))
+        for m, (exact, normal) in enumerate(views):
+            c = exact + rng.normal(0.0, 0.3, (4, 2))
             frame.append(i)
             marker.append(m)
             corners.append(c)
             cands = pose_candidates(c, k, MM)
-            near = [c.normal @ tile[0][:, 2] for c in cands]
+            near = [c.normal @ normal for c in cands]
             lower_wrong.append(near[0] < near[1])
             picked.append(cands[int(np.argmax(near))])
-        truth.append(psi_deg(tiles[0][0][:, 2], tiles[1][0][:, 2], tiles[0][1], tiles[1][1]))
         oracle.append(psi_deg(picked[0].normal, picked[1].normal, picked[0].tvec,
                               picked[1].tvec))
     return (k, np.array(frame), np.array(marker), np.array(corners), np.array(truth),
             np.array(oracle), float(np.mean(lower_wrong)))
 
 
-def test_long_lens_ambiguity_against_the_oracle_and_the_peer():
+@pytest.mark.parametrize("renderer", ["own", "package"])
+def test_long_lens_ambiguity_against_the_oracle_and_the_peer(renderer):
     """0.3 px of corner noise on a 100 px marker at f = 6000 px leaves each frame's psi several
     degrees uncertain near the snap even for an oracle that always picks the right IPPE
-    solution; the smooth trend of the clip carries psi through there. Three seeds pooled:
-    fewer sign errors than the oracle, far fewer than the naive first-solution peer, and a
-    lower RMS than the oracle's."""
-    ours, oracles, naives, truths, sds = [], [], [], [], []
+    solution (4 to 8 sign errors a clip). The combinations are chosen for the whole clip
+    against smooth trends of psi and of the pair's mean normal: no sign error in any of three
+    seeds, a lower RMS than the oracle's and under 2 degrees in each (the naive first-solution
+    peer: 17 to 18 degrees)."""
     for seed in (0, 1, 2):
-        k, frame, marker, corners, truth, oracle, lower_wrong = long_lens_face_on(seed)
+        k, frame, marker, corners, truth, oracle, lower_wrong = long_lens_face_on(
+            seed, renderer=renderer)
         assert 0.2 <= lower_wrong <= 0.4  # the premise: the lower-error pose is often wrong
         table = pair_psi(poses_from_corners(frame, marker, corners, marker_mm=MM,
                                             camera_matrix=k), [(0, 1)])
         first = [pose_candidates(c, k, MM)[0] for c in corners]
-        naives.append([psi_deg(first[2 * i].normal, first[2 * i + 1].normal, first[2 * i].tvec,
-                               first[2 * i + 1].tvec) for i in range(len(truth))])
-        ours.append(table["psi_deg"].to_numpy())
-        sds.append(table["psi_stderr_deg"].to_numpy())
-        oracles.append(oracle)
-        truths.append(truth)
-    truth, est, sd = np.concatenate(truths), np.concatenate(ours), np.concatenate(sds)
-    oracle, naive = np.concatenate(oracles), np.concatenate(naives)
+        naive = np.array([psi_deg(first[2 * i].normal, first[2 * i + 1].normal,
+                                  first[2 * i].tvec, first[2 * i + 1].tvec)
+                          for i in range(len(truth))])
+        est, sd = table["psi_deg"].to_numpy(), table["psi_stderr_deg"].to_numpy()
 
-    def wrong_sign(x):
-        return int(np.sum((np.abs(truth) > 2.0) & (np.sign(x) != np.sign(truth))))
+        def wrong_sign(x, t=truth):
+            return int(np.sum((np.abs(t) > 2.0) & (np.sign(x) != np.sign(t))))
 
-    assert wrong_sign(est) <= wrong_sign(oracle)
-    assert wrong_sign(est) <= 0.3 * wrong_sign(naive)
-    assert rms(est - truth) < rms(oracle - truth)
-    assert np.mean(np.abs(est - truth) < 1.96 * sd) >= 0.85
+        assert wrong_sign(est) == 0, f"{renderer} seed {seed}"
+        assert wrong_sign(naive) >= 40
+        assert rms(est - truth) < min(rms(oracle - truth), 2.0), f"{renderer} seed {seed}"
+        assert np.mean(np.abs(est - truth) < 1.96 * sd) >= 0.85
 
 
 def encode_h264(frames: np.ndarray, path, crf: int, *, colour: bool = False):

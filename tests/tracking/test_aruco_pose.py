@@ -1,4 +1,4 @@
-"""tracking.pose: IPPE candidates, psi and its gradient, the Viterbi chooser."""
+"""tracking.pose: IPPE candidates, psi and its gradient, the Viterbi and trend choosers."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ from tracking.pose import (
     psi_gradient,
     smooth_series,
     square_points,
+    trend_path,
     viterbi,
 )
 
@@ -127,3 +128,54 @@ def test_smooth_series_follows_a_trend_through_uninformative_samples():
     assert np.sqrt(np.mean((mean - truth)[90:110] ** 2)) < 1.0
     assert np.mean(np.abs(mean - truth) < 1.96 * post) >= 0.9
     assert np.all(post[90:110] < 8.0)
+
+
+def _path_cost(frame, y, r, data, q, path):
+    """The cost trend_path gives one fixed path (a one-state chain)."""
+    rows = np.arange(len(frame))
+    return trend_path(frame, y[rows, path][:, None], r[rows, path][:, None],
+                      data[rows, path][:, None], q, width=1)[1]
+
+
+def test_trend_path_finds_the_cheapest_path_exhaustively():
+    """On a chain short enough to try every path, the beam's path is the cheapest of all
+    (the cost of a fixed path is the same function's on a one-state chain)."""
+    rng = np.random.default_rng(4)
+    n_t, n_s = 9, 2
+    frame = np.arange(n_t)
+    truth = np.linspace(6.0, -6.0, n_t)
+    y = np.stack([truth, -truth], axis=1)[..., None] + rng.normal(0.0, 1.0, (n_t, n_s, 1))
+    r = np.full((n_t, n_s, 1), 1.0)
+    data = rng.uniform(0.0, 2.0, (n_t, n_s))
+    q = np.array([[0.01], [1.0]])
+    path, cost = trend_path(frame, y, r, data, q)
+    every = np.array(np.meshgrid(*[[0, 1]] * n_t, indexing="ij")).reshape(n_t, -1).T
+    for row in range(len(q)):
+        costs = np.array([_path_cost(frame, y, r, data, q[row:row + 1], p)[0] for p in every])
+        assert cost[row] == pytest.approx(costs.min(), abs=1e-9)
+        np.testing.assert_array_equal(every[int(np.argmin(costs))], path[row])
+
+
+def test_trend_path_keeps_the_sign_through_a_crossing():
+    """Two mirrored branches (psi and -psi, 3 degrees of noise) whose own costs favour the true
+    one only slightly and noisily, so that the cheaper branch is wrong in about 40 % of single
+    frames: the path follows the true branch through zero rather than reflect there (a V,
+    which bends the trend) or take the mirror (dearer over the whole clip), and psi smoothed
+    on it keeps its sign wherever |psi| > 2."""
+    rng = np.random.default_rng(5)
+    n_t = 200
+    frame = np.arange(n_t)
+    truth = 30.0 * np.cos(np.linspace(0.0, np.pi, n_t))
+    y = np.stack([truth, -truth], axis=1)[..., None] + rng.normal(0.0, 3.0, (n_t, 2, 1))
+    r = np.full((n_t, 2, 1), 9.0)
+    data = np.column_stack([rng.normal(0.0, 1.0, n_t), rng.normal(0.5, 1.0, n_t)])
+    assert 0.3 < np.mean(np.argmin(data, axis=1) == 1) < 0.5
+    q = 9.0 * 2.0 ** np.arange(-20.0, 2.0, 2.0)[:, None]
+    path, cost = trend_path(frame, y, r, data, q)
+    best = path[int(np.argmin(cost))]
+    # single frames near zero may take the other branch where it lies nearer the trend
+    assert np.all(best[np.abs(truth) > 8.0] == 0)
+    smooth, _, _ = smooth_series(frame, y[frame, best, 0], np.full(n_t, 3.0))
+    assert np.all(np.sign(smooth[np.abs(truth) > 2.0]) == np.sign(truth[np.abs(truth) > 2.0]))
+    v_path = np.where(frame < n_t // 2, 0, 1)
+    assert _path_cost(frame, y, r, data, q, v_path).min() > cost.min() + 10.0
