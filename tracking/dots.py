@@ -102,11 +102,21 @@ def _contrast(gray: np.ndarray, kernel_px: float, smooth_px: float
     c = cv2.GaussianBlur(np.maximum(c, 0.0), (0, 0), smooth_px)
     rows = gray[::4].astype(np.int16)
     diff = (rows[:, 1:] - rows[:, :-1]).ravel()
-    sigma = 1.4826 * float(np.median(np.abs(diff - np.median(diff)))) / math.sqrt(2.0)
+    med = _int_median(diff)
+    sigma = 1.4826 * _int_median(np.abs(2 * diff - int(round(2 * med)))) / 2 / math.sqrt(2.0)
     # quantisation leaves at least 1/sqrt(12) grey levels; white noise under a Gaussian of s
     # keeps 1 / (2 sqrt(pi) s) of its standard deviation
     sigma = max(sigma, 12**-0.5) / (2.0 * math.sqrt(math.pi) * max(smooth_px, 0.5))
     return c, sigma / max(float(np.median(bg[::8, ::8])), 1.0)
+
+
+def _int_median(a: np.ndarray) -> float:
+    """np.median of an integer array, from its histogram (exact, and linear in time)."""
+    lo = int(a.min())
+    cum = np.cumsum(np.bincount((a - lo).astype(np.intp)))
+    n = a.size
+    return lo + (int(np.searchsorted(cum, (n - 1) // 2, side="right"))
+                 + int(np.searchsorted(cum, n // 2, side="right"))) / 2
 
 
 @dataclass
@@ -143,8 +153,9 @@ def _candidates(c: np.ndarray, thr: float, open_px: int = 0,
     yy, xx = np.nonzero(good[labels])
     lab = labels[yy, xx]
     cv = c[yy, xx]
-    peak = np.zeros(n)
-    np.maximum.at(peak, lab, cv)
+    peak = np.zeros(n, cv.dtype)  # the dtype of the values: ufunc.at's fast path
+    np.maximum.at(peak, lab.astype(np.intp), cv)
+    peak = peak.astype(np.float64)
     # The half-peak region has the dot's own size whatever the threshold and the blur.
     keep = cv > 0.5 * peak[lab]
     yy, xx, lab = yy[keep].astype(float), xx[keep].astype(float), lab[keep]
@@ -421,8 +432,9 @@ class _Patches:
         h, w = image.shape[:2]
         self.ix = np.rint(xy[:, 0]).astype(int)
         self.iy = np.rint(xy[:, 1]).astype(int)
-        rows = np.clip(self.iy[:, None] + np.arange(-hw, hw + 1), 0, h - 1)
-        cols = np.clip(self.ix[:, None] + np.arange(-hw, hw + 1), 0, w - 1)
+        off = np.arange(-hw, hw + 1)
+        rows = np.minimum(np.maximum(self.iy[:, None] + off, 0), h - 1)
+        cols = np.minimum(np.maximum(self.ix[:, None] + off, 0), w - 1)
         self.img = image[rows[:, :, None], cols[:, None, :]].astype(np.float32)  # (n, P, P)
         self.inside = ((self.iy - hw >= 0) & (self.iy + hw < h)
                        & (self.ix - hw >= 0) & (self.ix + hw < w))
@@ -433,7 +445,7 @@ class _Patches:
         v = self.img[:, self.ring].astype(np.float64)  # (n, m)
         coef = v @ A_pinv_t
         res = v - coef @ A.T
-        mad = 1.4826 * np.median(np.abs(res), axis=1, keepdims=True) + 1e-3
+        mad = 1.4826 * _median_rows(np.abs(res))[:, None] + 1e-3
         # A neighbouring dot or a slit in the ring is dark: leave it out of the plane.
         wgt = (np.abs(res) < 3.0 * mad).astype(np.float64)
         N = (wgt @ AA).reshape(-1, 3, 3) + 1e-9 * np.eye(3)
@@ -455,6 +467,24 @@ class _Patches:
         self.noise = np.sqrt((wgt * res**2).sum(1) / dof)  # grey levels
 
 
+def _median_rows(a: np.ndarray) -> np.ndarray:
+    """np.median(a, axis=1) of a finite (n, m) array, exactly, at a fifth of its cost: one
+    partition (the lower middle value is the largest of the lower half)."""
+    k = a.shape[1] // 2
+    part = np.partition(a, k, axis=1)
+    if a.shape[1] % 2:
+        return part[:, k]
+    return (part[:, :k].max(1) + part[:, k]) / 2
+
+
+def _margins(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Column and row sums (n, P) of a stack of patches (n, P, P) float32, as float64. Summed
+    in float32 (a fraction of the time of float64 sums): over a patch's side the rounding is
+    about 1e-7 of the sum, 1e-5 px or less in a centre."""
+    return (np.einsum("nij->nj", a).astype(np.float64),
+            np.einsum("nij->ni", a).astype(np.float64))
+
+
 def _centroid(p: _Patches, cx: np.ndarray, cy: np.ndarray, iters: int = 3,
               level: np.ndarray | None = None):
     """Windowed centroid of the background-subtracted darkness.
@@ -470,29 +500,31 @@ def _centroid(p: _Patches, cx: np.ndarray, cy: np.ndarray, iters: int = 3,
         above = D > 0
         D = np.where(above, D, np.float32(0))
     edge = np.float32(p.r_in + 0.5)
-    for _ in range(iters):
+    for it in range(iters):
         # float32 and in place: this loop is most of the per-frame work of a tracker
         dx2 = (o[None, :] - cx[:, None].astype(np.float32)) ** 2
         dy2 = (o[None, :] - cy[:, None].astype(np.float32)) ** 2
         m = np.sqrt(dy2[:, :, None] + dx2[:, None, :])
         np.subtract(edge, m, out=m)
-        np.clip(m, 0.0, 1.0, out=m)
-        if level is not None:
+        np.maximum(m, 0.0, out=m)
+        np.minimum(m, 1.0, out=m)
+        if level is not None and it == iters - 1:  # D is 0 there already: the returned window
             m *= above
         W = m * D
-        col, row = W.sum(1, dtype=np.float64), W.sum(2, dtype=np.float64)  # (n, P)
+        col, row = _margins(W)  # (n, P)
         S = col.sum(1)
         S = np.where(np.abs(S) > 1e-9, S, 1e-9)
         cx, cy = col @ p.o / S, row @ p.o / S
     o = p.o
     dx, dy = o[None, :] - cx[:, None], o[None, :] - cy[:, None]  # (n, P)
-    m2 = m * m
+    m2x, m2y = _margins(m * m)
+    mx, my = _margins(m)
     s2 = p.noise**2
     # Pixel noise straight through the weights, plus the error of the fitted plane's slopes.
-    vx = s2 * (m2.sum(1, dtype=np.float64) * dx**2).sum(1) / S**2
-    vy = s2 * (m2.sum(2, dtype=np.float64) * dy**2).sum(1) / S**2
-    gx = (m.sum(1, dtype=np.float64) * dx * o).sum(1) / S
-    gy = (m.sum(2, dtype=np.float64) * dy * o).sum(1) / S
+    vx = s2 * (m2x * dx**2).sum(1) / S**2
+    vy = s2 * (m2y * dy**2).sum(1) / S**2
+    gx = (mx * dx * o).sum(1) / S
+    gy = (my * dy * o).sum(1) / S
     vx += s2 * gx**2 * p.cov_unit[:, 1, 1]
     vy += s2 * gy**2 * p.cov_unit[:, 2, 2]
     return cx, cy, vx, vy, S, m
@@ -591,9 +623,10 @@ def _refine(image: np.ndarray, xy: np.ndarray, diameter_px: float, method: str) 
     disc = np.sqrt((p.o32[None, :] - cy[:, None].astype(np.float32))[:, :, None] ** 2
                    + (p.o32[None, :] - cx[:, None].astype(np.float32))[:, None, :] ** 2)
     np.subtract(np.float32(p.r_disc + 0.5), disc, out=disc)
-    np.clip(disc, 0.0, 1.0, out=disc)
-    area = disc.sum((1, 2), dtype=np.float64)
-    contrast = (disc * p.dark).sum((1, 2), dtype=np.float64) / area
+    np.maximum(disc, 0.0, out=disc)
+    np.minimum(disc, 1.0, out=disc)
+    area = np.einsum("nij->n", disc).astype(np.float64)
+    contrast = np.einsum("nij,nij->n", disc, p.dark).astype(np.float64) / area
     cx, cy, vx, vy, _, _ = _centroid(p, cx, cy, 2, level=CENTROID_LEVEL * contrast)
     if method == "fit":
         cx, cy, vx, vy = _disc_fit(p, cx, cy, contrast)
@@ -601,9 +634,9 @@ def _refine(image: np.ndarray, xy: np.ndarray, diameter_px: float, method: str) 
         # No closed-form error propagation through the smoothed gradients: left unknown.
         cx, cy = _radial(p, cx, cy)
         vx = vy = np.full(cx.size, np.nan)
-    W = m * p.dark
-    r2 = (((W.sum(1) * (p.o - cx[:, None]) ** 2).sum(1) + (W.sum(2) * (p.o - cy[:, None]) ** 2)
-           .sum(1)) / np.where(S > 1e-9, S, np.nan))
+    wx, wy = _margins(m * p.dark)
+    r2 = (((wx * (p.o - cx[:, None]) ** 2).sum(1) + (wy * (p.o - cy[:, None]) ** 2).sum(1))
+          / np.where(S > 1e-9, S, np.nan))
     bad = ~p.inside | ~np.isfinite(cx) | ~np.isfinite(cy)
     nan = np.where(bad, np.nan, 1.0)
     return Centres(
