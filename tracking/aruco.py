@@ -16,11 +16,14 @@ over the whole series at once (a Viterbi path over the candidate solutions), fro
   and of a's above b's keep the fixed ratio of their distances to the hinge (at any fold), so a
   combination with one flipped solution is inconsistent.
 
-Then psi is smoothed along the clip (a local linear trend whose stiffness the data choose, see
-tracking.pose.smooth_series): where both tiles face a long lens, one frame cannot pin psi down
-(even the right IPPE solution is degrees off), and the trend through the neighbouring frames
-carries it; each frame's combination is chosen again against that trend. The per-frame values
-stay in the table as ``psi_frame_deg``.
+Then each pair's combinations are chosen again for the whole clip at once
+(tracking.pose.trend_path): where both tiles face a long lens, one frame cannot pin psi down
+(even the right IPPE solution is degrees off, and a wrong combination is often the likelier),
+but psi and the pair's mean normal move smoothly along the clip, so a path that reflects psi
+at the snap pays for bending its trend, and a path that flips one tile alone pays for the jump
+of the mean normal. psi is then smoothed on that path (a local linear trend whose stiffness
+the data choose, tracking.pose.smooth_series); the per-frame values stay in the table as
+``psi_frame_deg``.
 
 Corner refinement ``"edges"`` (the default, chosen by measurement: benchmarks/RESULTS.md) fits
 straight lines to sub-pixel edge points along the four sides of each marker's black square
@@ -1026,7 +1029,8 @@ def pair_psi(poses: pd.DataFrame, pairs: Sequence[Sequence[int]], *, smooth: boo
 
     pairs: [(a, b), ...] marker ids; pair numbers are 1-based in this order. Each pair's
     solutions are chosen jointly (reprojection likelihood, continuity of both normals, hinge
-    geometry), then, with ``smooth``, again against the smooth trend of psi along the clip.
+    geometry), then, with ``smooth``, again for the whole clip at once against smooth trends
+    of psi and of the pair's mean normal (tracking.pose.trend_path).
     Returns ``frame, t_s, pair, psi_deg, psi_stderr_deg, found, reproj_px, size_px,
     ambiguity, marker_a, marker_b, psi_frame_deg, psi_frame_stderr_deg``: found is True when
     both markers were found (psi and the rest are NaN otherwise). psi_frame_deg is each

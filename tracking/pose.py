@@ -1,5 +1,6 @@
 """Pose geometry of square markers: both IPPE solutions, their uncertainty, psi, and the
-choice between ambiguous solutions over a whole series (Viterbi).
+choice between ambiguous solutions over a whole series (Viterbi with per-step costs, and
+trend_path against smooth trends of the chosen values).
 
 Conventions (OpenCV's): a marker's frame has x to the right, y up and z out of the printed face
 (towards a camera that sees it); its corners are ordered top-left, top-right, bottom-right,
