@@ -166,33 +166,51 @@ def _decode(path: Path) -> int:
     return n
 
 
-def _against_decode(clip_path: Path, track, repeats: int) -> tuple[float, float, object]:
+def _cpu_s() -> float:
+    """CPU seconds of this process so far, every thread (the decoder's included)."""
+    t = os.times()
+    return t.user + t.system
+
+
+def _against_decode(clip_path: Path, track, repeats: int, record: dict | None = None
+                    ) -> tuple[float, float, object]:
     """(median of the per-repeat ratios decode time / track time, best track time, the last
     track result): each repeat times a plain decode and then the tracker back to back, so
-    both see the same load of the shared machine."""
-    ratios, best, out = [], np.inf, None
+    both see the same load of the shared machine. ``record``: a dict that gets the per-repeat
+    ratios of wall-clock ("wall") and of CPU time ("cpu", every thread of the process), which
+    the load of other processes moves less."""
+    ratios, cpu, best, out = [], [], np.inf, None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        c0, t0 = _cpu_s(), time.perf_counter()
         _decode(clip_path)
-        t1 = time.perf_counter()
+        c1, t1 = _cpu_s(), time.perf_counter()
         out = track()
-        t2 = time.perf_counter()
+        c2, t2 = _cpu_s(), time.perf_counter()
         ratios.append((t1 - t0) / (t2 - t1))
+        cpu.append((c1 - c0) / max(c2 - c1, 1e-9))
         best = min(best, t2 - t1)
+    if record is not None:
+        record.update(wall=ratios, cpu=cpu)
     return float(np.median(ratios)), best, out
 
 
-def strip_throughput(clip_path: Path, truth: np.ndarray, *, repeats: int = 5) -> pd.DataFrame:
-    """Plain decode against track_strip (decode included) on one H.264 clip."""
+def strip_throughput(clip_path: Path, truth: np.ndarray, *, repeats: int = 5,
+                     look: str = "renderer", n_cells: int = N_CELLS) -> pd.DataFrame:
+    """Plain decode against track_strip (decode included) on one H.264 clip: the median
+    ratio, each repeat's, the median CPU-time ratio, and the one-minute load average after
+    the repeats."""
     t0 = time.perf_counter()
     n = _decode(clip_path)
     t_dec = time.perf_counter() - t0
+    rec: dict = {}
     ratio, t_trk, df = _against_decode(
-        clip_path, lambda: track_strip(clip_path, n_cells=N_CELLS), repeats)
+        clip_path, lambda: track_strip(clip_path, n_cells=n_cells), repeats, rec)
     h, w = next(iter(open_frames(clip_path))).image.shape[:2]
-    row = {"clip": f"{w}x{h} H.264, {n} frames, {N_CELLS} cells", "decode_fps": n / t_dec,
-           "track_fps": n / t_trk, "ratio_median": ratio, "repeats": repeats,
-           **score(df, truth)}
+    row = {"clip": f"{look} {w}x{h} H.264, {n} frames, {n_cells} cells",
+           "decode_fps": n / t_dec, "track_fps": n / t_trk, "ratio_median": ratio,
+           "ratios": " ".join(f"{r:.2f}" for r in rec["wall"]),
+           "cpu_ratio_median": float(np.median(rec["cpu"])), "repeats": repeats,
+           "load": os.getloadavg()[0], **score(df, truth)}
     return pd.DataFrame([row])
 
 
@@ -324,9 +342,7 @@ def strip_lab(*, n_frames: int = 60, quick: bool = False, tmp: Path) -> pd.DataF
     (``tests/tracking/test_dots_synth.lab_clip``: a tilted plane through a barrel lens, colour,
     gamma, vignetting, clamps with screw heads, bench texture), 640x360 unless stated, raw or
     through libx264 (yuv420p, preset veryfast, B-frames)."""
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "tracking"))
-    from test_dots_synth import LabScene, encode_h264, lab_clip
-
+    LabScene, encode_h264, lab_clip = _lab_generator()
     rows = []
     conds = [LAB_CONDITIONS[0], LAB_CONDITIONS[14]] if quick else LAB_CONDITIONS
     for k, (name, kw, h264) in enumerate(conds):
@@ -343,6 +359,32 @@ def strip_lab(*, n_frames: int = 60, quick: bool = False, tmp: Path) -> pd.DataF
             row["note"] = str(exc)
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def _lab_generator():
+    """(LabScene, encode_h264, lab_clip) of tests/tracking/test_dots_synth.py."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "tracking"))
+    from test_dots_synth import LabScene, encode_h264, lab_clip
+
+    return LabScene, encode_h264, lab_clip
+
+
+def lab_throughput(tmp: Path, *, repeats: int, n_frames: int = 120, passes: int = 5
+                   ) -> list[pd.DataFrame]:
+    """strip_throughput on the lab generator's 1080p colour clip (crf 23, preset veryfast:
+    it decodes faster than the renderer's), as rendered and played forward and back
+    ``passes`` times (596 frames of 120: a clip's fixed costs, the first frame's full search
+    above all, then weigh as on a 20 s clip)."""
+    LabScene, encode_h264, lab_clip = _lab_generator()
+    sc = LabScene(seed=2, width=1920, height=1080, n_cells=N_CELLS, dot_px=16.0)
+    frames, truth, _ = lab_clip(sc, kink_strain(n_frames, sc.n_cells))
+    seq = np.arange(n_frames)
+    order = np.concatenate([seq] + [seq[-2::-1] if k % 2 else seq[1:] for k in range(1, passes)])
+    rows = []
+    for name, idx in (("lab1080.mp4", seq), ("lab1080_long.mp4", order)):
+        clip = encode_h264([frames[i] for i in idx], tmp / name, crf=23, preset="veryfast")
+        rows.append(strip_throughput(clip, truth[idx], repeats=repeats, look="lab colour"))
+    return rows
 
 
 def centroid_level(*, n_frames: int = 6, levels=(0.0, 0.1, 0.2, 0.3)) -> pd.DataFrame:
@@ -406,10 +448,12 @@ def strip_tables(quick: bool = False) -> dict[str, pd.DataFrame]:
         frames, truth, pairs = strip_clip(1, size=size, dot_px=dot_px, n_frames=n_frames)
         clip = write_h264(frames, tmp / "strip.mp4", crf=18)
         throughput = [strip_throughput(clip, truth, repeats=repeats)]
-        if not quick:  # and a 1080p clip (OpenCV decodes H.264 to 3-channel BGR either way)
+        if not quick:  # and 1080p clips: the renderer's, the lab generator's in colour
             f2, t2, _ = strip_clip(2, size=(1920, 1080), dot_px=16.0, n_frames=120)
             throughput.append(strip_throughput(write_h264(f2, tmp / "strip1080.mp4", crf=23),
                                                t2, repeats=repeats))
+            del f2
+            throughput += lab_throughput(tmp, repeats=repeats)
         out = {
             "strip_throughput": pd.concat(throughput, ignore_index=True),
             "strip_knobs": strip_knobs(clip, truth, repeats=1 if quick else 3),

@@ -421,7 +421,8 @@ def _geometry(hw: int, r_in: float):
 class _Patches:
     """Square patches of side 2 hw + 1 around integer centres, with their ring background."""
 
-    def __init__(self, image: np.ndarray, xy: np.ndarray, diameter_px: float):
+    def __init__(self, image: np.ndarray, xy: np.ndarray, diameter_px: float,
+                 levels: tuple[float, float] | None = None):
         r = 0.5 * float(diameter_px)
         self.r_disc = r
         self.r_in = 1.25 * r + 2.0  # the window holds the blurred dot
@@ -436,6 +437,11 @@ class _Patches:
         rows = np.minimum(np.maximum(self.iy[:, None] + off, 0), h - 1)
         cols = np.minimum(np.maximum(self.ix[:, None] + off, 0), w - 1)
         self.img = image[rows[:, :, None], cols[:, None, :]].astype(np.float32)  # (n, P, P)
+        if levels is not None:  # a luma plane's patches to grey levels, rounded and saturated
+            self.img *= np.float32(levels[0])
+            self.img += np.float32(levels[1])
+            np.rint(self.img, out=self.img)
+            np.clip(self.img, 0, 255, out=self.img)
         self.inside = ((self.iy - hw >= 0) & (self.iy + hw < h)
                        & (self.ix - hw >= 0) & (self.ix + hw < w))
         self._fit_background(A, AA, A_pinv_t)
@@ -602,22 +608,27 @@ def _box3(a: np.ndarray) -> np.ndarray:
 
 
 def refine_centres(image: np.ndarray, xy: np.ndarray, diameter_px: float, *,
-                   method: str = "centroid") -> Centres:
+                   method: str = "centroid", levels: tuple[float, float] | None = None
+                   ) -> Centres:
     """Sub-pixel centres of dark dots near ``xy`` (n, 2) px in a grey or BGR uint8 image.
 
     Every dot is handled at once on patches of about 2.5 diameters. The background is a
     robust plane on each patch's border ring; the centre estimator is ``method`` ("centroid",
     "fit" or "radial", see the module docstring). Standard errors propagate the ring's
     measured noise through the estimator (for "radial" the centroid's error is reported).
+    levels: (gain, offset) when ``image`` is a luma plane (``tracking.frames.Frame.levels``):
+    the patches are mapped to grey levels as ``Frame.grey()`` maps the whole frame.
     """
     _check_method(method)
     with np.errstate(invalid="ignore", divide="ignore"):  # an empty window gives NaN, flagged
-        return _refine(to_gray(image), np.asarray(xy, dtype=float).reshape(-1, 2),
-                       float(diameter_px), method)
+        return _refine(image if levels is not None else to_gray(image),
+                       np.asarray(xy, dtype=float).reshape(-1, 2), float(diameter_px), method,
+                       levels)
 
 
-def _refine(image: np.ndarray, xy: np.ndarray, diameter_px: float, method: str) -> Centres:
-    p = _Patches(image, xy, diameter_px)
+def _refine(image: np.ndarray, xy: np.ndarray, diameter_px: float, method: str,
+            levels: tuple[float, float] | None = None) -> Centres:
+    p = _Patches(image, xy, diameter_px, levels)
     fx, fy = xy[:, 0] - p.ix, xy[:, 1] - p.iy
     cx, cy, vx, vy, S, m = _centroid(p, fx, fy, 1)
     disc = np.sqrt((p.o32[None, :] - cy[:, None].astype(np.float32))[:, :, None] ** 2
@@ -688,7 +699,7 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
     Raises DotError when the first frame does not show 2 n_cells dots in pairs, or a dot is
     missing in the reference frame.
     """
-    from tracking.frames import FrameSource, open_frames
+    from tracking.frames import Frame, FrameSource, open_frames
     from tracking.link import DotLinker, PairingError, assign_cells, cell_strain, match_nearest
 
     _check_method(method)
@@ -702,12 +713,16 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
     rows_xy, rows_err, rows_c, rows_noise, rows_full, idx_f, t_f = [], [], [], [], [], [], []
     linker = None
     # Grey frames from the source: a video then decodes its luma plane alone (at 1080p the
-    # colour conversion costs as much as the tracker's windows), in its read-ahead thread.
-    for fr in src.iter_range(grey=True) if isinstance(src, FrameSource) else src:
-        g = to_gray(fr.image)
+    # colour conversion costs as much as the tracker's windows) and hands it out unmapped:
+    # the windows map their own pixels to grey levels, a full search the whole frame.
+    frames_in = src.iter_range(grey=True, luma=True) if isinstance(src, FrameSource) else src
+    for fr in frames_in:
+        levels = getattr(fr, "levels", None)
+        g = fr.image if levels is not None else to_gray(fr.image)
         if k != 1.0:
             g = cv2.resize(g, None, fx=1 / k, fy=1 / k, interpolation=cv2.INTER_AREA)
         if linker is None:
+            g_luma, g = g, Frame(fr.index, fr.t_s, g, levels).grey()
             det = locate_dots(g, diameter_px=None if diameter_px is None else diameter_px / k,
                               method=method, n_expected=n_dots)
             if len(det) != n_dots:
@@ -727,7 +742,7 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
                 raise DotError(f"frame {fr.index}: {exc}") from None
             d = float(det.attrs["diameter_px"])
             ref_peak = float(det["contrast"].median())
-            cen = refine_centres(g, xy0[pairs.ravel()], d, method=method)
+            cen = refine_centres(g_luma, xy0[pairs.ravel()], d, method=method, levels=levels)
             ref_c, ref_r = cen.contrast.copy(), cen.radius.copy()
             linker = DotLinker(np.column_stack([cen.x, cen.y]), fr.index, memory=memory)
             full = True
@@ -735,17 +750,18 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
             pred = linker.predict(fr.index)
             cen = _nan_centres(n_dots)
             if window_search:
-                cen = refine_centres(g, pred, d, method=method)
+                cen = refine_centres(g, pred, d, method=method, levels=levels)
                 redo = np.flatnonzero(np.isfinite(cen.x) & (cen.offset > 0.15 * d))
                 if redo.size:  # the dot sits off its window: centre the window on it
                     c2 = refine_centres(g, np.column_stack([cen.x[redo], cen.y[redo]]), d,
-                                        method=method)
+                                        method=method, levels=levels)
                     _take(cen, np.ones(redo.size, bool), c2, redo)
             found = _plausible(cen, ref_c, ref_r, d, min_relative_contrast)
             full = not found.all()
             if full:
                 lost = np.flatnonzero(~found)
-                cand, sel, _ = _detect(g, d, min_contrast=0.04, max_axis_ratio=2.2,
+                cand, sel, _ = _detect(Frame(fr.index, fr.t_s, g, levels).grey(), d,
+                                       min_contrast=0.04, max_axis_ratio=2.2,
                                        min_fill=0.8, darkness=ref_peak)
                 cxy = np.column_stack([cand.x[sel], cand.y[sel]])
                 if found.any() and len(cxy):
@@ -755,7 +771,7 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
                 j = match_nearest(pred[lost], cxy, linker.gate)
                 hit = j >= 0
                 if hit.any():
-                    c2 = refine_centres(g, cxy[j[hit]], d, method=method)
+                    c2 = refine_centres(g, cxy[j[hit]], d, method=method, levels=levels)
                     ok = _plausible(c2, ref_c[lost[hit]], ref_r[lost[hit]], d,
                                     min_relative_contrast)
                     _take(cen, ok, c2, lost[hit])

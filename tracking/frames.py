@@ -41,11 +41,20 @@ class FrameSourceError(ValueError):
 @dataclass(frozen=True)
 class Frame:
     """One frame: ``index`` from 0, ``t_s`` in seconds, ``image`` BGR (h, w, 3) or grey (h, w)
-    uint8."""
+    uint8. ``levels``: None, or (gain, offset) when ``image`` is a video's luma plane as
+    decoded (``FrameSource.iter_range(luma=True)``) and ``gain * image + offset`` (saturated)
+    its grey levels."""
 
     index: int
     t_s: float
     image: np.ndarray
+    levels: tuple[float, float] | None = None
+
+    def grey(self) -> np.ndarray:
+        """The grey levels (h, w) uint8 of the image (cv2's BGR-to-grey for colour)."""
+        if self.levels is not None:
+            return _grey_of_luma(self.image, self.levels)
+        return _grey(self.image)
 
 
 def _natural_key(name: str) -> list:
@@ -90,20 +99,23 @@ class FrameSource:
     def __iter__(self) -> Iterator[Frame]:
         return self.iter_range()
 
-    def iter_range(self, start: int = 0, stop: int | None = None, *, grey: bool = False
-                   ) -> Iterator[Frame]:
+    def iter_range(self, start: int = 0, stop: int | None = None, *, grey: bool = False,
+                   luma: bool = False) -> Iterator[Frame]:
         """Frames ``start <= index < stop`` (all to the end when ``stop`` is None).
 
         grey: yield grey (h, w) images, cv2's BGR-to-grey levels. A video whose luma plane
-        maps onto those levels (measured on its first frame) then decodes that plane alone,
-        skipping the colour conversion (a fifth to a third of the decode's time): the levels
-        agree within a fraction of a grey level on average, a few levels at most where the
-        colour conversion clips saturated colours.
+        maps onto those levels (an affine map, measured on its first frame) then decodes that
+        plane alone, skipping the colour conversion (a fifth to a third of the decode's time):
+        the levels agree within a fraction of a grey level on average, a few levels at most
+        where the colour conversion clips saturated colours. luma (with grey): such a video's
+        frames come as the luma plane itself with ``Frame.levels`` set, for a caller that maps
+        only the pixels it uses (mapping a whole 1080p frame costs most of what the colour
+        conversion would); ``Frame.grey()`` maps all of it.
         """
         stop = self._n if stop is None else min(stop, self._n)
         start = max(0, start)
         self.skipped = []
-        frames = self._frames(start, stop, grey)
+        frames = self._frames(start, stop, grey, grey and luma)
         if self._read_ahead:
             frames = _read_ahead(frames)
         seen = start
@@ -122,7 +134,8 @@ class FrameSource:
             return frame
         raise FrameSourceError(f"{self.name}: frame {index} could not be decoded")
 
-    def _frames(self, start: int, stop: int, grey: bool = False) -> Iterator[Frame]:
+    def _frames(self, start: int, stop: int, grey: bool = False, luma: bool = False
+                ) -> Iterator[Frame]:
         raise NotImplementedError
 
 
@@ -143,7 +156,8 @@ class _ArrayFrames(FrameSource):
         super().__init__("array", n, _clock(n, fps), fps, progress)
         self._array = array
 
-    def _frames(self, start: int, stop: int, grey: bool = False) -> Iterator[Frame]:
+    def _frames(self, start: int, stop: int, grey: bool = False, luma: bool = False
+                ) -> Iterator[Frame]:
         for i in range(start, stop):
             image = self._array[i]
             yield Frame(i, float(self.times_s[i]), _grey(image) if grey else image)
@@ -154,7 +168,8 @@ class _ImageFrames(FrameSource):
         super().__init__(name, len(files), _clock(len(files), fps), fps, progress)
         self.files = files
 
-    def _frames(self, start: int, stop: int, grey: bool = False) -> Iterator[Frame]:
+    def _frames(self, start: int, stop: int, grey: bool = False, luma: bool = False
+                ) -> Iterator[Frame]:
         for i in range(start, stop):
             # ANYCOLOR keeps grey images grey and scales 16-bit images to 8 bits
             image = cv2.imread(str(self.files[i]), cv2.IMREAD_ANYCOLOR)
@@ -187,7 +202,7 @@ class _VideoFrames(FrameSource):
         super().__init__(str(path), n, times, nominal, progress, keyframes)
         # decoding releases the GIL: decode the next frames while the caller works on this one
         self._read_ahead = True
-        self._luma: tuple | None = None  # (the luma map, or None) once measured
+        self._luma: tuple | None = None  # ((gain, offset) of the luma map, or None) once measured
         # a reported stamp identifies a frame when it is nearer to it than to its neighbours
         gaps = np.diff(pts_ms)
         half = np.full(n, np.inf)
@@ -206,10 +221,16 @@ class _VideoFrames(FrameSource):
         return after + 1
 
     def _open(self, luma: bool = False) -> cv2.VideoCapture:
-        """A capture from the start; ``luma``: one that returns the decoded luma plane."""
+        """A capture from the start; ``luma``: one that returns the decoded luma plane, with a
+        decoder thread fewer than the cores (a grey pass's caller works on the frames: on two
+        cores a second decoder thread only contends with it)."""
+        params = []
+        if luma:
+            params = [cv2.CAP_PROP_CONVERT_RGB, 0]
+            if _cores() > 1:
+                params += [cv2.CAP_PROP_N_THREADS, _cores() - 1]
         with _quiet_opencv():  # OpenCV warns on every raw open that it is untested
-            cap = cv2.VideoCapture(str(self.name), cv2.CAP_FFMPEG,
-                                   [cv2.CAP_PROP_CONVERT_RGB, 0] if luma else [])
+            cap = cv2.VideoCapture(str(self.name), cv2.CAP_FFMPEG, params)
         if not cap.isOpened():
             raise FrameSourceError(f"{self.name}: cannot be opened as a video")
         return cap
@@ -227,13 +248,13 @@ class _VideoFrames(FrameSource):
             if not ok:
                 break
             last = self._match(luma.get(cv2.CAP_PROP_POS_MSEC), last)
-        lut = _luma_map(bgr, y) if last == k else None
-        self._luma = (lut,)
-        if lut is None:
+        gain_offset = _luma_map(bgr, y) if last == k else None
+        self._luma = (gain_offset,)
+        if gain_offset is None:
             luma.release()
             return cap, None
         cap.release()
-        return luma, lut
+        return luma, gain_offset
 
     def _seek(self, start: int, luma: bool = False
               ) -> tuple[cv2.VideoCapture, int, np.ndarray | None]:
@@ -254,27 +275,31 @@ class _VideoFrames(FrameSource):
         cap.release()
         return self._open(luma), -1, None
 
-    def _frames(self, start: int, stop: int, grey: bool = False) -> Iterator[Frame]:
+    def _frames(self, start: int, stop: int, grey: bool = False, luma: bool = False
+                ) -> Iterator[Frame]:
         # grey: the luma plane when an earlier pass found that it gives the grey levels; the
         # first grey pass from the start decodes colour and tries the luma plane on its first
         # frame (the read-ahead thread does that while the caller works on the frame)
         measure = grey and self._luma is None and start == 0
-        lut = self._luma[0] if grey and self._luma is not None else None
+        gain_offset = self._luma[0] if grey and self._luma is not None else None
 
-        def image_of(image: np.ndarray) -> np.ndarray:
-            if lut is not None:
-                return cv2.LUT(image, lut)
-            return _grey(image) if grey else image
+        def frame(k: int, image: np.ndarray) -> Frame:
+            t = float(self.times_s[k])
+            if gain_offset is None:
+                return Frame(k, t, _grey(image) if grey else image)
+            if luma:
+                return Frame(k, t, image, gain_offset)
+            return Frame(k, t, _grey_of_luma(image, gain_offset))
 
-        cap, last, image = (self._seek(start, lut is not None) if start > 0
-                            else (self._open(lut is not None), -1, None))
+        cap, last, image = (self._seek(start, gain_offset is not None) if start > 0
+                            else (self._open(gain_offset is not None), -1, None))
         try:
             if image is not None:
-                yield Frame(last, float(self.times_s[last]), image_of(image))
+                yield frame(last, image)
             # a failed read consumes one frame; the end is near when reads fail past the count
             failures = 0
             while last < stop - 1 and failures <= self._n - last:
-                ok, image = _read(cap, lut is not None)
+                ok, image = _read(cap, gain_offset is not None)
                 if not ok:
                     failures += 1
                     continue
@@ -284,12 +309,20 @@ class _VideoFrames(FrameSource):
                     break
                 last = k
                 if start <= k < stop:
-                    yield Frame(k, float(self.times_s[k]), image_of(image))
+                    yield frame(k, image)
                     if measure:
                         measure = False
-                        cap, lut = self._switch_to_luma(cap, k, image)
+                        cap, gain_offset = self._switch_to_luma(cap, k, image)
         finally:
             cap.release()
+
+
+def _cores() -> int:
+    """The cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
 
 
 @contextmanager
@@ -313,10 +346,17 @@ def _read(cap: cv2.VideoCapture, luma: bool) -> tuple[bool, np.ndarray | None]:
         return cap.read()
 
 
-def _luma_map(bgr: np.ndarray, y: np.ndarray | None) -> np.ndarray | None:
-    """The map (256,) uint8 from the levels of ``y``, a frame's first plane as OpenCV hands it
-    out without colour conversion, to cv2's grey of the same frame decoded to BGR (``bgr``),
-    or None when that plane does not give those levels.
+def _grey_of_luma(y: np.ndarray, gain_offset: tuple[float, float]) -> np.ndarray:
+    """The grey levels (h, w) uint8 of a luma plane: saturate(round(gain y + offset)) (cv2's
+    addWeighted, at a third of the time of a look-up table)."""
+    gain, offset = gain_offset
+    return cv2.addWeighted(y, gain, y, 0.0, offset)
+
+
+def _luma_map(bgr: np.ndarray, y: np.ndarray | None) -> tuple[float, float] | None:
+    """The affine map (gain, offset) from the levels of ``y``, a frame's first plane as OpenCV
+    hands it out without colour conversion, to cv2's grey of the same frame decoded to BGR
+    (``bgr``), or None when that plane does not give those levels.
 
     For 8-bit YUV (4:2:0, 4:2:2, 4:4:4, NV12, limited or full range) and grey streams the first
     plane is the luma, an affine map of the grey levels (limited range: 255/219 (Y - 16), plus
@@ -327,22 +367,21 @@ def _luma_map(bgr: np.ndarray, y: np.ndarray | None) -> np.ndarray | None:
     """
     if y is None or bgr.ndim != 3 or y.dtype != np.uint8 or y.shape != bgr.shape[:2]:
         return None
-    g = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)[::4, ::4].ravel().astype(np.float64)
-    y = y[::4, ::4].ravel()
+    g = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)[::4, ::4]
+    y = np.ascontiguousarray(y[::4, ::4])
     use = (g > 0) & (g < 255)  # clipped levels say nothing of the map
     if use.sum() < 100:
         return None
     lo, hi = np.percentile(y[use], [1, 99])
     if hi - lo < 32:
         return None
-    a, b = np.polyfit(y[use].astype(np.float64), g[use], 1)
-    if not 0.95 <= a <= 1.25:  # full range 1, limited 255/219
+    gain, offset = np.polyfit(y[use].astype(np.float64), g[use].astype(np.float64), 1)
+    if not 0.95 <= gain <= 1.25:  # full range 1, limited 255/219
         return None
-    lut = np.clip(np.rint(a * np.arange(256) + b), 0, 255).astype(np.uint8)
-    err = np.abs(lut[y].astype(np.float64) - g)
+    err = np.abs(_grey_of_luma(y, (gain, offset)).astype(np.float64) - g)
     if err.mean() > 0.5 or np.percentile(err, 99.9) > 2.0:
         return None
-    return lut
+    return float(gain), float(offset)
 
 
 _DONE = object()

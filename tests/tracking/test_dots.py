@@ -121,3 +121,20 @@ def test_lab_look_first_frame_finds_exactly_the_strip(kw):
     assert len(det) == len(truth)
     err = np.linalg.norm(det[["x", "y"]].to_numpy()[:, None] - truth[None], axis=2).min(1)
     assert err.max() < 0.5
+
+
+def test_centres_on_a_luma_plane_are_those_on_its_grey_levels():
+    """refine_centres(levels=) maps the patches of a luma plane as Frame.grey() maps the
+    frame (limited range: grey = 255/219 (Y - 16)), so the centres are the same."""
+    from tracking.frames import Frame
+
+    rng = np.random.default_rng(12)
+    xy = np.array([[60.3, 70.6], [150.8, 90.2], [240.1, 160.7]])
+    grey = render(SHAPE, xy, 12, Look(gradient=0.4), rng)
+    y = np.clip(np.rint(16 + grey * (219 / 255)), 0, 255).astype(np.uint8)
+    levels = (255 / 219, -16 * 255 / 219)
+    a = refine_centres(y, xy + 0.7, 12, levels=levels)
+    b = refine_centres(Frame(0, 0.0, y, levels).grey(), xy + 0.7, 12)
+    np.testing.assert_array_equal(np.column_stack([a.x, a.y]), np.column_stack([b.x, b.y]))
+    np.testing.assert_array_equal(a.noise, b.noise)
+    assert np.abs(np.column_stack([a.x, a.y]) - xy).max() < 0.05

@@ -340,13 +340,14 @@ def _contract_order(c0: np.ndarray) -> np.ndarray:
     return np.argsort(mid[:, 0] if horizontal else mid[:, 1])
 
 
-def encode_h264(frames: np.ndarray, path, *, fps: float = 30.0, crf: int = 23,
+def encode_h264(frames, path, *, fps: float = 30.0, crf: int = 23,
                 keyint_s: float = 2.0, preset: str = "veryfast"):
-    """Frames (n, h, w[, 3]) as H.264 (yuv420p, B-frames, a keyframe every ``keyint_s``)."""
+    """Frames (an array (n, h, w[, 3]) or a sequence of (h, w[, 3]) arrays) as H.264 (yuv420p,
+    B-frames, a keyframe every ``keyint_s``)."""
     import imageio_ffmpeg
 
-    h, w = frames.shape[1:3]
-    fmt = "bgr24" if frames.ndim == 4 else "gray"
+    h, w = frames[0].shape[:2]
+    fmt = "bgr24" if frames[0].ndim == 3 else "gray"
     gen = imageio_ffmpeg.write_frames(
         str(path), (w, h), fps=fps, codec="libx264", pix_fmt_in=fmt, pix_fmt_out="yuv420p",
         quality=None, macro_block_size=1, ffmpeg_log_level="error",

@@ -290,6 +290,12 @@ def test_grey_frames_are_the_colour_decode_converted(tmp_path, pix_fmt, luma):
     again = list(source.iter_range(9, 13, grey=True))
     assert [f.index for f in again] == [9, 10, 11, 12]
     assert all(np.array_equal(f.image, grey[f.index].image) for f in again)
+    # the luma plane itself, for a caller that maps only what it uses
+    planes = list(source.iter_range(grey=True, luma=True))
+    assert all((f.levels is not None) is luma for f in planes)
+    # (the first grey pass took its frame 0 from the colour decode, in which it measured)
+    assert all(np.array_equal(f.grey(), grey[f.index].image) for f in planes[1:])
+    assert all(f.levels is None for f in source.iter_range(0, 3, luma=True))  # colour asked
 
 
 def test_grey_frames_of_arrays_and_images(tmp_path):
