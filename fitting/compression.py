@@ -44,8 +44,8 @@ _MIN_JUMPS = 3
 # delay is then still building up at most frames, and no single value describes it.
 _KEYFRAMES_ONLY_GOP_IN_DELAYS = 4.0
 _MIN_KEYFRAMES = 16
-# The plain and the instrumented regressions of the jumps must agree within this many combined
-# standard errors for the lag to be taken out.
+# Where the plain and the instrumented regressions of the jumps differ by more than this many
+# combined standard errors, the instrumented one is taken.
 _CONSISTENT_SIGMAS = 3.0
 
 
@@ -158,41 +158,42 @@ def measure_lag(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
     n = resid.size
     chi2_red = float(np.sum(w * resid**2)) / (n - 1) if n > 1 else 1.0
     stderr = math.sqrt(max(chi2_red, 1.0) / info)
+    frame_s = float(np.nanmedian(np.diff(t)))
+    how = f"from {n} keyframe jumps"
     check = _instrumented_lag(t, Y, key, jumps)
     if check is not None and abs(lag - check[0]) > _CONSISTENT_SIGMAS * math.hypot(stderr,
                                                                                   check[1]):
-        frame_s = float(np.nanmedian(np.diff(t)))
-        return CompressionLag(
-            math.nan, math.nan, math.nan, n, gop, False,
-            f"the keyframe jumps of this inter-coded video disagree on its compression lag "
-            f"({lag / frame_s:.2g} +- {stderr / frame_s:.2g} frames against the lines' slopes, "
-            f"{check[0] / frame_s:.2g} +- {check[1] / frame_s:.2g} against the keyframes' own, "
-            f"keyframes every {gop:.0f} frames): the codec's errors between keyframes swamp "
-            "it, so it is not taken out and snap times may be late by a few frames")
+        # the plain regression is pulled by the codec's drift between keyframes: the
+        # instrumented one is free of it but noisier (and off by -1.6 to +0.9 frames on nine
+        # lab-look clips), so half the disagreement joins its stderr
+        how = (f"from {check[2]} keyframe jumps against the keyframes' own slopes (against the "
+               f"lines' slopes {lag / frame_s:.2g} +- {stderr / frame_s:.2g} frames: the codec's "
+               "drift between keyframes pulls that)")
+        lag, stderr = check[0], math.hypot(check[1], 0.5 * (lag - check[0]))
+        resid = jump - lag * v
     # delays that differ from jump to jump add (delay scatter x velocity)^2 to each variance;
     # this also takes in the keyframes' own extra noise (an intra frame is quantised otherwise),
     # which errs on the safe side: 0.97 of 72 snaps on six encodes within 2 stderr
     spread = math.sqrt(max(float(np.sum(resid**2 - var)) / float(np.sum(v * v)), 0.0))
-    frame_s = float(np.nanmedian(np.diff(t)))
     only = bool(gop <= _KEYFRAMES_ONLY_GOP_IN_DELAYS * max(lag, 0.0) / frame_s
                 and n_key >= _MIN_KEYFRAMES)
-    message = (f"compression lag {lag:.3g} +- {stderr:.2g} s ({lag / frame_s:.2g} frames) from "
-               f"{n} keyframe jumps, keyframes every {gop:.0f} frames")
+    message = (f"compression lag {lag:.3g} +- {stderr:.2g} s ({lag / frame_s:.2g} frames) "
+               f"{how}, keyframes every {gop:.0f} frames")
     return CompressionLag(lag, stderr, spread, n, gop, only, message)
 
 
 def _instrumented_lag(t: np.ndarray, Y: np.ndarray, key: np.ndarray, jumps: KeyframeJumps
-                      ) -> tuple[float, float] | None:
-    """The lag (s) and its stderr from the jumps regressed on the lines' slopes with the slope
-    between the keyframes on either side as the instrument; None with too few jumps.
+                      ) -> tuple[float, float, int] | None:
+    """The lag (s), its stderr and the jumps used, from the jumps regressed on the lines' slopes
+    with the slope between the keyframes on either side as the instrument; None with too few.
 
     The line before a keyframe runs through inter-coded frames whose codec error drifts until
     the keyframe resets it, so its slope and the jump share that drift with opposite signs, and
     the plain regression is pulled towards negative lags where the drift is large against the
     motion (a 30 fps lab-look clip at crf 23: -3.9 +- 0.7 frames where the truth is +2.3). The
-    keyframes' own slope is free of that drift: where the two regressions disagree, the lag
-    cannot be trusted. Every jump takes part: choosing the moving series by the lines' slopes
-    would tie the instrument to the drift again. The stderr is robust to unequal variances."""
+    keyframes' own slope is free of that drift. Every jump takes part: choosing the moving
+    series by the lines' slopes would tie the instrument to the drift again. The stderr is
+    robust to unequal variances."""
     keys = np.flatnonzero(key)
     pos = np.searchsorted(keys, jumps.frame)
     prev = keys[np.clip(pos - 1, 0, keys.size - 1)]
@@ -209,7 +210,7 @@ def _instrumented_lag(t: np.ndarray, Y: np.ndarray, key: np.ndarray, jumps: Keyf
         return None
     lag = float(np.sum(w * jump * z)) / cross
     stderr = math.sqrt(float(np.sum((w * z * (jump - lag * v)) ** 2))) / abs(cross)
-    return lag, stderr
+    return lag, stderr, int(np.count_nonzero(take))
 
 
 def local_velocity(t_s: np.ndarray, Y: np.ndarray, width: int = 31) -> np.ndarray:

@@ -110,18 +110,19 @@ def drifting(drift: float, seed: int, fps: float = 30.0, n: int = 4500, gop: int
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-def test_lag_swamped_by_drift_between_keyframes_is_not_taken_out(seed):
+def test_lag_under_drift_between_keyframes_comes_from_the_keyframes_slopes(seed):
     """The plain regression of the jumps reads the drift as a lag of -5 frames here (and 0 at
-    half the drift, where the truth is 2): the keyframes' own slopes disagree, and it says so."""
+    half the drift, where the truth is 2): the regression against the keyframes' own slopes
+    is taken instead, its stderr widened to cover the disagreement."""
     t, y, key = drifting(0.0, seed)
     clean = measure_lag(t, y, key, sigma=1e-4)
-    assert clean.measured and abs(clean.lag_s * 30.0 - 2.0) < 0.3
+    assert abs(clean.lag_s * 30.0 - 2.0) < 0.3 and "keyframes' own" not in clean.message
     for drift in (5e-4, 1e-3):
         t, y, key = drifting(drift, seed)
         lag = measure_lag(t, y, key, sigma=1e-4)
-        assert not lag.measured and "disagree" in lag.message
-        events, _ = compensated_snaps(t, y, key, threshold=THRESHOLD, sigma=1e-4)
-        assert all(e.snapped and "compression lag" not in e.message for e in events)
+        assert lag.measured and "keyframes' own slopes" in lag.message
+        assert abs(lag.lag_s - 2.0 / 30.0) < 2 * lag.stderr_s
+        assert abs(lag.lag_s * 30.0 - 2.0) < 1.5  # the plain regression: -5 and 0 frames
 
 
 def test_one_keyframe_cannot_measure_and_says_so():
