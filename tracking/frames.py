@@ -17,10 +17,10 @@ decode (``FrameSource.skipped``) and makes seeks exact.
 from __future__ import annotations
 
 import os
-import queue
 import re
 import sys
 import threading
+from collections import deque
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -221,16 +221,12 @@ class _VideoFrames(FrameSource):
         return after + 1
 
     def _open(self, luma: bool = False) -> cv2.VideoCapture:
-        """A capture from the start; ``luma``: one that returns the decoded luma plane, with a
-        decoder thread fewer than the cores (a grey pass's caller works on the frames: on two
-        cores a second decoder thread only contends with it)."""
-        params = []
-        if luma:
-            params = [cv2.CAP_PROP_CONVERT_RGB, 0]
-            if _cores() > 1:
-                params += [cv2.CAP_PROP_N_THREADS, _cores() - 1]
+        """A capture from the start; ``luma``: one that returns the decoded luma plane (with
+        OpenCV's decoder threads: fewer made the tracker's share of a loaded 2-core machine
+        smaller, 0.56 of the plain decode's rate against 0.82)."""
         with _quiet_opencv():  # OpenCV warns on every raw open that it is untested
-            cap = cv2.VideoCapture(str(self.name), cv2.CAP_FFMPEG, params)
+            cap = cv2.VideoCapture(str(self.name), cv2.CAP_FFMPEG,
+                                   [cv2.CAP_PROP_CONVERT_RGB, 0] if luma else [])
         if not cap.isOpened():
             raise FrameSourceError(f"{self.name}: cannot be opened as a video")
         return cap
@@ -317,14 +313,6 @@ class _VideoFrames(FrameSource):
             cap.release()
 
 
-def _cores() -> int:
-    """The cores this process may run on."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
-
-
 @contextmanager
 def _quiet_opencv():
     """OpenCV's log at errors only, for the duration."""
@@ -387,45 +375,59 @@ def _luma_map(bgr: np.ndarray, y: np.ndarray | None) -> tuple[float, float] | No
 _DONE = object()
 
 
-def _read_ahead(frames: Iterator[Frame], depth: int = 4) -> Iterator[Frame]:
-    """Run ``frames`` in a thread, up to ``depth`` frames ahead of the consumer."""
-    buffer: queue.Queue = queue.Queue(maxsize=depth)
+def _read_ahead(frames: Iterator[Frame], budget_bytes: int = 128 << 20, depth: int = 64
+                ) -> Iterator[Frame]:
+    """Run ``frames`` in a thread, ahead of the consumer by up to ``depth`` frames and
+    ``budget_bytes`` of images (at least one frame): 64 luma planes of 1080p, 20 colour
+    frames. A consumer's slow frame (a tracker's full search of the first) then overlaps the
+    decoding of the next ones instead of stalling it."""
+    items: deque = deque()
+    held = [0]  # bytes of the frames in ``items``
+    cond = threading.Condition()
     stop = threading.Event()
 
     def produce() -> None:
+        end: object = _DONE
         try:
             for frame in frames:
-                while not stop.is_set():
-                    try:
-                        buffer.put(frame, timeout=0.1)
+                size = frame.image.nbytes
+                with cond:
+                    while items and not stop.is_set() and (
+                            len(items) >= depth or held[0] + size > budget_bytes):
+                        cond.wait()
+                    if stop.is_set():
                         break
-                    except queue.Full:
-                        continue
-                if stop.is_set():
-                    break
-            buffer.put(_DONE)
+                    items.append(frame)
+                    held[0] += size
+                    cond.notify_all()
         except BaseException as exc:  # handed to the consumer, raised there
-            buffer.put(exc)
+            end = exc
         finally:
             frames.close()
+        with cond:
+            items.append(end)
+            cond.notify_all()
 
     worker = threading.Thread(target=produce, name="frame-reader", daemon=True)
     worker.start()
     try:
         while True:
-            item = buffer.get()
+            with cond:
+                while not items:
+                    cond.wait()
+                item = items.popleft()
+                if isinstance(item, Frame):
+                    held[0] -= item.image.nbytes
+                cond.notify_all()
             if item is _DONE:
                 return
             if isinstance(item, BaseException):
                 raise item
             yield item
     finally:
-        stop.set()
-        while worker.is_alive():  # unblock a producer waiting on a full buffer
-            try:
-                buffer.get(timeout=0.05)
-            except queue.Empty:
-                pass
+        with cond:
+            stop.set()
+            cond.notify_all()
         worker.join()
 
 
