@@ -10,10 +10,13 @@ different synthetic generator (``tests/tracking/test_dots_synth.py``), so these 
 test on a look it was not tuned to. Tables (``tables(quick)`` returns them all, with the cell
 tables of ``benchmarks/tracking_cell.py`` when that file is present):
 
-- ``strip_throughput``: plain decode of a 720p H.264 strip clip (and a 1080p one, crf 23)
-  against ``track_strip`` on the same file (decode included), back to back in each repeat; the
-  median of the per-repeat ratios is the bar (>= 0.67). (``--quick``: a 360p clip of 30
-  frames, one repeat.)
+- ``strip_throughput``: plain decode of a 720p H.264 strip clip (and a 1080p one, crf 23, and
+  the lab generator's 1080p colour clip, crf 23 preset veryfast, as rendered (120 frames) and
+  played forward and back to 596 frames) against ``track_strip`` on the same file (decode
+  included), back to back in each repeat; the median of the per-repeat ratios is the bar
+  (>= 0.67), each repeat's ratio is listed, with the median ratio of CPU time (every thread;
+  other processes' load moves it less) and the load average. (``--quick``: a 360p clip of 30
+  frames, one repeat.) ``--only strip_throughput --repeats 9`` runs that table alone.
 - ``strip_lab``: strain error and coverage on the tests' independent lab-camera generator
   (``tests/tracking/test_dots_synth.lab_clip``), raw and through libx264.
 - ``strip_knobs``: speed against error over the knobs of ``track_strip`` (centre method, window
@@ -425,45 +428,61 @@ def _cell_tables(quick: bool) -> dict[str, pd.DataFrame]:
     return dict(importlib.import_module("benchmarks.tracking_cell").tables(quick=quick))
 
 
-def tables(quick: bool = False, parts: tuple[str, ...] = ("strip", "cell")
-           ) -> dict[str, pd.DataFrame]:
-    """Every tracking table by name: the strip tables, then the cell tables."""
-    out = strip_tables(quick) if "strip" in parts else {}
+STRIP_TABLES = ("strip_throughput", "strip_knobs", "strip_trackpy", "strip_conditions",
+                "centroid_level", "strip_lab")
+
+
+def tables(quick: bool = False, parts: tuple[str, ...] = ("strip", "cell"),
+           only: tuple[str, ...] = (), repeats: int | None = None) -> dict[str, pd.DataFrame]:
+    """Every tracking table by name: the strip tables, then the cell tables. only: the strip
+    tables of these names alone; repeats: of strip_throughput (default 5, quick 1)."""
+    out = strip_tables(quick, only=only, repeats=repeats) if "strip" in parts else {}
     if "cell" in parts:
         out.update(_cell_tables(quick))
     return out
 
 
-def strip_tables(quick: bool = False) -> dict[str, pd.DataFrame]:
-    """The strip (dark dots, strain) tables by name. Quick: a 640x360 clip of 30 frames with
-    10 px dots in place of 1280x720, 150 frames, 14 px; one repeat; three conditions of 15
-    frames (trackpy on 4 of them); one frame per centroid case."""
+def strip_tables(quick: bool = False, *, only: tuple[str, ...] = (),
+                 repeats: int | None = None) -> dict[str, pd.DataFrame]:
+    """The strip (dark dots, strain) tables by name (``only``: those of these names). Quick: a
+    640x360 clip of 30 frames with 10 px dots in place of 1280x720, 150 frames, 14 px; one
+    repeat; three conditions of 15 frames (trackpy on 4 of them); one frame per centroid
+    case."""
     if quick:
-        size, dot_px, n_frames, repeats = (640, 360), 10.0, 30, 1
+        size, dot_px, n_frames, reps = (640, 360), 10.0, 30, 1
     else:
-        size, dot_px, n_frames, repeats = (1280, 720), 14.0, 150, 5
+        size, dot_px, n_frames, reps = (1280, 720), 14.0, 150, 5
+    reps = reps if repeats is None else repeats
+    want = [t for t in STRIP_TABLES if not only or t in only]
+    out = {}
     with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         tmp = Path(tmp)
-        frames, truth, pairs = strip_clip(1, size=size, dot_px=dot_px, n_frames=n_frames)
-        clip = write_h264(frames, tmp / "strip.mp4", crf=18)
-        throughput = [strip_throughput(clip, truth, repeats=repeats)]
-        if not quick:  # and 1080p clips: the renderer's, the lab generator's in colour
-            f2, t2, _ = strip_clip(2, size=(1920, 1080), dot_px=16.0, n_frames=120)
-            throughput.append(strip_throughput(write_h264(f2, tmp / "strip1080.mp4", crf=23),
-                                               t2, repeats=repeats))
-            del f2
-            throughput += lab_throughput(tmp, repeats=repeats)
-        out = {
-            "strip_throughput": pd.concat(throughput, ignore_index=True),
-            "strip_knobs": strip_knobs(clip, truth, repeats=1 if quick else 3),
-            "strip_trackpy": strip_trackpy(frames, clip, truth, pairs, dot_px,
-                                           5 if quick else 40, repeats=1 if quick else 2),
-            "strip_conditions": strip_conditions(n_frames=15 if quick else 60, quick=quick,
-                                                 tmp=tmp, trackpy_frames=4 if quick else 20),
-            "centroid_level": centroid_level(n_frames=1 if quick else 6),
-            "strip_lab": strip_lab(n_frames=15 if quick else 60, quick=quick, tmp=tmp),
-        }
+        if {"strip_throughput", "strip_knobs", "strip_trackpy"} & set(want):
+            frames, truth, pairs = strip_clip(1, size=size, dot_px=dot_px, n_frames=n_frames)
+            clip = write_h264(frames, tmp / "strip.mp4", crf=18)
+        if "strip_throughput" in want:
+            throughput = [strip_throughput(clip, truth, repeats=reps)]
+            if not quick:  # and 1080p clips: the renderer's, the lab generator's in colour
+                f2, t2, _ = strip_clip(2, size=(1920, 1080), dot_px=16.0, n_frames=120)
+                throughput.append(strip_throughput(
+                    write_h264(f2, tmp / "strip1080.mp4", crf=23), t2, repeats=reps))
+                del f2
+                throughput += lab_throughput(tmp, repeats=reps)
+            out["strip_throughput"] = pd.concat(throughput, ignore_index=True)
+        if "strip_knobs" in want:
+            out["strip_knobs"] = strip_knobs(clip, truth, repeats=1 if quick else 3)
+        if "strip_trackpy" in want:
+            out["strip_trackpy"] = strip_trackpy(frames, clip, truth, pairs, dot_px,
+                                                 5 if quick else 40, repeats=1 if quick else 2)
+        if "strip_conditions" in want:
+            out["strip_conditions"] = strip_conditions(
+                n_frames=15 if quick else 60, quick=quick, tmp=tmp,
+                trackpy_frames=4 if quick else 20)
+        if "centroid_level" in want:
+            out["centroid_level"] = centroid_level(n_frames=1 if quick else 6)
+        if "strip_lab" in want:
+            out["strip_lab"] = strip_lab(n_frames=15 if quick else 60, quick=quick, tmp=tmp)
     return out
 
 
@@ -474,10 +493,16 @@ def main(argv: list[str] | None = None) -> int:
     def configure(parser):
         parser.add_argument("--part", choices=("strip", "cell"), action="append",
                             help="only the strip or the cell tables (repeatable; default both)")
+        parser.add_argument("--only", choices=STRIP_TABLES, action="append",
+                            help="of the strip tables only this one (repeatable)")
+        parser.add_argument("--repeats", type=int,
+                            help="repeats of strip_throughput (default 5, --quick 1)")
 
     return run_main(argv, name="tracking", doc=__doc__, tables=tables, packages=PACKAGES,
                     configure=configure,
-                    options=lambda args: {"parts": tuple(args.part or ("strip", "cell"))})
+                    options=lambda args: {"parts": tuple(args.part or ("strip", "cell")),
+                                          "only": tuple(args.only or ()),
+                                          "repeats": args.repeats})
 
 
 if __name__ == "__main__":
