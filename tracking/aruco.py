@@ -976,15 +976,29 @@ def _pair_series(ra: pd.DataFrame, rb: pd.DataFrame, frames: NDArray,
         # smooth path of its own; one flipped alone moves the mean normal by the tile's tilt,
         # which a long lens measures better than psi); then psi smoothed on that path
         state = _trend_states(frames, cand_a, cand_b, states, psi_all, var_all, data)
-        _, _, q = smooth_series(frames, psi_all[rows, state], np.sqrt(var_all[rows, state]))
+        own = var_all[rows, state]
+        trend, trend_sd, q = smooth_series(frames, psi_all[rows, state], np.sqrt(own))
         frame_psi, var = psi_all[rows, state], spread(state)
         frame_sd = np.sqrt(var)
-        psi, sd, _ = smooth_series(frames, frame_psi, frame_sd, q=q)
+        # the smoothing's inputs: each frame's own variance plus the spread of the
+        # combinations still likely given the trend as well as the frame (the per-frame
+        # spread counts the mirrored pair, which the clip has ruled out, so it would swamp
+        # every frame of a long lens; the path's own variance joins the trend's, which the
+        # path's choice of values near it makes overconfident)
+        near = var_all + trend_sd[:, None] ** 2 + own[:, None]
+        cost = data + (psi_all - trend[:, None]) ** 2 / (2.0 * near) + 0.5 * np.log(near)
+        like = np.exp(-(cost - cost.min(axis=1, keepdims=True)))
+        given = like / like.sum(axis=1, keepdims=True)
+        psi, sd, _ = smooth_series(frames, frame_psi, np.sqrt(
+            own + np.sum(given * (psi_all - frame_psi[:, None]) ** 2, axis=1)), q=q)
+        # where the combination is uncertain, the smoothing that trusts those frames least
+        # (the per-frame spread) gives another psi: their difference is part of the error
+        cautious, _, _ = smooth_series(frames, frame_psi, frame_sd, q=q)
+        sd = np.sqrt(sd**2 + (psi - cautious) ** 2)
         # the trend averages the frames' errors only as far as they are independent from
         # frame to frame; compression leaves errors that move with the picture for many
         # frames. The scatter of the frames about the trend shows the independent share of
         # their stated variance (where the combination is clear); the rest stays in full
-        own = var_all[rows, state]
         clear = (1.0 - weight[rows, state] < 0.05) & (own > sd**2)
         white = 1.0
         if np.count_nonzero(clear) >= 5:
