@@ -63,7 +63,7 @@ _OPENCV_REFINE = {"edges": cv2.aruco.CORNER_REFINE_NONE, "none": cv2.aruco.CORNE
                   "contour": cv2.aruco.CORNER_REFINE_CONTOUR,
                   "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG}
 _CHI2_2_MEDIAN = 2.0 * math.log(2.0)  # median of a chi-square with 2 degrees of freedom
-_Q_STEP_OCTAVES = 2.0  # the trend search's grid of process noises
+_Q_STEP_OCTAVES = 2.0  # the finest step of the trend search's grid of process noises
 
 
 class MarkerError(ValueError):
@@ -1031,9 +1031,14 @@ def _trend_states(frames: NDArray, cand_a: list[tuple], cand_b: list[tuple], sta
         r[:, s, 1], r[:, s, 2] = cov[:, 0, 0], cov[:, 1, 1]
     r = np.where(np.isfinite(r) & (r > 0), r, np.nan)
     scale = float(np.nanmedian(r[..., 0]))
-    grid = scale * 2.0 ** np.arange(-40.0, 16.5, _Q_STEP_OCTAVES)
-    path, cost = trend_path(frames, y, r, data, np.repeat(grid[:, None], 3, axis=1),
-                            key_channels=(1, 2))
+    # every 4 octaves, then the octaves 2 either side of the best
+    octaves = np.arange(-40.0, 16.5, 2 * _Q_STEP_OCTAVES)
+    path, cost = trend_path(frames, y, r, data, np.repeat(scale * 2.0 ** octaves[:, None], 3,
+                                                          axis=1), key_channels=(1, 2))
+    best = octaves[int(np.argmin(cost))] + np.array([-_Q_STEP_OCTAVES, _Q_STEP_OCTAVES])
+    near, near_cost = trend_path(frames, y, r, data, np.repeat(scale * 2.0 ** best[:, None], 3,
+                                                               axis=1), key_channels=(1, 2))
+    path, cost = np.vstack([path, near]), np.concatenate([cost, near_cost])
     return path[int(np.argmin(cost))]
 
 

@@ -178,13 +178,14 @@ def long_lens_face_on(seed: int, n: int = 240, *, renderer: str = "own"):
     pair's geometry from the tests' renderer (``"own"``) or the package's (``"package"``: a
     different tilt, azimuth and roll of the view, the package's hinge gap).
     Returns the camera, the measurements, the true psi, the psi of the oracle that picks
-    each marker's IPPE solution nearest the truth, and how often the lower-error one is wrong.
+    each marker's IPPE solution nearest the truth and of the naive peer that picks the lower-
+    error one, and how often the lower-error one is wrong.
     """
     rng = np.random.default_rng(seed)
     k = camera(6000.0, (1920, 1080))
     psi = 30.0 * np.cos(np.linspace(0.0, np.pi, n))
     rot0, t0 = camera_pose(distance_mm=720.0, tilt_deg=3.0, azimuth_deg=30.0, roll_deg=10.0)
-    frame, marker, corners, truth, oracle, lower_wrong = [], [], [], [], [], []
+    frame, marker, corners, truth, oracle, naive, lower_wrong = [], [], [], [], [], [], []
     for i, p in enumerate(psi):
         if renderer == "own":
             tiles = hinge_pair(p, offset_mm=10.0, view_deg=(3.0, 2.0, 10.0), distance_mm=720.0)
@@ -195,7 +196,7 @@ def long_lens_face_on(seed: int, n: int = 240, *, renderer: str = "own"):
             tiles = pair_tile_poses([p], 2 * MM, rot0, t0)
             views = [(project(k, marker_corners_3d(t, MM)), t.normal) for t in tiles]
             truth.append(pair_psi_deg(*tiles))
-        picked = []
+        picked, first = [], []
         for m, (exact, normal) in enumerate(views):
             c = exact + rng.normal(0.0, 0.3, (4, 2))
             frame.append(i)
@@ -205,10 +206,12 @@ def long_lens_face_on(seed: int, n: int = 240, *, renderer: str = "own"):
             near = [c.normal @ normal for c in cands]
             lower_wrong.append(near[0] < near[1])
             picked.append(cands[int(np.argmax(near))])
-        oracle.append(psi_deg(picked[0].normal, picked[1].normal, picked[0].tvec,
-                              picked[1].tvec))
+            first.append(cands[0])
+        for chosen, out in ((picked, oracle), (first, naive)):
+            out.append(psi_deg(chosen[0].normal, chosen[1].normal, chosen[0].tvec,
+                               chosen[1].tvec))
     return (k, np.array(frame), np.array(marker), np.array(corners), np.array(truth),
-            np.array(oracle), float(np.mean(lower_wrong)))
+            np.array(oracle), np.array(naive), float(np.mean(lower_wrong)))
 
 
 @pytest.mark.parametrize("renderer", ["own", "package"])
@@ -220,15 +223,11 @@ def test_long_lens_ambiguity_against_the_oracle_and_the_peer(renderer):
     seeds, a lower RMS than the oracle's and under 2 degrees in each (the naive first-solution
     peer: 17 to 18 degrees)."""
     for seed in (0, 1, 2):
-        k, frame, marker, corners, truth, oracle, lower_wrong = long_lens_face_on(
+        k, frame, marker, corners, truth, oracle, naive, lower_wrong = long_lens_face_on(
             seed, renderer=renderer)
         assert 0.2 <= lower_wrong <= 0.4  # the premise: the lower-error pose is often wrong
         table = pair_psi(poses_from_corners(frame, marker, corners, marker_mm=MM,
                                             camera_matrix=k), [(0, 1)])
-        first = [pose_candidates(c, k, MM)[0] for c in corners]
-        naive = np.array([psi_deg(first[2 * i].normal, first[2 * i + 1].normal,
-                                  first[2 * i].tvec, first[2 * i + 1].tvec)
-                          for i in range(len(truth))])
         est, sd = table["psi_deg"].to_numpy(), table["psi_stderr_deg"].to_numpy()
 
         def wrong_sign(x, t=truth):

@@ -150,10 +150,10 @@ def test_trend_path_finds_the_cheapest_path_exhaustively():
     q = np.array([[0.01], [1.0]])
     path, cost = trend_path(frame, y, r, data, q)
     every = np.array(np.meshgrid(*[[0, 1]] * n_t, indexing="ij")).reshape(n_t, -1).T
+    costs = np.array([_path_cost(frame, y, r, data, q, p) for p in every])  # (paths, Q)
     for row in range(len(q)):
-        costs = np.array([_path_cost(frame, y, r, data, q[row:row + 1], p)[0] for p in every])
-        assert cost[row] == pytest.approx(costs.min(), abs=1e-9)
-        np.testing.assert_array_equal(every[int(np.argmin(costs))], path[row])
+        assert cost[row] == pytest.approx(costs[:, row].min(), abs=1e-9)
+        np.testing.assert_array_equal(every[int(np.argmin(costs[:, row]))], path[row])
 
 
 def test_trend_path_keeps_the_sign_through_a_crossing():
