@@ -58,12 +58,33 @@ def _load_scene(path: str):
     return load_scene(path)
 
 
+def _truth(args: argparse.Namespace, kind: str) -> Path | None:
+    """The --truth file, checked against the scene's kind before any work is done (None when
+    not given)."""
+    from slowkinks.accuracy import read_truth
+
+    if getattr(args, "truth", None) is None:
+        return None
+    read_truth(args.truth, kind)
+    return Path(args.truth)
+
+
+def _against_truth(args: argparse.Namespace, out: Path, truth: Path | None) -> None:
+    if truth is not None:
+        from slowkinks import accuracy
+
+        _say(args, accuracy.summary(accuracy.compare(out, truth), truth)
+             + f"\n(table: {out / accuracy.ACCURACY})")
+
+
 def _cmd_analyze(args: argparse.Namespace) -> int:
     from slowkinks import pipeline
 
     scene = _load_scene(args.scene)
+    truth = _truth(args, scene.kind)
     report = pipeline.analyze(args.video, scene, Path(args.out), progress=_progress(args))
     _say(args, pipeline.summary(report, Path(args.out)))
+    _against_truth(args, Path(args.out), truth)
     return EXIT_OK
 
 
@@ -89,8 +110,10 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     from slowkinks import pipeline
 
     scene = _load_scene(args.scene)
+    truth = _truth(args, scene.kind)
     report = pipeline.fit(Path(args.dir), scene, progress=_progress(args))
     _say(args, pipeline.summary(report, Path(args.dir)))
+    _against_truth(args, Path(args.dir), truth)
     return EXIT_OK
 
 
@@ -113,8 +136,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     scene_path = pipeline.demo_scene_path()
     scene = _load_scene(str(scene_path))
     out = Path(args.out)
+    truth = pipeline.demo_truth_path()
     report = pipeline.analyze(None, scene, out, progress=_progress(args))
     _say(args, pipeline.summary(report, out))
+    _against_truth(args, out, truth)
     _say(args, f"demo input: {scene_path}\nreport: {out.resolve()}")
     return EXIT_OK
 
@@ -235,6 +260,10 @@ def build_parser() -> argparse.ArgumentParser:
         else:
             p.add_argument("dir", metavar="DIR", help=f"folder holding {reads}")
         p.add_argument("--scene", required=True, help="the scene file (TOML) describing the video")
+        if name in ("analyze", "fit"):
+            p.add_argument("--truth", metavar="TRUTH_JSON",
+                           help="truth.json of a rendered clip (slowkinks render): also write "
+                           "DIR/accuracy.csv, each quantity against the truth, and summarise it")
         p.set_defaults(func=func)
 
     p = command(

@@ -627,6 +627,12 @@ def summary(report: dict, out: Path) -> str:
     return "\n".join(lines)
 
 
+def demo_truth_path() -> Path | None:
+    """The shipped sample's truth.json beside its scene (None when it is not there)."""
+    path = demo_scene_path().with_name(f"{Path(DEMO_SCENE).stem}_truth.json")
+    return path if path.is_file() else None
+
+
 def demo_scene_path() -> Path:
     """The shipped sample strip scene: in the installed package (``slowkinks/samples``, also
     what a checkout uses), else ``data_samples/`` beside the package in a checkout."""

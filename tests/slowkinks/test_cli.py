@@ -157,6 +157,15 @@ def test_stage_without_its_input_is_exit_2(scene, tmp_path, capsys):
     assert "tracks.csv" in _one_error_line(capsys)
 
 
+def test_truth_of_the_wrong_kind_is_exit_2_before_any_work(scene, tmp_path, capsys):
+    (tmp_path / "truth.json").write_text('{"kind": "cell"}')
+    out = tmp_path / "out"
+    assert main(["analyze", str(tmp_path / "clip.mp4"), "--scene", str(scene), "--out",
+                 str(out), "--truth", str(tmp_path / "truth.json")]) == 2
+    assert "truth.json: the truth of a cell clip" in _one_error_line(capsys)
+    assert not out.exists()
+
+
 def test_tracks_of_the_wrong_kind_is_exit_2(scene, tmp_path, capsys):
     (tmp_path / "tracks.csv").write_text(textwrap.dedent("""\
         frame,t_s,pair,psi_deg

@@ -75,6 +75,20 @@ def test_demo_uses_the_shipped_strip():
     assert video_of(found).read_bytes() == video_of(STRIP_SCENE).read_bytes()
 
 
+def test_demo_reports_against_the_samples_truth(demo):
+    table = pd.read_csv(demo / "accuracy.csv").set_index("quantity")
+    truth = json.loads(STRIP_SCENE.with_name("strip12_truth.json").read_text())
+    fit = json.loads((demo / "fit.json").read_text())
+    kink = table.loc["kink speed_mm_s"]
+    assert kink["truth"] == pytest.approx(truth["kink"]["speed_mm_s"])
+    assert kink["value"] == pytest.approx(fit["kink"]["speed_mm_s"]["value"])
+    assert abs(kink["z"]) < 2 and abs(kink["error"] / kink["truth"]) < 0.01
+    for name in ("beta", "L", "tau_s", "h"):
+        assert abs(table.loc[f"chain {name}", "z"]) < 2, name
+    series = table.loc["strain (every frame)"]
+    assert series["error"] < 0.001 and series["cover95"] > 0.9
+
+
 def test_strip_outputs_follow_the_contract(demo):
     assert {"tracks.csv", "events.csv", "fit.json", "kymograph.png", "strain.png",
             "snap_times.png"} <= set(_files(demo))

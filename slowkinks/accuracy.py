@@ -1,0 +1,166 @@
+"""A report against the ground truth of a rendered clip: what accuracy a planned experiment gives.
+
+``slowkinks render`` writes ``truth.json`` and ``truth_tracks.csv`` beside the clip; after
+``slowkinks analyze ... --truth truth.json`` (or ``fit``) the report's folder also holds
+``accuracy.csv``, one row per quantity: the truth, the measured value and its stderr, the error
+and z = error / stderr; the per-frame series (strain or psi) and the snap times as summary rows
+(RMS error, RMS z, the share of samples inside their 95 % interval, psi's sign errors).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from slowkinks.errors import InputError
+from slowkinks.io import atomic_write
+
+ACCURACY = "accuracy.csv"
+COLUMNS = ("quantity", "unit", "truth", "value", "stderr", "error", "z", "rms_z", "cover95",
+           "sign_errors", "n")
+# the fitted parameters that truth.json holds, per fit.json part
+_PARAMETERS = {"chain": (("beta", ""), ("L", ""), ("tau_s", "s"), ("h", "")),
+               "truss": (("beta", ""), ("tau_s", "s"), ("delta", ""))}
+_SERIES = {"strip": ("cell", "strain", "strain_stderr", ""),
+           "cell": ("pair", "psi_deg", "psi_stderr_deg", "deg")}
+# psi's sign is judged only where the truth is this far from zero (the contract's bar)
+_SIGN_DEG = 2.0
+
+
+def truth_tracks_path(truth_json: Path) -> Path:
+    """``truth_tracks.csv`` beside ``truth.json`` (``X_truth.json`` -> ``X_truth_tracks.csv``)."""
+    return truth_json.with_name(f"{truth_json.stem}_tracks.csv")
+
+
+def read_truth(path: str | Path, kind: str | None = None) -> dict:
+    """truth.json's content; InputError naming the file when it is not one (or, given
+    ``kind``, not the truth of a clip of that kind)."""
+    path = Path(path)
+    try:
+        truth = json.loads(path.read_text())
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read the truth file ({exc.strerror or exc})") from None
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{path}: not a truth file ({exc.msg} at line {exc.lineno})") from None
+    if not isinstance(truth, dict) or truth.get("kind") not in _SERIES:
+        raise InputError(f"{path}: not a truth file of `slowkinks render` (no kind strip/cell)")
+    if kind is not None and truth["kind"] != kind:
+        raise InputError(f"{path}: the truth of a {truth['kind']} clip, but the scene is a "
+                         f"{kind} scene")
+    return truth
+
+
+def _row(quantity: str, unit: str, truth: float, measured: dict | None) -> dict:
+    value = stderr = math.nan
+    if isinstance(measured, dict):
+        value = _number(measured.get("value"))
+        stderr = _number(measured.get("stderr"))
+    error = value - truth
+    return {"quantity": quantity, "unit": unit, "truth": truth, "value": value,
+            "stderr": stderr, "error": error, "z": error / stderr if stderr > 0 else math.nan}
+
+
+def _number(x) -> float:
+    return float(x) if isinstance(x, (int, float)) else math.nan
+
+
+def _summary_row(quantity: str, unit: str, error: np.ndarray, stderr: np.ndarray,
+                 sign_errors: float = math.nan) -> dict:
+    ok = np.isfinite(error)
+    e, s = error[ok], stderr[ok]
+    z = e / s
+    return {"quantity": quantity, "unit": unit, "error": float(np.sqrt(np.mean(e**2))) if
+            e.size else math.nan, "stderr": float(np.sqrt(np.mean(s**2))) if s.size else math.nan,
+            "rms_z": float(np.sqrt(np.mean(z**2))) if z.size else math.nan,
+            "cover95": float(np.mean(np.abs(z) < 1.96)) if z.size else math.nan,
+            "sign_errors": sign_errors, "n": int(e.size)}
+
+
+def compare(out: str | Path, truth_json: str | Path) -> pd.DataFrame:
+    """The report in ``out`` (fit.json, events.csv, tracks.csv) against ``truth_json`` (and
+    ``truth_tracks.csv`` beside it, when there); returns the table (COLUMNS; errors in the
+    quantity's unit, snap times in s)."""
+    out, truth_json = Path(out), Path(truth_json)
+    truth = read_truth(truth_json)
+    kind = truth["kind"]
+    fit = json.loads((out / "fit.json").read_text())
+    if fit.get("kind", kind) != kind:
+        raise InputError(f"{truth_json}: the truth of a {kind} clip, but {out / 'fit.json'} is "
+                         f"a {fit.get('kind')} report")
+    rows = []
+    if kind == "strip" and truth.get("kink", {}).get("speed_mm_s") is not None:
+        rows.append(_row("kink speed_mm_s", "mm/s", float(truth["kink"]["speed_mm_s"]),
+                         fit.get("kink", {}).get("speed_mm_s")))
+    part = "chain" if kind == "strip" else "truss"
+    for name, unit in _PARAMETERS[part]:
+        if truth.get(part, {}).get(name) is not None:
+            rows.append(_row(f"{part} {name}", unit, float(truth[part][name]),
+                             fit.get(part, {}).get(name)))
+    label, value, err, unit = _SERIES[kind]
+    events = pd.read_csv(out / "events.csv")
+    true_t = {int(e[label]): _number(e.get("t_snap_s")) for e in truth.get("events", [])}
+    t_err, t_sd = [], []
+    for ev in events.itertuples(index=False):
+        t0 = true_t.get(int(getattr(ev, label)), math.nan)
+        if math.isfinite(t0):
+            row = _row(f"t_snap_s {label} {int(getattr(ev, label))}", "s", t0,
+                       {"value": ev.t_snap_s, "stderr": ev.t_snap_stderr_s})
+            rows.append(row)
+            t_err.append(row["error"])
+            t_sd.append(row["stderr"])
+    if t_err:
+        fps = _number(truth.get("fps"))
+        summary = _summary_row("snap times (all)", "s", np.array(t_err), np.array(t_sd))
+        summary["value"] = float(np.nanmean(t_err)) * fps if math.isfinite(fps) else math.nan
+        summary["quantity"] = "snap times (all; value = mean lateness in frames)"
+        rows.append(summary)
+    tracks_truth = truth_tracks_path(truth_json)
+    if tracks_truth.is_file():
+        rows.append(_series_row(out, tracks_truth, kind))
+    table = pd.DataFrame(rows).reindex(columns=list(COLUMNS))
+    with atomic_write(out / ACCURACY, newline="") as fh:
+        table.to_csv(fh, index=False, float_format="%.10g")
+    return table
+
+
+def _series_row(out: Path, truth_tracks: Path, kind: str) -> dict:
+    label, value, err, unit = _SERIES[kind]
+    measured = pd.read_csv(out / "tracks.csv")
+    truth = pd.read_csv(truth_tracks)
+    both = measured.merge(truth[["frame", label, value]], on=["frame", label],
+                          suffixes=("", "_truth"))
+    if kind == "strip":  # the reference frame's own strain is 0 by definition on both sides
+        both = both[both[value + "_truth"].ne(0.0) | both[value].ne(0.0)]
+    error = (both[value] - both[value + "_truth"]).to_numpy(float)
+    stderr = (both[err] if err in both else pd.Series(np.nan, index=both.index)).to_numpy(float)
+    signs = math.nan
+    if kind == "cell":
+        far = np.abs(both[value + "_truth"].to_numpy(float)) > _SIGN_DEG
+        signs = float(np.sum(far & (np.sign(both[value].to_numpy(float))
+                                    != np.sign(both[value + "_truth"].to_numpy(float)))
+                             & np.isfinite(both[value].to_numpy(float))))
+    return _summary_row(f"{value} (every frame)", unit, error, stderr, signs)
+
+
+def summary(table: pd.DataFrame, truth_json: Path) -> str:
+    """A few lines for the terminal: each quantity's error and z, the series' RMS error."""
+    lines = [f"against the truth ({truth_json}):"]
+    for r in table.itertuples(index=False):
+        if r.quantity.startswith("t_snap_s"):
+            continue
+        if math.isfinite(r.truth):
+            rel = 100 * r.error / r.truth if r.truth else math.nan
+            lines.append(f"  {r.quantity}: {r.value:.5g} vs {r.truth:.5g} ({rel:+.2f} %, "
+                         f"z {r.z:+.1f})")
+        else:
+            extra = f", {r.sign_errors:.0f} sign errors" if math.isfinite(r.sign_errors) else ""
+            unit = f" {r.unit}" if r.unit else ""
+            lines.append(f"  {r.quantity}: RMS error {r.error:.3g}{unit}, RMS z {r.rms_z:.2f}, "
+                         f"{100 * r.cover95:.0f} % inside the 95 % interval{extra}"
+                         + (f"; mean lateness {r.value:+.2f} frames"
+                            if math.isfinite(r.value) else ""))
+    return "\n".join(lines)
