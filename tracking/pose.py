@@ -329,11 +329,15 @@ def trend_path(frame: NDArray, y: NDArray, r: NDArray, data: NDArray, q: NDArray
     n_q = len(q)
     keys = list(range(n_c)) if key_channels is None else list(key_channels)
     # per hypothesis (Q, K, C): level x0, rate x1 and the covariance p00, p01, p11
-    x0 = np.broadcast_to(y[0][None], (n_q, n_s, n_c)).copy()
+    data = np.where(np.isfinite(data), data, _BEAM_MARGIN)
+    diffuse = 1e8 * np.nanmax(np.where(np.isfinite(r), r, np.nan), axis=(0, 1))  # (C,)
+    diffuse = np.where(np.isfinite(diffuse), diffuse, 1.0)
+    first = np.isfinite(y[0]) & np.isfinite(r[0])  # a missing first sample: a diffuse level
+    x0 = np.broadcast_to(np.where(first, y[0], 0.0)[None], (n_q, n_s, n_c)).copy()
     x1 = np.zeros_like(x0)
-    p00 = np.broadcast_to(r[0][None], (n_q, n_s, n_c)).copy()
+    p00 = np.broadcast_to(np.where(first, r[0], diffuse)[None], (n_q, n_s, n_c)).copy()
     p01 = np.zeros_like(x0)
-    p11 = np.broadcast_to(1e8 * np.nanmax(r[0], axis=0), x0.shape).copy()  # diffuse rate
+    p11 = np.broadcast_to(diffuse, x0.shape).copy()  # diffuse rate
     cost = np.broadcast_to(data[0][None], (n_q, n_s)).astype(float).copy()
     back, states = [], [np.broadcast_to(np.arange(n_s), (n_q, n_s)).copy()]
     qa = np.arange(n_q)[:, None]
@@ -370,10 +374,8 @@ def trend_path(frame: NDArray, y: NDArray, r: NDArray, data: NDArray, q: NDArray
         n_child = total.shape[1]
         key = np.broadcast_to(np.arange(n_child) % n_s, (n_q, n_child)).astype(np.int64)
         for c in keys:
-            cell = merge * np.sqrt(np.median(n00[..., c], axis=1, keepdims=True)) + 1e-300
-            key = key * 1_000_003 + np.floor(lev[..., c] / cell).astype(np.int64)
-        cell = merge * np.sqrt(np.median(n11[..., keys[0]], axis=1, keepdims=True)) + 1e-300
-        key = key * 1_000_003 + np.floor(rate[..., keys[0]] / cell).astype(np.int64)
+            key = key * 1_000_003 + _bins(lev[..., c], n00[..., c], merge)
+        key = key * 1_000_003 + _bins(rate[..., keys[0]], n11[..., keys[0]], merge)
         order = np.lexsort((total.ravel(), key.ravel(), np.repeat(np.arange(n_q), n_child)))
         qs, ks = order // n_child, key.ravel()[order]
         first = np.ones(len(order), dtype=bool)
@@ -405,6 +407,14 @@ def trend_path(frame: NDArray, y: NDArray, r: NDArray, data: NDArray, q: NDArray
         if t > 0:
             h = back[t - 1][qv, h]
     return path, cost[qv, best]
+
+
+def _bins(value: NDArray, var: NDArray, merge: float) -> NDArray[np.int64]:
+    """Bin numbers (Q, N) of values (Q, N) in cells of ``merge`` times each search's median
+    posterior standard deviation (hashed by the caller; bounded so that they stay integers)."""
+    cell = merge * np.sqrt(np.nanmedian(var, axis=1, keepdims=True))
+    cell = np.where(np.isfinite(cell) & (cell > 0), cell, 1.0)
+    return np.clip(np.nan_to_num(np.floor(value / cell)), -1e9, 1e9).astype(np.int64)
 
 
 def _rts(frame: NDArray, y: NDArray, r: NDArray, q: NDArray, *, smooth: bool = True):

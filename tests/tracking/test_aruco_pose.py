@@ -161,21 +161,25 @@ def test_trend_path_keeps_the_sign_through_a_crossing():
     one only slightly and noisily, so that the cheaper branch is wrong in about 40 % of single
     frames: the path follows the true branch through zero rather than reflect there (a V,
     which bends the trend) or take the mirror (dearer over the whole clip), and psi smoothed
-    on it keeps its sign wherever |psi| > 2."""
+    on it keeps its sign wherever |psi| > 2; missing samples are no obstacle."""
     rng = np.random.default_rng(5)
     n_t = 200
     frame = np.arange(n_t)
     truth = 30.0 * np.cos(np.linspace(0.0, np.pi, n_t))
     y = np.stack([truth, -truth], axis=1)[..., None] + rng.normal(0.0, 3.0, (n_t, 2, 1))
     r = np.full((n_t, 2, 1), 9.0)
+    r[60:66] = np.nan  # a stretch without samples, and a first sample missing
+    r[0, 1] = np.nan
     data = np.column_stack([rng.normal(0.0, 1.0, n_t), rng.normal(0.5, 1.0, n_t)])
     assert 0.3 < np.mean(np.argmin(data, axis=1) == 1) < 0.5
     q = 9.0 * 2.0 ** np.arange(-20.0, 2.0, 2.0)[:, None]
     path, cost = trend_path(frame, y, r, data, q)
     best = path[int(np.argmin(cost))]
-    # single frames near zero may take the other branch where it lies nearer the trend
-    assert np.all(best[np.abs(truth) > 8.0] == 0)
-    smooth, _, _ = smooth_series(frame, y[frame, best, 0], np.full(n_t, 3.0))
+    # single frames near zero may take the other branch where it lies nearer the trend, and
+    # where there is no sample only the states' own costs choose
+    seen = np.isfinite(r[frame, best, 0])
+    assert np.all(best[(np.abs(truth) > 8.0) & seen] == 0)
+    smooth, _, _ = smooth_series(frame, y[frame, best, 0], np.sqrt(r[frame, best, 0]))
     assert np.all(np.sign(smooth[np.abs(truth) > 2.0]) == np.sign(truth[np.abs(truth) > 2.0]))
     v_path = np.where(frame < n_t // 2, 0, 1)
     assert _path_cost(frame, y, r, data, q, v_path).min() > cost.min() + 10.0
