@@ -1031,15 +1031,21 @@ def _trend_states(frames: NDArray, cand_a: list[tuple], cand_b: list[tuple], sta
         r[:, s, 1], r[:, s, 2] = cov[:, 0, 0], cov[:, 1, 1]
     r = np.where(np.isfinite(r) & (r > 0), r, np.nan)
     scale = float(np.nanmedian(r[..., 0]))
-    # every 4 octaves, then the octaves 2 either side of the best
+
+    def search(octaves, paths=False):
+        q = np.repeat(scale * 2.0 ** np.asarray(octaves, dtype=float)[:, None], 3, axis=1)
+        return trend_path(frames, y, r, data, q, key_channels=(1, 2), paths=paths)
+
+    # the costs every 4 octaves, then 2 either side of the best; the path at the best of all
+    # (each search is independent of the others in a call)
     octaves = np.arange(-40.0, 16.5, 2 * _Q_STEP_OCTAVES)
-    path, cost = trend_path(frames, y, r, data, np.repeat(scale * 2.0 ** octaves[:, None], 3,
-                                                          axis=1), key_channels=(1, 2))
-    best = octaves[int(np.argmin(cost))] + np.array([-_Q_STEP_OCTAVES, _Q_STEP_OCTAVES])
-    near, near_cost = trend_path(frames, y, r, data, np.repeat(scale * 2.0 ** best[:, None], 3,
-                                                               axis=1), key_channels=(1, 2))
-    path, cost = np.vstack([path, near]), np.concatenate([cost, near_cost])
-    return path[int(np.argmin(cost))]
+    cost = search(octaves)[1]
+    best, best_cost = octaves[int(np.argmin(cost))], float(cost.min())
+    near = best + np.array([-_Q_STEP_OCTAVES, _Q_STEP_OCTAVES])
+    cost = search(near)[1]
+    if cost.min() < best_cost:
+        best = near[int(np.argmin(cost))]
+    return search([best], paths=True)[0][0]
 
 
 def pair_psi(poses: pd.DataFrame, pairs: Sequence[Sequence[int]], *, smooth: bool = True

@@ -306,8 +306,8 @@ def smooth_series(frame: NDArray, y: NDArray, sd: NDArray, *, q: float | None = 
 
 
 def trend_path(frame: NDArray, y: NDArray, r: NDArray, data: NDArray, q: NDArray, *,
-               width: int = 128, merge: float = 2.0, key_channels: Sequence[int] | None = None
-               ) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+               width: int = 128, merge: float = 2.0, key_channels: Sequence[int] | None = None,
+               paths: bool = True) -> tuple[NDArray[np.int64] | None, NDArray[np.float64]]:
     """The cheapest sequence of discrete states under smooth trends, for each process noise.
 
     frame (T,) ascending frame numbers; y, r (T, S, C): the value and variance of each of C
@@ -321,7 +321,8 @@ def trend_path(frame: NDArray, y: NDArray, r: NDArray, data: NDArray, q: NDArray
     hypotheses, each a Kalman filter per channel; hypotheses ending in the same state whose
     levels (channels ``key_channels``, default all) and first key channel's rate agree within
     ``merge`` posterior standard deviations are merged (the cheaper kept). Returns the path
-    (Q, T) and its cost (Q,).
+    (Q, T) (None without ``paths``: the costs alone need no memory per step) and its cost
+    (Q,).
     """
     frame = np.asarray(frame, dtype=float)
     n_t, n_s, n_c = y.shape
@@ -397,11 +398,14 @@ def trend_path(frame: NDArray, y: NDArray, r: NDArray, data: NDArray, q: NDArray
         x0, x1 = lev[qa, keep], rate[qa, keep]
         p00, p01, p11 = n00[qa, keep], n01[qa, keep], n11[qa, keep]
         cost = total[qa, keep]
-        back.append(keep // n_s)
-        states.append(keep % n_s)
+        if paths:
+            back.append((keep // n_s).astype(np.int32))
+            states.append((keep % n_s).astype(np.int32))
     best = np.argmin(cost, axis=1)
-    path = np.empty((n_q, n_t), dtype=np.int64)
     h, qv = best, np.arange(n_q)
+    if not paths:
+        return None, cost[qv, best]
+    path = np.empty((n_q, n_t), dtype=np.int64)
     for t in range(n_t - 1, -1, -1):
         path[:, t] = states[t][qv, h]
         if t > 0:
@@ -410,11 +414,15 @@ def trend_path(frame: NDArray, y: NDArray, r: NDArray, data: NDArray, q: NDArray
 
 
 def _bins(value: NDArray, var: NDArray, merge: float) -> NDArray[np.int64]:
-    """Bin numbers (Q, N) of values (Q, N) in cells of ``merge`` times each search's median
+    """Bin numbers (Q, N) of values (Q, N) in cells of ``merge`` times each search's typical
     posterior standard deviation (hashed by the caller; bounded so that they stay integers)."""
-    cell = merge * np.sqrt(np.nanmedian(var, axis=1, keepdims=True))
-    cell = np.where(np.isfinite(cell) & (cell > 0), cell, 1.0)
-    return np.clip(np.nan_to_num(np.floor(value / cell)), -1e9, 1e9).astype(np.int64)
+    # the geometric mean: as robust as a median here and far cheaper; NaN (a channel without
+    # samples) gives any bins
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cell = merge * np.exp(0.5 * np.mean(np.log(var), axis=1, keepdims=True))
+        cell = np.where(np.isfinite(cell) & (cell > 0), cell, 1.0)
+        bins = np.floor(value / cell)
+    return np.clip(np.where(np.isfinite(bins), bins, 0.0), -1e9, 1e9).astype(np.int64)
 
 
 def _rts(frame: NDArray, y: NDArray, r: NDArray, q: NDArray, *, smooth: bool = True):
