@@ -199,12 +199,13 @@ def _against_decode(clip_path: Path, track, repeats: int, record: dict | None = 
 
 def strip_throughput(clip_path: Path, truth: np.ndarray, *, repeats: int = 5,
                      look: str = "renderer", n_cells: int = N_CELLS) -> pd.DataFrame:
-    """Plain decode against track_strip (decode included) on one H.264 clip: the median
-    ratio, each repeat's, the median CPU-time ratio, and the one-minute load average after
-    the repeats."""
+    """Plain decode against track_strip (decode included) on one H.264 clip, after an
+    untimed cold decode (decode_fps) and an untimed track: the median ratio, each repeat's,
+    the median CPU-time ratio, and the one-minute load average after the repeats."""
     t0 = time.perf_counter()
     n = _decode(clip_path)
     t_dec = time.perf_counter() - t0
+    track_strip(clip_path, n_cells=n_cells)  # untimed: the first call pays for imports
     rec: dict = {}
     ratio, t_trk, df = _against_decode(
         clip_path, lambda: track_strip(clip_path, n_cells=n_cells), repeats, rec)
