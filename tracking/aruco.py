@@ -64,6 +64,10 @@ _OPENCV_REFINE = {"edges": cv2.aruco.CORNER_REFINE_NONE, "none": cv2.aruco.CORNE
                   "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG}
 _CHI2_2_MEDIAN = 2.0 * math.log(2.0)  # median of a chi-square with 2 degrees of freedom
 _Q_STEP_OCTAVES = 2.0  # the finest step of the trend search's grid of process noises
+# nats: a trend charges a frame at most about 50 (three channels, each sample capped at 5 sd,
+# and the variance factor of the loosest process noise of the grid), so a combination that
+# leads the others by this much in every frame settles the path frame by frame
+_CLEAR_NATS = 300.0
 
 
 class MarkerError(ValueError):
@@ -1021,6 +1025,9 @@ def _trend_states(frames: NDArray, cand_a: list[tuple], cand_b: list[tuple], sta
     the combinations' own costs ``data`` (T, S) plus the marginal likelihood of psi and of the
     pair's mean normal under local linear trends (tracking.pose.trend_path), one process noise
     for both (deg^2 per frame^3), chosen by the same likelihood over a grid."""
+    lead = np.sort(data, axis=1)
+    if len(states) > 1 and np.all(lead[:, 1] - lead[:, 0] > _CLEAR_NATS):
+        return np.argmin(data, axis=1)
     y = np.empty(psi_all.shape + (3,))
     r = np.empty_like(y)
     y[..., 0], r[..., 0] = psi_all, var_all
