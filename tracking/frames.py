@@ -12,6 +12,11 @@ timestamps are read once, from the demuxer alone (OpenCV's raw-packet mode, no d
 into presentation order; each decoded frame is then matched to that list by its reported stamp,
 which only has to be near the right one. The same matching numbers the frames that fail to
 decode (``FrameSource.skipped``) and makes seeks exact.
+
+Grey passes (``iter_range(grey=True)``). OpenCV converts every decoded frame to BGR, which
+costs a fifth to a third of decoding H.264. Without that conversion it hands out a frame's
+first plane, for 8-bit YUV the luma: its levels are an affine map of cv2's grey of the BGR
+frame, fitted on the first frame and trusted only where it reproduces it (``_luma_map``).
 """
 
 from __future__ import annotations
@@ -232,7 +237,7 @@ class _VideoFrames(FrameSource):
         return cap
 
     def _switch_to_luma(self, cap: cv2.VideoCapture, k: int, bgr: np.ndarray
-                        ) -> tuple[cv2.VideoCapture, np.ndarray | None]:
+                        ) -> tuple[cv2.VideoCapture, tuple[float, float] | None]:
         """After frame ``k`` (its BGR image ``bgr``) of a grey pass from the start: a capture
         of the luma plane positioned after frame k and its map to grey levels when the luma
         plane gives cv2's grey of ``bgr`` (``_luma_map``), else ``cap`` and None. The answer
