@@ -470,7 +470,9 @@ class _Patches:
         bg -= self.img
         bg *= scale
         self.dark = bg  # (n, P, P) float32, dark dots positive
-        self.noise = np.sqrt((wgt * res**2).sum(1) / dof)  # grey levels
+        # grey levels; at least the 1/sqrt(12) of quantisation (a flat ring of a low-bit image
+        # has no scatter, and a zero noise would give zero weights their say in the stderr)
+        self.noise = np.maximum(np.sqrt((wgt * res**2).sum(1) / dof), 12**-0.5)
 
 
 def _median_rows(a: np.ndarray) -> np.ndarray:

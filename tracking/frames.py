@@ -21,6 +21,7 @@ frame, fitted on the first frame and trusted only where it reproduces it (``_lum
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import sys
@@ -172,17 +173,41 @@ class _ImageFrames(FrameSource):
     def __init__(self, name: str, files: list[Path], fps: float | None, progress: bool):
         super().__init__(name, len(files), _clock(len(files), fps), fps, progress)
         self.files = files
+        self._gain: float | None = None  # 8-bit levels per stored level, from the first image
+
+    def _read(self, i: int) -> np.ndarray | None:
+        """Image i as 8-bit grey or BGR (None when unreadable).
+
+        Scientific cameras store 10- to 14-bit samples in 16-bit (or float) files, often in the
+        low bits: OpenCV's own 16-to-8-bit conversion (a shift by 8 bits) would leave such a
+        frame a handful of grey levels (a 12-bit camera's 0..4095 as 0..15). One gain for the
+        whole sequence, so that the levels of every frame compare, set by the first such image
+        read (the sequence's first: a seek reads it first): full scale at its bit depth (the
+        smallest power of two above its largest sample), or 1.0 for float images in [0, 1]."""
+        image = cv2.imread(str(self.files[i]), cv2.IMREAD_ANYCOLOR | cv2.IMREAD_ANYDEPTH)
+        if image is None:
+            return None
+        if image.dtype != np.uint8:
+            if self._gain is None:
+                top = float(np.max(image))
+                if np.issubdtype(image.dtype, np.integer):
+                    full = 2.0 ** max(8, math.ceil(math.log2(top + 1.0))) - 1.0
+                else:
+                    full = 1.0 if top <= 1.0 else top
+                self._gain = 255.0 / full
+            image = cv2.convertScaleAbs(image, alpha=self._gain)
+        if image.ndim == 3 and image.shape[2] == 4:
+            image = cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
+        return image
 
     def _frames(self, start: int, stop: int, grey: bool = False, luma: bool = False
                 ) -> Iterator[Frame]:
+        if self._gain is None and start > 0:
+            self._read(0)  # the sequence's gain comes from its first image
         for i in range(start, stop):
-            # ANYCOLOR keeps grey images grey and scales 16-bit images to 8 bits
-            image = cv2.imread(str(self.files[i]), cv2.IMREAD_ANYCOLOR)
-            if image is None:
-                continue
-            if image.ndim == 3 and image.shape[2] == 4:
-                image = cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
-            yield Frame(i, float(self.times_s[i]), _grey(image) if grey else image)
+            image = self._read(i)
+            if image is not None:
+                yield Frame(i, float(self.times_s[i]), _grey(image) if grey else image)
 
 
 _INTRA_ONLY = {"ffv1", "mjpg", "hfyu", "ffvh", "utvd", "png "}

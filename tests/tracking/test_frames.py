@@ -182,6 +182,25 @@ def test_image_folder_natural_order_depths_and_broken_files(tmp_path):
     np.testing.assert_allclose([f.t_s for f in timed], [0.0, 0.1, 0.2, 0.3, 0.5])
 
 
+@pytest.mark.parametrize("kind", ["12-bit in 16", "float"])
+def test_high_depth_images_keep_their_contrast(tmp_path, kind):
+    """A scientific camera's 12-bit samples in the low bits of 16-bit TIFFs (OpenCV alone would
+    leave 16 grey levels), or float TIFFs in [0, 1]: full 8-bit scale, one gain for all."""
+    rng = np.random.default_rng(3)
+    images = [coded(i, rng)[..., 0] for i in range(4)]
+    for i, image in enumerate(images):
+        stored = (image.astype(np.uint16) * 16 if kind == "12-bit in 16"
+                  else image.astype(np.float32) / 255.0)
+        cv2.imwrite(str(tmp_path / f"f{i}.tif"), stored)
+    source = open_frames(tmp_path, fps=10.0)
+    for frame, image in zip(source, images, strict=True):
+        assert frame.image.dtype == np.uint8
+        assert np.abs(frame.image.astype(int) - image).max() <= 1
+    later = open_frames(tmp_path, fps=10.0)  # a seek past the first image: the same gain
+    third = next(iter(later.iter_range(2, 3)))
+    assert np.abs(third.image.astype(int) - images[2]).max() <= 1
+
+
 @pytest.mark.parametrize("ext", ["mp4", "mkv", "ts"])
 def test_keyframes_are_the_intra_coded_frames(tmp_path, ext):
     """H.264 with B-frames, a keyframe every 8 frames and no scene-cut keyframes: flags in
