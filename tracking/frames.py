@@ -174,6 +174,7 @@ class _ImageFrames(FrameSource):
         super().__init__(name, len(files), _clock(len(files), fps), fps, progress)
         self.files = files
         self._gain: float | None = None  # 8-bit levels per stored level, from the first image
+        self._probed = False  # image 0 read (it sets the gain of a high-depth sequence)
 
     def _read(self, i: int) -> np.ndarray | None:
         """Image i as 8-bit grey or BGR (None when unreadable).
@@ -185,6 +186,7 @@ class _ImageFrames(FrameSource):
         read (the sequence's first: a seek reads it first): full scale at its bit depth (the
         smallest power of two above its largest sample), or 1.0 for float images in [0, 1]."""
         image = cv2.imread(str(self.files[i]), cv2.IMREAD_ANYCOLOR | cv2.IMREAD_ANYDEPTH)
+        self._probed |= i == 0
         if image is None:
             return None
         if image.dtype != np.uint8:
@@ -202,7 +204,7 @@ class _ImageFrames(FrameSource):
 
     def _frames(self, start: int, stop: int, grey: bool = False, luma: bool = False
                 ) -> Iterator[Frame]:
-        if self._gain is None and start > 0:
+        if not self._probed and start > 0:
             self._read(0)  # the sequence's gain comes from its first image
         for i in range(start, stop):
             image = self._read(i)
