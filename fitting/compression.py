@@ -40,6 +40,8 @@ _MIN_SAMPLES = 8
 # A series counts as moving at a keyframe when its velocity is this many standard errors from 0.
 _MOVING_SIGMAS = 3.0
 _MIN_JUMPS = 3
+# ... and at this many keyframes at least: the jumps at one keyframe share its coding
+_MIN_JUMP_KEYFRAMES = 3
 # Time the snaps from keyframes alone when keyframes come less than this many delays apart: the
 # delay is then still building up at most frames, and no single value describes it.
 _KEYFRAMES_ONLY_GOP_IN_DELAYS = 4.0
@@ -147,7 +149,8 @@ def measure_lag(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
     noise[unknown] = [noise_sigma(Y[:, j]) for j in np.flatnonzero(unknown)]
     jumps = keyframe_jumps(t, Y, key, sigma=noise, window=window)
     moving = np.abs(jumps.velocity) > _MOVING_SIGMAS * jumps.velocity_stderr
-    if np.count_nonzero(moving) < _MIN_JUMPS:
+    used, cluster = np.unique(jumps.frame[moving], return_inverse=True)
+    if np.count_nonzero(moving) < _MIN_JUMPS or used.size < _MIN_JUMP_KEYFRAMES:
         return CompressionLag(math.nan, math.nan, math.nan, int(np.count_nonzero(moving)), gop,
                               False, unmeasured.format(n_key))
     jump, var, v = jumps.jump[moving], jumps.jump_var[moving], jumps.velocity[moving]
@@ -158,6 +161,10 @@ def measure_lag(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
     n = resid.size
     chi2_red = float(np.sum(w * resid**2)) / (n - 1) if n > 1 else 1.0
     stderr = math.sqrt(max(chi2_red, 1.0) / info)
+    # the jumps at one keyframe share its coding: a stderr robust to that, clustered by keyframe
+    # (a 27 s clip with one usable keyframe read -1.8 +- 0.2 frames from its 5 jumps, truth +2)
+    scores = np.bincount(cluster, weights=w * v * resid)
+    stderr = max(stderr, math.sqrt(float(np.sum(scores**2)) * used.size / (used.size - 1)) / info)
     frame_s = float(np.nanmedian(np.diff(t)))
     how = f"from {n} keyframe jumps"
     check = _instrumented_lag(t, Y, key, jumps)

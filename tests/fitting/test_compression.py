@@ -135,6 +135,16 @@ def test_one_keyframe_cannot_measure_and_says_so():
     assert all(e.snapped for e in events)  # timed as they are, not dropped
 
 
+def test_jumps_at_fewer_than_three_keyframes_cannot_measure():
+    """Two keyframes past the first (a 60 s clip at libx264's default spacing): the jumps at
+    one keyframe share its coding, so however many series move there, too few to measure."""
+    t, y, key = decoded(250, 3.0, 9)
+    short = measure_lag(t[:600], y[:600], key[:600], sigma=SIGMA)
+    assert not short.measured and "3 keyframes" in short.message
+    longer = measure_lag(t[:1000], y[:1000], key[:1000], sigma=SIGMA)
+    assert longer.measured and abs(longer.lag_s - 0.3) < 3 * longer.stderr_s
+
+
 def test_jumps_are_delay_times_velocity():
     """Noise-free: the jumps regress on the velocities with the slope of the delay (a line's
     miss of the curvature cancels over the snap's two sides), and each one is near it."""
