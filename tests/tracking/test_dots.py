@@ -95,6 +95,16 @@ def test_subpixel_accuracy_and_honest_errors(method, bound):
         assert np.isnan(se).all()
 
 
+def test_errors_of_a_noiseless_low_level_image_keep_the_quantisation():
+    """A dim frame without sensor noise (15 grey levels of background, as a 12-bit camera's
+    frames cast to 8 bits used to be): the patches' rings are flat, but the centres still carry
+    the rounding of the levels, and the stated errors say so (without the floor: 1e-13 px)."""
+    err, se = _centre_errors("centroid", 12, Look(background=15.0, noise=0.0, blur=0.8),
+                             n_frames=3)
+    assert float(np.sqrt(np.mean((err / se) ** 2))) < 2.0
+    assert float(np.sqrt(np.mean(err**2))) < 0.1
+
+
 def test_centres_survive_motion_blur():
     err, _ = _centre_errors("centroid", 14, Look(motion_px=6), n_frames=4)
     assert float(np.sqrt(np.mean(err**2))) < 0.025
