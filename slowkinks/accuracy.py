@@ -18,6 +18,7 @@ import pandas as pd
 
 from slowkinks.errors import InputError
 from slowkinks.io import atomic_write
+from slowkinks.pipeline import _SERIES, EVENTS, FIT, TRACKS
 
 ACCURACY = "accuracy.csv"
 COLUMNS = ("quantity", "unit", "truth", "value", "stderr", "error", "z", "rms_z", "cover95",
@@ -25,8 +26,7 @@ COLUMNS = ("quantity", "unit", "truth", "value", "stderr", "error", "z", "rms_z"
 # the fitted parameters that truth.json holds, per fit.json part
 _PARAMETERS = {"chain": (("beta", ""), ("L", ""), ("tau_s", "s"), ("h", "")),
                "truss": (("beta", ""), ("tau_s", "s"), ("delta", ""))}
-_SERIES = {"strip": ("cell", "strain", "strain_stderr", ""),
-           "cell": ("pair", "psi_deg", "psi_stderr_deg", "deg")}
+_UNITS = {"strip": "", "cell": "deg"}  # of each kind's series (pipeline._SERIES)
 # psi's sign is judged only where the truth is this far from zero (the contract's bar)
 _SIGN_DEG = 2.0
 
@@ -87,9 +87,9 @@ def compare(out: str | Path, truth_json: str | Path) -> pd.DataFrame:
     out, truth_json = Path(out), Path(truth_json)
     truth = read_truth(truth_json)
     kind = truth["kind"]
-    fit = json.loads((out / "fit.json").read_text())
+    fit = json.loads((out / FIT).read_text())
     if fit.get("kind", kind) != kind:
-        raise InputError(f"{truth_json}: the truth of a {kind} clip, but {out / 'fit.json'} is "
+        raise InputError(f"{truth_json}: the truth of a {kind} clip, but {out / FIT} is "
                          f"a {fit.get('kind')} report")
     rows = []
     if kind == "strip" and truth.get("kink", {}).get("speed_mm_s") is not None:
@@ -100,8 +100,8 @@ def compare(out: str | Path, truth_json: str | Path) -> pd.DataFrame:
         if truth.get(part, {}).get(name) is not None:
             rows.append(_row(f"{part} {name}", unit, float(truth[part][name]),
                              fit.get(part, {}).get(name)))
-    label, value, err, unit = _SERIES[kind]
-    events = pd.read_csv(out / "events.csv")
+    label = _SERIES[kind][0]
+    events = pd.read_csv(out / EVENTS)
     true_t = {int(e[label]): _number(e.get("t_snap_s")) for e in truth.get("events", [])}
     t_err, t_sd = [], []
     for ev in events.itertuples(index=False):
@@ -128,8 +128,9 @@ def compare(out: str | Path, truth_json: str | Path) -> pd.DataFrame:
 
 
 def _series_row(out: Path, truth_tracks: Path, kind: str) -> dict:
-    label, value, err, unit = _SERIES[kind]
-    measured = pd.read_csv(out / "tracks.csv")
+    label, value, err = _SERIES[kind]
+    unit = _UNITS[kind]
+    measured = pd.read_csv(out / TRACKS)
     truth = pd.read_csv(truth_tracks)
     both = measured.merge(truth[["frame", label, value]], on=["frame", label],
                           suffixes=("", "_truth"))
