@@ -149,8 +149,8 @@ def measure_lag(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
     noise[unknown] = [noise_sigma(Y[:, j]) for j in np.flatnonzero(unknown)]
     jumps = keyframe_jumps(t, Y, key, sigma=noise, window=window)
     moving = np.abs(jumps.velocity) > _MOVING_SIGMAS * jumps.velocity_stderr
-    used, cluster = np.unique(jumps.frame[moving], return_inverse=True)
-    if np.count_nonzero(moving) < _MIN_JUMPS or used.size < _MIN_JUMP_KEYFRAMES:
+    used = np.unique(jumps.frame[moving]).size
+    if np.count_nonzero(moving) < _MIN_JUMPS or used < _MIN_JUMP_KEYFRAMES:
         return CompressionLag(math.nan, math.nan, math.nan, int(np.count_nonzero(moving)), gop,
                               False, unmeasured.format(n_key))
     jump, var, v = jumps.jump[moving], jumps.jump_var[moving], jumps.velocity[moving]
@@ -161,10 +161,9 @@ def measure_lag(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
     n = resid.size
     chi2_red = float(np.sum(w * resid**2)) / (n - 1) if n > 1 else 1.0
     stderr = math.sqrt(max(chi2_red, 1.0) / info)
-    # the jumps at one keyframe share its coding: a stderr robust to that, clustered by keyframe
-    # (a 27 s clip with one usable keyframe read -1.8 +- 0.2 frames from its 5 jumps, truth +2)
-    scores = np.bincount(cluster, weights=w * v * resid)
-    stderr = max(stderr, math.sqrt(float(np.sum(scores**2)) * used.size / (used.size - 1)) / info)
+    # the jumps at one keyframe share its coding (a 27 s clip with one usable keyframe read -1.8
+    # +- 0.2 frames from its 5 jumps, truth +0.4)
+    stderr = max(stderr, _clustered_sd(jumps.frame[moving], w * v * resid, info))
     frame_s = float(np.nanmedian(np.diff(t)))
     how = f"from {n} keyframe jumps"
     check = _instrumented_lag(t, Y, key, jumps)
@@ -200,7 +199,7 @@ def _instrumented_lag(t: np.ndarray, Y: np.ndarray, key: np.ndarray, jumps: Keyf
     motion (a 30 fps lab-look clip at crf 23: -3.9 +- 0.7 frames where the truth is +2.3). The
     keyframes' own slope is free of that drift. Every jump takes part: choosing the moving
     series by the lines' slopes would tie the instrument to the drift again. The stderr is
-    robust to unequal variances."""
+    clustered by keyframe, as the plain one."""
     keys = np.flatnonzero(key)
     pos = np.searchsorted(keys, jumps.frame)
     prev = keys[np.clip(pos - 1, 0, keys.size - 1)]
@@ -216,8 +215,18 @@ def _instrumented_lag(t: np.ndarray, Y: np.ndarray, key: np.ndarray, jumps: Keyf
     if cross == 0.0:
         return None
     lag = float(np.sum(w * jump * z)) / cross
-    stderr = math.sqrt(float(np.sum((w * z * (jump - lag * v)) ** 2))) / abs(cross)
+    stderr = _clustered_sd(jumps.frame[take], w * z * (jump - lag * v), abs(cross))
     return lag, stderr, int(np.count_nonzero(take))
+
+
+def _clustered_sd(frame: np.ndarray, scores: np.ndarray, information: float) -> float:
+    """Standard error of a regression's slope from its per-jump ``scores`` (weight x regressor x
+    residual), robust to jumps at one keyframe (``frame``) sharing that keyframe's coding."""
+    keys, cluster = np.unique(frame, return_inverse=True)
+    if keys.size < 2:
+        return math.inf
+    sums = np.bincount(cluster, weights=scores)
+    return math.sqrt(float(np.sum(sums**2)) * keys.size / (keys.size - 1)) / information
 
 
 def local_velocity(t_s: np.ndarray, Y: np.ndarray, width: int = 31) -> np.ndarray:
