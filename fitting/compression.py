@@ -5,10 +5,19 @@ H.264 (like MPEG-4 and HEVC) codes most frames as corrections to earlier ones, a
 lab cameras use, the correction for a slow motion is partly quantised away: a dot that moves
 0.01 to 0.05 px per frame is drawn where it was a few frames before until the encoder catches
 up. A keyframe is coded from scratch and shows the scene where it is. So at every keyframe a
-moving series jumps ahead by (delay x velocity): the line through the frames before the
-keyframe, extrapolated to it, falls short of the keyframe's own sample by that much. The
+moving series jumps ahead by (delay x velocity): a straight line through the inter-coded frames
+on both sides of the keyframe falls short of the keyframe's own sample by that much. The
 regression of those jumps on the series' velocities there measures the delay, from the clip
 itself, whatever the encoder and its settings.
+
+The line runs through the same number of frames before and after the keyframe. The codec's
+error also wanders from frame to frame (blocks held, then updated, as the dots drift across the
+pixel grid), and a line through the frames before the keyframe alone, extrapolated to it, moves
+its value there against its slope by that wander's slope: on a 30 fps lab-look strip at crf 23
+the jumps then read a lag of -2.9 frames where the codec's is +0.7 (measured against the
+lossless track of the same frames), and -1.1 to -2.8 frames on five more encodes of it where
+the codec's is -0.1 to +0.8. A centred line's value at its centre does not depend on its slope:
+those six read -0.5 to +0.6 frames, each within 1.3 of its stderr of the codec's lag.
 
 Measured on rendered 12-cell strips (dots moving about 0.03 px per frame, libx264 with keyframes
 250 frames apart): snap times late by 1.2 frames at crf 18 and 2.7 to 4.5 frames at crf 23
@@ -33,8 +42,8 @@ from .events import SnapEvent, detect_snaps
 __all__ = ["KeyframeJumps", "CompressionLag", "keyframe_jumps", "measure_lag", "local_velocity",
            "lag_correction", "compensated_snaps"]
 
-# Frames before a keyframe that the extrapolated line uses (3 s at 10 fps: short enough to
-# follow a snap, long enough that the line's own noise stays below the frame noise).
+# Frames on each side of a keyframe that its line uses (3 s at 10 fps: short enough to follow a
+# snap, long enough that the line's own noise stays below the frame noise).
 _WINDOW = 30
 _MIN_SAMPLES = 8
 # A series counts as moving at a keyframe when its velocity is this many standard errors from 0.
@@ -46,9 +55,6 @@ _MIN_JUMP_KEYFRAMES = 3
 # delay is then still building up at most frames, and no single value describes it.
 _KEYFRAMES_ONLY_GOP_IN_DELAYS = 4.0
 _MIN_KEYFRAMES = 16
-# Where the plain and the instrumented regressions of the jumps differ by more than this many
-# combined standard errors, the instrumented one is taken.
-_CONSISTENT_SIGMAS = 3.0
 
 
 class KeyframeJumps(NamedTuple):
@@ -93,9 +99,10 @@ class CompressionLag:
 def keyframe_jumps(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
                    sigma: float | np.ndarray, window: int = _WINDOW) -> KeyframeJumps:
     """The jump of every series at every keyframe past the first: the keyframe's sample minus a
-    straight line fitted to the inter-coded frames among the ``window`` frames before it,
-    extrapolated to it. Where keyframes come more often than ``window``, the line runs through
-    several keyframe intervals and the jump measures the delay averaged over them.
+    straight line's value there, the line fitted to the inter-coded frames among the ``window``
+    frames on either side of it (as many on each side: fewer near the clip's ends). Where
+    keyframes come more often than ``window``, the line runs through several keyframe intervals
+    and the jump measures the delay averaged over them.
 
     t_s (n,) seconds, Y (n, k), keyframe (n,) bool, sigma: noise of each series (scalar or (k,)).
     """
@@ -106,18 +113,22 @@ def keyframe_jumps(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
     inter = ~np.asarray(keyframe, dtype=bool)
     rows = []
     for k in key[1:]:
-        lo = max(k - window, 0)
-        if not np.isfinite(t[k]):
+        half = min(window, k, t.size - 1 - k)
+        if half < 1 or not np.isfinite(t[k]):
             continue
-        dt = t[lo:k] - t[k]
+        # centred on the keyframe, the line's value there does not move with its slope: the
+        # codec's wander tilts the line without biasing the jump (see the module's text)
+        span = np.r_[k - half:k, k + 1:k + half + 1]
+        span = span[inter[span]]
+        dt = t[span] - t[k]
         for j in np.flatnonzero(np.isfinite(Y[k]) & np.isfinite(sig) & (sig > 0)):
-            good = np.isfinite(Y[lo:k, j]) & np.isfinite(dt) & inter[lo:k]
+            good = np.isfinite(Y[span, j]) & np.isfinite(dt)
             if np.count_nonzero(good) < _MIN_SAMPLES:
                 continue
             # a line: its miss of a snap's curvature changes sign at the snap's inflection and
             # cancels over the jumps (a quadratic was tried: noisier, worse on the encodes)
             design = np.column_stack([np.ones(np.count_nonzero(good)), dt[good]])
-            coef = np.linalg.lstsq(design, Y[lo:k, j][good], rcond=None)[0]
+            coef = np.linalg.lstsq(design, Y[span, j][good], rcond=None)[0]
             cov = np.linalg.inv(design.T @ design) * sig[j] ** 2
             rows.append((k, j, Y[k, j] - coef[0], sig[j] ** 2 + cov[0, 0], coef[1],
                          math.sqrt(cov[1, 1])))
@@ -165,18 +176,6 @@ def measure_lag(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
     # +- 0.2 frames from its 5 jumps, truth +0.4)
     stderr = max(stderr, _clustered_sd(jumps.frame[moving], w * v * resid, info))
     frame_s = float(np.nanmedian(np.diff(t)))
-    how = f"from {n} keyframe jumps"
-    check = _instrumented_lag(t, Y, key, jumps)
-    if check is not None and abs(lag - check[0]) > _CONSISTENT_SIGMAS * math.hypot(stderr,
-                                                                                  check[1]):
-        # the plain regression is pulled by the codec's drift between keyframes: the
-        # instrumented one is free of it but noisier (and off by -1.6 to +0.9 frames on nine
-        # lab-look clips), so half the disagreement joins its stderr
-        how = (f"from {check[2]} keyframe jumps against the keyframes' own slopes (against the "
-               f"lines' slopes {lag / frame_s:.2g} +- {stderr / frame_s:.2g} frames: the codec's "
-               "drift between keyframes pulls that)")
-        lag, stderr = check[0], math.hypot(check[1], 0.5 * (lag - check[0]))
-        resid = jump - lag * v
     # delays that differ from jump to jump add (delay scatter x velocity)^2 to each variance;
     # this also takes in the keyframes' own extra noise (an intra frame is quantised otherwise),
     # which errs on the safe side: 0.97 of 72 snaps on six encodes within 2 stderr
@@ -184,39 +183,8 @@ def measure_lag(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
     only = bool(gop <= _KEYFRAMES_ONLY_GOP_IN_DELAYS * max(lag, 0.0) / frame_s
                 and n_key >= _MIN_KEYFRAMES)
     message = (f"compression lag {lag:.3g} +- {stderr:.2g} s ({lag / frame_s:.2g} frames) "
-               f"{how}, keyframes every {gop:.0f} frames")
+               f"from {n} keyframe jumps, keyframes every {gop:.0f} frames")
     return CompressionLag(lag, stderr, spread, n, gop, only, message)
-
-
-def _instrumented_lag(t: np.ndarray, Y: np.ndarray, key: np.ndarray, jumps: KeyframeJumps
-                      ) -> tuple[float, float, int] | None:
-    """The lag (s), its stderr and the jumps used, from the jumps regressed on the lines' slopes
-    with the slope between the keyframes on either side as the instrument; None with too few.
-
-    The line before a keyframe runs through inter-coded frames whose codec error drifts until
-    the keyframe resets it, so its slope and the jump share that drift with opposite signs, and
-    the plain regression is pulled towards negative lags where the drift is large against the
-    motion (a 30 fps lab-look clip at crf 23: -3.9 +- 0.7 frames where the truth is +2.3). The
-    keyframes' own slope is free of that drift. Every jump takes part: choosing the moving
-    series by the lines' slopes would tie the instrument to the drift again. The stderr is
-    clustered by keyframe, as the plain one."""
-    keys = np.flatnonzero(key)
-    pos = np.searchsorted(keys, jumps.frame)
-    prev = keys[np.clip(pos - 1, 0, keys.size - 1)]
-    nxt = keys[np.clip(pos + 1, 0, keys.size - 1)]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        z = (Y[nxt, jumps.series] - Y[prev, jumps.series]) / (t[nxt] - t[prev])
-    take = (pos >= 1) & (pos < keys.size - 1) & np.isfinite(z)
-    if np.count_nonzero(take) < _MIN_JUMPS:
-        return None
-    z, v, jump = z[take], jumps.velocity[take], jumps.jump[take]
-    w = 1.0 / jumps.jump_var[take]
-    cross = float(np.sum(w * v * z))
-    if cross == 0.0:
-        return None
-    lag = float(np.sum(w * jump * z)) / cross
-    stderr = _clustered_sd(jumps.frame[take], w * z * (jump - lag * v), abs(cross))
-    return lag, stderr, int(np.count_nonzero(take))
 
 
 def _clustered_sd(frame: np.ndarray, scores: np.ndarray, information: float) -> float:

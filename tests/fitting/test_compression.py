@@ -6,6 +6,8 @@ behind by a delay that builds up over a few frames and then holds (sparse keyfra
 catch up at all before the next keyframe (dense keyframes: a pure hold).
 """
 
+import math
+
 import numpy as np
 import pytest
 
@@ -93,36 +95,42 @@ def test_no_keyframe_information_is_plain_detection():
         e.t_snap for e in detect_snaps(t, y, threshold=THRESHOLD, sigma=SIGMA)]
 
 
-def drifting(drift: float, seed: int, fps: float = 30.0, n: int = 4500, gop: int = 60
-             ) -> tuple[np.ndarray, ...]:
-    """A 30 fps series whose inter frames lag by 2 frames (built up over 8) and also drift by a
-    random amount (sd ``drift`` at a keyframe interval's end) that the next keyframe resets:
-    what libx264 does to a lab clip's slow dots at crf 23 (measured on a 30 fps lab-look
-    render: strain errors of 1e-3 wandering between keyframes, against a lag of 0.6e-3)."""
+def wandering(seed: int, gop: int, lag_frames: float = 1.0, fps: float = 30.0, n: int = 4500
+              ) -> tuple[np.ndarray, ...]:
+    """A 30 fps series whose inter frames lag by ``lag_frames`` (built up over 8) under a codec
+    error that wanders: what libx264 did to a 30 fps lab-look strip (tests/tracking's
+    lab_clip, crf 18 and 23, keyframes every 30 to 250 frames), measured against the lossless
+    track of the same frames: strain errors of 1.2e-3 RMS correlated over tens of frames (blocks
+    held, then updated, as the dots drift across the pixel grid), about half as large in the
+    keyframes themselves; snaps moving 2.5e-4 per frame."""
     rng = np.random.default_rng(seed)
     t = np.arange(n) / fps
     key = np.arange(n) % gop == 0
     phase = np.arange(n) % gop
-    y = true_strain(t - 2.0 * np.minimum(1.0, phase / 8.0) / fps)
-    ends = rng.normal(0.0, drift, (n // gop + 1, y.shape[1]))
-    y = y + ends[np.arange(n) // gop] * (phase / gop)[:, None] + rng.normal(0.0, 1e-4, y.shape)
+    a = math.exp(-1.0 / 20.0)
+    steps = rng.normal(0.0, 1.2e-3 * math.sqrt(1 - a * a), (n, T_SNAP.size))
+    wander = np.empty_like(steps)
+    wander[0] = rng.normal(0.0, 1.2e-3, T_SNAP.size)
+    for i in range(1, n):
+        wander[i] = a * wander[i - 1] + steps[i]
+    y = -2 * THRESHOLD / (1.0 + np.exp(-(t[:, None] - lag_frames * np.minimum(1.0, phase / 8.0)
+                                         [:, None] / fps - T_SNAP[None, :]) / 4.0))
+    y = y + np.where(key[:, None], 0.5, 1.0) * wander + rng.normal(0.0, 4e-4, y.shape)
     return t, y, key
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_lag_under_drift_between_keyframes_comes_from_the_keyframes_slopes(seed):
-    """The plain regression of the jumps reads the drift as a lag of -5 frames here (and 0 at
-    half the drift, where the truth is 2): the regression against the keyframes' own slopes
-    is taken instead, its stderr widened to cover the disagreement."""
-    t, y, key = drifting(0.0, seed)
-    clean = measure_lag(t, y, key, sigma=1e-4)
-    assert abs(clean.lag_s * 30.0 - 2.0) < 0.3 and "keyframes' own" not in clean.message
-    for drift in (5e-4, 1e-3):
-        t, y, key = drifting(drift, seed)
-        lag = measure_lag(t, y, key, sigma=1e-4)
-        assert lag.measured and "keyframes' own slopes" in lag.message
-        assert abs(lag.lag_s - 2.0 / 30.0) < 2 * lag.stderr_s
-        assert abs(lag.lag_s * 30.0 - 2.0) < 1.5  # the plain regression: -5 and 0 frames
+@pytest.mark.parametrize(("seed", "gop"), [(0, 30), (1, 60)])
+def test_lag_under_a_wandering_codec_error(seed, gop):
+    """The jumps against lines centred on the keyframes: a line through the frames before a
+    keyframe alone moves its value there against its slope with the wander (the lab clip read
+    -2.9 frames where the codec's lag was +0.7; in this model that regression needed the
+    instrumented fallback, which read the lag to +- 2.1 to 2.7 frames)."""
+    t, y, key = wandering(seed, gop)
+    lag = measure_lag(t, y, key, sigma=4e-4)
+    assert lag.measured and not lag.keyframes_only
+    assert abs(lag.lag_s * 30.0 - 1.0) < max(2 * lag.stderr_s * 30.0, 0.3)
+    assert abs(lag.lag_s * 30.0 - 1.0) < 0.5
+    assert lag.stderr_s * 30.0 < 0.5
 
 
 def test_one_keyframe_cannot_measure_and_says_so():
