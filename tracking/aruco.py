@@ -955,12 +955,15 @@ def _pair_series(ra: pd.DataFrame, rb: pd.DataFrame, frames: NDArray,
                       data)
     psi_all = np.stack([psi_deg(cand_a[i][0], cand_b[j][0], cand_a[i][3], cand_b[j][3])
                         for i, j in states], axis=1)
-    var_all = np.empty_like(psi_all)
+    var_all, coherent_all = np.empty_like(psi_all), np.empty_like(psi_all)
     for s, (i, j) in enumerate(states):
         (n_a, _, cov_a, c_a, _), (n_b, _, cov_b, c_b, _) = cand_a[i], cand_b[j]
         g_a, g_b = psi_gradient(n_a, n_b, c_a, c_b)
-        var_all[:, s] = (np.einsum("ti,tij,tj->t", g_a, cov_a, g_a)
-                         + np.einsum("ti,tij,tj->t", g_b, cov_b, g_b))
+        part_a = np.einsum("ti,tij,tj->t", g_a, cov_a, g_a)
+        part_b = np.einsum("ti,tij,tj->t", g_b, cov_b, g_b)
+        var_all[:, s] = part_a + part_b
+        # the same variance if the two tiles' errors add up in psi rather than in quadrature
+        coherent_all[:, s] = (np.sqrt(part_a) + np.sqrt(part_b)) ** 2
     rows = np.arange(len(frames))
     state = choice[:, 0] * 2 + choice[:, 1]  # index into _joint_states(2)
     # where the frame alone cannot tell the combinations apart (near face-on), their spread
@@ -1002,14 +1005,17 @@ def _pair_series(ra: pd.DataFrame, rb: pd.DataFrame, frames: NDArray,
         # the trend averages the frames' errors only as far as they are independent from
         # frame to frame; compression leaves errors that move with the picture for many
         # frames. The scatter of the frames about the trend shows the independent share of
-        # their stated variance (where the combination is clear); the rest stays in full
+        # their stated variance (where the combination is clear); the rest stays in full,
+        # and as the two tiles' coherent sum: the same picture errors hit both tiles alike
+        # (through H.264 both tiles' foreshortening comes out short together, so their
+        # errors in psi share a sign)
         clear = (1.0 - weight[rows, state] < 0.05) & (own > sd**2)
         white = 1.0
         if np.count_nonzero(clear) >= 5:
             ratio = (frame_psi - psi)[clear] ** 2 / (own - sd**2)[clear]
             # a chi-square mean: independent errors unless clearly below 1 (2 sigma)
             white = min(float(np.mean(ratio)) + 2.0 * math.sqrt(2.0 / len(ratio)), 1.0)
-        var = sd**2 + (1.0 - white) * own
+        var = sd**2 + (1.0 - white) * coherent_all[rows, state]
     sse = [np.where(states[state, m] == 0, r["reproj_px"], r["alt_reproj_px"]) ** 2
            for m, r in enumerate((ra, rb))]
     return {"psi_deg": psi, "psi_stderr_deg": np.sqrt(var),
