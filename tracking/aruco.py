@@ -1012,9 +1012,11 @@ def _pair_series(ra: pd.DataFrame, rb: pd.DataFrame, frames: NDArray,
         clear = (1.0 - weight[rows, state] < 0.05) & (own > sd**2)
         white = 1.0
         if np.count_nonzero(clear) >= 5:
-            ratio = (frame_psi - psi)[clear] ** 2 / (own - sd**2)[clear]
-            # a chi-square mean: independent errors unless clearly below 1 (2 sigma)
-            white = min(float(np.mean(ratio)) + 2.0 * math.sqrt(2.0 / len(ratio)), 1.0)
+            ratio = float(np.mean((frame_psi - psi)[clear] ** 2 / (own - sd**2)[clear]))
+            # a chi-square mean: independent errors unless clearly below 1 (2 sigma), and
+            # then the independent share is what the scatter shows
+            if ratio + 2.0 * math.sqrt(2.0 / np.count_nonzero(clear)) < 1.0:
+                white = ratio
         var = sd**2 + (1.0 - white) * coherent_all[rows, state]
     sse = [np.where(states[state, m] == 0, r["reproj_px"], r["alt_reproj_px"]) ** 2
            for m, r in enumerate((ra, rb))]
