@@ -257,7 +257,8 @@ def h264_frames(frames: np.ndarray, path, crf: int) -> np.ndarray:
     return np.array([f.image for f in open_frames(encode_h264(frames, path, crf))])
 
 
-H264_CASES = [(crf, seed) for crf in (18, 23) for seed in (21, 22, 23)]
+H264_CASES = [(18, seed) for seed in (41, 42, 43, 44, 45, 46)] + [(23, seed)
+                                                                   for seed in (21, 22, 23)]
 
 
 @pytest.fixture(scope="module")
@@ -288,9 +289,19 @@ def test_long_lens_face_on_through_h264(h264_results, crf, seed):
 
 
 def test_long_lens_h264_uncertainty_coverage(h264_results):
-    z = np.concatenate([errors(t, truth)[1] for t, truth in h264_results.values()])
-    coverage = np.mean(np.abs(z) < 1.96)
-    assert coverage >= 0.85, f"95 % interval covers {coverage:.3f} of {len(z)} frames"
+    """Through H.264 both tiles' foreshortening comes out short together over many frames,
+    an error that no smoothing averages and that the frames' scatter about the trend shows
+    only as being too small for their stated variance: the 95 % interval still covers the
+    truth about 95 % of the time (crf 18 alone: 0.88 before the persistent share was
+    measured from that scatter and summed over the tiles coherently), and is not so wide
+    that it covers everything."""
+    z = {key: errors(t, truth)[1] for key, (t, truth) in h264_results.items()}
+    at_18 = np.concatenate([v for (crf, _), v in z.items() if crf == 18])
+    pooled = np.concatenate(list(z.values()))
+    for name, values in (("crf 18", at_18), ("all", pooled)):
+        coverage = np.mean(np.abs(values) < 1.96)
+        assert 0.90 <= coverage <= 0.995, f"{name}: 95 % interval covers {coverage:.3f} of " \
+            f"{len(values)} frames"
 
 
 def test_marker_missing_for_several_frames():
