@@ -1,8 +1,9 @@
 """Codec lag benchmark: snap times and strains from H.264 encodes of one strip, with and
 without the lag measured at keyframes (fitting.compression) taken out.
 
-    python -m benchmarks.compression            # the shipped sample's scene, seven encodes
-    python -m benchmarks.compression --quick    # a small 6-cell strip, three encodes
+    python -m benchmarks.compression            # both tables
+    python -m benchmarks.compression --only codec_lag_lab
+    python -m benchmarks.compression --quick    # small strips, a few encodes
 
 Table ``codec_lag``: per encode (libx264 settings, keyframe spacing), the lag the pipeline
 measured (frames, with stderr); snap-time error against the render's truth in frames (mean, RMS,
@@ -11,6 +12,15 @@ tracker's strain, detect_snaps) and after the pipeline's track and events stages
 (``comp_*``); strain RMS error and the share of samples whose 95 % interval covers the truth,
 plain and corrected; and the time of the lag measurement and correction against the tracking
 time of the same clip (``cost_ratio``).
+
+Table ``codec_lag_lab``: the same at lab cameras' rates (25 and 30 fps) on the tests'
+independent lab-look generator (``tests/tracking/test_dots_synth.lab_clip``, chain-model strains
+from the renderer's truth), crf 18 and 23 (libx264 preset veryfast, B-frames) with keyframes
+every 1 s, 2 s and 250 frames, each against the lossless (FFV1) track of the same frames:
+``codec_lag_frames`` is the codec's own lag (the H.264 track minus the lossless one, regressed
+on the truth's velocity at inter frames, an offset per cell), ``lossless_*`` the snap errors of
+the lossless track (the tracker's part), snap errors against the crossing of the image's truth
+strain.
 """
 
 from __future__ import annotations
@@ -21,6 +31,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pandas as pd
 
@@ -29,6 +40,7 @@ if __package__ in (None, ""):  # run as a script: make the checkout importable
 
 from benchmarks._common import main as run_main  # noqa: E402
 from benchmarks._common import write_h264  # noqa: E402
+from benchmarks.tracking import _lab_generator  # noqa: E402
 from fitting.compression import lag_correction, measure_lag  # noqa: E402
 from fitting.events import detect_snaps  # noqa: E402
 from slowkinks import pipeline  # noqa: E402
@@ -47,6 +59,15 @@ ENCODES = {  # crf and further libx264 options
 }
 QUICK_ENCODES = ("crf 23", "crf 23, keyframe every 10", "crf 23, all intra")
 QUICK_SCENE = {"cells": "6", "width": "480", "height": "270", "dot_px": "10.0", "fps": "5.0"}
+# lab-look clips: (name, fps, LabScene keywords); 6 cells, tau 2 s (about 26 s of video)
+LAB_CLIPS = (
+    ("30 fps, 20 deg, colour, motion blur", 30.0,
+     {"angle_deg": 20.0, "seed": 6, "motion_frames": 0.5}),
+    ("25 fps, 110 deg, grey, plane tilted 15 deg", 25.0,
+     {"angle_deg": 110.0, "seed": 2, "colour": False, "tilt_deg": 15.0}),
+)
+LAB_ENCODES = ((18, "1 s"), (18, "250"), (23, "1 s"), (23, "2 s"), (23, "250"))
+QUICK_LAB_ENCODES = ((23, "1 s"),)
 
 
 def _scene(quick: bool, folder: Path):
@@ -139,15 +160,140 @@ def codec_lag(quick: bool = False) -> pd.DataFrame:
     return table
 
 
-def tables(quick: bool = False) -> dict[str, pd.DataFrame]:
-    """The codec-lag table, full (the shipped sample's scene) or quick (a small strip)."""
-    return {"codec_lag": codec_lag(quick)}
+def _lab_tau(quick: bool) -> float:
+    """The chain's time scale (s) on the lab-look clips: 2 s, about 26 s of video (quick: 1 s)."""
+    return 1.0 if quick else 2.0
+
+
+def _lab_strains(fps: float, n_cells: int, folder: Path, quick: bool) -> np.ndarray:
+    """Chain-model strains (n, n_cells) of a strip touched at cell 1, from the renderer's truth."""
+    path = folder / "lab_sim.toml"
+    path.write_text(f"""kind = "strip"
+[strip]
+cells = {n_cells}
+pitch_mm = 13.0
+[simulate]
+beta = 0.05
+L = 1.0
+tau_s = {_lab_tau(quick)}
+h = 3.0
+touched = [1]
+g = 0.0137
+fps = {fps}
+""")
+    tracks = prepare(load_scene(path)).tracks
+    return tracks.pivot(index="frame", columns="cell", values="strain").to_numpy(float)
+
+
+def _codec_own_lag(h264: np.ndarray, lossless: np.ndarray, truth: np.ndarray,
+                   inter: np.ndarray) -> float:
+    """Frames by which the H.264 track trails the lossless one: their difference regressed on
+    minus the truth's velocity at inter frames, an offset per cell (the reference frames differ)."""
+    v = np.gradient(truth, axis=0)
+    num = den = 0.0
+    for j in range(truth.shape[1]):
+        ok = np.isfinite(h264[:, j] - lossless[:, j]) & inter
+        design = np.column_stack([np.ones(np.count_nonzero(ok)), -v[ok, j]])
+        coef = np.linalg.lstsq(design, (h264 - lossless)[ok, j], rcond=None)[0]
+        weight = float(np.sum(v[ok, j] ** 2))
+        num, den = num + coef[1] * weight, den + weight
+    return num / den
+
+
+def codec_lag_lab(quick: bool = False) -> pd.DataFrame:
+    LabScene, encode_h264, lab_clip = _lab_generator()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        n_cells = 4 if quick else 6
+        scene_path = folder / "scene.toml"
+        scene_path.write_text(f'kind = "strip"\n[strip]\ncells = {n_cells}\npitch_mm = 13.0\n')
+        scene = load_scene(scene_path)
+        for clip_name, fps, kw in LAB_CLIPS[:1] if quick else LAB_CLIPS:
+            size = {"width": 320, "height": 180, "dot_px": 12.0} if quick else {}
+            sc = LabScene(n_cells=n_cells, drift_px=(0.02, 0.01), stretch=0.0, **size, **kw)
+            frames, truth, _ = lab_clip(sc, _lab_strains(fps, n_cells, folder, quick))
+            t_true = np.array([e.t_snap for e in detect_snaps(
+                np.arange(len(truth)) / fps, truth, threshold=scene.strip.snap_threshold,
+                sigma=1e-7)])
+            video = folder / "lossless.avi"
+            writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"FFV1"), fps,
+                                     (sc.width, sc.height), sc.colour)
+            for frame in frames:
+                writer.write(frame)
+            writer.release()
+            pipeline.track(video, scene, folder / "lossless")
+            pipeline.events(folder / "lossless", scene)
+            lossless = pipeline.read_tracks(folder / "lossless", scene)
+            ll = pd.read_csv(folder / "lossless" / "events.csv")
+            ll_err = _snap_errors(ll["t_snap_s"].to_numpy(float),
+                                  ll["t_snap_stderr_s"].to_numpy(float), t_true, fps)
+            for crf, every in QUICK_LAB_ENCODES if quick else LAB_ENCODES:
+                keyint_s = float(every[:-2]) if every.endswith(" s") else int(every) / fps
+                video = encode_h264(frames, folder / "clip.mp4", fps=fps, crf=crf,
+                                    keyint_s=keyint_s)
+                out = folder / "out"
+                pipeline.track(video, scene, out)
+                pipeline.events(out, scene)
+                rows.append({"clip": clip_name, "crf": crf, "keyframes": every,
+                             **_lab_row(out, scene, lossless, truth, t_true, fps),
+                             **{f"lossless_{k}": ll_err[k] for k in ("mean", "rms")}})
+    table = pd.DataFrame(rows)
+    table.attrs["problem"] = (
+        f"{n_cells}-cell lab-look strip (tests/tracking/test_dots_synth.lab_clip, "
+        f"{sc.width} x {sc.height}, dots {sc.dot_px:g} px, drift 0.02 px/frame), chain "
+        f"strains (beta 0.05, L 1, tau {_lab_tau(quick):g} s) touched at cell 1, libx264 "
+        "preset veryfast; lags and snap errors in frames, positive = late")
+    return table
+
+
+def _lab_row(out: Path, scene, lossless, truth: np.ndarray, t_true: np.ndarray, fps: float
+             ) -> dict:
+    """One codec_lag_lab row's measured columns for the pipeline's output in ``out``."""
+    series = pipeline.read_tracks(out, scene)
+    raw, stderr = series.values, series.stderr
+    if series.lag_correction is not None:
+        raw = raw - series.lag_correction
+        stderr = np.sqrt(np.maximum(stderr**2 - series.lag_stderr**2, 0.0))
+    sigma = pipeline._noise_level(series)
+    lag = measure_lag(series.t_s, raw, series.keyframe, sigma=sigma)
+    plain = detect_snaps(series.t_s, raw, threshold=scene.strip.snap_threshold, sigma=sigma,
+                         offset_sigma=pipeline._reference_offset(series))
+    p = _snap_errors(np.array([e.t_snap for e in plain]), np.array([e.stderr for e in plain]),
+                     t_true, fps)
+    events = pd.read_csv(out / "events.csv")
+    c = _snap_errors(events["t_snap_s"].to_numpy(float),
+                     events["t_snap_stderr_s"].to_numpy(float), t_true, fps)
+    later = np.arange(len(truth)) > 0
+    strain = {}
+    for name, values, err in (("plain", raw, stderr), ("comp", series.values, series.stderr)):
+        miss = (values - truth)[later]
+        ok = np.isfinite(miss)
+        strain[f"strain_rms_{name}"] = float(np.sqrt(np.mean(miss[ok] ** 2)))
+        strain[f"strain_cover95_{name}"] = float(np.mean(np.abs(miss[ok])
+                                                         < 1.96 * err[later][ok]))
+    return {"keyframes_every": lag.gop_frames, "n_frames": len(series.t_s),
+            "codec_lag_frames": _codec_own_lag(raw, lossless.values, truth, ~series.keyframe),
+            "lag_frames": lag.lag_s * fps, "lag_stderr_frames": lag.stderr_s * fps,
+            **{f"plain_{k}": v for k, v in p.items()}, **{f"comp_{k}": v for k, v in c.items()},
+            **strain}
+
+
+def tables(quick: bool = False, only: str | None = None) -> dict[str, pd.DataFrame]:
+    """The codec-lag tables, full (the shipped sample's scene; lab-look clips at 25 and 30 fps)
+    or quick (small strips); ``only``: one table by name."""
+    makers = {"codec_lag": codec_lag, "codec_lag_lab": codec_lag_lab}
+    return {name: make(quick) for name, make in makers.items() if only in (None, name)}
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the table and print it as markdown."""
+    """Run the tables and print them as markdown."""
     return run_main(argv, name="compression", doc=__doc__, tables=tables,
-                    packages=("opencv", "ffmpeg"))
+                    packages=("opencv", "ffmpeg"),
+                    configure=lambda parser: parser.add_argument(
+                        "--only", choices=("codec_lag", "codec_lag_lab"),
+                        help="one table"),
+                    options=lambda args: {"only": args.only})
 
 
 if __name__ == "__main__":
