@@ -68,6 +68,9 @@ _Q_STEP_OCTAVES = 2.0  # the finest step of the trend search's grid of process n
 # and the variance factor of the loosest process noise of the grid), so a combination that
 # leads the others by this much in every frame settles the path frame by frame
 _CLEAR_NATS = 300.0
+# how far the frames' stated psi variance may overstate independent errors: their scatter
+# about the trend below (1 - this) of it is taken as errors that persist along the clip
+_STATED_SLACK = 0.2
 
 
 class MarkerError(ValueError):
@@ -1014,9 +1017,11 @@ def _pair_series(ra: pd.DataFrame, rb: pd.DataFrame, frames: NDArray,
         if np.count_nonzero(clear) >= 5:
             ratio = float(np.mean((frame_psi - psi)[clear] ** 2 / (own - sd**2)[clear]))
             # a chi-square mean: independent errors unless clearly below 1 (2 sigma), and
-            # then the independent share is what the scatter shows
+            # then the independent share is what the scatter shows, less what the stated
+            # variance's own calibration allows (independent errors of known size scatter
+            # 0.85 to 0.95 of it: tests/tracking/test_aruco.py)
             if ratio + 2.0 * math.sqrt(2.0 / np.count_nonzero(clear)) < 1.0:
-                white = ratio
+                white = min(ratio / (1.0 - _STATED_SLACK), 1.0)
         var = sd**2 + (1.0 - white) * coherent_all[rows, state]
     sse = [np.where(states[state, m] == 0, r["reproj_px"], r["alt_reproj_px"]) ** 2
            for m, r in enumerate((ra, rb))]
