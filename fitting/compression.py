@@ -5,19 +5,24 @@ H.264 (like MPEG-4 and HEVC) codes most frames as corrections to earlier ones, a
 lab cameras use, the correction for a slow motion is partly quantised away: a dot that moves
 0.01 to 0.05 px per frame is drawn where it was a few frames before until the encoder catches
 up. A keyframe is coded from scratch and shows the scene where it is. So at every keyframe a
-moving series jumps ahead by (delay x velocity): a straight line through the inter-coded frames
-on both sides of the keyframe falls short of the keyframe's own sample by that much. The
-regression of those jumps on the series' velocities there measures the delay, from the clip
-itself, whatever the encoder and its settings.
+moving series jumps ahead by (delay x velocity): a quadratic through the inter-coded frames on
+both sides of the keyframe falls short of the keyframe's own sample by that much. The
+regression of those jumps on the series' velocities there (the quadratic's slope) measures the
+delay, from the clip itself, whatever the encoder and its settings.
 
-The line runs through the same number of frames before and after the keyframe. The codec's
-error also wanders from frame to frame (blocks held, then updated, as the dots drift across the
-pixel grid), and a line through the frames before the keyframe alone, extrapolated to it, moves
-its value there against its slope by that wander's slope: on a 30 fps lab-look strip at crf 23
-the jumps then read a lag of -2.9 frames where the codec's is +0.7 (measured against the
-lossless track of the same frames), and -1.1 to -2.8 frames on five more encodes of it where
-the codec's is -0.1 to +0.8. A centred line's value at its centre does not depend on its slope:
-those six read -0.5 to +0.6 frames, each within 1.3 of its stderr of the codec's lag.
+The quadratic runs through as many frames after the keyframe as before it. The codec's error
+also wanders from frame to frame (blocks held, then updated, as the dots drift across the pixel
+grid), and a line through the frames before the keyframe alone, extrapolated to it, moves its
+value there against its slope by that wander's slope: on a 30 fps lab-look strip at crf 23 the
+jumps then read a lag of -2.9 frames where the codec's is +0.7 (measured against the lossless
+track of the same frames), and -0.3 to -2.8 frames on five more encodes of it where the codec's
+is -0.1 to +0.9. A centred fit's value at its centre does not depend on its odd part; its
+quadratic term follows a snap's curvature (a centred line missed it by twice the
+extrapolated line's miss: 4.0 +- 0.9 frames on the 10 fps sample at crf 23, truth 2.8). On
+twelve encodes of two 30 fps lab-look strips (crf 18 and 23, keyframes every 30, 60 and 250
+frames) the quadratic reads within 0.9 of its stderr of the codec's lag (-0.55 to +1.17
+frames), and on the 10 fps sample 1.4, 3.4, 3.5 and 4.7 frames where the truth is 1.3, 2.8,
+3.4 and 4.6.
 
 Measured on rendered 12-cell strips (dots moving about 0.03 px per frame, libx264 with keyframes
 250 frames apart): snap times late by 1.2 frames at crf 18 and 2.7 to 4.5 frames at crf 23
@@ -42,9 +47,9 @@ from .events import SnapEvent, detect_snaps
 __all__ = ["KeyframeJumps", "CompressionLag", "keyframe_jumps", "measure_lag", "local_velocity",
            "lag_correction", "compensated_snaps"]
 
-# Frames on each side of a keyframe that its line uses (3 s at 10 fps: short enough to follow a
-# snap, long enough that the line's own noise stays below the frame noise).
-_WINDOW = 30
+# Frames on each side of a keyframe that its quadratic uses (4.5 s at 10 fps, 1.5 s at 30 fps:
+# 30 frames gave 1.2 and 3.3 frames on the 10 fps sample where the truth is 1.3 and 2.8).
+_WINDOW = 45
 _MIN_SAMPLES = 8
 # A series counts as moving at a keyframe when its velocity is this many standard errors from 0.
 _MOVING_SIGMAS = 3.0
@@ -58,10 +63,10 @@ _MIN_KEYFRAMES = 16
 
 
 class KeyframeJumps(NamedTuple):
-    """Per keyframe and series with a usable line before it, arrays (m,): ``frame`` (index of
-    the keyframe), ``series`` (column), ``jump`` (the keyframe's sample minus the line's value
-    there, series units), ``jump_var`` (its variance), ``velocity`` (the line's slope, units per
-    second) and ``velocity_stderr``."""
+    """Per keyframe and series with a usable fit around it, arrays (m,): ``frame`` (index of
+    the keyframe), ``series`` (column), ``jump`` (the keyframe's sample minus the fit's value
+    there, series units), ``jump_var`` (its variance), ``velocity`` (the fit's slope there,
+    units per second) and ``velocity_stderr``."""
 
     frame: np.ndarray
     series: np.ndarray
@@ -99,10 +104,10 @@ class CompressionLag:
 def keyframe_jumps(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
                    sigma: float | np.ndarray, window: int = _WINDOW) -> KeyframeJumps:
     """The jump of every series at every keyframe past the first: the keyframe's sample minus a
-    straight line's value there, the line fitted to the inter-coded frames among the ``window``
-    frames on either side of it (as many on each side: fewer near the clip's ends). Where
-    keyframes come more often than ``window``, the line runs through several keyframe intervals
-    and the jump measures the delay averaged over them.
+    quadratic's value there, fitted to the inter-coded frames among the ``window`` frames on
+    either side of it (as many on each side: fewer near the clip's ends). Where keyframes come
+    more often than ``window``, the fit runs through several keyframe intervals and the jump
+    measures the delay averaged over them.
 
     t_s (n,) seconds, Y (n, k), keyframe (n,) bool, sigma: noise of each series (scalar or (k,)).
     """
@@ -116,8 +121,8 @@ def keyframe_jumps(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
         half = min(window, k, t.size - 1 - k)
         if half < 1 or not np.isfinite(t[k]):
             continue
-        # centred on the keyframe, the line's value there does not move with its slope: the
-        # codec's wander tilts the line without biasing the jump (see the module's text)
+        # centred on the keyframe, the fit's value there does not move with its slope: the
+        # codec's wander tilts it without biasing the jump (see the module's text)
         span = np.r_[k - half:k, k + 1:k + half + 1]
         span = span[inter[span]]
         dt = t[span] - t[k]
@@ -125,9 +130,8 @@ def keyframe_jumps(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
             good = np.isfinite(Y[span, j]) & np.isfinite(dt)
             if np.count_nonzero(good) < _MIN_SAMPLES:
                 continue
-            # a line: its miss of a snap's curvature changes sign at the snap's inflection and
-            # cancels over the jumps (a quadratic was tried: noisier, worse on the encodes)
-            design = np.column_stack([np.ones(np.count_nonzero(good)), dt[good]])
+            # a quadratic follows a snap's curvature (a centred line misses it)
+            design = np.vander(dt[good], 3, increasing=True)
             coef = np.linalg.lstsq(design, Y[span, j][good], rcond=None)[0]
             cov = np.linalg.inv(design.T @ design) * sig[j] ** 2
             rows.append((k, j, Y[k, j] - coef[0], sig[j] ** 2 + cov[0, 0], coef[1],
