@@ -18,6 +18,9 @@ it was not tuned to. ``tables(quick)`` returns:
   marker sizes, plus the corner-noise stress case of a long lens face-on (with the oracle that
   always picks the right IPPE solution as the floor): RMS and max error, sign errors where
   |psi| > 2 degrees, coverage of the 95 % interval, frames per second (tracking only).
+- ``cell_coverage``: psi's 95 % interval over six seeds per condition (long lens face-on
+  lossless and through H.264 at crf 18 and 23, a frontal view lossless and at crf 23): its
+  coverage of the truth pooled and per clip, the RMS error and the sign errors.
 - ``cell_knobs``: speed against error over the knobs of ``track_markers`` (corner refinement,
   region search on or off, downscaling) on the 1080p clip, decode included, each run's ratio
   against a plain decode measured just before it.
@@ -301,6 +304,41 @@ def cell_peers(*, quick: bool) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def cell_coverage(*, quick: bool) -> pd.DataFrame:
+    """psi's stated error over seeds: the coverage of its 95 % interval pooled over the clips of
+    each condition (the bar: about 0.90 to 0.98) and its range per clip, beside the RMS error
+    and the sign errors, for a long lens face-on lossless and through H.264 at crf 18 and 23
+    (the codec's errors persist along the clip and hit both tiles alike) and a frontal view."""
+    n = 8 if quick else 48
+    seeds = (11,) if quick else (11, 12, 13, 14, 15, 16)
+    psi = 24.0 * np.cos(np.linspace(0, np.pi, n))
+    views = {"face-on, f 6000, 90 px": dict(f=6000.0, px=90, tilt=0.0),
+             "frontal, f 1400, 85 px": dict(f=1400.0, px=85, tilt=0.0)}
+    conditions = [(view, crf) for view in views for crf in (None, 18, 23)
+                  if view.startswith("face-on") or crf in (None, 23)]
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for view, crf in conditions:
+            z, per_clip, rms, signs = [], [], [], 0
+            for seed in seeds:
+                frames, truth, k = cell_clip(psi, size=(960, 540), seed=seed, **views[view])
+                if crf is not None:
+                    path = write_h264(frames, Path(tmp) / f"cov{seed}.mp4", crf=crf)
+                    frames = np.array([f.image for f in open_frames(path)])
+                table = ours(open_frames(frames), k, [(0, 1)])
+                err = table["psi_deg"].to_numpy() - truth.ravel()
+                z.append(err / table["psi_stderr_deg"].to_numpy())
+                per_clip.append(float(np.mean(np.abs(z[-1]) < 1.96)))
+                rms.append(float(np.sqrt(np.mean(err**2))))
+                signs += score(table, truth)["sign_errors"]
+            rows.append({"condition": view, "codec": "lossless" if crf is None else f"crf {crf}",
+                         "clips": len(seeds),
+                         "coverage95": float(np.mean(np.abs(np.concatenate(z)) < 1.96)),
+                         "coverage95_min": min(per_clip), "coverage95_max": max(per_clip),
+                         "psi_rms_deg_max": max(rms), "sign_errors": signs})
+    return pd.DataFrame(rows)
+
+
 def cell_corners(*, quick: bool) -> pd.DataFrame:
     size = (640, 480)
     k = camera(1400.0, size)
@@ -350,6 +388,7 @@ def tables(quick: bool = False) -> dict[str, pd.DataFrame]:
         out = {"cell_throughput": cell_throughput(path, truth, k, repeats=1 if quick else 3),
                "cell_knobs": cell_knobs(path, truth, k, quick=quick)}
     out["cell_peers"] = cell_peers(quick=quick)
+    out["cell_coverage"] = cell_coverage(quick=quick)
     out["cell_corners"] = cell_corners(quick=quick)
     return out
 
