@@ -1084,8 +1084,9 @@ def pair_psi(poses: pd.DataFrame, pairs: Sequence[Sequence[int]], *, smooth: boo
     frame alone cannot rule them out; psi_deg and psi_stderr_deg are the same after
     smoothing (tracking.pose.smooth_series: the posterior of a local linear trend through the
     per-frame values, plus the share of each frame's own variance that its scatter about the
-    trend shows not to be independent from frame to frame, as compression leaves it; their
-    errors are correlated from frame to frame, most where a frame alone says little), or
+    trend shows not to be independent from frame to frame, as compression leaves it, summed
+    over the two tiles coherently (the same picture errors hit both); their errors are
+    correlated from frame to frame, most where a frame alone says little), or
     equal to the per-frame ones without ``smooth``. ambiguity is
     the probability of the other combinations from the frame's own data, reproj_px the
     larger marker's RMS corner residual, size_px the smaller marker's size.
