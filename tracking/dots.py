@@ -702,7 +702,7 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
     missing in the reference frame.
     """
     from tracking.frames import Frame, FrameSource, open_frames
-    from tracking.link import DotLinker, PairingError, assign_cells, cell_strain, match_nearest
+    from tracking.link import DotLinker, PairingError, assign_cells, cell_strain
 
     _check_method(method)
     if isinstance(frames, FrameSource) or not (
@@ -747,40 +747,13 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
             cen = refine_centres(g_luma, xy0[pairs.ravel()], d, method=method, levels=levels)
             ref_c, ref_r = cen.contrast.copy(), cen.radius.copy()
             linker = DotLinker(np.column_stack([cen.x, cen.y]), fr.index, memory=memory)
+            follow = _Follower(d, method, ref_c, ref_r, ref_peak, min_relative_contrast,
+                               linker.gate, window_search)
             full = True
         else:
             pred = linker.predict(fr.index)
-            cen = _nan_centres(n_dots)
-            if window_search:
-                cen = refine_centres(g, pred, d, method=method, levels=levels)
-                redo = np.flatnonzero(np.isfinite(cen.x) & (cen.offset > 0.15 * d))
-                if redo.size:  # the dot sits off its window: centre the window on it
-                    c2 = refine_centres(g, np.column_stack([cen.x[redo], cen.y[redo]]), d,
-                                        method=method, levels=levels)
-                    _take(cen, np.ones(redo.size, bool), c2, redo)
-            found = _plausible(cen, ref_c, ref_r, d, min_relative_contrast)
-            full = not found.all()
-            if full:
-                lost = np.flatnonzero(~found)
-                cand, sel, _ = _detect(Frame(fr.index, fr.t_s, g, levels).grey(), d,
-                                       min_contrast=0.04, max_axis_ratio=2.2,
-                                       min_fill=0.8, darkness=ref_peak)
-                cxy = np.column_stack([cand.x[sel], cand.y[sel]])
-                if found.any() and len(cxy):
-                    near = np.linalg.norm(cxy[:, None] - np.column_stack(
-                        [cen.x[found], cen.y[found]])[None], axis=2).min(1)
-                    cxy = cxy[near > linker.gate]
-                j = match_nearest(pred[lost], cxy, linker.gate)
-                hit = j >= 0
-                if hit.any():
-                    c2 = refine_centres(g, cxy[j[hit]], d, method=method, levels=levels)
-                    ok = _plausible(c2, ref_c[lost[hit]], ref_r[lost[hit]], d,
-                                    min_relative_contrast)
-                    _take(cen, ok, c2, lost[hit])
-                found = _plausible(cen, ref_c, ref_r, d, min_relative_contrast)
-            for f in fields(Centres):
-                getattr(cen, f.name)[~found] = np.nan
-            linker.update(fr.index, np.column_stack([cen.x, cen.y]), found)
+            cen, found, moved, full = follow.frame(g, levels, pred)
+            linker.update(fr.index, np.column_stack([cen.x, cen.y]), found, carried=moved)
         rows_xy.append(np.column_stack([cen.x, cen.y]) * k)
         rows_err.append(np.column_stack([cen.x_err, cen.y_err]) * k)
         rows_c.append(cen.contrast / ref_c)
@@ -841,6 +814,87 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
     return out
 
 
+@dataclass
+class _Follower:
+    """How the strip tracker finds its dots in a frame after the first: the dots' size (d,
+    px), estimator, first-frame darkness and radius per dot (ref_c, ref_r), the darkness of
+    the dot population (ref_peak), the least relative darkness of a dot that counts as found,
+    the linker's gate (px) and whether windows are searched."""
+
+    d: float
+    method: str
+    ref_c: np.ndarray
+    ref_r: np.ndarray
+    ref_peak: float
+    min_relative_contrast: float
+    gate: float
+    window_search: bool
+
+    def _ok(self, cen: Centres, idx: np.ndarray | slice = slice(None)) -> np.ndarray:
+        return _plausible(cen, self.ref_c[idx], self.ref_r[idx], self.d,
+                          self.min_relative_contrast)
+
+    def _locate(self, g: np.ndarray, levels, at: np.ndarray, cen: Centres | None = None,
+                found: np.ndarray | None = None):
+        """Windows at ``at`` (n, 2) px for every dot, or (given ``cen``, ``found``) for the
+        dots not found yet; the centres, which of them are the tracked dots, and the strip's
+        common motion (``_carried``, from the predictions ``at``)."""
+        todo = np.arange(len(at)) if cen is None else np.flatnonzero(~found)
+        c2 = _window_pass(g, at[todo], self.d, self.method, levels)
+        if cen is None:
+            cen = c2
+        else:
+            _take(cen, np.ones(todo.size, bool), c2, todo)
+        moved, ok = _carried(at, np.column_stack([cen.x, cen.y]), self._ok(cen), self.d,
+                             self.gate)
+        return cen, ok, moved
+
+    def frame(self, g: np.ndarray, levels, pred: np.ndarray):
+        """Centres (lost dots NaN), found (n,), the common motion's positions (n, 2) or None,
+        and whether the frame needed a full search, for a frame ``g`` (grey, or the luma
+        plane with its ``levels``) and the linker's predictions ``pred`` (n, 2) px."""
+        from tracking.frames import Frame
+        from tracking.link import match_nearest
+
+        n = len(pred)
+        cen, found, moved = _nan_centres(n), np.zeros(n, bool), None
+        if self.window_search:
+            cen, found, moved = self._locate(g, levels, pred)
+            # A dot missed by its window has usually moved with the others (a camera that
+            # shakes, a bench that vibrates): look where the dots found say it went.
+            if moved is not None and not found.all():
+                cen, found, moved = self._locate(g, levels, moved, cen, found)
+        if found.all():
+            return cen, found, moved, False
+        cand, sel, _ = _detect(Frame(0, 0.0, g, levels).grey(), self.d, min_contrast=0.04,
+                               max_axis_ratio=2.2, min_fill=0.8, darkness=self.ref_peak)
+        cxy = np.column_stack([cand.x[sel], cand.y[sel]])
+        # The whole pattern says where the strip is: windows that each caught the next dot
+        # over (after a jump of about a pair's spacing) agree with one another, but lay only
+        # part of the pattern onto the dots in the frame.
+        expect = pred if moved is None else moved
+        relaid = _consensus_motion(expect, cxy, 0.5 * self.gate)
+        if np.median(np.linalg.norm(relaid - expect, axis=1)) > 0.3 * self.d:
+            expect = relaid
+            if self.window_search:
+                cen, found, moved = self._locate(g, levels, expect)
+        lost = np.flatnonzero(~found)
+        if found.any() and len(cxy):
+            near = np.linalg.norm(cxy[:, None] - np.column_stack(
+                [cen.x[found], cen.y[found]])[None], axis=2).min(1)
+            cxy = cxy[near > self.gate]
+        j = match_nearest((expect if moved is None else moved)[lost], cxy, self.gate)
+        hit = j >= 0
+        if hit.any():
+            c2 = refine_centres(g, cxy[j[hit]], self.d, method=self.method, levels=levels)
+            _take(cen, self._ok(c2, lost[hit]), c2, lost[hit])
+        moved, found = _carried(expect, np.column_stack([cen.x, cen.y]), self._ok(cen),
+                                self.d, self.gate)
+        for f in fields(Centres):
+            getattr(cen, f.name)[~found] = np.nan
+        return cen, found, moved, True
+
+
 def _row_median(a: np.ndarray) -> np.ndarray:
     """Median of the finite values of each row (NaN for a row without any)."""
     with np.errstate(all="ignore"), warnings.catch_warnings():
@@ -856,3 +910,97 @@ def _plausible(c: Centres, ref_contrast: np.ndarray, ref_radius: np.ndarray, d: 
                 & (c.contrast >= min_relative_contrast * ref_contrast)
                 & (c.radius > 0.7 * ref_radius) & (c.radius < 1.4 * ref_radius)
                 & (c.offset <= 0.3 * d))
+
+
+def _window_pass(g: np.ndarray, xy: np.ndarray, d: float, method: str,
+                 levels: tuple[float, float] | None) -> Centres:
+    """Centres from windows at ``xy`` (n, 2) px; a dot found off its window's centre is
+    measured again from a window centred on it."""
+    cen = refine_centres(g, xy, d, method=method, levels=levels)
+    redo = np.flatnonzero(np.isfinite(cen.x) & (cen.offset > 0.15 * d))
+    if redo.size:
+        c2 = refine_centres(g, np.column_stack([cen.x[redo], cen.y[redo]]), d,
+                            method=method, levels=levels)
+        _take(cen, np.ones(redo.size, bool), c2, redo)
+    return cen
+
+
+def _carried(pred: np.ndarray, xy: np.ndarray, found: np.ndarray, d: float, gate: float
+             ) -> tuple[np.ndarray | None, np.ndarray]:
+    """The strip's common motion in this frame, and the dots that follow it.
+
+    pred, xy: (n, 2) px, each dot's prediction and where it was found (``found`` (n,) bool).
+    Returns every dot's prediction moved by the rotation, scale and shift that take the found
+    dots' predictions onto where they were found (where the lost dots are when they moved with
+    the strip; None with fewer than three dots found or no such motion), and ``found`` without
+    the dots found over ``gate`` px from where that motion puts them (the linker's gate, 0.4
+    of the closest dots' distance: a window that caught a neighbour), or on another found dot.
+    The motion is a least-median fit, so a minority caught on the wrong dot cannot drag it;
+    the gate, not a fraction of a diameter, leaves room for each dot's own prediction error.
+    """
+    shift = np.median(xy - pred, axis=0)
+    if found.all() and np.abs(xy - pred - shift).max() <= 0.15 * d:
+        return pred + shift, found  # every dot where one shift puts it: nothing to check
+    found = found.copy()
+    both = np.linalg.norm(xy[:, None] - xy[None], axis=2) < 0.5 * d
+    both[np.diag_indices_from(both)] = False
+    found &= ~(both & found[None, :]).any(1)
+    if np.count_nonzero(found) < 3:
+        return None, found
+    m, _ = cv2.estimateAffinePartial2D(
+        pred[found].astype(np.float32), xy[found].astype(np.float32), method=cv2.LMEDS)
+    if m is None:
+        return None, found
+    moved = pred @ m[:, :2].T + m[:, 2]
+    with np.errstate(invalid="ignore"):
+        found &= np.linalg.norm(moved - xy, axis=1) <= gate
+    if np.count_nonzero(found) < 3:
+        return None, found
+    return moved, found
+
+
+def _consensus_motion(pred: np.ndarray, cand: np.ndarray, tol: float) -> np.ndarray:
+    """``pred`` (n, 2) px moved by the rotation, scale and shift that lay the most of them onto
+    candidate dots ``cand`` (m, 2) within ``tol`` px (ties: the closer fit, then the smaller
+    shift); ``pred`` itself without candidates.
+
+    Every prediction-to-candidate difference is a shift hypothesis, so a pattern that jumped
+    further than its windows (a knocked camera) is found again as a whole; the best few are
+    refined by a similarity fit to the dots they match, so that a rotation across a long strip
+    does not leave its far end unmatched and hand the vote to a shift by one cell's pitch.
+    """
+    if len(pred) == 0 or len(cand) == 0:
+        return pred
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(cand)
+    shifts = (cand[None, :, :] - pred[:, None, :]).reshape(-1, 2)
+    dist, _ = tree.query((pred[None, :, :] + shifts[:, None, :]).reshape(-1, 2),
+                         distance_upper_bound=tol)
+    votes = np.isfinite(dist).reshape(len(shifts), len(pred)).sum(1)
+    tried: list[np.ndarray] = []
+    for i in np.argsort(-votes, kind="stable"):  # the best eight distinct shifts
+        if len(tried) == 8:
+            break
+        if all(np.hypot(*(shifts[i] - t)) > tol for t in tried):
+            tried.append(shifts[i])
+    best, best_key = pred, None
+    for shift in tried:
+        moved = pred + shift
+        for _ in range(3):
+            dist, j = tree.query(moved, distance_upper_bound=tol)
+            hit = np.isfinite(dist)
+            if np.count_nonzero(hit) < 3:
+                break
+            m, _ = cv2.estimateAffinePartial2D(pred[hit].astype(np.float32),
+                                               cand[j[hit]].astype(np.float32))
+            if m is None:
+                break
+            moved = pred @ m[:, :2].T + m[:, 2]
+        dist, _ = tree.query(moved, distance_upper_bound=tol)
+        hit = np.isfinite(dist)
+        key = (np.count_nonzero(hit), -float(np.mean(dist[hit])) if hit.any() else 0.0,
+               -float(np.linalg.norm(np.mean(moved - pred, axis=0))))
+        if best_key is None or key > best_key:
+            best, best_key = moved, key
+    return best

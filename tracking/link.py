@@ -9,10 +9,13 @@ horizontal (cell 1 the left end), and so does anything within TIE_DEG = 0.5 degr
 a measured axis is never exactly 45 degrees, and its noise must not flip the numbering.
 
 Linking keeps one identity per dot for the whole clip (the strip carries a fixed number of
-dots): a constant-velocity prediction from the dot's last two sightings places the search
-window; a dot that is lost keeps its last velocity for up to ``memory`` frames, then stays put
-until it is found again. A detection is assigned to a lost dot only within a gate of 0.4 times
-the smallest distance between dots, so it can never be taken for a neighbour.
+dots): a constant-velocity prediction (the dot's steps between sightings, averaged with
+weight VELOCITY_GAIN on the newest) places the search window; a lost dot follows the common
+motion of the dots found in the same frame when the tracker gives it
+(``DotLinker.update(carried=)``: a camera that shakes moves them all), else it keeps its last
+velocity for up to ``memory`` frames, then stays put until it is found again.
+A detection is assigned to a lost dot only within a gate of 0.4 times the smallest distance
+between dots, so it can never be taken for a neighbour.
 """
 
 from __future__ import annotations
@@ -20,8 +23,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.signal import savgol_coeffs, savgol_filter
 
-__all__ = ["PairingError", "DotLinker", "assign_cells", "strip_axis", "cell_strain",
-           "match_nearest", "jitter_scale"]
+__all__ = ["PairingError", "VELOCITY_GAIN", "DotLinker", "assign_cells", "strip_axis",
+           "cell_strain", "match_nearest", "jitter_scale"]
 
 
 class PairingError(ValueError):
@@ -29,6 +32,10 @@ class PairingError(ValueError):
 
 
 TIE_DEG = 0.5  # strips within this of 45 degrees count as horizontal
+# Weight of each new frame-to-frame step in a dot's velocity (exponential average): 1 would
+# extrapolate the last step alone. On a sample clip shaken by 3 px a frame (AR(1) camera
+# jitter) the last step alone lost every dot within 120 frames and never recovered.
+VELOCITY_GAIN = 0.5
 
 
 def _orient(u: np.ndarray) -> np.ndarray:
@@ -116,6 +123,7 @@ class DotLinker:
         self.last = np.asarray(xy0, dtype=float).copy()
         self.seen = np.full(len(self.last), frame0)
         self.vel = np.zeros_like(self.last)
+        self.moved = np.zeros(len(self.last), dtype=bool)  # has a velocity been measured
         self.memory = memory
         d = np.linalg.norm(self.last[:, None] - self.last[None], axis=2)
         d[np.diag_indices_from(d)] = np.inf
@@ -126,12 +134,23 @@ class DotLinker:
         gap = np.minimum(frame - self.seen, self.memory)[:, None]
         return self.last + self.vel * gap
 
-    def update(self, frame: int, xy: np.ndarray, found: np.ndarray) -> None:
-        """Record the dots ``found`` (bool (n,)) at ``xy`` (n, 2) in ``frame``."""
-        gap = (frame - self.seen[found])[:, None]
-        self.vel[found] = (xy[found] - self.last[found]) / np.maximum(gap, 1)
-        self.last[found] = xy[found]
-        self.seen[found] = frame
+    def update(self, frame: int, xy: np.ndarray, found: np.ndarray,
+               carried: np.ndarray | None = None) -> None:
+        """Record the dots ``found`` (bool (n,)) at ``xy`` (n, 2) in ``frame``. carried:
+        optional (n, 2) positions of every dot as moved with the ones found (the strip's
+        common motion); a lost dot then follows it as if seen there, instead of coasting."""
+        follow = ~found if carried is not None else np.zeros_like(found)
+        pos = np.where(follow[:, None], carried if carried is not None else xy, xy)
+        upd = found | follow
+        gap = (frame - self.seen[upd])[:, None]
+        step = (pos[upd] - self.last[upd]) / np.maximum(gap, 1)
+        # The first step is the velocity; later ones are averaged in: a shaking camera's
+        # steps reverse from frame to frame, and extrapolating the last one doubles them.
+        gain = np.where(self.moved[upd], VELOCITY_GAIN, 1.0)[:, None]
+        self.vel[upd] += gain * (step - self.vel[upd])
+        self.moved[upd] = True
+        self.last[upd] = pos[upd]
+        self.seen[upd] = frame
 
 
 def _trend_scatter(d: np.ndarray, var_d: np.ndarray, window: int) -> float:

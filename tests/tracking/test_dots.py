@@ -148,3 +148,21 @@ def test_centres_on_a_luma_plane_are_those_on_its_grey_levels():
     np.testing.assert_array_equal(np.column_stack([a.x, a.y]), np.column_stack([b.x, b.y]))
     np.testing.assert_array_equal(a.noise, b.noise)
     assert np.abs(np.column_stack([a.x, a.y]) - xy).max() < 0.05
+
+
+def test_a_jumped_pattern_is_relaid_whole_not_by_one_cell():
+    """The full-frame fallback lays the predicted pattern onto the dots found: a jump of 37 px
+    with a 1.2 deg turn across a 12-cell strip (the far end moves 10 px more than the near
+    one), where a single shift matches only part of the strip and one by a cell's pitch
+    matches as many."""
+    from tracking.dots import _consensus_motion
+
+    s, p = np.meshgrid(np.arange(12) * 63.0, [0.0, 38.0])
+    pred = np.column_stack([s.ravel() + 120, p.ravel() + 250])
+    a = np.radians(1.2)
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    truth = (pred - [480, 270]) @ rot.T + [480 - 26, 270 + 27]
+    clutter = np.random.default_rng(0).uniform([0, 0], [960, 540], (15, 2))
+    relaid = _consensus_motion(pred, np.vstack([truth, clutter]), 7.6)
+    assert np.abs(relaid - truth).max() < 0.5
+    assert np.array_equal(_consensus_motion(pred, np.empty((0, 2)), 7.6), pred)

@@ -172,6 +172,7 @@ class LabScene:
     texture: float = 0.04
     motion_frames: float = 0.0  # exposure time in frames: motion blur of the moving dots
     drift_px: tuple = (0.3, 0.1)  # per frame
+    shake_px: float = 0.0  # camera shake: sd of an AR(1) jitter of the image (px, r 0.6)
     stretch: float = 0.002  # axial stretch of the strip per 100 frames (dots move along it)
     seed: int = 0
 
@@ -216,7 +217,7 @@ def lab_clip(sc: LabScene, strain: np.ndarray, *, hidden=None):
     px_per_mm = sc.dot_px / dot_mm
     ext = (n + 1.6) * np.abs([np.cos(a), np.sin(a)]) + (sc.gap_dots + 2.2) / sc.pitch_dots * \
         np.abs([np.sin(a), np.cos(a)])
-    room = np.array([sc.width, sc.height]) * 0.9 - np.abs(sc.drift_px) * n_t
+    room = np.array([sc.width, sc.height]) * 0.9 - np.abs(sc.drift_px) * n_t - 6 * sc.shake_px
     pitch_px = min(sc.pitch_dots * sc.dot_px, float(np.min(room / ext)))
     if pitch_px < 2.0 * sc.dot_px:
         raise ValueError(f"{n} cells of {sc.dot_px:g} px dots do not fit {sc.width} x "
@@ -229,6 +230,12 @@ def lab_clip(sc: LabScene, strain: np.ndarray, *, hidden=None):
     v = np.array([-u[1], u[0]])
     frames_i = np.arange(n_t)
     drift = frames_i[:, None] * np.asarray(sc.drift_px, float)[None] / px_per_mm
+    if sc.shake_px:  # its own generator: clips without shake stay as they were
+        kick = np.random.default_rng(sc.seed + 7919).normal(0, sc.shake_px * 0.8, (n_t, 2))
+        jitter = np.zeros((n_t, 2))
+        for i in range(1, n_t):
+            jitter[i] = 0.6 * jitter[i - 1] + kick[i]
+        drift = drift + jitter / px_per_mm
     s_cell = (np.arange(n) - (n - 1) / 2) * pitch_mm
     stretch = 1.0 + sc.stretch * frames_i / 100.0
 

@@ -5,6 +5,7 @@ import pytest
 from test_dots_synth import strip_truth
 
 from tracking.link import (
+    VELOCITY_GAIN,
     DotLinker,
     PairingError,
     assign_cells,
@@ -125,3 +126,15 @@ def test_reference_part_of_the_strain_error():
     own = np.sqrt(var_d) / 51
     assert np.allclose(se[[0, 2], 0] ** 2, own**2 + ref_se[[0, 2], 0] ** 2)
     assert np.isnan(ref_se[3, 0])
+
+
+def test_linker_averages_steps_and_carried_dots_follow_the_strip():
+    lk = DotLinker(np.array([[0.0, 0.0], [100.0, 0.0]]), 0, memory=3)
+    lk.update(1, np.array([[2.0, 0.0], [102.0, 0.0]]), np.array([True, True]))
+    lk.update(2, np.array([[2.0, 0.0], [102.0, 0.0]]), np.array([True, True]))
+    # a shaking camera's step back is averaged with the one before, not extrapolated alone
+    assert np.allclose(lk.predict(3)[0], [2.0 + 2.0 * (1 - VELOCITY_GAIN), 0.0])
+    carried = np.array([[9.0, 9.0], [50.0, 5.0]])
+    lk.update(3, np.array([[np.nan, np.nan], [110.0, 0.0]]), np.array([False, True]),
+              carried=carried)
+    assert np.allclose(lk.last, [[9.0, 9.0], [110.0, 0.0]]) and (lk.seen == 3).all()

@@ -198,3 +198,14 @@ def test_lab_look_h264_colour_60fps(tmp_path):
     # errors shared by the frames of a group of pictures do not show as scatter; the pipeline
     # widens it by the codec lag's part (lag_stderr).
     _check(df, truth, 0.002, coverage=0.7)
+
+
+def test_camera_shake_keeps_every_dot_and_its_identity():
+    """A camera that shakes by several px a frame (steps beyond the windows' reach) and a
+    strip of eight cells: no dot is lost for good or taken for a neighbour. Before the tracker
+    followed the dots' common motion this clip kept 40 % of its dots (seeds 5 and 7: 10 %)."""
+    sc = LabScene(dot_px=12.0, n_cells=8, angle_deg=12.0, shake_px=6.0, seed=6)
+    frames, truth, _ = lab_clip(sc, _lab_strain(50, sc.n_cells))
+    df = track_strip(frames, n_cells=sc.n_cells)
+    assert df["found"].all()
+    _check(df, truth, 0.001)
