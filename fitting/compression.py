@@ -60,6 +60,12 @@ _MIN_JUMP_KEYFRAMES = 3
 # delay is then still building up at most frames, and no single value describes it.
 _KEYFRAMES_ONLY_GOP_IN_DELAYS = 4.0
 _MIN_KEYFRAMES = 16
+# The delay at one snap scatters about the clip's mean delay by this share of it: measured on
+# the 10 fps sample's six lossy encodes (crf 18 to 28, B-frames or not, zerolatency, keyframes
+# every 10 or 250), each snap's own delay against the truth: 24 to 54 % (crf 23: 1.1 to 4.4
+# frames about 2.8), the snap's speed and its place between keyframes. Knowing each snap's own
+# delay, its time is right to 0.3 to 0.6 frames (within its detection stderr).
+_DELAY_SCATTER = 0.4
 
 
 class KeyframeJumps(NamedTuple):
@@ -181,9 +187,10 @@ def measure_lag(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
     stderr = max(stderr, _clustered_sd(jumps.frame[moving], w * v * resid, info))
     frame_s = float(np.nanmedian(np.diff(t)))
     # delays that differ from jump to jump add (delay scatter x velocity)^2 to each variance;
-    # this also takes in the keyframes' own extra noise (an intra frame is quantised otherwise),
-    # which errs on the safe side: 0.97 of 72 snaps on six encodes within 2 stderr
+    # a handful of keyframes rarely shows it, so it is at least the scatter measured at the
+    # snaps themselves (see _DELAY_SCATTER)
     spread = math.sqrt(max(float(np.sum(resid**2 - var)) / float(np.sum(v * v)), 0.0))
+    spread = max(spread, _DELAY_SCATTER * abs(lag))
     only = bool(gop <= _KEYFRAMES_ONLY_GOP_IN_DELAYS * max(lag, 0.0) / frame_s
                 and n_key >= _MIN_KEYFRAMES)
     message = (f"compression lag {lag:.3g} +- {stderr:.2g} s ({lag / frame_s:.2g} frames) "

@@ -72,6 +72,27 @@ def test_snaps_within_a_frame_after_the_correction(seed):
     assert all("compression lag" in e.message for e in events)
 
 
+def test_stderr_covers_a_delay_that_differs_from_snap_to_snap():
+    """Each snap with its own delay (about the mean by 40 %: on the 10 fps sample's encodes a
+    snap's delay was 24 to 54 % off the clip's mean, crf 23: 1.1 to 4.4 frames about 2.8): the
+    snaps' stderr covers that scatter at its stated level, and is not a blanket either."""
+    z = []
+    for seed in range(8):
+        rng = np.random.default_rng(seed)
+        t, _, key = decoded(250, 0.0, seed)
+        phase = np.arange(N) % 250
+        delay = 3.0 * np.clip(1 + 0.4 * rng.standard_normal(T_SNAP.size), 0.2, None)
+        y = true_strain(t)
+        for j in range(T_SNAP.size):
+            y[:, j] = true_strain(t - delay[j] * np.minimum(1.0, phase / 8.0) / FPS)[:, j]
+        y = y + rng.normal(0.0, SIGMA, y.shape)
+        events, _ = compensated_snaps(t, y, key, threshold=THRESHOLD, sigma=SIGMA)
+        z.extend((e.t_snap - ts) / e.stderr for e, ts in zip(events, T_SNAP, strict=True))
+    z = np.array(z)
+    assert np.mean(np.abs(z) < 2) >= 0.95
+    assert 0.5 < np.sqrt(np.mean(z**2)) < 1.3
+
+
 def test_dense_keyframes_time_the_snaps_from_keyframes_alone():
     t, y, key = decoded(10, None, 4)
     events, lag = compensated_snaps(t, y, key, threshold=THRESHOLD, sigma=SIGMA)
