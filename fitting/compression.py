@@ -88,10 +88,10 @@ class CompressionLag:
 
     ``lag_s`` the mean delay (s; NaN when it cannot be measured), ``stderr_s`` its standard
     error, ``spread_s`` the scatter of single snaps' delays about it (the part of the delay that
-    changes from snap to snap), ``n_jumps`` the keyframe jumps of moving series that measured
-    it, ``gop_frames`` the median spacing of keyframes (1 for intra-only video),
-    ``keyframes_only`` True when snaps should be timed from the keyframes alone, and ``message``
-    one line for the report.
+    changes from snap to snap; at least 40 % of the delay), ``n_jumps`` the keyframe jumps of
+    moving series that measured it, ``gop_frames`` the median spacing of keyframes (1 for
+    intra-only video), ``keyframes_only`` True when snaps should be timed from the keyframes
+    alone, and ``message`` one line for the report.
     """
 
     lag_s: float
