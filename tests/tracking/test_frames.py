@@ -325,3 +325,29 @@ def test_grey_frames_of_arrays_and_images(tmp_path):
         grey = list(source.iter_range(grey=True))
         assert all(np.array_equal(f.image, cv2.cvtColor(colour[f.index], cv2.COLOR_BGR2GRAY))
                    for f in grey) and len(grey) == 3
+
+
+def test_phone_rotation_metadata_turns_colour_and_luma_alike(tmp_path):
+    """A phone's portrait clip carries a display rotation: every pass (colour, grey, the luma
+    plane) gives the frames as a player shows them, so the cells are numbered on the image
+    the user sees."""
+    exe = ffmpeg()
+    raw = b"".join(_colour_coded(i).tobytes() for i in range(8))
+    flat, clip = tmp_path / "flat.mp4", tmp_path / "turned.mp4"
+    subprocess.run([exe, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "bgr24",
+                    "-s", f"{W}x{H}", "-r", "25", "-i", "-", "-c:v", "libx264", "-pix_fmt",
+                    "yuv420p", str(flat)], input=raw, check=True)
+    subprocess.run([exe, "-y", "-loglevel", "error", "-display_rotation", "90", "-i",
+                    str(flat), "-c", "copy", str(clip)], check=True)
+    upright = [f.image for f in open_frames(flat)]
+    source = open_frames(clip)
+    colour = [f.image for f in source]
+    grey = list(source.iter_range(grey=True))
+    planes = list(source.iter_range(grey=True, luma=True))
+    assert all(c.shape == (W, H, 3) for c in colour)
+    for c, u in zip(colour, upright, strict=True):  # counter-clockwise, as players show it
+        assert np.array_equal(c, np.rot90(u))
+    assert all(f.image.shape == (W, H) for f in grey + planes)
+    err = np.abs(grey[3].image.astype(int) - cv2.cvtColor(colour[3], cv2.COLOR_BGR2GRAY))
+    assert err.mean() < 0.3
+    assert np.array_equal(planes[3].grey(), grey[3].image)
