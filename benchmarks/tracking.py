@@ -338,6 +338,8 @@ LAB_CONDITIONS = [  # name, LabScene keywords, H.264 (crf, keyframe interval s, 
     ("lab H.264 crf 23, 12 px, GOP 10 s", {"dot_px": 12.0}, (23, 10.0, 30.0)),
     ("lab H.264 crf 23, 12 px, 60 fps, GOP 1 s", {"dot_px": 12.0}, (23, 1.0, 60.0)),
     ("lab H.264 crf 23, faint ink (0.45)", {"ink_bgr": (0.45, 0.45, 0.45)}, (23, 2.0, 30.0)),
+    ("lab: camera shake, 6 px AR(1)", {"shake_px": 6.0}, None),
+    ("lab H.264 crf 23, camera shake, 4 px AR(1)", {"shake_px": 4.0}, (23, 2.0, 30.0)),
 ]
 
 
