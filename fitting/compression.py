@@ -88,7 +88,7 @@ class CompressionLag:
 
     ``lag_s`` the mean delay (s; NaN when it cannot be measured), ``stderr_s`` its standard
     error, ``spread_s`` the scatter of single snaps' delays about it (the part of the delay that
-    changes from snap to snap; at least 40 % of the delay), ``n_jumps`` the keyframe jumps of
+    changes from snap to snap; at least 40 % of the delay and a frame), ``n_jumps`` the jumps of
     moving series that measured it, ``gop_frames`` the median spacing of keyframes (1 for
     intra-only video), ``keyframes_only`` True when snaps should be timed from the keyframes
     alone, and ``message`` one line for the report.
@@ -188,9 +188,13 @@ def measure_lag(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
     frame_s = float(np.nanmedian(np.diff(t)))
     # delays that differ from jump to jump add (delay scatter x velocity)^2 to each variance;
     # a handful of keyframes rarely shows it, so it is at least the scatter measured at the
-    # snaps themselves (see _DELAY_SCATTER)
+    # snaps themselves (_DELAY_SCATTER), and a frame: the delay also changes through each
+    # keyframe interval, unseen by the jumps (on the lab look at 10 fps, keyframes every 20
+    # frames: 0.7 frames after a keyframe to 2.5 before the next; the 10 fps sample at crf 23:
+    # 1.4 to 3.4, at crf 18: 0.4 to 1.8), which left the moving samples' strain interval
+    # covering 0.87 of them (0.91 of the still ones)
     spread = math.sqrt(max(float(np.sum(resid**2 - var)) / float(np.sum(v * v)), 0.0))
-    spread = max(spread, _DELAY_SCATTER * abs(lag))
+    spread = max(spread, _DELAY_SCATTER * abs(lag), frame_s)
     only = bool(gop <= _KEYFRAMES_ONLY_GOP_IN_DELAYS * max(lag, 0.0) / frame_s
                 and n_key >= _MIN_KEYFRAMES)
     message = (f"compression lag {lag:.3g} +- {stderr:.2g} s ({lag / frame_s:.2g} frames) "
