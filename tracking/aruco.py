@@ -63,6 +63,11 @@ _OPENCV_REFINE = {"edges": cv2.aruco.CORNER_REFINE_NONE, "none": cv2.aruco.CORNE
                   "contour": cv2.aruco.CORNER_REFINE_CONTOUR,
                   "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG}
 _CHI2_2_MEDIAN = 2.0 * math.log(2.0)  # median of a chi-square with 2 degrees of freedom
+# a marker whose pose misses its own corners by this chi-square (at the clip's noise) under
+# both solutions is not measured in that frame: a finger over a corner passes the edge checks
+# with a corner moved by 6 to 7 px (chi2 2e4 to 5e4, psi 20 deg off) where clean and glared
+# markers through H.264 reach 30 to 90 (p of 1000 with 2 degrees of freedom: e^-500)
+_GROSS_CHI2 = 1000.0
 _Q_STEP_OCTAVES = 2.0  # the finest step of the trend search's grid of process noises
 # nats: a trend charges a frame at most about 50 (three channels, each sample capped at 5 sd,
 # and the variance factor of the loosest process noise of the grid), so a combination that
@@ -795,6 +800,11 @@ def _poses_table(records, frame_times: dict[int, float], ids: list[int]) -> pd.D
             rows = rows[np.argsort(frame[rows])]
             cands = [(sol[rows, s, 3:6], ncov[rows, s]) for s in range(2)]
             choice[rows] = _resolve(frame[rows], [cands], chi2[rows] / 2.0)[:, 0]
+    gross = np.fmin(chi2[:, 0], chi2[:, 1]) > _GROSS_CHI2
+    if gross.any() and not gross.all():
+        # without them: they would steer the neighbours' choice and the noise estimates
+        return _poses_table([rec for rec, g in zip(records, gross, strict=True) if not g],
+                            frame_times, ids)
     best, alt = sol[r, choice], sol[r, 1 - choice]
     cov_best, cov_alt = ncov[r, choice], ncov[r, 1 - choice]
     ccov = ccov * scale

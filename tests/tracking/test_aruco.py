@@ -465,3 +465,41 @@ def test_followed_marker_whose_identity_changes_is_dropped():
     zero = table[table["marker"] == 0].set_index("frame")["found"]
     assert zero[:11].all() and not zero[12 + 10:].any()
     assert table[table["marker"] == 1]["found"].all()
+
+
+@pytest.mark.parametrize("gate", [True, False])
+def test_a_corner_moved_by_an_occluder_is_not_measured(gate, monkeypatch):
+    """A finger over one corner can pass the edge checks with that corner moved along a side
+    (the team renderer's 86 px tiles through H.264: 6 to 7 px, psi 20 deg off, the smoothed
+    psi then 3 deg off with a sign error). The pose cannot explain its own corners there (chi2
+    in the tens of thousands against the clip's noise): the marker is not measured in those
+    frames, and every other frame keeps its psi. ``gate=False`` is the code before the gate,
+    which must fail the bar this way."""
+    import tracking.aruco as aruco
+
+    if not gate:
+        monkeypatch.setattr(aruco, "_GROSS_CHI2", np.inf)
+    k = camera(1400.0)
+    rng = np.random.default_rng(3)
+    psi = 20.0 * np.cos(np.linspace(0.0, np.pi, 40))
+    moved = np.arange(18, 23)  # around the zero crossing, where a wrong sign is cheap
+    frame, marker, corners, truth = [], [], [], []
+    for i, p in enumerate(psi):
+        tiles = hinge_pair(p, offset_mm=0.8 * MM, view_deg=(20.0, 10.0, 5.0),
+                           distance_mm=1400.0 * MM / 86.0)
+        truth.append(psi_deg(tiles[0][0][:, 2], tiles[1][0][:, 2], tiles[0][1], tiles[1][1]))
+        for m, tile in enumerate(tiles):
+            c = marker_corners(tile, k, MM) + rng.normal(0.0, 0.05, (4, 2))
+            if m == 1 and i in moved:
+                c[2] += (-1.0, -6.5)  # along the side, towards corner 1
+            frame.append(i), marker.append(m), corners.append(c)
+    poses = poses_from_corners(frame, marker, np.array(corners), marker_mm=MM, camera_matrix=k)
+    table = pair_psi(poses, [(0, 1)])
+    found = table["found"].to_numpy()
+    err = table["psi_deg"].to_numpy() - np.array(truth)
+    if gate:
+        assert not found[moved].any()
+        assert found[np.setdiff1d(np.arange(len(psi)), moved)].all()
+        assert np.nanmax(np.abs(err)) < 0.5
+    else:
+        assert found[moved].all() and np.nanmax(np.abs(err[moved])) > 2.0
