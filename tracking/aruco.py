@@ -701,7 +701,9 @@ def track_markers(frames, *, dictionary, marker_mm: float, camera_matrix: ArrayL
     centre ``ccov_*`` (mm^2), and the same for the other IPPE solution as ``alt_*``. The
     solution given first is the one chosen by the marker's own Viterbi path (error and
     continuity); pair_psi chooses again per pair. Frames that failed to decode get rows with
-    found False. Raises MarkerError when none of ``ids`` is seen in any frame.
+    found False, and so does a marker whose pose misses its own corners by a chi-square over
+    ``_GROSS_CHI2`` under both solutions (an occluder moving a corner). Raises MarkerError
+    when none of ``ids`` is seen in any frame.
     """
     if isinstance(frames, (str, np.ndarray)) or hasattr(frames, "__fspath__"):
         frames = open_frames(frames, progress=progress)
