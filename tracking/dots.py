@@ -28,6 +28,7 @@ from __future__ import annotations
 import functools
 import math
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
 
 import cv2
@@ -873,7 +874,8 @@ class _Follower:
         # over (after a jump of about a pair's spacing) agree with one another, but lay only
         # part of the pattern onto the dots in the frame.
         expect = pred if moved is None else moved
-        relaid = _consensus_motion(expect, cxy, 0.5 * self.gate)
+        relaid = _consensus_motion([pred] if moved is None else [pred, moved], cxy,
+                                   0.5 * self.gate)
         if np.median(np.linalg.norm(relaid - expect, axis=1)) > 0.3 * self.d:
             expect = relaid
             if self.window_search:
@@ -932,7 +934,8 @@ def _carried(pred: np.ndarray, xy: np.ndarray, found: np.ndarray, d: float, gate
     pred, xy: (n, 2) px, each dot's prediction and where it was found (``found`` (n,) bool).
     Returns every dot's prediction moved by the rotation, scale and shift that take the found
     dots' predictions onto where they were found (where the lost dots are when they moved with
-    the strip; None with fewer than three dots found or no such motion), and ``found`` without
+    the strip; None with fewer than three dots found or no such motion, or one that turns the
+    strip by over 10 degrees or scales it by over 10 %), and ``found`` without
     the dots found over ``gate`` px from where that motion puts them (the linker's gate, 0.4
     of the closest dots' distance: a window that caught a neighbour), or on another found dot.
     The motion is a least-median fit, so a minority caught on the wrong dot cannot drag it;
@@ -949,7 +952,10 @@ def _carried(pred: np.ndarray, xy: np.ndarray, found: np.ndarray, d: float, gate
         return None, found
     m, _ = cv2.estimateAffinePartial2D(
         pred[found].astype(np.float32), xy[found].astype(np.float32), method=cv2.LMEDS)
-    if m is None:
+    # from one frame's prediction to the next frame the strip turns and zooms by little: a
+    # fit that turns it by more was laid onto the wrong dots (a few found, none of them right)
+    if m is None or abs(math.hypot(m[0, 0], m[1, 0]) - 1) > 0.1 or abs(
+            math.atan2(m[1, 0], m[0, 0])) > math.radians(10):
         return None, found
     moved = pred @ m[:, :2].T + m[:, 2]
     with np.errstate(invalid="ignore"):
@@ -959,48 +965,65 @@ def _carried(pred: np.ndarray, xy: np.ndarray, found: np.ndarray, d: float, gate
     return moved, found
 
 
-def _consensus_motion(pred: np.ndarray, cand: np.ndarray, tol: float) -> np.ndarray:
-    """``pred`` (n, 2) px moved by the rotation, scale and shift that lay the most of them onto
-    candidate dots ``cand`` (m, 2) within ``tol`` px (ties: the closer fit, then the smaller
-    shift); ``pred`` itself without candidates.
+def _similarity(src: np.ndarray, dst: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """``points`` (k, 2) moved by the least-squares rotation, scale and shift taking ``src``
+    onto ``dst`` (n, 2), n >= 2 (Umeyama's closed form in complex numbers)."""
+    a, b = src[:, 0] + 1j * src[:, 1], dst[:, 0] + 1j * dst[:, 1]
+    a0, b0 = a - a.mean(), b - b.mean()
+    z = np.vdot(a0, b0) / max(np.vdot(a0, a0).real, 1e-12)
+    out = z * (points[:, 0] + 1j * points[:, 1] - a.mean()) + b.mean()
+    return np.column_stack([out.real, out.imag])
+
+
+def _consensus_motion(starts: Sequence[np.ndarray], cand: np.ndarray, tol: float
+                      ) -> np.ndarray:
+    """The dots' pattern laid onto candidate dots ``cand`` (m, 2) px: of the predictions
+    ``starts`` (each (n, 2) px, the same dots), the one moved by the rotation, scale and shift
+    that lay the most dots onto candidates within ``tol`` px (ties: the closer fit, then the
+    smaller shift); the first start itself without candidates.
 
     Every prediction-to-candidate difference is a shift hypothesis, so a pattern that jumped
-    further than its windows (a knocked camera) is found again as a whole; the best few are
-    refined by a similarity fit to the dots they match, so that a rotation across a long strip
-    does not leave its far end unmatched and hand the vote to a shift by one cell's pitch.
+    further than its windows (a knocked camera) is found again as a whole; the common ones
+    are refined by a similarity fit to the dots they match and scored by the dots then
+    matched, so that a rotation across a long strip does not leave its far end unmatched and
+    hand the vote to a shift by one cell's pitch (which matches two dots fewer). Several
+    starts: the linker's prediction and the frame's own fit, which a frame whose windows
+    caught the wrong dots can skew.
     """
-    if len(pred) == 0 or len(cand) == 0:
-        return pred
+    if len(cand) == 0 or len(starts[0]) == 0:
+        return starts[0]
     from scipy.spatial import cKDTree
 
     tree = cKDTree(cand)
-    shifts = (cand[None, :, :] - pred[:, None, :]).reshape(-1, 2)
-    dist, _ = tree.query((pred[None, :, :] + shifts[:, None, :]).reshape(-1, 2),
-                         distance_upper_bound=tol)
-    votes = np.isfinite(dist).reshape(len(shifts), len(pred)).sum(1)
-    tried: list[np.ndarray] = []
-    for i in np.argsort(-votes, kind="stable"):  # the best eight distinct shifts
-        if len(tried) == 8:
-            break
-        if all(np.hypot(*(shifts[i] - t)) > tol for t in tried):
-            tried.append(shifts[i])
-    best, best_key = pred, None
-    for shift in tried:
-        moved = pred + shift
-        for _ in range(3):
-            dist, j = tree.query(moved, distance_upper_bound=tol)
+    best, best_key = starts[0], None
+    for pred in starts:
+        # The shifts that lay many predictions onto candidates pile up: bin every difference
+        # (bins of tol) and try the fullest bins' mean shifts (O(n m), not a vote per shift).
+        diffs = (cand[None, :, :] - pred[:, None, :]).reshape(-1, 2)
+        _, inverse, counts = np.unique(np.floor(diffs / tol).astype(np.int64), axis=0,
+                                       return_inverse=True, return_counts=True)
+        # A strip is a lattice: shifts by whole pitches pile up nearly as high as the true
+        # one (a turn smears it over several bins): every well-filled bin is tried, and none.
+        tried: list[np.ndarray] = [np.zeros(2)]
+        inverse = inverse.ravel()
+        for b in np.argsort(-counts, kind="stable")[:64]:
+            if counts[b] < max(3, 0.3 * counts.max()):
+                break
+            shift = diffs[inverse == b].mean(0)
+            if all(np.hypot(*(shift - t)) > tol for t in tried):
+                tried.append(shift)
+        for shift in tried:
+            moved = pred + shift
+            for _ in range(3):
+                dist, j = tree.query(moved, distance_upper_bound=tol)
+                hit = np.isfinite(dist)
+                if np.count_nonzero(hit) < 3:
+                    break
+                moved = _similarity(pred[hit], cand[j[hit]], pred)
+            dist, _ = tree.query(moved, distance_upper_bound=tol)
             hit = np.isfinite(dist)
-            if np.count_nonzero(hit) < 3:
-                break
-            m, _ = cv2.estimateAffinePartial2D(pred[hit].astype(np.float32),
-                                               cand[j[hit]].astype(np.float32))
-            if m is None:
-                break
-            moved = pred @ m[:, :2].T + m[:, 2]
-        dist, _ = tree.query(moved, distance_upper_bound=tol)
-        hit = np.isfinite(dist)
-        key = (np.count_nonzero(hit), -float(np.mean(dist[hit])) if hit.any() else 0.0,
-               -float(np.linalg.norm(np.mean(moved - pred, axis=0))))
-        if best_key is None or key > best_key:
-            best, best_key = moved, key
+            key = (np.count_nonzero(hit), -float(np.mean(dist[hit])) if hit.any() else 0.0,
+                   -float(np.linalg.norm(np.mean(moved - starts[0], axis=0))))
+            if best_key is None or key > best_key:
+                best, best_key = moved, key
     return best

@@ -163,6 +163,6 @@ def test_a_jumped_pattern_is_relaid_whole_not_by_one_cell():
     rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
     truth = (pred - [480, 270]) @ rot.T + [480 - 26, 270 + 27]
     clutter = np.random.default_rng(0).uniform([0, 0], [960, 540], (15, 2))
-    relaid = _consensus_motion(pred, np.vstack([truth, clutter]), 7.6)
+    relaid = _consensus_motion([pred], np.vstack([truth, clutter]), 7.6)
     assert np.abs(relaid - truth).max() < 0.5
-    assert np.array_equal(_consensus_motion(pred, np.empty((0, 2)), 7.6), pred)
+    assert np.array_equal(_consensus_motion([pred], np.empty((0, 2)), 7.6), pred)
