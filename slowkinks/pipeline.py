@@ -337,8 +337,12 @@ def events(out: str | Path, scene: Scene) -> Path:
                 f"{scene.path}: strip.reference_frame = {scene.strip.reference_frame} is past "
                 f"the last frame {series.frames[-1]} of {out / TRACKS}"
             )
+        # the strain as tracked: the events measure the whole lag again and widen each
+        # snap's stderr by its stderr and its scatter from snap to snap (on the corrected
+        # strain they would see only a residual near 0, and no uncertainty of the lag)
         found, lag = compensated_snaps(
-            series.t_s, series.values, series.keyframe, threshold=scene.strip.snap_threshold,
+            series.t_s, _as_tracked(series), series.keyframe,
+            threshold=scene.strip.snap_threshold,
             reference_index=int(ref[0]), sigma=sigma, offset_sigma=_reference_offset(series),
         )
     else:
@@ -507,6 +511,14 @@ def fit(out: str | Path, scene: Scene, *, progress: bool = False) -> dict:
     return report
 
 
+def _as_tracked(series: Series) -> np.ndarray:
+    """The series' values (n_t, n) with the track stage's codec-lag correction taken back
+    out: what the tracker measured."""
+    if series.lag_correction is None:
+        return series.values
+    return series.values - np.nan_to_num(series.lag_correction)
+
+
 def _codec_report(series: Series, report: dict, kind: str) -> None:
     """For inter-coded video, the codec's lag as the track stage found it (``report["codec"]``:
     ``lag_s`` value and stderr, ``keyframes_every`` in frames, ``removed`` whether it was taken
@@ -516,10 +528,8 @@ def _codec_report(series: Series, report: dict, kind: str) -> None:
 
     if kind != "strip" or series.keyframe is None or series.keyframe.all():
         return  # (a cell's psi has no codec delay to speak of: see _undo_codec_lag)
-    raw = series.values
-    if series.lag_correction is not None:
-        raw = raw - np.nan_to_num(series.lag_correction)
-    lag = measure_lag(series.t_s, raw, series.keyframe, sigma=_noise_level(series))
+    lag = measure_lag(series.t_s, _as_tracked(series), series.keyframe,
+                      sigma=_noise_level(series))
     if not lag.measured:
         report["warnings"].append(f"codec: {lag.message}")
         return

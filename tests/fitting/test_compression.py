@@ -64,9 +64,7 @@ def test_snaps_within_a_frame_after_the_correction(seed):
     events, lag = compensated_snaps(t, y, key, threshold=THRESHOLD, sigma=SIGMA)
     t_snap = np.array([e.t_snap for e in events])
     stderr = np.array([e.stderr for e in events])
-    # 0.6: the fit centred on a keyframe reads this model's delay 0.1 to 0.6 frames low (its
-    # first 8 frames after the keyframe carry part of it; seeds 0 to 5: 2.4 to 2.9 frames)
-    assert abs(np.mean(t_snap - T_SNAP)) * FPS < 0.6
+    assert abs(np.mean(t_snap - T_SNAP)) * FPS < 0.5
     assert np.sqrt(np.mean((t_snap - T_SNAP) ** 2)) * FPS < 1.0
     assert np.mean(np.abs(t_snap - T_SNAP) < 2 * stderr) >= 10 / 12
     assert all("compression lag" in e.message for e in events)
