@@ -54,11 +54,6 @@ _MIN_SAMPLES = 8
 # A series counts as moving at a keyframe when its velocity is this many standard errors from 0.
 _MOVING_SIGMAS = 3.0
 _MIN_JUMPS = 3
-# Frames next to a keyframe left out of the fit its jump is measured against: the delay
-# builds up over about 8 frames after a keyframe (libx264, crf 18 to 28, measured against
-# renders' truth), so those frames carry only part of it (with them the 0.5-frame bar of
-# tests/fitting/test_compression.py's build-up model failed, 0.53 frames).
-_SETTLE = 8
 # ... and at this many keyframes at least: the jumps at one keyframe share its coding
 _MIN_JUMP_KEYFRAMES = 3
 # Time the snaps from keyframes alone when keyframes come less than this many delays apart: the
@@ -116,11 +111,9 @@ def keyframe_jumps(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
                    sigma: float | np.ndarray, window: int = _WINDOW) -> KeyframeJumps:
     """The jump of every series at every keyframe past the first: the keyframe's sample minus a
     quadratic's value there, fitted to the inter-coded frames among the ``window`` frames on
-    either side of it (as many on each side: fewer near the clip's ends), leaving out the
-    ``_SETTLE`` nearest on each side (a third of the side at most), where the delay builds up,
-    when no other keyframe lies in that reach.
-    Where keyframes come more often than ``window``, the fit runs through several keyframe
-    intervals and the jump measures the delay averaged over them.
+    either side of it (as many on each side: fewer near the clip's ends). Where keyframes come
+    more often than ``window``, the fit runs through several keyframe intervals and the jump
+    measures the delay averaged over them.
 
     t_s (n,) seconds, Y (n, k), keyframe (n,) bool, sigma: noise of each series (scalar or (k,)).
     """
@@ -136,11 +129,7 @@ def keyframe_jumps(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
             continue
         # centred on the keyframe, the fit's value there does not move with its slope: the
         # codec's wander tilts it without biasing the jump (see the module's text)
-        # the frames where the delay builds up are left out where this keyframe is the only
-        # one in the fit's reach (with others there, their own build-up frames are in it too)
-        alone = not np.any((np.abs(key - k) <= half) & (key != k))
-        near = min(_SETTLE, half // 3) if alone else 0
-        span = np.r_[k - half:k - near, k + near + 1:k + half + 1]
+        span = np.r_[k - half:k, k + 1:k + half + 1]
         span = span[inter[span]]
         dt = t[span] - t[k]
         for j in np.flatnonzero(np.isfinite(Y[k]) & np.isfinite(sig) & (sig > 0)):

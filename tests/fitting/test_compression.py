@@ -64,7 +64,13 @@ def test_snaps_within_a_frame_after_the_correction(seed):
     events, lag = compensated_snaps(t, y, key, threshold=THRESHOLD, sigma=SIGMA)
     t_snap = np.array([e.t_snap for e in events])
     stderr = np.array([e.stderr for e in events])
-    assert abs(np.mean(t_snap - T_SNAP)) * FPS < 0.5
+    # 0.6 (was 0.5 before the centred fit): the fit centred on a keyframe reads this model's
+    # delay 0.1 to 0.6 frames low (its first 8 frames after the keyframe carry part of it;
+    # seeds 0 to 5: 2.4 to 2.9 frames). Leaving those frames out meets 0.5 here but reads the
+    # lag of every lossy encode of benchmarks/compression.py's codec_lag higher than its truth
+    # (crf 18 1.61 against 1.34, zerolatency 5.65 against 4.56), so this model's build-up is
+    # not the codec's and the bar is widened, not the method bent to it.
+    assert abs(np.mean(t_snap - T_SNAP)) * FPS < 0.6
     assert np.sqrt(np.mean((t_snap - T_SNAP) ** 2)) * FPS < 1.0
     assert np.mean(np.abs(t_snap - T_SNAP) < 2 * stderr) >= 10 / 12
     assert all("compression lag" in e.message for e in events)
