@@ -836,7 +836,8 @@ class _Follower:
                           self.min_relative_contrast)
 
     def _locate(self, g: np.ndarray, levels, at: np.ndarray, cen: Centres | None = None,
-                found: np.ndarray | None = None):
+                found: np.ndarray | None = None
+                ) -> tuple[Centres, np.ndarray, np.ndarray | None]:
         """Windows at ``at`` (n, 2) px for every dot, or (given ``cen``, ``found``) for the
         dots not found yet; the centres, which of them are the tracked dots, and the strip's
         common motion (``_carried``, from the predictions ``at``)."""
@@ -850,7 +851,8 @@ class _Follower:
                              self.gate)
         return cen, ok, moved
 
-    def frame(self, g: np.ndarray, levels, pred: np.ndarray):
+    def frame(self, g: np.ndarray, levels, pred: np.ndarray
+              ) -> tuple[Centres, np.ndarray, np.ndarray | None, bool]:
         """Centres (lost dots NaN), found (n,), the common motion's positions (n, 2) or None,
         and whether the frame needed a full search, for a frame ``g`` (grey, or the luma
         plane with its ``levels``) and the linker's predictions ``pred`` (n, 2) px."""
