@@ -34,6 +34,7 @@ from dataclasses import dataclass, fields
 import cv2
 import numpy as np
 import pandas as pd
+from scipy.spatial import cKDTree
 from scipy.special import erfc
 
 __all__ = [
@@ -994,8 +995,6 @@ def _consensus_motion(starts: Sequence[np.ndarray], cand: np.ndarray, tol: float
     """
     if len(cand) == 0 or len(starts[0]) == 0:
         return starts[0]
-    from scipy.spatial import cKDTree
-
     tree = cKDTree(cand)
     best, best_key = starts[0], None
     for pred in starts:

@@ -139,9 +139,9 @@ class DotLinker:
         """Record the dots ``found`` (bool (n,)) at ``xy`` (n, 2) in ``frame``. carried:
         optional (n, 2) positions of every dot as moved with the ones found (the strip's
         common motion); a lost dot then follows it as if seen there, instead of coasting."""
-        follow = ~found if carried is not None else np.zeros_like(found)
-        pos = np.where(follow[:, None], carried if carried is not None else xy, xy)
-        upd = found | follow
+        pos, upd = xy, found
+        if carried is not None:
+            pos, upd = np.where(found[:, None], xy, carried), np.ones_like(found)
         gap = (frame - self.seen[upd])[:, None]
         step = (pos[upd] - self.last[upd]) / np.maximum(gap, 1)
         # The first step is the velocity; later ones are averaged in: a shaking camera's
