@@ -1,9 +1,10 @@
 """fitting.compression: the codec's lag measured at keyframes, and snap times freed of it.
 
-The decoded series is modelled the way libx264 treats slow motion (measured on rendered strips,
-see the module's text): intra frames show the scene where it is; the frames after one fall
-behind by a delay that builds up over a few frames and then holds (sparse keyframes), or never
-catch up at all before the next keyframe (dense keyframes: a pure hold).
+The decoded series is modelled the way libx264 treats slow motion, measured on real encodes with
+known truth (see ``codec_delay``): intra frames show the scene where it is; the frames after one
+hold its blocks, so their delay grows by about a frame per frame, overshoots the clip's level
+and settles to it (sparse keyframes), or never catches up before the next keyframe (dense
+keyframes: a pure hold).
 """
 
 import math
@@ -33,14 +34,36 @@ def true_strain(t: np.ndarray) -> np.ndarray:
     return -2 * THRESHOLD / (1.0 + np.exp(-(t[:, None] - T_SNAP[None, :]) / 7.5))
 
 
+def codec_delay(phase: np.ndarray, level: float) -> np.ndarray:
+    """Delay (frames) of a frame ``phase`` frames after the last keyframe, settling at ``level``.
+
+    Measured on libx264 encodes with known truth (H.264 track minus the lossless FFV1 track of
+    the same frames, regressed on the truth's velocity per phase after the keyframe, an offset
+    per cell; /tmp scripts of session 5, figures in the lead's RESULTS): the 10 fps sample's
+    scene (12 cells) at crf 18, 23, 28 with keyframes every 30 and 250 frames, and the 30 fps
+    lab-look strip (tests/tracking's lab_clip) at crf 18, 23, 28 every 30, 60 and 250. After a
+    keyframe the delay grows by 0.7 to 1 frame per frame (skipped blocks hold the keyframe's
+    image): crf 23 at 10 fps, keyframes every 30, 0.26, 1.41, 2.25, 3.19 frames at phases 1 to
+    4 (level 3.1); crf 28 0.7, 1.7, 2.7, 3.7; the 30 fps lab strip at crf 23 0.8, 1.6, 2.5, 3.2.
+    It overshoots the level and settles back: 1.15 to 1.4 times the level 7 to 12 frames after
+    the keyframe at 10 fps, back to it by 13 to 40 (1.6 to 2.2 times at phase 4 on the 30 fps
+    lab strip at crf 23). Not a slow build-up: the model of the last session (a delay rising
+    linearly over 8 frames) put the frames after a keyframe below the level, where every encode
+    has them at or above it. Here: a rise of one frame per frame from phase 0.8 to 1.25 times
+    the level, then back to it with a time constant of 8 frames (the 10 fps sample's shape)."""
+    peak = 1.25 * level
+    rise = np.clip(np.asarray(phase, dtype=float) - 0.8, 0.0, None)
+    return np.where(rise < peak, rise, level + (peak - level) * np.exp(-(rise - peak) / 8.0))
+
+
 def decoded(gop: int, delay_frames: float | None, seed: int) -> tuple[np.ndarray, ...]:
-    """Times, the decoded series and keyframe flags: keyframes every ``gop`` frames; the delay
-    builds up to ``delay_frames`` over 8 frames after each one (None: a hold until the next)."""
+    """Times, the decoded series and keyframe flags: keyframes every ``gop`` frames; after each
+    one the delay settles at ``delay_frames`` (``codec_delay``; None: a hold until the next)."""
     t = np.arange(N) / FPS
     key = np.arange(N) % gop == 0
     phase = np.arange(N) - np.flatnonzero(key)[np.searchsorted(np.flatnonzero(key),
                                                                np.arange(N), "right") - 1]
-    delay = phase if delay_frames is None else delay_frames * np.minimum(1.0, phase / 8.0)
+    delay = phase if delay_frames is None else codec_delay(phase, delay_frames)
     y = true_strain(t - delay / FPS)
     y = y + np.random.default_rng(seed).normal(0.0, SIGMA, y.shape)
     return t, y, key
@@ -64,13 +87,11 @@ def test_snaps_within_a_frame_after_the_correction(seed):
     events, lag = compensated_snaps(t, y, key, threshold=THRESHOLD, sigma=SIGMA)
     t_snap = np.array([e.t_snap for e in events])
     stderr = np.array([e.stderr for e in events])
-    # 0.6 (was 0.5 before the centred fit): the fit centred on a keyframe reads this model's
-    # delay 0.1 to 0.6 frames low (its first 8 frames after the keyframe carry part of it;
-    # seeds 0 to 5: 2.4 to 2.9 frames). Leaving those frames out meets 0.5 here but reads the
-    # lag of every lossy encode of benchmarks/compression.py's codec_lag higher than its truth
-    # (crf 18 1.61 against 1.34, zerolatency 5.65 against 4.56), so this model's build-up is
-    # not the codec's and the bar is widened, not the method bent to it.
-    assert abs(np.mean(t_snap - T_SNAP)) * FPS < 0.6
+    # with the measured profile (codec_delay) the centred fit's after side sees the rise and
+    # the overshoot, which nearly cancel: seeds 0 to 7 -0.19 to +0.32 frames mean (under the
+    # last session's 8-frame build-up 0.1 to 0.6 late; the real encodes of codec_lag, whose
+    # overshoot is larger at crf 28: -0.71 to -0.17)
+    assert abs(np.mean(t_snap - T_SNAP)) * FPS < 0.5
     assert np.sqrt(np.mean((t_snap - T_SNAP) ** 2)) * FPS < 1.0
     assert np.mean(np.abs(t_snap - T_SNAP) < 2 * stderr) >= 10 / 12
     assert all("compression lag" in e.message for e in events)
@@ -88,7 +109,7 @@ def test_stderr_covers_a_delay_that_differs_from_snap_to_snap():
         delay = 3.0 * np.clip(1 + 0.4 * rng.standard_normal(T_SNAP.size), 0.2, None)
         y = true_strain(t)
         for j in range(T_SNAP.size):
-            y[:, j] = true_strain(t - delay[j] * np.minimum(1.0, phase / 8.0) / FPS)[:, j]
+            y[:, j] = true_strain(t - codec_delay(phase, delay[j]) / FPS)[:, j]
         y = y + rng.normal(0.0, SIGMA, y.shape)
         events, _ = compensated_snaps(t, y, key, threshold=THRESHOLD, sigma=SIGMA)
         z.extend((e.t_snap - ts) / e.stderr for e, ts in zip(events, T_SNAP, strict=True))
@@ -124,7 +145,7 @@ def test_no_keyframe_information_is_plain_detection():
 
 def wandering(seed: int, gop: int, lag_frames: float = 1.0, fps: float = 30.0, n: int = 4500
               ) -> tuple[np.ndarray, ...]:
-    """A 30 fps series whose inter frames lag by ``lag_frames`` (built up over 8) under a codec
+    """A 30 fps series whose inter frames lag by ``lag_frames`` (``codec_delay``) under a codec
     error that wanders: what libx264 did to a 30 fps lab-look strip (tests/tracking's
     lab_clip, crf 18 and 23, keyframes every 30 to 250 frames), measured against the lossless
     track of the same frames: strain errors of 1.2e-3 RMS correlated over tens of frames (blocks
@@ -140,8 +161,8 @@ def wandering(seed: int, gop: int, lag_frames: float = 1.0, fps: float = 30.0, n
     wander[0] = rng.normal(0.0, 1.2e-3, T_SNAP.size)
     for i in range(1, n):
         wander[i] = a * wander[i - 1] + steps[i]
-    y = -2 * THRESHOLD / (1.0 + np.exp(-(t[:, None] - lag_frames * np.minimum(1.0, phase / 8.0)
-                                         [:, None] / fps - T_SNAP[None, :]) / 4.0))
+    delay = codec_delay(phase, lag_frames)[:, None] / fps
+    y = -2 * THRESHOLD / (1.0 + np.exp(-(t[:, None] - delay - T_SNAP[None, :]) / 4.0))
     y = y + np.where(key[:, None], 0.5, 1.0) * wander + rng.normal(0.0, 4e-4, y.shape)
     return t, y, key
 
