@@ -10,8 +10,10 @@ measured (frames, with stderr); snap-time error against the render's truth in fr
 share within one frame, share within 2 stated stderr) for the plain series (``plain_*``: the
 tracker's strain, detect_snaps) and after the pipeline's track and events stages
 (``comp_*``); strain RMS error and the share of samples whose 95 % interval covers the truth,
-plain and corrected; and the time of the lag measurement and correction against the tracking
-time of the same clip (``cost_ratio``).
+plain and corrected; the time of the lag measurement and correction against the tracking
+time of the same clip (``cost_ratio``); and the delay against the phase after the last keyframe
+(``delay_1`` .. ``delay_21_up``, frames: the tracked strain minus the render's truth regressed
+on minus the truth's velocity per phase bin, an offset per cell).
 
 Table ``codec_lag_lab``: the same at lab cameras' rates (25 and 30 fps) on the tests'
 independent lab-look generator (``tests/tracking/test_dots_synth.lab_clip``, chain-model strains
@@ -20,7 +22,8 @@ every 1 s, 2 s and 250 frames, each against the lossless (FFV1) track of the sam
 ``codec_lag_frames`` is the codec's own lag (the H.264 track minus the lossless one, regressed
 on the truth's velocity at inter frames, an offset per cell), ``lossless_*`` the snap errors of
 the lossless track (the tracker's part), snap errors against the crossing of the image's truth
-strain.
+strain; ``delay_*`` the delay per phase after the keyframe as in ``codec_lag``, against the
+lossless track.
 """
 
 from __future__ import annotations
@@ -66,7 +69,8 @@ LAB_CLIPS = (
     ("25 fps, 110 deg, grey, plane tilted 15 deg", 25.0,
      {"angle_deg": 110.0, "seed": 2, "colour": False, "tilt_deg": 15.0}),
 )
-LAB_ENCODES = ((18, "1 s"), (18, "250"), (23, "1 s"), (23, "2 s"), (23, "250"))
+LAB_ENCODES = ((18, "1 s"), (18, "250"), (23, "1 s"), (23, "2 s"), (23, "250"), (28, "1 s"),
+               (28, "250"))
 QUICK_LAB_ENCODES = ((23, "1 s"),)
 
 
@@ -103,6 +107,32 @@ def _strain_errors(tracks: pd.DataFrame, truth: pd.DataFrame, plain: bool) -> di
             "cover95": float(np.mean(np.abs(err) < 1.96 * stderr))}
 
 
+# phase bins (frames after the last keyframe) of the delay profile: [start, stop)
+_PHASES = ((1, 2), (2, 3), (3, 4), (4, 5), (5, 9), (9, 21), (21, None))
+
+
+def _delay_profile(tracked: np.ndarray, reference: np.ndarray, truth: np.ndarray,
+                   keyframe: np.ndarray) -> dict:
+    """Delay (frames) of ``tracked`` (n, k) behind ``reference`` (the lossless track, or the
+    truth) per phase bin after the last keyframe: their difference regressed on minus the
+    truth's velocity per bin, with an offset per cell (the reference frames differ)."""
+    n, k = truth.shape
+    keys = np.flatnonzero(keyframe)
+    phase = np.arange(n) - keys[np.searchsorted(keys, np.arange(n), "right") - 1]
+    bins = np.full(n, len(_PHASES))  # keyframes: a column of their own, left out
+    for b, (lo, hi) in enumerate(_PHASES):
+        bins[(phase >= lo) & (phase < (hi or n + 1))] = b
+    rows, cols = np.nonzero(np.isfinite(tracked - reference) & (np.arange(n) > 0)[:, None])
+    design = np.zeros((rows.size, k + len(_PHASES) + 1))
+    design[np.arange(rows.size), cols] = 1.0
+    design[np.arange(rows.size), k + bins[rows]] = -np.gradient(truth, axis=0)[rows, cols]
+    coef = np.linalg.lstsq(design, (tracked - reference)[rows, cols], rcond=None)[0]
+    moving = np.abs(design[:, k:-1]).sum(axis=0) > 0
+    names = [f"delay_{lo}" if hi == lo + 1 else f"delay_{lo}_{hi - 1 if hi else 'up'}"
+             for lo, hi in _PHASES]
+    return {name: coef[k + b] if moving[b] else np.nan for b, name in enumerate(names)}
+
+
 def codec_lag(quick: bool = False) -> pd.DataFrame:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -111,6 +141,7 @@ def codec_lag(quick: bool = False) -> pd.DataFrame:
         clip = prepare(scene)
         frames = np.stack([clip.frame(k) for k in range(clip.n_frames)]).astype(np.uint8)
         truth_t = np.array([e["t_snap_s"] for e in clip.truth["events"]], dtype=float)
+        truth = clip.tracks.pivot(index="frame", columns="cell", values="strain").to_numpy(float)
         names = QUICK_ENCODES if quick else tuple(ENCODES)
         for name in names:
             crf, extra = ENCODES[name]
@@ -151,6 +182,7 @@ def codec_lag(quick: bool = False) -> pd.DataFrame:
                 "strain_rms_plain": sp["rms"], "strain_rms_comp": sc["rms"],
                 "strain_cover95_plain": sp["cover95"], "strain_cover95_comp": sc["cover95"],
                 "track_s": track_s, "cost_ratio": cost_s / track_s,
+                **_delay_profile(raw, truth, truth, key),
             })
     table = pd.DataFrame(rows)
     table.attrs["problem"] = (
@@ -274,6 +306,7 @@ def _lab_row(out: Path, scene, lossless, truth: np.ndarray, t_true: np.ndarray, 
                                                          < 1.96 * err[later][ok]))
     return {"keyframes_every": lag.gop_frames, "n_frames": len(series.t_s),
             "codec_lag_frames": _codec_own_lag(raw, lossless.values, truth, ~series.keyframe),
+            **_delay_profile(raw, lossless.values, truth, series.keyframe),
             "lag_frames": lag.lag_s * fps, "lag_stderr_frames": lag.stderr_s * fps,
             **{f"plain_{k}": v for k, v in p.items()}, **{f"comp_{k}": v for k, v in c.items()},
             **strain}

@@ -27,9 +27,12 @@ frames), and on the 10 fps sample 1.4, 3.4, 3.5 and 4.7 frames where the truth i
 Measured on rendered 12-cell strips (dots moving about 0.03 px per frame, libx264 with keyframes
 250 frames apart): snap times late by 1.2 frames at crf 18 and 2.7 to 4.5 frames at crf 23
 (with and without B-frames, deblocking, zerolatency tuning), while an all-intra encode of the
-same frames is unbiased (-0.2 frames). The delay builds up over the first few frames after each
-keyframe and then holds; where keyframes come so often that it never settles (every 10 frames
-at crf 23: the delay grows by a frame per frame) the snaps are timed from the keyframes alone.
+same frames is unbiased (-0.2 frames). After each keyframe the delay grows by 0.7 to 1 frame per
+frame (skipped blocks hold the keyframe's image), overshoots the clip's level and settles back
+to it (measured per phase against lossless tracks of the same frames, 10 fps sample scene and 30
+fps lab strip, crf 18 to 28: 1.15 to 1.4 times the level 7 to 12 frames after the keyframe at
+10 fps, up to twice it 4 frames after at 30 fps and crf 23); where keyframes come so often that
+it never settles (every 10 frames at crf 23) the snaps are timed from the keyframes alone.
 """
 
 from __future__ import annotations
