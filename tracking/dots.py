@@ -52,6 +52,11 @@ METHODS = ("centroid", "fit", "radial")
 # dots to the pixel grid; 0.1 was best or near it over blur 0.3 to 2 px, 7 to 20 px dots and
 # textured or plain backgrounds (benchmarks/tracking.py prints the study).
 CENTROID_LEVEL = 0.1
+# Refits of each patch's background plane without the pixels off the previous fit and their
+# neighbours (see _Patches._fit_background). Measured on the lab look with its bench beyond the
+# plate's edge, noise-free, strain 0.06: magnitudes 0.54 % low with none, 0.08 / 0.03 / 0.03 %
+# with 1 / 2 / 3 refits, 0.03 % when the bench has the plate's colour.
+BACKGROUND_REFITS = 2
 
 
 class DotError(ValueError):
@@ -449,18 +454,40 @@ class _Patches:
         self._fit_background(A, AA, A_pinv_t)
 
     def _fit_background(self, A, AA, A_pinv_t) -> None:
-        """Robust plane on the border ring: local background under illumination gradients."""
+        """Robust plane on the border ring: local background under illumination gradients.
+
+        A neighbouring dot, a slit or the bench beyond the plate's edge in the ring is dark:
+        it is left out, first beyond 3 MADs of a plain fit, then (``BACKGROUND_REFITS`` times)
+        beyond 3 standard deviations of the plane fitted to what was left, with the pixels
+        next to those (the blurred rim of an edge, darker than the plate by less than the
+        cut). A single pass kept that rim, which tilted the plane by 0.2 to 0.3 grey levels
+        per px and pulled each dot away from the edge by 0.03 to 0.05 px, the more the nearer
+        it was: strains read 0.5 % low in magnitude on the lab look, about a frame late at the
+        snap threshold at 30 fps.
+        """
         v = self.img[:, self.ring].astype(np.float64)  # (n, m)
         coef = v @ A_pinv_t
         res = v - coef @ A.T
         mad = 1.4826 * _median_rows(np.abs(res))[:, None] + 1e-3
-        # A neighbouring dot or a slit in the ring is dark: leave it out of the plane.
         wgt = (np.abs(res) < 3.0 * mad).astype(np.float64)
-        N = (wgt @ AA).reshape(-1, 3, 3) + 1e-9 * np.eye(3)
-        self.cov_unit = np.linalg.inv(N)  # (n, 3, 3): plane covariance / noise^2
-        coef = np.einsum("nij,nj->ni", self.cov_unit, (wgt * v) @ A)
-        res = v - coef @ A.T
-        dof = np.maximum(wgt.sum(1) - 3, 1)
+        for refit in range(BACKGROUND_REFITS + 1):
+            N = (wgt @ AA).reshape(-1, 3, 3) + 1e-9 * np.eye(3)
+            self.cov_unit = np.linalg.inv(N)  # (n, 3, 3): plane covariance / noise^2
+            coef = np.einsum("nij,nj->ni", self.cov_unit, (wgt * v) @ A)
+            res = v - coef @ A.T
+            dof = np.maximum(wgt.sum(1) - 3, 1)
+            sd = np.sqrt((wgt * res**2).sum(1) / dof)
+            if refit == 0:
+                # The noise for the stated errors: the first fit's scatter holds the texture on
+                # the dots' scale too, which moves a centre as noise would (the refits' cut
+                # scatter gave 10 % smaller errors and a 95 % coverage of 0.89 on a shaken lab
+                # clip, 0.95 with this one).
+                noise = sd
+            if refit < BACKGROUND_REFITS:
+                # floor: a flat ring of a clean or low-bit image must keep its pixels
+                off = np.zeros(self.img.shape, bool)
+                off[:, self.ring] = np.abs(res) >= 3.0 * np.maximum(sd, 0.5)[:, None]
+                wgt = 1.0 - _grown(off)[:, self.ring]
         b0 = np.maximum(coef[:, 0], 1.0)
         self.coef = coef
         c32 = coef.astype(np.float32)
@@ -474,7 +501,17 @@ class _Patches:
         self.dark = bg  # (n, P, P) float32, dark dots positive
         # grey levels; at least the 1/sqrt(12) of quantisation (a flat ring of a low-bit image
         # has no scatter, and a zero noise would give zero weights their say in the stderr)
-        self.noise = np.maximum(np.sqrt((wgt * res**2).sum(1) / dof), 12**-0.5)
+        self.noise = np.maximum(noise, 12**-0.5)
+
+
+def _grown(mask: np.ndarray) -> np.ndarray:
+    """A stack of masks (n, P, P) grown by one pixel along rows and columns."""
+    out = mask.copy()
+    out[:, 1:] |= mask[:, :-1]
+    out[:, :-1] |= mask[:, 1:]
+    out[:, :, 1:] |= mask[:, :, :-1]
+    out[:, :, :-1] |= mask[:, :, 1:]
+    return out
 
 
 def _median_rows(a: np.ndarray) -> np.ndarray:
