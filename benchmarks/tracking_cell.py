@@ -21,6 +21,10 @@ it was not tuned to. ``tables(quick)`` returns:
 - ``cell_coverage``: psi's 95 % interval over six seeds per condition (long lens face-on
   lossless and through H.264 at crf 18 and 23, a frontal view lossless and at crf 23): its
   coverage of the truth pooled and per clip, the RMS error and the sign errors.
+- ``cell_h264``: psi through H.264 over view angles (0, 20, 40 deg), marker sizes (50, 85,
+  120 px frontal) and crf 18 / 23 / 26, one row per clip, beside the per-frame floor of the
+  solution choice (each marker's IPPE solution nearest the truth) and an all-intra encode of
+  the frontal clips: what the codec leaves of the perspective a frontal tile's fold rests on.
 - ``cell_knobs``: speed against error over the knobs of ``track_markers`` (corner refinement,
   region search on or off, downscaling) on the 1080p clip, decode included, each run's ratio
   against a plain decode measured just before it.
@@ -83,17 +87,24 @@ def cell_clip(psi: np.ndarray, *, size=(1920, 1080), f: float = 2200.0, px: floa
     psi = np.asarray(psi, dtype=float).reshape(len(psi), -1)
     k = camera(f, size)
     tiles = [marker_tile(cv2.aruco.DICT_4X4_50, i, MM) for i in range(2 * psi.shape[1])]
-    rot, t = camera_pose(distance_mm=f * MM / px, tilt_deg=tilt, azimuth_deg=azimuth)
     background = cell_background(size, seed=seed)
     frames, truth = [], []
-    for i, p in enumerate(psi):
-        poses = pair_tile_poses(list(p), tiles[0].side_mm, rot, t)
+    for i, poses in enumerate(clip_poses(psi, f=f, px=px, tilt=tilt, azimuth=azimuth)):
         frames.append(draw_cell_frame(k, zip(tiles, poses, strict=True), size=size,
                                       background=background, blur=blur, noise=noise,
                                       seed=seed * 10_000 + i))
         truth.append([pair_psi_deg(poses[2 * q], poses[2 * q + 1])
                       for q in range(psi.shape[1])])
     return np.array(frames), np.array(truth), k
+
+
+def clip_poses(psi: np.ndarray, *, f: float, px: float, tilt: float, azimuth: float) -> list:
+    """The true tile poses (slowkinks.render.cell.TilePose) of each frame of
+    :func:`cell_clip`: [pair 1 a, pair 1 b, pair 2 a, ...] per frame."""
+    psi = np.asarray(psi, dtype=float).reshape(len(psi), -1)
+    side = marker_tile(cv2.aruco.DICT_4X4_50, 0, MM).side_mm
+    rot, t = camera_pose(distance_mm=f * MM / px, tilt_deg=tilt, azimuth_deg=azimuth)
+    return [pair_tile_poses(list(p), side, rot, t) for p in psi]
 
 
 def naive_psi(frames, k: np.ndarray, pairs) -> pd.DataFrame:
@@ -339,6 +350,63 @@ def cell_coverage(*, quick: bool) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def _oracle_frame_psi(poses: pd.DataFrame, true_poses: list, pair: tuple[int, int]
+                      ) -> np.ndarray:
+    """Per-frame psi (T,) of one pair from each marker's IPPE solution nearest the true
+    normal: the floor of any choice between the solutions, without smoothing."""
+    picked = []
+    for m in pair:
+        rows = poses[poses["marker"] == m].sort_values("frame")
+        truth = np.array([p[m].normal for p in true_poses])
+        sol = [(rows[[f"{s}nx", f"{s}ny", f"{s}nz"]].to_numpy(),
+                rows[[f"{s}cx", f"{s}cy", f"{s}cz"]].to_numpy()) for s in ("", "alt_")]
+        alt = np.sum(sol[1][0] * truth, axis=1) > np.sum(sol[0][0] * truth, axis=1)
+        picked.append([np.where(alt[:, None], sol[1][i], sol[0][i]) for i in (0, 1)])
+    (n_a, c_a), (n_b, c_b) = picked
+    return psi_deg(n_a, n_b, c_a, c_b)
+
+
+H264_VIEWS = {"frontal, f 1400": dict(f=1400.0, tilt=0.0),
+              "20 deg, f 1400": dict(f=1400.0, tilt=20.0, azimuth=-40.0),
+              "40 deg, f 1400": dict(f=1400.0, tilt=40.0, azimuth=30.0)}
+
+
+def cell_h264(*, quick: bool) -> pd.DataFrame:
+    """psi through H.264 (libx264, its default keyframe spacing: one keyframe in these clips)
+    over view angles, marker sizes and crf, one row per clip (psi 24 cos through zero, 48
+    frames, 960x540): our psi and per-frame psi beside the per-frame floor of the solution
+    choice (each marker's IPPE solution nearest the truth) and, for the frontal view, an
+    all-intra encode of the same frames (``-g 1``: every frame coded on its own)."""
+    n = 8 if quick else 48
+    seeds = (11,) if quick else (11, 12, 13)
+    psi = 24.0 * np.cos(np.linspace(0, np.pi, n))
+    runs = [(view, 85.0, crf, ()) for view in H264_VIEWS for crf in (18, 23, 26)]
+    runs += [("frontal, f 1400", px, 23, ()) for px in (50.0, 120.0)]
+    runs += [("frontal, f 1400", 85.0, 23, ("-g", "1"))]
+    if quick:
+        runs = runs[1:2]
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for view, px, crf, extra in runs:
+            for seed in seeds:
+                kw = dict(H264_VIEWS[view], px=px)
+                frames, truth, k = cell_clip(psi, size=(960, 540), seed=seed, **kw)
+                path = write_h264(frames, Path(tmp) / "h264.mp4", crf=crf, extra=extra)
+                poses = track_markers(open_frames(path), dictionary=DICT, marker_mm=MM,
+                                      camera_matrix=k, ids=[0, 1])
+                table = pair_psi(poses, [(0, 1)])
+                true_poses = clip_poses(psi, azimuth=kw.pop("azimuth", 20.0), **kw)
+                oracle = _oracle_frame_psi(poses, true_poses, (0, 1))
+                frame_err = table["psi_frame_deg"].to_numpy() - truth.ravel()
+                rows.append({"view": view, "marker_px": px,
+                             "codec": f"crf {crf}" + (", all intra" if extra else ""),
+                             "seed": seed, **score(table, truth),
+                             "frame_rms_deg": float(np.sqrt(np.nanmean(frame_err**2))),
+                             "oracle_frame_rms_deg": float(np.sqrt(np.nanmean(
+                                 (oracle - truth.ravel()) ** 2)))})
+    return pd.DataFrame(rows)
+
+
 def cell_corners(*, quick: bool) -> pd.DataFrame:
     size = (640, 480)
     k = camera(1400.0, size)
@@ -389,6 +457,7 @@ def tables(quick: bool = False) -> dict[str, pd.DataFrame]:
                "cell_knobs": cell_knobs(path, truth, k, quick=quick)}
     out["cell_peers"] = cell_peers(quick=quick)
     out["cell_coverage"] = cell_coverage(quick=quick)
+    out["cell_h264"] = cell_h264(quick=quick)
     out["cell_corners"] = cell_corners(quick=quick)
     return out
 
