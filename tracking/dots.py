@@ -456,38 +456,36 @@ class _Patches:
     def _fit_background(self, A, AA, A_pinv_t) -> None:
         """Robust plane on the border ring: local background under illumination gradients.
 
-        A neighbouring dot, a slit or the bench beyond the plate's edge in the ring is dark:
-        it is left out, first beyond 3 MADs of a plain fit, then (``BACKGROUND_REFITS`` times)
-        beyond 3 standard deviations of the plane fitted to what was left, with the pixels
-        next to those (the blurred rim of an edge, darker than the plate by less than the
-        cut). A single pass kept that rim, which tilted the plane by 0.2 to 0.3 grey levels
-        per px and pulled each dot away from the edge by 0.03 to 0.05 px, the more the nearer
-        it was: strains read 0.5 % low in magnitude on the lab look, about a frame late at the
-        snap threshold at 30 fps.
+        A neighbouring dot, a slit or the bench beyond the plate's edge in the ring is dark
+        and is left out. The plane starts from the ring's brighter half (the plate, where the
+        bench fills much of the ring: a plain fit there is a ramp from bench to plate, above
+        the plate on the far side, which made the dots' darkness there and threw a centre 3 to
+        8 px off, 12 to 13 px from a 14 px dot's centre to the edge), then is refitted
+        ``BACKGROUND_REFITS`` times without the pixels beyond 3 standard deviations of the
+        previous fit and their neighbours (the blurred rim of an edge, darker than the plate by
+        less than the cut). A single fit kept that rim, which tilted the plane by 0.2 to 0.3
+        grey levels per px and pulled each dot away from an edge 15 px from its centre by 0.03
+        to 0.05 px: strains read 0.5 % low in magnitude on the lab look, about a frame late at
+        the snap threshold at 30 fps.
         """
         v = self.img[:, self.ring].astype(np.float64)  # (n, m)
         coef = v @ A_pinv_t
         res = v - coef @ A.T
         mad = 1.4826 * _median_rows(np.abs(res))[:, None] + 1e-3
-        wgt = (np.abs(res) < 3.0 * mad).astype(np.float64)
+        wgt = (np.abs(res) < 3.0 * mad) & (v >= _median_rows(v)[:, None])
         for refit in range(BACKGROUND_REFITS + 1):
-            N = (wgt @ AA).reshape(-1, 3, 3) + 1e-9 * np.eye(3)
-            self.cov_unit = np.linalg.inv(N)  # (n, 3, 3): plane covariance / noise^2
-            coef = np.einsum("nij,nj->ni", self.cov_unit, (wgt * v) @ A)
-            res = v - coef @ A.T
-            dof = np.maximum(wgt.sum(1) - 3, 1)
-            sd = np.sqrt((wgt * res**2).sum(1) / dof)
-            if refit == 0:
-                # The noise for the stated errors: the first fit's scatter holds the texture on
-                # the dots' scale too, which moves a centre as noise would (the refits' cut
-                # scatter gave 10 % smaller errors and a 95 % coverage of 0.89 on a shaken lab
-                # clip, 0.95 with this one).
-                noise = sd
+            coef, self.cov_unit, res, sd = _plane_fit(v, wgt.astype(np.float64), A, AA)
             if refit < BACKGROUND_REFITS:
                 # floor: a flat ring of a clean or low-bit image must keep its pixels
                 off = np.zeros(self.img.shape, bool)
                 off[:, self.ring] = np.abs(res) >= 3.0 * np.maximum(sd, 0.5)[:, None]
-                wgt = 1.0 - _grown(off)[:, self.ring]
+                wgt = ~_grown(off)[:, self.ring]
+        # The noise for the stated errors: the scatter about the plane within 3 MADs of it,
+        # the rims left in (texture on the dots' scale and the rim of an edge move a centre
+        # as noise would: the refits' own scatter gave 10 % smaller errors and a 95 %
+        # coverage of 0.89 on a shaken lab clip, 0.93 with this), the bench left out.
+        near = np.abs(res) < 3.0 * 1.4826 * _median_rows(np.abs(res))[:, None] + 1e-3
+        noise = np.sqrt((near * res**2).sum(1) / np.maximum(near.sum(1) - 3, 1))
         b0 = np.maximum(coef[:, 0], 1.0)
         self.coef = coef
         c32 = coef.astype(np.float32)
@@ -502,6 +500,20 @@ class _Patches:
         # grey levels; at least the 1/sqrt(12) of quantisation (a flat ring of a low-bit image
         # has no scatter, and a zero noise would give zero weights their say in the stderr)
         self.noise = np.maximum(noise, 12**-0.5)
+
+
+def _plane_fit(v: np.ndarray, wgt: np.ndarray, A: np.ndarray, AA: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Weighted least-squares planes through the ring values v (n, m) with weights wgt (n, m)
+    on the design A (m, 3) (AA: its rows' outer products (m, 9)): coefficients (n, 3), their
+    covariance over the noise's variance (n, 3, 3), residuals (n, m) and the weighted residual
+    standard deviation (n,)."""
+    N = (wgt @ AA).reshape(-1, 3, 3) + 1e-9 * np.eye(3)
+    cov_unit = np.linalg.inv(N)
+    coef = np.einsum("nij,nj->ni", cov_unit, (wgt * v) @ A)
+    res = v - coef @ A.T
+    dof = np.maximum(wgt.sum(1) - 3, 1)
+    return coef, cov_unit, res, np.sqrt((wgt * res**2).sum(1) / dof)
 
 
 def _grown(mask: np.ndarray) -> np.ndarray:
@@ -648,6 +660,29 @@ def _box3(a: np.ndarray) -> np.ndarray:
     return (c[:, 3:, 3:] - c[:, :-3, 3:] - c[:, 3:, :-3] + c[:, :-3, :-3]) / 9.0
 
 
+def _clear_clutter(p: _Patches, cx: np.ndarray, cy: np.ndarray, contrast: np.ndarray) -> None:
+    """Darkness not of the dot set to 0 in ``p.dark`` (in place): the regions darker than
+    a third of the dot's ``contrast`` (n,) that do not reach its core (within 0.8 of its radius
+    of the first centre ``cx``, ``cy``, offsets from the patch centres), grown by 2 px (their
+    blurred rims), outside the dot's own region. Every patch is labelled at once, stacked with
+    a blank row between patches."""
+    n, P, _ = p.dark.shape
+    dark = p.dark > (contrast / 3.0)[:, None, None].astype(np.float32)
+    stack = np.zeros((n, P + 1, P), np.uint8)
+    stack[:, :P] = dark
+    count, labels = cv2.connectedComponents(stack.reshape(n * (P + 1), P), connectivity=8)
+    labels = labels.reshape(n, P + 1, P)[:, :P]
+    r = np.hypot(p.o[None, None, :] - cx[:, None, None], p.o[None, :, None] - cy[:, None, None])
+    keep = np.zeros(count, bool)
+    keep[labels[dark & (r <= 0.8 * p.r_disc)]] = True
+    other = dark & ~keep[labels]
+    if not other.any():
+        return
+    own = keep[labels] & (labels > 0)
+    clutter = _grown(_grown(other)) & ~own
+    p.dark[clutter] = 0.0
+
+
 def refine_centres(image: np.ndarray, xy: np.ndarray, diameter_px: float, *,
                    method: str = "centroid", levels: tuple[float, float] | None = None
                    ) -> Centres:
@@ -679,6 +714,7 @@ def _refine(image: np.ndarray, xy: np.ndarray, diameter_px: float, method: str,
     np.minimum(disc, 1.0, out=disc)
     area = np.einsum("nij->n", disc).astype(np.float64)
     contrast = np.einsum("nij,nij->n", disc, p.dark).astype(np.float64) / area
+    _clear_clutter(p, cx, cy, contrast)
     cx, cy, vx, vy, _, _ = _centroid(p, cx, cy, 2, level=CENTROID_LEVEL * contrast)
     if method == "fit":
         cx, cy, vx, vy = _disc_fit(p, cx, cy, contrast)

@@ -110,22 +110,25 @@ def test_centres_survive_motion_blur():
     assert float(np.sqrt(np.mean(err**2))) < 0.025
 
 
-def test_a_dark_bench_beyond_the_plates_edge_does_not_pull_the_centres():
-    """Dots of 14 px whose centres lie 15 px from the plate's edge, a dark bench beyond it (as
-    on the lab look, where the bench enters the corners of each patch's background ring): the
-    ring's plane kept the edge's blurred rim and tilted, which pulled every dot 0.045 px away
-    from the edge (a strain magnitude 0.5 % low at the snap threshold); now 0.002 px."""
+@pytest.mark.parametrize("gap", [13.0, 15.0])
+def test_a_dark_bench_beyond_the_plates_edge_does_not_pull_the_centres(gap):
+    """Dots of 14 px whose centres lie ``gap`` px from the plate's edge, a dark bench beyond
+    it (the lab look: 15 px, the bench in the corners of each patch's background ring; a
+    narrow plate: 13 px, the bench in much of the ring). The ring's plane kept the edge's
+    blurred rim and tilted, which pulled every dot 0.045 px away from the edge at 15 px (a
+    strain magnitude 0.5 % low at the snap threshold), and at 13 px was a ramp from bench to
+    plate that threw the centres 0.4 +- 0.6 px off; now 0.002 and 0.005 px."""
     rng = np.random.default_rng(3)
     err = []
     for _ in range(6):
         xy = np.column_stack([np.arange(40, 300, 40.0) + rng.uniform(-0.5, 0.5, 7),
                               np.full(7, 80 + rng.uniform(-0.5, 0.5))])
-        img = render(SHAPE, xy, 14, Look(clamps=[(0, xy[0, 1] + 15, 320, 240)]), rng)
+        img = render(SHAPE, xy, 14, Look(clamps=[(0, xy[0, 1] + gap, 320, 240)]), rng)
         c = refine_centres(img, xy + rng.uniform(-1, 1, xy.shape), 14)
         err.append(c.y - xy[:, 1])
     err = np.concatenate(err)
-    assert abs(float(err.mean())) < 0.006  # towards the edge; the noise: 0.0017 px
-    assert float(err.std()) < 0.015
+    assert abs(float(err.mean())) < 0.008  # towards the edge; the noise: 0.0017 px
+    assert float(err.std()) < 0.02
 
 
 def test_unknown_method_is_refused():

@@ -14,11 +14,11 @@ render_strip = pytest.importorskip("slowkinks.render.strip")
 SAMPLE = Path(__file__).resolve().parents[2] / "data_samples"
 
 
-def _clip(rotation, *, n_frames=30, dot_px=12.0, seed=0, hidden=None):
+def _clip(rotation, *, n_frames=30, dot_px=12.0, seed=0, hidden=None, plate_width_mm=None):
     a = np.radians(rotation)  # a portrait frame for a steep strip: dots 3 diameters apart
     size = (320, 480) if abs(np.sin(a)) > abs(np.cos(a)) + 1e-9 else (480, 320)
     layout = render_strip.StripLayout.fit(size, 6, 13.0, rotation_deg=rotation,
-                                          margin_px=(30, 30))
+                                          margin_px=(30, 30), plate_width_mm=plate_width_mm)
     bg = render_strip.strip_background(layout, size, seed=seed)
     t = np.arange(n_frames)[:, None]
     strain = -0.03 * (1 + np.tanh((t - 8 - 3 * np.arange(6)[None]) / 10.0))
@@ -44,6 +44,18 @@ def test_rotated_strip_numbering_and_bar(rotation):
     s = df.pivot(index="frame", columns="cell", values="strain").to_numpy()
     # a wrong cell number would put another cell's snap here, errors of order 0.01
     assert float(np.sqrt(np.mean((s - truth)[1:] ** 2))) <= 0.001
+
+
+def test_narrow_plate_dots_near_its_edges():
+    """A plate 12.5 mm wide for dots 7.8 mm apart: each dot's edge 5 px from the plate's, the
+    dark bench in much of each patch's background ring and in the rim of its window. The
+    ring's plane was a ramp from bench to plate: strain RMS 0.0022 here (0.0046 on a 640 x 360
+    clip with a plate of 11.5 mm through `slowkinks analyze`, snaps 4.3 frames late); now
+    0.00053, as on a plate of 13 mm (0.0033 before)."""
+    frames, truth = _clip(15.0, seed=3, plate_width_mm=12.5)
+    df = track_strip(frames, n_cells=6)
+    s = df.pivot(index="frame", columns="cell", values="strain").to_numpy()
+    assert float(np.sqrt(np.mean((s - truth)[1:] ** 2))) <= 0.0008
 
 
 def test_hidden_dot_on_rendered_clip():
