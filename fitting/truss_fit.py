@@ -31,7 +31,7 @@ from scipy import optimize
 
 from models.truss import BETA_MAX, reaction_prime, roots, snap_crossing_time, snap_trajectory
 
-from ._stats import nan_moving_mean, noise_sigma
+from ._stats import correlated_noise_covariance, nan_moving_mean, noise_sigma
 from .events import detect_snap
 from .report import (
     correlations,
@@ -525,6 +525,12 @@ def _fit(
     # a given sigma too small for these residuals (or a feature the model misses): stderr
     # scaled up by sqrt(reduced chi-square) rather than reported too small
     inflated = inflate_covariance(out, sigma_estimated=sig_est, dof=dof)
+    # a video's per-frame errors are not independent (H.264 keeps them for tens of frames:
+    # lag-one autocorrelation 0.7 to 0.8 on rendered cells at crf 23, where the white-noise
+    # stderr put beta's truth at 3 to 7 stderr)
+    hac = correlated_noise_covariance(
+        out, resid, np.concatenate([np.arange(s.t.size) for s in series]),
+        np.concatenate([np.full(s.t.size, i) for i, s in enumerate(series)]))
     aic, bic = information_criteria(chi2, n_data, k)
     logistic, l_chi2 = [], 0.0
     for s, d in zip(series, data, strict=True):
@@ -571,6 +577,11 @@ def _fit(
         warnings.append(f"reduced chi-square {out.redchi:.3g} with the given sigma: the model "
                         "misses features of the data or sigma is too small; stderr scaled up "
                         f"by {inflated:.3g}")
+    if hac is not None:
+        warnings.append(f"residuals correlated in time (autocorrelation above 0.1 out to {hac[0]} "
+                        "samples: compression, slow tracking errors or misfit): stderr from a "
+                        f"covariance robust to that (Newey-West over {hac[1]} samples), where "
+                        "larger than the white-noise one")
     return TrussFitResult(
         params=out.params, snap=snap, verdict=verdict, n_series=n_series, n_data=n_data,
         n_varys=k, chi2=chi2, chi2_red=float(out.redchi), aic=aic, bic=bic,

@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+from correlated_noise import ar1
 
 from fitting.truss_fit import fit_truss, fit_truss_joint, truss_curve
 from models.truss import roots
@@ -220,3 +221,29 @@ def test_report_is_readable(sweep):
     assert set(values) == {"beta", "tau_s", "delta"}
     assert values["delta"]["value"] == pytest.approx(10 ** fit.params["log10_delta"].value)
     assert values["tau_s"]["stderr"] == pytest.approx(fit.params["tau_s"].stderr)
+
+
+def test_time_correlated_noise_widens_the_stderr():
+    # H.264 keeps a frame's psi error for tens of frames (rendered cells at crf 23: the per-frame
+    # error's autocorrelation 0.7 to 0.8 at one frame, 0.3 at 30). AR(1) noise with rho 0.9 at
+    # 30 fps, its marginal sd given as sigma: the white-noise stderr is 4 to 7x too small (rms z
+    # 4.5 to 6.8 per parameter, 15 % of |z| < 2 over seeds 0 to 7); with the covariance from the
+    # residuals' autocorrelation rms z 1.2 to 1.5 (the true noise covariance: 1.0 to 1.4)
+    t_s = np.arange(0.0, 40.0, 1.0 / 30.0)
+    sigma = _noise(TRUTH["beta"], TRUTH["B"])
+    z = []
+    for seed in range(8):
+        y = truss_curve(t_s, **TRUTH) + ar1(t_s.shape, 0.9, sigma, seed)
+        fit = fit_truss(t_s, y, sigma=sigma)
+        assert fit.snap and any("correlated in time" in w for w in fit.warnings)
+        z.append([(fit.params[n].value - TRUTH[n]) / fit.params[n].stderr for n in TRUTH])
+    rms_z = np.sqrt(np.mean(np.square(z), axis=0))
+    assert np.all(rms_z < 1.8), rms_z
+    assert np.mean(np.abs(z) < 2.0) >= 0.8, np.round(z, 2)
+
+
+def test_white_noise_keeps_the_white_noise_stderr():
+    """The robust covariance is not a blanket: on independent noise the stderr stays put."""
+    y, sigma = _series(3)
+    fit = fit_truss(T_S, y, sigma=sigma)
+    assert not any("correlated in time" in w for w in fit.warnings)
