@@ -579,9 +579,9 @@ def _fit(
                         f"by {inflated:.3g}")
     if hac is not None:
         warnings.append(f"residuals correlated in time (autocorrelation above 0.1 out to {hac[0]} "
-                        "samples: compression, slow tracking errors or misfit): stderr from a "
-                        f"covariance robust to that (Newey-West over {hac[1]} samples), where "
-                        "larger than the white-noise one")
+                        "samples: compression, slow tracking errors or misfit): stderr from "
+                        f"their autocorrelation, modelled out to {hac[1]} samples, where larger "
+                        "than the white-noise one")
     return TrussFitResult(
         params=out.params, snap=snap, verdict=verdict, n_series=n_series, n_data=n_data,
         n_varys=k, chi2=chi2, chi2_red=float(out.redchi), aic=aic, bic=bic,
