@@ -29,7 +29,7 @@ from models.chain import simulate_chain
 from models.fronts import nucleation_threshold
 from models.truss import roots
 
-from ._stats import nan_moving_mean, noise_sigma
+from ._stats import _central_jacobian, nan_moving_mean, noise_sigma
 from .kink import fit_kink
 from .report import (
     derived_stderr,
@@ -66,7 +66,9 @@ class ChainFitResult:
     strain offsets (``{"value", "stderr"}`` each, cell order; empty without ``offset_sigma``);
     ``stderr_scale`` the factor applied to the stderr when the given sigma was too small for
     the residuals (None when not scaled); ``stderr_lag_frames`` the bandwidth (frames of the
-    fit) of the correlated-noise covariance when it was used (None: white residuals).
+    fit) of the correlated-noise covariance when it was used (None: white residuals);
+    ``stderr_per_cell``: True when the stderr are at least the leave-one-cell-out jackknife's
+    (lossy inter-coded video, see ``keyframe``).
     """
 
     params: lmfit.Parameters | None
@@ -91,6 +93,7 @@ class ChainFitResult:
     offsets: list[dict[str, float | None]] = field(default_factory=list)
     stderr_scale: float | None = None
     stderr_lag_frames: int | None = None
+    stderr_per_cell: bool = False
     nfev: int = 0
     n_starts: int = 0
     n_points: int = 0
@@ -147,6 +150,7 @@ class _Data:
     speed: float | None      # measured kink speed in cells/s
     width: float | None      # measured 20-80 % width of a snap in cells
     offset_sd: np.ndarray | None = None  # (n_cells,) prior sd of each cell's offset, 0 = none
+    per_cell: bool = False   # lossy inter-coded video: stderr robust to per-cell errors
     solutions: dict = field(default_factory=dict)  # (beta, L, h, rtol, atol) -> dense solution
 
 
@@ -166,6 +170,7 @@ def fit_chain(
     max_nfev: int = 1000,
     progress: bool = False,
     offset_sigma: float | np.ndarray | None = None,
+    keyframe: np.ndarray | None = None,
 ) -> ChainFitResult:
     """Fit the kymograph ``strain`` (n_t, n_cells; NaN = masked) to the discrete chain.
 
@@ -183,9 +188,14 @@ def fit_chain(
     frame's error in every sample (tracks.csv's ``strain_ref_stderr``).  Each cell with a
     positive value then gets a strain offset fitted beside the chain, with that sd as a
     Gaussian prior (one extra residual per cell), so the chain parameters' stderr include
-    what the offsets leave uncertain.  When ``sigma`` is given and the reduced chi-square
-    exceeds its expectation by more than three standard deviations, the covariance is scaled
-    by the reduced chi-square (with a warning); it is never scaled down.  Never raises
+    what the offsets leave uncertain.  ``keyframe`` (n_t,) bool: the frames coded on their
+    own, for strain tracked from lossy inter-coded video (tracks.csv's ``keyframe``): with
+    inter-coded frames among them, each stderr is at least the spread of the fits leaving out
+    one cell at a time (``stderr_per_cell``; see :func:`_correlated_noise_covariance`): the
+    codec leaves each cell its own offset, gain and bend of the snap's shape, which one lag
+    per clip does not undo.  When ``sigma`` is given and the reduced
+    chi-square exceeds its expectation by more than three standard deviations, the covariance
+    is scaled by the reduced chi-square (with a warning); it is never scaled down.  Never raises
     on hard data (nothing snapped, a pinned strip, gaps): the result then says why in
     ``warnings``.
     """
@@ -209,6 +219,11 @@ def fit_chain(
         sd = np.broadcast_to(np.asarray(offset_sigma, dtype=float), (y.shape[1],)).copy()
         sd[~(np.isfinite(sd) & (sd > 0))] = 0.0
         data.offset_sd = sd if np.any(sd > 0) else None
+    if keyframe is not None:
+        key = np.asarray(keyframe, dtype=bool)
+        if key.shape != t_s.shape:
+            raise ValueError(f"keyframe must be (n_t,) = {t_s.shape}, got {key.shape}")
+        data.per_cell = bool(key.any() and not key.all())
     result = ChainFitResult(params=None, touched_cell=data.touched + 1, model_strain=None,
                             sigma=data.sigma, sigma_estimated=sigma is None, warnings=warnings)
     if data.speed is not None:
@@ -559,10 +574,12 @@ def _residual_acf(r: np.ndarray, max_lag: int) -> np.ndarray:
     return np.array([1.0] + [float(np.sum(r[k:] * r[:-k])) / r0 for k in range(1, max_lag + 1)])
 
 
-def _correlated_noise_covariance(fit, data: _Data, rtol, atol) -> tuple[int, int] | None:
+def _correlated_noise_covariance(fit, data: _Data, rtol, atol
+                                 ) -> tuple[int | None, int | None, bool] | None:
     """Replace the fit's covariance by a Newey-West (Bartlett) one when its residuals are
-    correlated in time; returns (first lag with autocorrelation below 0.1, bandwidth) in fitted
-    frames, or None (white residuals or no covariance).
+    correlated in time, and for lossy video by the leave-one-cell-out jackknife's where larger;
+    returns (first lag with autocorrelation below 0.1, bandwidth) in fitted frames (None, None:
+    white residuals) and whether the jackknife was used, or None (nothing replaced).
 
     The white-noise covariance (J^T J)^-1 counts every sample as independent. Compression, the
     tracker's slow errors and a misfit make neighbouring frames' residuals alike, so the data
@@ -572,6 +589,24 @@ def _correlated_noise_covariance(fit, data: _Data, rtol, atol) -> tuple[int, int
     autocorrelation falls below 0.1 (at most a quarter of the frames).  Each stderr is the
     larger of the two estimates (this never makes one smaller), the correlations those of the
     sandwich.
+
+    Lossy inter-coded video (``data.per_cell``) leaves each cell errors of its own that last
+    the whole record: measured on 10 fps lab-look strips (tests/tracking's lab_clip, six
+    cells) at crf 23 and 28, the H.264 track minus a lossless track of the same frames has a
+    per-cell offset and gain (0.5 to 1.8 % of the jump on the plateaus), a per-cell delay (-0.7
+    to +4 frames) and a bend of the snap's slow end; fitted to the truth plus each part alone,
+    the offsets and gains moved L by +0.8 to +2.1 %, the bends by +0.9 to +1.1 %, the delays by
+    +0.1 to +0.3 %: L 1.9 to 4 % high, 2.2 to 3.9 stderr off, with the Newey-West bandwidth at
+    its cap. One lag per clip cannot undo that, nor a delay model fitted beside the chain
+    (tried: one growing with the speed's logarithm, and the codec's dead band; L moved by
+    under 0.3 %). The errors differ from cell to cell, so the clip itself measures what they
+    do to the parameters: the spread of the fits that leave out one cell at a time
+    (``_cell_jackknife``; a cluster-robust covariance summing each cell's scores came out
+    barely above Newey-West's: with 6 cells and 5 parameters the fit absorbs most of what
+    any one cell does); each stderr is then the largest of the three estimates. On 12 H.264
+    encodes of four such strips (crf 23 and 28, keyframes every 2 and 25 s) L's z went from
+    -1.1 to +3.9 to -0.7 to +2.4 (within 2: 7 to 9 of 12); on the 10 fps sample's six
+    encodes (crf 18 to 28) from -0.8 to +1.8 to -0.6 to +1.3.
     """
     if not getattr(fit, "errorbars", False) or fit.covar is None:
         return None
@@ -584,30 +619,13 @@ def _correlated_noise_covariance(fit, data: _Data, rtol, atol) -> tuple[int, int
     acf = _residual_acf(r_grid, max_lag)
     low = np.flatnonzero(acf[1:] < 0.1)
     first = int(low[0]) + 1 if low.size else max_lag
-    if first <= 1:
+    if first <= 1 and not data.per_cell:
         return None
-    band = min(_HAC_BANDWIDTH * first, max_lag)
+    band = min(_HAC_BANDWIDTH * first, max_lag) if first > 1 else 0
     names = list(fit.var_names)
     k = len(names)
-    jac = np.zeros((resid.size, k))
-    params = fit.params.copy()
-    for i, name in enumerate(names):
-        p = params[name]
-        x = float(p.value)
-        sd = p.stderr if p.stderr is not None and p.stderr > 0 else 1e-6 * max(abs(x), 1e-8)
-        h = max(1e-3 * sd, 3e-5 * abs(x), 1e-12)
-        hi, lo = min(x + h, p.max), max(x - h, p.min)
-        if not hi > lo:
-            return None
-        p.value = hi
-        r_hi = _residual(params, data, rtol, atol)
-        p.value = lo
-        r_lo = _residual(params, data, rtol, atol)
-        p.value = x
-        if r_hi.shape != resid.shape or r_lo.shape != resid.shape:
-            return None
-        jac[:, i] = (r_hi - r_lo) / (hi - lo)
-    if not np.all(np.isfinite(jac)):
+    jac = _central_jacobian(lambda p: _residual(p, data, rtol, atol), fit, resid)
+    if jac is None:
         return None
     try:
         bread = np.linalg.inv(jac.T @ jac)
@@ -615,24 +633,62 @@ def _correlated_noise_covariance(fit, data: _Data, rtol, atol) -> tuple[int, int
         return None
     scores = np.zeros((n_t, n, k))
     scores[data.mask] = jac[:n_data] * resid[:n_data, None]
-    meat = np.einsum("tjk,tjm->km", scores, scores)
-    for lag in range(1, band + 1):
-        g = np.einsum("tjk,tjm->km", scores[lag:], scores[:-lag])
-        meat += (1.0 - lag / (band + 1.0)) * (g + g.T)
     prior = jac[n_data:]
-    meat += prior.T @ prior  # the offsets' prior residuals are independent by construction
-    sandwich = bread @ meat @ bread
-    d_hac = np.diag(sandwich)
-    if not (np.all(np.isfinite(sandwich)) and np.all(d_hac > 0)):
+    prior_meat = prior.T @ prior  # the offsets' prior residuals are independent by construction
+    candidates = [np.asarray(fit.covar)]
+    sandwich = None
+    if band:
+        meat = np.einsum("tjk,tjm->km", scores, scores) + prior_meat
+        for lag in range(1, band + 1):
+            g = np.einsum("tjk,tjm->km", scores[lag:], scores[:-lag])
+            meat += (1.0 - lag / (band + 1.0)) * (g + g.T)
+        sandwich = bread @ meat @ bread
+        candidates.append(sandwich)
+    cells = None
+    if data.per_cell:
+        cells = _cell_jackknife(jac[:n_data], resid[:n_data], np.nonzero(data.mask)[1], n,
+                                prior_meat)
+    if cells is not None:
+        sandwich = cells
+        candidates.append(cells)
+    if sandwich is None:
         return None
-    old = np.asarray(fit.covar)
-    sd = np.sqrt(np.maximum(d_hac, np.diag(old)))
-    corr = sandwich / np.sqrt(np.outer(d_hac, d_hac))
+    d_new = np.diag(sandwich)
+    if not (np.all(np.isfinite(sandwich)) and np.all(d_new > 0)):
+        return None
+    sd = np.sqrt(np.max([np.diag(c) for c in candidates], axis=0))
+    corr = sandwich / np.sqrt(np.outer(d_new, d_new))
     fit.covar = corr * np.outer(sd, sd)
     for i, name in enumerate(names):
         fit.params[name].stderr = float(sd[i])
         fit.params[name].correl = {m: float(corr[i, j]) for j, m in enumerate(names) if j != i}
-    return first, band
+    used = cells is not None
+    return (first, band, used) if band else (None, None, used)
+
+
+def _cell_jackknife(jac: np.ndarray, resid: np.ndarray, cell: np.ndarray, n: int,
+                    prior_info: np.ndarray) -> np.ndarray | None:
+    """Covariance (k, k) of the parameters from leaving out one cell at a time (linearised:
+    one Gauss-Newton step from the fit without that cell's samples), or None when a cell
+    cannot be left out. jac (m, k) and resid (m,) of the samples, ``cell`` (m,) their cell
+    (0-based, ``n`` cells); ``prior_info`` (k, k) the information of the prior residuals."""
+    info = jac.T @ jac + prior_info
+    shifts = []
+    for j in range(n):
+        mine = cell == j
+        if not mine.any():
+            continue
+        jj = jac[mine]
+        try:
+            shifts.append(np.linalg.solve(info - jj.T @ jj, jj.T @ resid[mine]))
+        except np.linalg.LinAlgError:
+            return None
+    shifts = np.array(shifts)
+    g = shifts.shape[0]
+    if g < 3:
+        return None
+    dev = shifts - shifts.mean(axis=0)
+    return dev.T @ dev * (g - 1) / g
 
 
 def _acceptable(fit, sigma_estimated: bool) -> bool:
@@ -714,8 +770,13 @@ def _finish(result: ChainFitResult, data: _Data, fit, pitch_mm, rtol, atol, sigm
                  "features of the data or sigma is too small; stderr scaled up by "
                  f"{result.stderr_scale:.3g}")
     hac = _correlated_noise_covariance(fit, data, rtol, atol)
-    if hac is not None:
-        lag, band = hac
+    if hac is not None and hac[2]:
+        result.stderr_per_cell = True
+        w.append("lossy inter-coded video: stderr at least the spread of the fits leaving out "
+                 "one cell at a time (the codec gives each cell its own offset, gain and bend "
+                 "of each snap)")
+    if hac is not None and hac[1] is not None:
+        lag, band, _ = hac
         result.stderr_lag_frames = band
         # the bandwidth is capped; a lag at the cap means the correlation never fell below 0.1
         reach = f"out to {lag}" if lag < band else f"beyond {lag} (the longest lag examined)"

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib.util
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -262,3 +263,58 @@ def test_per_cell_offsets_with_a_prior():
         assert abs(fit.values()[name]["value"] / truth[name] - 1) < 0.05
     assert set(fit.values()) == {"beta", "L", "tau_s", "h", "g"}
     assert np.allclose(fit.model_strain[0], got, atol=5e-4)  # the model includes the offsets
+
+
+def _lab_h264_strain(tmp_path, crf: int):
+    """A six-cell lab-look strip (tests/tracking's lab_clip, 60 deg, 10 fps, 27 s) drawing the
+    chain of the lab truth, encoded with libx264 at ``crf`` with keyframes every 2 s, tracked,
+    and the codec's lag taken out as the track stage does: (t_s, strain, sigma, keyframe,
+    touched cell, truth)."""
+    from fitting.compression import lag_correction, measure_lag
+    from tracking.dots import track_strip
+    from tracking.frames import open_frames
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tracking"))
+    from test_dots_synth import LabScene, encode_h264, lab_clip
+
+    truth = {"beta": 0.05, "L": 1.0, "tau_s": 2.0, "h": 3.0}
+    t = np.arange(270) / 10.0
+    strain = chain_strain(t, **truth, g=0.0137, n_cells=6, touched_cell=1)
+    look = LabScene(width=480, height=270, n_cells=6, dot_px=12.0, angle_deg=60.0, seed=2,
+                    drift_px=(0.02, 0.01), stretch=0.0)
+    frames, drawn, _ = lab_clip(look, strain)
+    # the generator numbers the cells by the contract: the chain's cell 1 may be the last
+    touched = int(np.argmin(np.abs(drawn - strain[:, :1]).mean(axis=0))) + 1
+    video = encode_h264(frames, tmp_path / "clip.mp4", fps=10.0, crf=crf, keyint_s=2.0)
+    source = open_frames(video)
+    tracks = track_strip(source, n_cells=6)
+    wide = tracks.pivot(index="frame", columns="cell", values="strain").to_numpy(float)
+    var = (tracks["strain_stderr"] ** 2 - tracks["strain_ref_stderr"] ** 2).to_numpy()
+    sigma = float(np.sqrt(np.nanmedian(var)))
+    key = source.keyframes[: wide.shape[0]]
+    lag = measure_lag(t, wide, key, sigma=sigma)
+    wide = wide + lag_correction(t, wide, key, lag)[0]
+    return t, wide, sigma, key, touched, truth
+
+
+def test_lossy_video_stderr_allow_for_each_cells_codec_error(tmp_path):
+    """Through H.264 each cell carries its own offset, gain and bend of the snap's shape, which
+    moved L by 1.9 to 4 % on 10 fps lab-look strips (2.2 to 3.9 stderr): this clip's L is 2.6 %
+    high, 2.5 stderr with the white and Newey-West covariances. With the keyframes given, the
+    stderr are at least the leave-one-cell-out jackknife's (1.3 stderr); the
+    same strain marked as all keyframes keeps its stderr exactly."""
+    t, y, sigma, key, touched, truth = _lab_h264_strain(tmp_path, crf=23)
+    assert key.any() and not key.all()
+    plain = fit_chain(t, y, sigma=sigma, touched_cell=touched)
+    lossy = fit_chain(t, y, sigma=sigma, touched_cell=touched, keyframe=key)
+    assert lossy.stderr_per_cell and not plain.stderr_per_cell
+    assert any("each snap" in w for w in lossy.warnings)
+    z_plain = (plain.values()["L"]["value"] - 1.0) / plain.values()["L"]["stderr"]
+    assert z_plain > 2.0  # the problem this fixes: L high beyond its stated stderr
+    for name, value in truth.items():
+        q = lossy.values()[name]
+        assert q["value"] == plain.values()[name]["value"]  # the fit itself is the same
+        assert abs(q["value"] - value) < 2 * q["stderr"], (name, q)
+    # every frame a keyframe (lossless or all-intra video): the stderr stay as they were
+    every = fit_chain(t, y, sigma=sigma, touched_cell=touched, keyframe=np.ones_like(key))
+    assert not every.stderr_per_cell and every.values() == plain.values()
