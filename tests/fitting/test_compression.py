@@ -37,20 +37,21 @@ def true_strain(t: np.ndarray) -> np.ndarray:
 def codec_delay(phase: np.ndarray, level: float) -> np.ndarray:
     """Delay (frames) of a frame ``phase`` frames after the last keyframe, settling at ``level``.
 
-    Measured on libx264 encodes with known truth (H.264 track minus the lossless FFV1 track of
-    the same frames, regressed on the truth's velocity per phase after the keyframe, an offset
-    per cell; /tmp scripts of session 5, figures in the lead's RESULTS): the 10 fps sample's
-    scene (12 cells) at crf 18, 23, 28 with keyframes every 30 and 250 frames, and the 30 fps
-    lab-look strip (tests/tracking's lab_clip) at crf 18, 23, 28 every 30, 60 and 250. After a
-    keyframe the delay grows by 0.7 to 1 frame per frame (skipped blocks hold the keyframe's
-    image): crf 23 at 10 fps, keyframes every 30, 0.26, 1.41, 2.25, 3.19 frames at phases 1 to
-    4 (level 3.1); crf 28 0.7, 1.7, 2.7, 3.7; the 30 fps lab strip at crf 23 0.8, 1.6, 2.5, 3.2.
-    It overshoots the level and settles back: 1.15 to 1.4 times the level 7 to 12 frames after
-    the keyframe at 10 fps, back to it by 13 to 40 (1.6 to 2.2 times at phase 4 on the 30 fps
-    lab strip at crf 23). Not a slow build-up: the model of the last session (a delay rising
-    linearly over 8 frames) put the frames after a keyframe below the level, where every encode
-    has them at or above it. Here: a rise of one frame per frame from phase 0.8 to 1.25 times
-    the level, then back to it with a time constant of 8 frames (the 10 fps sample's shape)."""
+    Measured on libx264 encodes with known truth (the tracked strain minus the render's truth
+    or the lossless FFV1 track of the same frames, regressed on the truth's velocity per phase
+    after the keyframe, an offset per cell: benchmarks/compression.py's ``delay_*`` columns):
+    the 10 fps sample's scene (12 cells) at crf 18, 23, 28 with keyframes every 30 and 250
+    frames, and the 25 and 30 fps lab-look strips (tests/tracking's lab_clip) at crf 18, 23,
+    28 every 1 s, 2 s and 250 frames. After a keyframe the delay grows by 0.7 to 1 frame per
+    frame (skipped blocks hold the keyframe's image): crf 23 at 10 fps, keyframes every 30,
+    0.26, 1.37, 2.25, 3.16 frames at phases 1 to 4 (level 3.1); crf 28 0.7, 1.7, 2.6, 3.6; the
+    30 fps lab strip at crf 23 0.8, 1.6, 2.5, 3.2. It reaches the level within 3 to 6 frames,
+    mostly overshoots it and settles back: up to 1.1 (crf 23) and 1.26 (crf 28) times the level
+    5 to 20 frames after the keyframe at 10 fps; at 25 and 30 fps and crf 23 a peak of 2 to
+    4.6 frames at phase 4 over a level of 0.3 to 2. The model of the last session (a delay rising linearly
+    over 8 frames) kept it below the level twice as long and never above. Here: a rise of one
+    frame per frame from phase 0.8 to 1.25 times the level, then back to it with a time
+    constant of 8 frames (the 10 fps sample's shape)."""
     peak = 1.25 * level
     rise = np.clip(np.asarray(phase, dtype=float) - 0.8, 0.0, None)
     return np.where(rise < peak, rise, level + (peak - level) * np.exp(-(rise - peak) / 8.0))
