@@ -48,10 +48,10 @@ def codec_delay(phase: np.ndarray, level: float) -> np.ndarray:
     30 fps lab strip at crf 23 0.8, 1.6, 2.5, 3.2. It reaches the level within 3 to 6 frames,
     mostly overshoots it and settles back: up to 1.1 (crf 23) and 1.26 (crf 28) times the level
     5 to 20 frames after the keyframe at 10 fps; at 25 and 30 fps and crf 23 a peak of 2 to
-    4.6 frames at phase 4 over a level of 0.3 to 2. The model of the last session (a delay rising linearly
-    over 8 frames) kept it below the level twice as long and never above. Here: a rise of one
-    frame per frame from phase 0.8 to 1.25 times the level, then back to it with a time
-    constant of 8 frames (the 10 fps sample's shape)."""
+    4.6 frames at phase 4 over a level of 0.3 to 2. The model of the last session (a delay
+    rising linearly over 8 frames) kept it below the level twice as long and never above.
+    Here: a rise of one frame per frame from phase 0.8 to 1.25 times the level, then back to it
+    with a time constant of 8 frames (the 10 fps sample's shape)."""
     peak = 1.25 * level
     rise = np.clip(np.asarray(phase, dtype=float) - 0.8, 0.0, None)
     return np.where(rise < peak, rise, level + (peak - level) * np.exp(-(rise - peak) / 8.0))
