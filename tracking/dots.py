@@ -422,7 +422,17 @@ def _geometry(hw: int, r_in: float):
     oy, ox = np.nonzero(ring)
     A = np.column_stack([np.ones(ox.size), ox - hw, oy - hw]).astype(np.float64)  # (m, 3)
     AA = (A[:, :, None] * A[:, None, :]).reshape(-1, 9)  # (m, 9) outer products
-    return o, ring, A, AA, np.linalg.pinv(A).T
+    # each ring pixel's four neighbours as ring indices (itself where a neighbour is not in
+    # the ring): growing a mask of ring pixels by one without the whole patch
+    index = np.full(ring.shape, -1)
+    index[oy, ox] = np.arange(ox.size)
+    P = ring.shape[0]
+    nb = []
+    for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+        ny, nx = np.clip(oy + dy, 0, P - 1), np.clip(ox + dx, 0, P - 1)
+        j = index[ny, nx]
+        nb.append(np.where(j >= 0, j, np.arange(ox.size)))
+    return o, ring, A, AA, np.linalg.pinv(A).T, np.stack(nb)
 
 
 class _Patches:
@@ -434,7 +444,7 @@ class _Patches:
         self.r_disc = r
         self.r_in = 1.25 * r + 2.0  # the window holds the blurred dot
         self.hw = hw = int(math.ceil(self.r_in + max(3.0, 0.4 * r)))
-        self.o, self.ring, A, AA, A_pinv_t = _geometry(hw, self.r_in)
+        self.o, self.ring, A, AA, A_pinv_t, self.ring_nb = _geometry(hw, self.r_in)
         self.o32 = self.o.astype(np.float32)
         self.ox, self.oy = self.o[None, :], self.o[:, None]
         h, w = image.shape[:2]
@@ -475,11 +485,14 @@ class _Patches:
         wgt = (np.abs(res) < 3.0 * mad) & (v >= _median_rows(v)[:, None])
         for refit in range(BACKGROUND_REFITS + 1):
             coef, self.cov_unit, res, sd = _plane_fit(v, wgt.astype(np.float64), A, AA)
+            if refit == 0:
+                # the brighter half scatters about its own plane by sqrt(1 - 2 / pi) = 0.6 of
+                # the noise: the cut is on the noise's scale
+                sd = sd / 0.6
             if refit < BACKGROUND_REFITS:
                 # floor: a flat ring of a clean or low-bit image must keep its pixels
-                off = np.zeros(self.img.shape, bool)
-                off[:, self.ring] = np.abs(res) >= 3.0 * np.maximum(sd, 0.5)[:, None]
-                wgt = ~_grown(off)[:, self.ring]
+                off = np.abs(res) >= 3.0 * np.maximum(sd, 0.5)[:, None]
+                wgt = ~(off | off[:, self.ring_nb].any(1))
         # The noise for the stated errors: the scatter about the plane within 3 MADs of it,
         # the rims left in (texture on the dots' scale and the rim of an edge move a centre
         # as noise would: the refits' own scatter gave 10 % smaller errors and a 95 %
@@ -660,27 +673,72 @@ def _box3(a: np.ndarray) -> np.ndarray:
     return (c[:, 3:, 3:] - c[:, :-3, 3:] - c[:, 3:, :-3] + c[:, :-3, :-3]) / 9.0
 
 
-def _clear_clutter(p: _Patches, cx: np.ndarray, cy: np.ndarray, contrast: np.ndarray) -> None:
-    """Darkness not of the dot set to 0 in ``p.dark`` (in place): the regions darker than
-    a third of the dot's ``contrast`` (n,) that do not reach its core (within 0.8 of its radius
-    of the first centre ``cx``, ``cy``, offsets from the patch centres), grown by 2 px (their
-    blurred rims), outside the dot's own region. Every patch is labelled at once, stacked with
-    a blank row between patches."""
-    n, P, _ = p.dark.shape
-    dark = p.dark > (contrast / 3.0)[:, None, None].astype(np.float32)
+def _clear_clutter(dark: np.ndarray, dist: np.ndarray, r_disc: float, contrast: np.ndarray
+                   ) -> np.ndarray:
+    """Darkness patches ``dark`` (n, P, P) without what is not of the dot: the regions darker
+    than a third of the dot's ``contrast`` (n,) that do not reach its core (``dist`` (n, P, P),
+    each pixel's distance from the first centre, within 0.8 ``r_disc``), grown by 2 px (their
+    blurred rims), outside the dot's own region, set to 0. The bench beyond a plate's edge in
+    the window's rim, 11 to 12 px from a 14 px dot's centre, pulled it by 0.14 to 0.9 px
+    (0.001 to 0.03 now). Every patch is labelled at once, stacked with a blank row between."""
+    n, P, _ = dark.shape
+    above = dark > (contrast / 3.0)[:, None, None].astype(np.float32)
     stack = np.zeros((n, P + 1, P), np.uint8)
-    stack[:, :P] = dark
+    stack[:, :P] = above
     count, labels = cv2.connectedComponents(stack.reshape(n * (P + 1), P), connectivity=8)
     labels = labels.reshape(n, P + 1, P)[:, :P]
-    r = np.hypot(p.o[None, None, :] - cx[:, None, None], p.o[None, :, None] - cy[:, None, None])
     keep = np.zeros(count, bool)
-    keep[labels[dark & (r <= 0.8 * p.r_disc)]] = True
-    other = dark & ~keep[labels]
+    keep[labels[above & (dist <= 0.8 * r_disc)]] = True
+    other = above & ~keep[labels]
     if not other.any():
-        return
+        return dark
     own = keep[labels] & (labels > 0)
-    clutter = _grown(_grown(other)) & ~own
-    p.dark[clutter] = 0.0
+    return np.where(_grown(_grown(other)) & ~own, np.float32(0), dark)
+
+
+# A dot is round: darkness in its window that its mirror image through the centre lacks is
+# not the dot's (a speck of dust beside it, the bench in the window's rim). Such pixels take
+# their mirror's darkness and the centroid is taken again, this many times, each from the
+# unrepaired darkness about the newer centre (a repair about a centre the speck pulled keeps
+# part of that pull: 3-px specks of 60 % darkness 9.5 to 11.5 px from 14 px dots moved the
+# centres by 0.30 px RMS; repaired once 0.09, 4 times 0.046, 6 times the same). Pixels count
+# when darker than their mirror by this fraction of the dot's contrast (and 4 noise levels):
+# 0.15 and 0.1 repaired more of the dot's own rim about a pulled centre and did worse.
+MIRROR_REPAIRS = 4
+MIRROR_FRACTION = 0.25
+
+
+def _mirror_repaired(D: np.ndarray, cx: np.ndarray, cy: np.ndarray, contrast: np.ndarray,
+                     noise: np.ndarray) -> np.ndarray | None:
+    """The darkness patches D (n, P, P) with each pixel darker than its mirror image through
+    the centre (cx, cy) (n,) px from the patch centres, by over ``MIRROR_FRACTION`` of the
+    dot's ``contrast`` (n,) and 4 ``noise`` levels, set to the mirror's darkness (bilinear);
+    None when no pixel is."""
+    n, P, _ = D.shape
+    hw = (P - 1) / 2
+    i = np.arange(P)
+    rows = np.arange(n)[:, None, None]
+
+    def taps(c):
+        s = 2.0 * (c + hw)  # the mirror of index j is s - j
+        base = np.floor(s).astype(int)
+        i0 = base[:, None] - i[None, :]
+        ok = (i0 >= 0) & (i0 + 1 <= P - 1)
+        return (np.clip(i0, 0, P - 1), np.clip(i0 + 1, 0, P - 1),
+                (s - base).astype(np.float32)[:, None], ok)
+
+    x0, x1, fx, okx = taps(cx)
+    y0, y1, fy, oky = taps(cy)
+    fx, fy = fx[:, None, :], fy[:, :, None]
+    mirror = ((1 - fy) * ((1 - fx) * D[rows, y0[:, :, None], x0[:, None, :]]
+                          + fx * D[rows, y0[:, :, None], x1[:, None, :]])
+              + fy * ((1 - fx) * D[rows, y1[:, :, None], x0[:, None, :]]
+                      + fx * D[rows, y1[:, :, None], x1[:, None, :]]))
+    thr = np.maximum(MIRROR_FRACTION * contrast, 4.0 * noise).astype(np.float32)
+    fix = (D - mirror > thr[:, None, None]) & oky[:, :, None] & okx[:, None, :]
+    if not fix.any():
+        return None
+    return np.where(fix, mirror, D)
 
 
 def refine_centres(image: np.ndarray, xy: np.ndarray, diameter_px: float, *,
@@ -714,8 +772,24 @@ def _refine(image: np.ndarray, xy: np.ndarray, diameter_px: float, method: str,
     np.minimum(disc, 1.0, out=disc)
     area = np.einsum("nij->n", disc).astype(np.float64)
     contrast = np.einsum("nij,nij->n", disc, p.dark).astype(np.float64) / area
-    _clear_clutter(p, cx, cy, contrast)
+    # Darkness of a quarter of the dot's beyond 1.5 px outside its disc is not the dot's (its
+    # blurred rim falls below that there for blur up to 2.5 px): only such patches are
+    # searched for clutter and repaired.
+    dist = np.sqrt((p.o32[None, :] - cy[:, None].astype(np.float32))[:, :, None] ** 2
+                   + (p.o32[None, :] - cx[:, None].astype(np.float32))[:, None, :] ** 2)
+    quarter = (0.25 * contrast).astype(np.float32)[:, None, None]
+    odd = np.flatnonzero(((p.dark > quarter) & (dist > p.r_disc + 1.5)).any((1, 2)))
+    if odd.size:
+        p.dark[odd] = _clear_clutter(p.dark[odd], dist[odd], p.r_disc, contrast[odd])
     cx, cy, vx, vy, _, _ = _centroid(p, cx, cy, 2, level=CENTROID_LEVEL * contrast)
+    if odd.size:
+        dark = p.dark[odd]
+        for _ in range(MIRROR_REPAIRS):
+            repaired = _mirror_repaired(dark, cx[odd], cy[odd], contrast[odd], p.noise[odd])
+            if repaired is None:
+                break
+            p.dark[odd] = repaired
+            cx, cy, vx, vy, _, _ = _centroid(p, cx, cy, 2, level=CENTROID_LEVEL * contrast)
     if method == "fit":
         cx, cy, vx, vy = _disc_fit(p, cx, cy, contrast)
     elif method == "radial":

@@ -131,6 +131,31 @@ def test_a_dark_bench_beyond_the_plates_edge_does_not_pull_the_centres(gap):
     assert float(err.std()) < 0.02
 
 
+def test_specks_of_dust_beside_the_dots_do_not_pull_the_centres():
+    """Static specks of dust (3 px, 60 % darkness, as on a lens) 9.5 to 11.5 px from 14 px
+    dots, in the rim of each dot's window: they pulled the centres by 0.30 px RMS (0.45 at
+    most), 0.046 (0.13) with the mirror repair; clean dots here: 0.015."""
+    import cv2
+
+    rng = np.random.default_rng(8)
+    base = np.column_stack([np.arange(40, 300, 40.0), np.full(7, 120.0)])
+    ang, rad = rng.uniform(0, 2 * np.pi, 7), rng.uniform(9.5, 11.5, 7)
+    dust = np.zeros(SHAPE, np.float32)
+    for (x, y), a, r in zip(base, ang, rad, strict=True):
+        centre = (int(round((x + r * np.cos(a)) * 16)), int(round((y + r * np.sin(a)) * 16)))
+        cv2.circle(dust, centre, 24, 1.0, -1, cv2.LINE_AA, 4)
+    dust = cv2.GaussianBlur(dust, (0, 0), 0.7)
+    err = []
+    for k in range(8):  # the dots move past the specks
+        xy = base + np.column_stack([np.full(7, 0.2 * k), rng.uniform(-1.5, 1.5, 7)])
+        img = np.clip(render(SHAPE, xy, 14, Look(), rng) * (1 - 0.6 * dust), 0, 255)
+        c = refine_centres(img.astype(np.uint8), xy + rng.uniform(-1, 1, xy.shape), 14)
+        err.append(np.hypot(c.x - xy[:, 0], c.y - xy[:, 1]))
+    err = np.array(err)
+    assert float(np.sqrt(np.mean(err**2))) < 0.08
+    assert float(err.max()) < 0.25
+
+
 def test_unknown_method_is_refused():
     with pytest.raises(ValueError, match="centre method"):
         locate_dots(np.zeros((20, 20), np.uint8), method="gauss")
