@@ -472,7 +472,7 @@ def _fit_logistic(s: _Series, d: _DataStart, method: str) -> tuple[lmfit.Paramet
 
 def _fit(
     raw: Sequence[tuple], fixes: list[dict], shared_fix: dict, *, method: str, single: bool,
-    max_nfev: int,
+    max_nfev: int, correlated: bool,
 ) -> TrussFitResult:
     n_series = len(raw)
     warnings: list[str] = []
@@ -528,9 +528,11 @@ def _fit(
     # a video's per-frame errors are not independent (H.264 keeps them for tens of frames:
     # lag-one autocorrelation 0.7 to 0.8 on rendered cells at crf 23, where the white-noise
     # stderr put beta's truth at 3 to 7 stderr)
-    hac = correlated_noise_covariance(
-        out, resid, np.concatenate([np.arange(s.t.size) for s in series]),
-        np.concatenate([np.full(s.t.size, i) for i, s in enumerate(series)]))
+    hac = None
+    if correlated:
+        hac = correlated_noise_covariance(
+            out, resid, np.concatenate([np.arange(s.t.size) for s in series]),
+            np.concatenate([np.full(s.t.size, i) for i, s in enumerate(series)]))
     aic, bic = information_criteria(chi2, n_data, k)
     logistic, l_chi2 = [], 0.0
     for s, d in zip(series, data, strict=True):
@@ -599,6 +601,7 @@ def fit_truss(
     fix: Mapping[str, float] | None = None,
     method: str = "leastsq",
     max_nfev: int = _MAX_NFEV,
+    correlated: bool = True,
 ) -> TrussFitResult:
     """Fit one snap, `y = A + B U(t_s / tau_s)` with `U(0) = u_mid - delta`.
 
@@ -608,9 +611,12 @@ def fit_truss(
     the reduced chi-square). fix: parameters held at given values, e.g. {"B": 7.5} from a
     calibration (keys beta, tau_s, delta or log10_delta, A, B). method: an lmfit method;
     max_nfev: its budget of model evaluations (a fit that runs out is flagged in warnings).
+    correlated: allow for noise correlated in time (video: compression, slow tracking errors),
+    measured from the residuals' autocorrelation; False counts every sample as independent.
     Never raises on data: a series without a bistable snap gives `snap=False` and a verdict.
     """
-    return fit_truss_joint([(t_s, y, sigma)], fix=fix, method=method, max_nfev=max_nfev)
+    return fit_truss_joint([(t_s, y, sigma)], fix=fix, method=method, max_nfev=max_nfev,
+                           correlated=correlated)
 
 
 def fit_truss_joint(
@@ -619,12 +625,14 @@ def fit_truss_joint(
     fix: Sequence[Mapping[str, float] | None] | Mapping[str, float] | None = None,
     method: str = "leastsq",
     max_nfev: int = _MAX_NFEV,
+    correlated: bool = True,
 ) -> TrussFitResult:
     """Joint fit of several snaps with a shared beta and tau_s (per series delta, A, B).
 
     series: sequence of (t_s, y) or (t_s, y, sigma) as in `fit_truss`. fix: one mapping for all
     series (beta and tau_s apply to the shared parameters) or one mapping (or None) per series
     for A, B, delta. Parameters of series i carry the suffix _i (1-based): log10_delta_1, A_1...
+    correlated as in `fit_truss` (each series' residuals correlated within it, not across).
     """
     raw = [tuple(s) + (None,) * (3 - len(s)) for s in series]
     if not raw:
@@ -642,4 +650,5 @@ def fit_truss_joint(
             for k in _SHARED:
                 if k in f:
                     shared[k] = f.pop(k)
-    return _fit(raw, per, shared, method=method, single=len(raw) == 1, max_nfev=max_nfev)
+    return _fit(raw, per, shared, method=method, single=len(raw) == 1, max_nfev=max_nfev,
+                correlated=correlated)

@@ -240,6 +240,8 @@ def test_time_correlated_noise_widens_the_stderr():
     rms_z = np.sqrt(np.mean(np.square(z), axis=0))
     assert np.all(rms_z < 1.8), rms_z
     assert np.mean(np.abs(z) < 2.0) >= 0.8, np.round(z, 2)
+    white = fit_truss(t_s, y, sigma=sigma, correlated=False)  # the old, white-noise stderr
+    assert white.params["tau_s"].stderr < 0.5 * fit.params["tau_s"].stderr
 
 
 def test_white_noise_keeps_the_white_noise_stderr():
