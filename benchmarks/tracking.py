@@ -340,6 +340,9 @@ LAB_CONDITIONS = [  # name, LabScene keywords, H.264 (crf, keyframe interval s, 
     ("lab H.264 crf 23, faint ink (0.45)", {"ink_bgr": (0.45, 0.45, 0.45)}, (23, 2.0, 30.0)),
     ("lab: camera shake, 6 px AR(1)", {"shake_px": 6.0}, None),
     ("lab H.264 crf 23, camera shake, 4 px AR(1)", {"shake_px": 4.0}, (23, 2.0, 30.0)),
+    ("lab: narrow plate, dot edges 0.35 dots from its edges", {"plate_margin_dots": 0.85},
+     None),
+    ("lab: a speck of dust (60 %) beside each dot", {"dust": 0.6}, None),
 ]
 
 

@@ -174,6 +174,10 @@ class LabScene:
     drift_px: tuple = (0.3, 0.1)  # per frame
     shake_px: float = 0.0  # camera shake: sd of an AR(1) jitter of the image (px, r 0.6)
     stretch: float = 0.002  # axial stretch of the strip per 100 frames (dots move along it)
+    plate_margin_dots: float = 1.1  # plate beyond each dot's centre, in dot diameters (less:
+    # the bench beyond the plate's edge comes into the dots' windows)
+    dust: float = 0.0  # darkness of a static speck of dust (3 px) beside each dot, 0.7 to 0.8
+    # diameters from its first-frame centre, as on a lens (0: none)
     seed: int = 0
 
 
@@ -266,10 +270,19 @@ def lab_clip(sc: LabScene, strain: np.ndarray, *, hidden=None):
         return np.clip(dist_mm / mm_px + 0.5, 0, 1)
 
     L = (n - 1) * pitch_mm / 2 + 0.8 * pitch_mm
-    W = gap_mm / 2 + 1.1 * dot_mm
+    W = gap_mm / 2 + sc.plate_margin_dots * dot_mm
     ss = (np.arange(4) + 0.5) / 4 - 0.5
     sub_t = np.linspace(-0.5, 0.5, 5) * sc.motion_frames if sc.motion_frames else np.zeros(1)
     hw = int(np.ceil(0.9 * sc.dot_px + sc.motion_frames * np.abs(sc.drift_px).max())) + 3
+    dust = None
+    if sc.dust:  # its own generator: clips without dust stay as they were
+        drng = np.random.default_rng(sc.seed + 104729)
+        dust = np.zeros((sc.height, sc.width), np.float32)
+        for x, y in cen[0].reshape(-1, 2):
+            a, r = drng.uniform(0, 2 * np.pi), drng.uniform(0.7, 0.8) * sc.dot_px
+            cv2.circle(dust, (int(round((x + r * np.cos(a)) * 16)),
+                              int(round((y + r * np.sin(a)) * 16))), 24, 1.0, -1, cv2.LINE_AA, 4)
+        dust = cv2.GaussianBlur(dust, (0, 0), 0.7)
     frames = []
     for k in range(n_t):
         px, py = X - drift[k, 0], Y - drift[k, 1]
@@ -330,7 +343,10 @@ def lab_clip(sc: LabScene, strain: np.ndarray, *, hidden=None):
             lin = lin + np.sqrt(sc.read_noise**2 + sc.shot * np.maximum(lin, 0)) * \
                 rng.standard_normal(lin.shape).astype(np.float32)
             chans.append(255.0 * np.clip(lin / 255.0, 0, 1) ** (1 / 2.2))  # gamma curve
-        img = np.clip(np.rint(np.stack(chans, -1)), 0, 255).astype(np.uint8)
+        img = np.stack(chans, -1)
+        if sc.dust:
+            img *= 1.0 - sc.dust * dust[..., None]
+        img = np.clip(np.rint(img), 0, 255).astype(np.uint8)
         frames.append(img if sc.colour else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))
     cen = cen[:, order]
     dist_px = np.linalg.norm(cen[:, :, 1] - cen[:, :, 0], axis=2)
