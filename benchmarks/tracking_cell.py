@@ -21,10 +21,11 @@ it was not tuned to. ``tables(quick)`` returns:
 - ``cell_coverage``: psi's 95 % interval over six seeds per condition (long lens face-on
   lossless and through H.264 at crf 18 and 23, a frontal view lossless and at crf 23): its
   coverage of the truth pooled and per clip, the RMS error and the sign errors.
-- ``cell_h264``: psi through H.264 over view angles (0, 20, 40 deg), marker sizes (50, 85,
-  120 px frontal) and crf 18 / 23 / 26, one row per clip, beside the per-frame floor of the
-  solution choice (each marker's IPPE solution nearest the truth) and an all-intra encode of
-  the frontal clips: what the codec leaves of the perspective a frontal tile's fold rests on.
+- ``cell_h264``: psi through H.264 over view angles (0, 20, 40 deg), marker sizes (50, 65,
+  85, 120 px frontal) and crf 18 / 23 / 26, one row per clip, beside the floor of the solution
+  choice (each marker's IPPE solution nearest the truth, per frame and smoothed as ours is)
+  and all-intra and no-B-frame encodes of the frontal clips: what the codec leaves of the
+  perspective a frontal tile's fold rests on.
 - ``cell_knobs``: speed against error over the knobs of ``track_markers`` (corner refinement,
   region search on or off, downscaling) on the 1080p clip, decode included, each run's ratio
   against a plain decode measured just before it.
@@ -63,13 +64,20 @@ from slowkinks.render.cell import (  # noqa: E402
 )
 from tracking.aruco import (  # noqa: E402
     MarkerDetector,
+    _candidates,
     get_dictionary,
     pair_psi,
     poses_from_corners,
     track_markers,
 )
 from tracking.frames import open_frames  # noqa: E402
-from tracking.pose import pose_candidates, psi_deg, square_points  # noqa: E402
+from tracking.pose import (  # noqa: E402
+    pose_candidates,
+    psi_deg,
+    psi_gradient,
+    smooth_series,
+    square_points,
+)
 
 DICT = "DICT_4X4_50"
 MM = 12.0
@@ -351,19 +359,23 @@ def cell_coverage(*, quick: bool) -> pd.DataFrame:
 
 
 def _oracle_frame_psi(poses: pd.DataFrame, true_poses: list, pair: tuple[int, int]
-                      ) -> np.ndarray:
+                      ) -> tuple[np.ndarray, np.ndarray]:
     """Per-frame psi (T,) of one pair from each marker's IPPE solution nearest the true
-    normal: the floor of any choice between the solutions, without smoothing."""
+    normal, and its variance (T,) deg^2 from those solutions' normal covariances: the floor
+    of any choice between the solutions, without smoothing."""
     picked = []
     for m in pair:
-        rows = poses[poses["marker"] == m].sort_values("frame")
+        cands = _candidates(poses[poses["marker"] == m].sort_values("frame"))
         truth = np.array([p[m].normal for p in true_poses])
-        sol = [(rows[[f"{s}nx", f"{s}ny", f"{s}nz"]].to_numpy(),
-                rows[[f"{s}cx", f"{s}cy", f"{s}cz"]].to_numpy()) for s in ("", "alt_")]
-        alt = np.sum(sol[1][0] * truth, axis=1) > np.sum(sol[0][0] * truth, axis=1)
-        picked.append([np.where(alt[:, None], sol[1][i], sol[0][i]) for i in (0, 1)])
-    (n_a, c_a), (n_b, c_b) = picked
-    return psi_deg(n_a, n_b, c_a, c_b)
+        alt = np.sum(cands[1][0] * truth, axis=1) > np.sum(cands[0][0] * truth, axis=1)
+        # normals, centres and normal covariances of the nearer solution
+        picked.append([np.where(alt.reshape((-1,) + (1,) * (cands[0][i].ndim - 1)),
+                                cands[1][i], cands[0][i]) for i in (0, 3, 2)])
+    (n_a, c_a, cov_a), (n_b, c_b, cov_b) = picked
+    g_a, g_b = psi_gradient(n_a, n_b, c_a, c_b)
+    var = (np.einsum("ti,tij,tj->t", g_a, cov_a, g_a)
+           + np.einsum("ti,tij,tj->t", g_b, cov_b, g_b))
+    return psi_deg(n_a, n_b, c_a, c_b), var
 
 
 H264_VIEWS = {"frontal, f 1400": dict(f=1400.0, tilt=0.0),
@@ -371,18 +383,26 @@ H264_VIEWS = {"frontal, f 1400": dict(f=1400.0, tilt=0.0),
               "40 deg, f 1400": dict(f=1400.0, tilt=40.0, azimuth=30.0)}
 
 
+_ENCODES = {(): "", ("-g", "1"): ", all intra", ("-bf", "0"): ", no B-frames"}
+
+
 def cell_h264(*, quick: bool) -> pd.DataFrame:
     """psi through H.264 (libx264, its default keyframe spacing: one keyframe in these clips)
     over view angles, marker sizes and crf, one row per clip (psi 24 cos through zero, 48
-    frames, 960x540): our psi and per-frame psi beside the per-frame floor of the solution
-    choice (each marker's IPPE solution nearest the truth) and, for the frontal view, an
-    all-intra encode of the same frames (``-g 1``: every frame coded on its own)."""
+    frames, 960x540): our psi and per-frame psi beside the floor of the solution choice
+    (each marker's IPPE solution nearest the truth: per frame, and smoothed as ours is, with
+    its sign errors) and, for the frontal view, an all-intra encode of the same frames
+    (``-g 1``: every frame coded on its own) and one without B-frames (``-bf 0``). Frontal
+    50 px markers: the oracle's smoothed psi keeps sign errors at the crossing, so they come
+    from the frames' psi, not from the choice or the smoothing."""
     n = 8 if quick else 48
     seeds = (11,) if quick else (11, 12, 13)
     psi = 24.0 * np.cos(np.linspace(0, np.pi, n))
     runs = [(view, 85.0, crf, ()) for view in H264_VIEWS for crf in (18, 23, 26)]
-    runs += [("frontal, f 1400", px, 23, ()) for px in (50.0, 120.0)]
-    runs += [("frontal, f 1400", 85.0, 23, ("-g", "1"))]
+    runs += [("frontal, f 1400", px, 23, ()) for px in (50.0, 65.0, 120.0)]
+    runs += [("frontal, f 1400", px, 23, extra) for px in (50.0, 85.0)
+             for extra in (("-g", "1"), ("-bf", "0"))]
+    runs += [("20 deg, f 1400", 50.0, 23, ())]
     if quick:
         runs = runs[1:2]
     rows = []
@@ -396,14 +416,18 @@ def cell_h264(*, quick: bool) -> pd.DataFrame:
                                       camera_matrix=k, ids=[0, 1])
                 table = pair_psi(poses, [(0, 1)])
                 true_poses = clip_poses(psi, azimuth=kw.pop("azimuth", 20.0), **kw)
-                oracle = _oracle_frame_psi(poses, true_poses, (0, 1))
+                oracle, oracle_var = _oracle_frame_psi(poses, true_poses, (0, 1))
                 frame_err = table["psi_frame_deg"].to_numpy() - truth.ravel()
+                smoothed = score(pd.DataFrame({"psi_deg": smooth_series(
+                    table["frame"].to_numpy(), oracle, np.sqrt(oracle_var))[0]}), truth)
                 rows.append({"view": view, "marker_px": px,
-                             "codec": f"crf {crf}" + (", all intra" if extra else ""),
+                             "codec": f"crf {crf}{_ENCODES[extra]}",
                              "seed": seed, **score(table, truth),
                              "frame_rms_deg": float(np.sqrt(np.nanmean(frame_err**2))),
                              "oracle_frame_rms_deg": float(np.sqrt(np.nanmean(
-                                 (oracle - truth.ravel()) ** 2)))})
+                                 (oracle - truth.ravel()) ** 2))),
+                             "oracle_smoothed_rms_deg": smoothed["psi_rms_deg"],
+                             "oracle_smoothed_sign_errors": smoothed["sign_errors"]})
     return pd.DataFrame(rows)
 
 
