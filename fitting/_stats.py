@@ -64,23 +64,13 @@ def lag1_autocorrelation(r: np.ndarray) -> float:
     return float(np.dot(r[1:], r[:-1]) / denom)
 
 
-def _residual_acf(r: np.ndarray, max_lag: int) -> np.ndarray:
+def residual_acf(r: np.ndarray, max_lag: int) -> np.ndarray:
     """Autocorrelation along axis 0 of a residual grid r (n_t, n; 0 where no sample), pooled
     over its columns, for lags 0..max_lag."""
     r0 = float(np.sum(r * r))
     if not r0 > 0:
         return np.zeros(max_lag + 1)
     return np.array([1.0] + [float(np.sum(r[k:] * r[:-k])) / r0 for k in range(1, max_lag + 1)])
-
-
-def _noise_weighted_gram(j_grid: np.ndarray, autocov: np.ndarray) -> np.ndarray:
-    """J^T C J for a Jacobian grid j_grid (n_t, n, k), C the residuals' autocovariance in time
-    (autocov, lags 0..K, zero beyond), within each series."""
-    gram = autocov[0] * np.einsum("tjk,tjm->km", j_grid, j_grid)
-    for lag in range(1, autocov.size):
-        g = np.einsum("tjk,tjm->km", j_grid[lag:], j_grid[:-lag])
-        gram += autocov[lag] * (g + g.T)
-    return gram
 
 
 def _acf_model(acf: np.ndarray, first: int, n_t: int) -> np.ndarray:
@@ -102,7 +92,54 @@ def _acf_model(acf: np.ndarray, first: int, n_t: int) -> np.ndarray:
     return np.concatenate([[1.0], a * phi ** np.arange(1, reach + 1)])
 
 
-def _central_jacobian(residual: Callable, fit, resid: np.ndarray) -> np.ndarray | None:
+def residual_correlation(resid: np.ndarray, time_index: np.ndarray, series_index: np.ndarray
+                         ) -> tuple[int, np.ndarray] | None:
+    """How long residuals stay alike: (the first lag at which their autocorrelation, pooled
+    over series, falls below 0.1; their modelled autocovariance per lag 0..K, `_acf_model`),
+    or None when they are white (below 0.1 from lag one) or too few.
+
+    resid (n_data,): weighted residuals; time_index, series_index (n_data,): each one's sample
+    number in time and its series."""
+    ti = np.asarray(time_index, dtype=int)
+    si = np.asarray(series_index, dtype=int)
+    n_t = int(ti.max()) + 1 if ti.size else 0
+    if n_t < 8:
+        return None
+    r_grid = np.zeros((n_t, int(si.max()) + 1))
+    r_grid[ti, si] = resid
+    acf = residual_acf(r_grid, max(n_t // 4, 1))
+    low = np.flatnonzero(acf[1:] < 0.1)
+    first = int(low[0]) + 1 if low.size else acf.size - 1
+    if first <= 1:
+        return None
+    return first, _acf_model(acf, first, n_t) * float(np.sum(r_grid**2)) / ti.size
+
+
+def correlated_sandwich(jac: np.ndarray, time_index: np.ndarray, series_index: np.ndarray,
+                        autocov: np.ndarray) -> np.ndarray | None:
+    """The parameters' covariance B J^T C J B (k, k) for noise correlated in time: B =
+    (J^T J)^-1, C the autocovariance ``autocov`` per lag within each series (zero across
+    series and beyond its last lag). jac (m, k): d residual / d parameter, its first n_data
+    rows the samples at (time_index, series_index), any further rows (priors) independent.
+    None when J^T J is singular."""
+    ti = np.asarray(time_index, dtype=int)
+    si = np.asarray(series_index, dtype=int)
+    try:
+        bread = np.linalg.inv(jac.T @ jac)
+    except np.linalg.LinAlgError:
+        return None
+    j_grid = np.zeros((int(ti.max()) + 1, int(si.max()) + 1, jac.shape[1]))
+    j_grid[ti, si] = jac[: ti.size]
+    meat = autocov[0] * np.einsum("tjk,tjm->km", j_grid, j_grid)
+    for lag in range(1, autocov.size):
+        g = np.einsum("tjk,tjm->km", j_grid[lag:], j_grid[:-lag])
+        meat += autocov[lag] * (g + g.T)
+    prior = jac[ti.size:]
+    meat += prior.T @ prior
+    return bread @ meat @ bread
+
+
+def central_jacobian(residual: Callable, fit, resid: np.ndarray) -> np.ndarray | None:
     """d residual / d parameter (m, k) at the fit by central differences, steps a thousandth
     of each stderr (well above the model's own numerical error); None if a bound or the
     model gets in the way."""
@@ -126,6 +163,30 @@ def _central_jacobian(residual: Callable, fit, resid: np.ndarray) -> np.ndarray 
             return None
         jac[:, i] = (r_hi - r_lo) / (hi - lo)
     return jac if np.all(np.isfinite(jac)) else None
+
+
+def widen_covariance(fit, candidates: list[np.ndarray], shape: np.ndarray) -> bool:
+    """Give an lmfit result each parameter's largest stderr among the covariances
+    ``candidates`` (its own included by the caller), with the correlations of ``shape``;
+    False (nothing changed) when ``shape`` is not a usable covariance."""
+    d = np.diag(shape)
+    if not (np.all(np.isfinite(shape)) and np.all(d > 0)):
+        return False
+    names = list(fit.var_names)
+    sd = np.sqrt(np.max([np.diag(c) for c in candidates], axis=0))
+    corr = shape / np.sqrt(np.outer(d, d))
+    fit.covar = corr * np.outer(sd, sd)
+    for i, name in enumerate(names):
+        fit.params[name].stderr = float(sd[i])
+        fit.params[name].correl = {m: float(corr[i, j]) for j, m in enumerate(names) if j != i}
+    return True
+
+
+def correlated_warning(first: int, reach: int, unit: str) -> str:
+    """The fit's warning when its stderr allow for residuals correlated in time."""
+    return (f"residuals correlated in time (autocorrelation above 0.1 out to {first} {unit}: "
+            "compression, slow tracking errors or misfit): stderr from their autocorrelation, "
+            f"modelled out to {reach} {unit}, where larger than the white-noise one")
 
 
 def correlated_noise_covariance(
@@ -153,43 +214,17 @@ def correlated_noise_covariance(
     if not getattr(fit, "errorbars", False) or fit.covar is None:
         return None
     resid = np.asarray(residual(fit.params), dtype=float)
-    ti = np.asarray(time_index, dtype=int)
-    si = np.asarray(series_index, dtype=int)
-    n_data = ti.size
-    n_t = int(ti.max()) + 1 if n_data else 0
-    if n_t < 8 or resid.size < n_data:
+    n_data = np.asarray(time_index).size
+    if resid.size < n_data:
         return None
-    r_grid = np.zeros((n_t, int(si.max()) + 1))
-    r_grid[ti, si] = resid[:n_data]
-    max_lag = max(n_t // 4, 1)
-    acf = _residual_acf(r_grid, max_lag)
-    low = np.flatnonzero(acf[1:] < 0.1)
-    first = int(low[0]) + 1 if low.size else max_lag
-    if first <= 1:
+    timed = residual_correlation(resid[:n_data], time_index, series_index)
+    if timed is None:
         return None
-    jac = _central_jacobian(residual, fit, resid)
+    first, autocov = timed
+    jac = central_jacobian(residual, fit, resid)
     if jac is None:
         return None
-    try:
-        bread = np.linalg.inv(jac.T @ jac)
-    except np.linalg.LinAlgError:
+    sandwich = correlated_sandwich(jac, time_index, series_index, autocov)
+    if sandwich is None or not widen_covariance(fit, [np.asarray(fit.covar), sandwich], sandwich):
         return None
-    k = jac.shape[1]
-    j_grid = np.zeros(r_grid.shape + (k,))
-    j_grid[ti, si] = jac[:n_data]
-    model = _acf_model(acf, first, n_t)
-    meat = _noise_weighted_gram(j_grid, model * float(np.sum(r_grid**2)) / n_data)
-    prior = jac[n_data:]
-    meat += prior.T @ prior
-    sandwich = bread @ meat @ bread
-    d_hac = np.diag(sandwich)
-    if not (np.all(np.isfinite(sandwich)) and np.all(d_hac > 0)):
-        return None
-    names = list(fit.var_names)
-    sd = np.sqrt(np.maximum(d_hac, np.diag(np.asarray(fit.covar))))
-    corr = sandwich / np.sqrt(np.outer(d_hac, d_hac))
-    fit.covar = corr * np.outer(sd, sd)
-    for i, name in enumerate(names):
-        fit.params[name].stderr = float(sd[i])
-        fit.params[name].correl = {m: float(corr[i, j]) for j, m in enumerate(names) if j != i}
-    return first, model.size - 1
+    return first, autocov.size - 1

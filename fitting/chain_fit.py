@@ -29,7 +29,15 @@ from models.chain import simulate_chain
 from models.fronts import nucleation_threshold
 from models.truss import roots
 
-from ._stats import _central_jacobian, nan_moving_mean, noise_sigma
+from ._stats import (
+    central_jacobian,
+    correlated_sandwich,
+    correlated_warning,
+    nan_moving_mean,
+    noise_sigma,
+    residual_correlation,
+    widen_covariance,
+)
 from .kink import fit_kink
 from .report import (
     derived_stderr,
@@ -47,7 +55,6 @@ _ATANH_06 = math.atanh(0.6)
 _PARAM_NAMES = ("beta", "L", "tau_s", "h", "g")
 _CACHE_SIZE = 8  # dense solutions kept: one Jacobian's worth, so tau and jump reuse them
 _COARSE = (1e-6, 1e-8)  # ODE tolerances for starting values only; the fit itself uses rtol <= 1e-8
-_HAC_BANDWIDTH = 4  # Newey-West bandwidth in lags where the residual autocorrelation is 0.1
 
 
 @dataclass
@@ -65,7 +72,7 @@ class ChainFitResult:
     least squares converged; ``redchi`` the reduced chi-square; ``offsets`` the fitted per-cell
     strain offsets (``{"value", "stderr"}`` each, cell order; empty without ``offset_sigma``);
     ``stderr_scale`` the factor applied to the stderr when the given sigma was too small for
-    the residuals (None when not scaled); ``stderr_lag_frames`` the bandwidth (frames of the
+    the residuals (None when not scaled); ``stderr_lag_frames`` the last lag (frames of the
     fit) of the correlated-noise covariance when it was used (None: white residuals);
     ``stderr_per_cell``: True when the stderr are at least the leave-one-cell-out jackknife's
     (lossy inter-coded video, see ``keyframe``).
@@ -566,29 +573,19 @@ def _fit(data: _Data, start: dict, rtol, atol, method, max_nfev, sigma_estimated
                          max_nfev=max_nfev)
 
 
-def _residual_acf(r: np.ndarray, max_lag: int) -> np.ndarray:
-    """Pooled autocorrelation over cells of the residual grid r (n_t, n; 0 where masked)."""
-    r0 = float(np.sum(r * r))
-    if not r0 > 0:
-        return np.zeros(max_lag + 1)
-    return np.array([1.0] + [float(np.sum(r[k:] * r[:-k])) / r0 for k in range(1, max_lag + 1)])
-
-
 def _correlated_noise_covariance(fit, data: _Data, rtol, atol
                                  ) -> tuple[int | None, int | None, bool] | None:
-    """Replace the fit's covariance by a Newey-West (Bartlett) one when its residuals are
-    correlated in time, and for lossy video by the leave-one-cell-out jackknife's where larger;
-    returns (first lag with autocorrelation below 0.1, bandwidth) in fitted frames (None, None:
-    white residuals) and whether the jackknife was used, or None (nothing replaced).
+    """Replace the fit's covariance by one allowing for residuals correlated in time, and for
+    lossy video by the leave-one-cell-out jackknife's where larger; returns (first lag with
+    autocorrelation below 0.1, the last lag modelled) in fitted frames (None, None: white
+    residuals) and whether the jackknife was used, or None (nothing replaced).
 
     The white-noise covariance (J^T J)^-1 counts every sample as independent. Compression, the
     tracker's slow errors and a misfit make neighbouring frames' residuals alike, so the data
-    hold fewer independent samples. The sandwich B M B with B = (J^T J)^-1 and M the sum
-    over cells of the scores' autocovariances (lags up to the bandwidth, Bartlett weights)
-    allows for that; the bandwidth is four times the first lag at which the residuals' pooled
-    autocorrelation falls below 0.1 (at most a quarter of the frames).  Each stderr is the
-    larger of the two estimates (this never makes one smaller), the correlations those of the
-    sandwich.
+    hold fewer independent samples: ``_stats.correlated_sandwich`` with the residuals' own
+    autocorrelation, modelled and pooled over cells (``_stats.residual_correlation``; the
+    truss fit uses the same). Each stderr is the largest of the estimates (this never makes
+    one smaller).
 
     Lossy inter-coded video (``data.per_cell``) leaves each cell errors of its own that last
     the whole record: measured on 10 fps lab-look strips (tests/tracking's lab_clip, six
@@ -610,60 +607,33 @@ def _correlated_noise_covariance(fit, data: _Data, rtol, atol
     """
     if not getattr(fit, "errorbars", False) or fit.covar is None:
         return None
-    n_t, n = data.mask.shape
-    r_grid = np.zeros(data.mask.shape)
+    n = data.mask.shape[1]
     resid = _residual(fit.params, data, rtol, atol)
-    n_data = int(data.mask.sum())
-    r_grid[data.mask] = resid[:n_data]
-    max_lag = max(n_t // 4, 1)
-    acf = _residual_acf(r_grid, max_lag)
-    low = np.flatnonzero(acf[1:] < 0.1)
-    first = int(low[0]) + 1 if low.size else max_lag
-    if first <= 1 and not data.per_cell:
+    time_index, cell = np.nonzero(data.mask)  # the residual's order: frame-major over cells
+    n_data = time_index.size
+    timed = residual_correlation(resid[:n_data], time_index, cell)
+    if timed is None and not data.per_cell:
         return None
-    band = min(_HAC_BANDWIDTH * first, max_lag) if first > 1 else 0
-    names = list(fit.var_names)
-    k = len(names)
-    jac = _central_jacobian(lambda p: _residual(p, data, rtol, atol), fit, resid)
+    jac = central_jacobian(lambda p: _residual(p, data, rtol, atol), fit, resid)
     if jac is None:
         return None
-    try:
-        bread = np.linalg.inv(jac.T @ jac)
-    except np.linalg.LinAlgError:
-        return None
-    scores = np.zeros((n_t, n, k))
-    scores[data.mask] = jac[:n_data] * resid[:n_data, None]
-    prior = jac[n_data:]
-    prior_meat = prior.T @ prior  # the offsets' prior residuals are independent by construction
     candidates = [np.asarray(fit.covar)]
-    sandwich = None
-    if band:
-        meat = np.einsum("tjk,tjm->km", scores, scores) + prior_meat
-        for lag in range(1, band + 1):
-            g = np.einsum("tjk,tjm->km", scores[lag:], scores[:-lag])
-            meat += (1.0 - lag / (band + 1.0)) * (g + g.T)
-        sandwich = bread @ meat @ bread
-        candidates.append(sandwich)
+    shape = None
+    if timed is not None:
+        shape = correlated_sandwich(jac, time_index, cell, timed[1])
+        if shape is not None:
+            candidates.append(shape)
     cells = None
     if data.per_cell:
-        cells = _cell_jackknife(jac[:n_data], resid[:n_data], np.nonzero(data.mask)[1], n,
-                                prior_meat)
+        prior = jac[n_data:]
+        cells = _cell_jackknife(jac[:n_data], resid[:n_data], cell, n, prior.T @ prior)
     if cells is not None:
-        sandwich = cells
+        shape = cells
         candidates.append(cells)
-    if sandwich is None:
+    if shape is None or not widen_covariance(fit, candidates, shape):
         return None
-    d_new = np.diag(sandwich)
-    if not (np.all(np.isfinite(sandwich)) and np.all(d_new > 0)):
-        return None
-    sd = np.sqrt(np.max([np.diag(c) for c in candidates], axis=0))
-    corr = sandwich / np.sqrt(np.outer(d_new, d_new))
-    fit.covar = corr * np.outer(sd, sd)
-    for i, name in enumerate(names):
-        fit.params[name].stderr = float(sd[i])
-        fit.params[name].correl = {m: float(corr[i, j]) for j, m in enumerate(names) if j != i}
     used = cells is not None
-    return (first, band, used) if band else (None, None, used)
+    return (timed[0], timed[1].size - 1, used) if timed is not None else (None, None, used)
 
 
 def _cell_jackknife(jac: np.ndarray, resid: np.ndarray, cell: np.ndarray, n: int,
@@ -776,14 +746,8 @@ def _finish(result: ChainFitResult, data: _Data, fit, pitch_mm, rtol, atol, sigm
                  "one cell at a time (the codec gives each cell its own offset, gain and bend "
                  "of each snap)")
     if hac is not None and hac[1] is not None:
-        lag, band, _ = hac
-        result.stderr_lag_frames = band
-        # the bandwidth is capped; a lag at the cap means the correlation never fell below 0.1
-        reach = f"out to {lag}" if lag < band else f"beyond {lag} (the longest lag examined)"
-        w.append(f"the fit's residuals are correlated in time (autocorrelation above 0.1 {reach} "
-                 "fitted frames: compression, slow tracking errors or misfit): stderr from a "
-                 f"covariance robust to that (Newey-West over {band} frames, per cell), where "
-                 "larger than the white-noise one")
+        result.stderr_lag_frames = hac[1]
+        w.append(correlated_warning(hac[0], hac[1], "fitted frames, per cell"))
     w.extend(fit_warnings(fit))
     acceptable = _acceptable(fit, sigma_estimated)
     if not acceptable and result.stderr_scale is None:

@@ -31,7 +31,12 @@ from scipy import optimize
 
 from models.truss import BETA_MAX, reaction_prime, roots, snap_crossing_time, snap_trajectory
 
-from ._stats import correlated_noise_covariance, nan_moving_mean, noise_sigma
+from ._stats import (
+    correlated_noise_covariance,
+    correlated_warning,
+    nan_moving_mean,
+    noise_sigma,
+)
 from .events import detect_snap
 from .report import (
     correlations,
@@ -580,10 +585,7 @@ def _fit(
                         "misses features of the data or sigma is too small; stderr scaled up "
                         f"by {inflated:.3g}")
     if hac is not None:
-        warnings.append(f"residuals correlated in time (autocorrelation above 0.1 out to {hac[0]} "
-                        "samples: compression, slow tracking errors or misfit): stderr from "
-                        f"their autocorrelation, modelled out to {hac[1]} samples, where larger "
-                        "than the white-noise one")
+        warnings.append(correlated_warning(*hac, "samples"))
     return TrussFitResult(
         params=out.params, snap=snap, verdict=verdict, n_series=n_series, n_data=n_data,
         n_varys=k, chi2=chi2, chi2_red=float(out.redchi), aic=aic, bic=bic,

@@ -103,8 +103,9 @@ class Series:
     while the series moves; ``lag_correction`` (n_t, n) or None: what the track stage added
     to the values to take that lag out; ``frame_values``, ``frame_stderr`` (n_t, n) or None:
     a cell's psi per frame before the tracker smoothed it along the clip (tracks.csv's
-    optional ``psi_frame_deg``, ``psi_frame_stderr_deg``), whose errors are independent from
-    frame to frame.
+    optional ``psi_frame_deg``, ``psi_frame_stderr_deg``), whose errors the smoothing has not
+    spread over neighbouring frames (lossy video still correlates them: the truss fit measures
+    that from its residuals).
     """
 
     t_s: np.ndarray
@@ -270,7 +271,8 @@ def track(
 
 def _psi_per_frame(series: Series) -> tuple[np.ndarray, np.ndarray | None]:
     """A cell's psi and stderr per frame, as the events and the truss fit take them: the
-    tracker's per-frame values when tracks.csv has them (independent errors), else psi_deg."""
+    tracker's per-frame values when tracks.csv has them (errors not spread by the smoothing),
+    else psi_deg."""
     if series.frame_values is not None and series.frame_stderr is not None:
         return series.frame_values, series.frame_stderr
     return series.values, series.stderr
@@ -440,6 +442,9 @@ def _fit_strip(series: Series, table: pd.DataFrame, scene: Scene, report: dict,
         touched_cell=kink.origin_cell,
         pitch_mm=scene.strip.pitch_mm,
         progress=progress,
+        # lossy inter-coded video leaves each cell a codec error of its own: stderr at least
+        # the leave-one-cell-out spread
+        keyframe=series.keyframe,
     )
     warnings.extend(f"chain: {w}" for w in chain.warnings)
     values = chain.values()

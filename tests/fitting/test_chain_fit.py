@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from correlated_noise import ar1
 
 from fitting.chain_fit import chain_strain, fit_chain
 from fitting.kink import fit_kink
@@ -200,18 +201,6 @@ def test_bad_input_raises_clearly():
         fit_chain(t[::-1], np.zeros((10, 3)))
 
 
-def _ar1(shape, rho, sd, seed):
-    """AR(1) noise along axis 0 with marginal sd ``sd`` (correlated in time like compressed
-    video's tracking errors)."""
-    rng = np.random.default_rng(seed)
-    e = rng.standard_normal(shape)
-    out = np.empty(shape)
-    out[0] = e[0]
-    for i in range(1, shape[0]):
-        out[i] = rho * out[i - 1] + math.sqrt(1 - rho**2) * e[i]
-    return sd * out
-
-
 def test_time_correlated_noise_widens_the_stderr():
     # noise correlated over ~20 frames (AR(1), rho 0.9) with its marginal sd given as sigma:
     # white-noise stderr is ~4x too small (seeds 0, 1: truth up to 3.3 and 7.0 stderr off).
@@ -222,7 +211,7 @@ def test_time_correlated_noise_widens_the_stderr():
     z = []
     for seed in range(4):
         t, y = bench.synthetic_strip(truth, sigma=0.0, n_cells=8, n_frames=900)
-        y = y + _ar1(y.shape, 0.9, SIGMA, seed)
+        y = y + ar1(y.shape, 0.9, SIGMA, seed)
         fit = fit_chain(t, y, sigma=SIGMA, touched_cell=1)
         assert fit.fitted and fit.stderr_lag_frames is not None and fit.stderr_lag_frames > 5
         assert any("correlated in time" in w for w in fit.warnings)
