@@ -54,9 +54,9 @@ METHODS = ("centroid", "fit", "radial")
 CENTROID_LEVEL = 0.1
 # Refits of each patch's background plane without the pixels off the previous fit and their
 # neighbours (see _Patches._fit_background). Measured on the lab look with its bench beyond the
-# plate's edge, noise-free, strain 0.06: magnitudes 0.54 % low with none, 0.08 / 0.03 / 0.03 %
-# with 1 / 2 / 3 refits, 0.03 % when the bench has the plate's colour.
-BACKGROUND_REFITS = 2
+# plate's edge, noise-free, strain 0.06: magnitudes 0.54 % low with a single fit, 0.03 % with
+# 1 or 2 refits, 0.03 % when the bench has the plate's colour.
+BACKGROUND_REFITS = 1
 
 
 class DotError(ValueError):
@@ -521,8 +521,12 @@ def _plane_fit(v: np.ndarray, wgt: np.ndarray, A: np.ndarray, AA: np.ndarray
     on the design A (m, 3) (AA: its rows' outer products (m, 9)): coefficients (n, 3), their
     covariance over the noise's variance (n, 3, 3), residuals (n, m) and the weighted residual
     standard deviation (n,)."""
-    N = (wgt @ AA).reshape(-1, 3, 3) + 1e-9 * np.eye(3)
-    cov_unit = np.linalg.inv(N)
+    a, b, c, _, d, e, _, _, f = (wgt @ AA + 1e-9 * np.eye(3).ravel()).T
+    # the symmetric 3 x 3 inverse in closed form (np.linalg.inv costs more on small stacks)
+    cof = np.stack([d * f - e * e, c * e - b * f, b * e - c * d, a * f - c * c, b * c - a * e,
+                    a * d - b * b], axis=1)
+    det = a * cof[:, 0] + b * cof[:, 1] + c * cof[:, 2]
+    cov_unit = (cof[:, [0, 1, 2, 1, 3, 4, 2, 4, 5]] / det[:, None]).reshape(-1, 3, 3)
     coef = np.einsum("nij,nj->ni", cov_unit, (wgt * v) @ A)
     res = v - coef @ A.T
     dof = np.maximum(wgt.sum(1) - 3, 1)
@@ -765,20 +769,20 @@ def _refine(image: np.ndarray, xy: np.ndarray, diameter_px: float, method: str,
     p = _Patches(image, xy, diameter_px, levels)
     fx, fy = xy[:, 0] - p.ix, xy[:, 1] - p.iy
     cx, cy, vx, vy, S, m = _centroid(p, fx, fy, 1)
-    disc = np.sqrt((p.o32[None, :] - cy[:, None].astype(np.float32))[:, :, None] ** 2
+    dist = np.sqrt((p.o32[None, :] - cy[:, None].astype(np.float32))[:, :, None] ** 2
                    + (p.o32[None, :] - cx[:, None].astype(np.float32))[:, None, :] ** 2)
-    np.subtract(np.float32(p.r_disc + 0.5), disc, out=disc)
+    disc = np.subtract(np.float32(p.r_disc + 0.5), dist)
     np.maximum(disc, 0.0, out=disc)
     np.minimum(disc, 1.0, out=disc)
     area = np.einsum("nij->n", disc).astype(np.float64)
     contrast = np.einsum("nij,nij->n", disc, p.dark).astype(np.float64) / area
-    # Darkness of a quarter of the dot's beyond 1.5 px outside its disc is not the dot's (its
-    # blurred rim falls below that there for blur up to 2.5 px): only such patches are
-    # searched for clutter and repaired.
-    dist = np.sqrt((p.o32[None, :] - cy[:, None].astype(np.float32))[:, :, None] ** 2
-                   + (p.o32[None, :] - cx[:, None].astype(np.float32))[:, None, :] ** 2)
+    # Darkness of a quarter of the dot's in the centroid's window but beyond 1.5 px outside
+    # the dot's disc is not the dot's (its blurred rim falls below that there for blur up to
+    # 2.5 px): only such patches are searched for clutter and repaired (the ring beyond the
+    # window is the background plane's, which leaves clutter there out on its own).
     quarter = (0.25 * contrast).astype(np.float32)[:, None, None]
-    odd = np.flatnonzero(((p.dark > quarter) & (dist > p.r_disc + 1.5)).any((1, 2)))
+    odd = np.flatnonzero(((p.dark > quarter) & (dist > p.r_disc + 1.5)
+                          & (dist < p.r_in + 0.5)).any((1, 2)))
     if odd.size:
         p.dark[odd] = _clear_clutter(p.dark[odd], dist[odd], p.r_disc, contrast[odd])
     cx, cy, vx, vy, _, _ = _centroid(p, cx, cy, 2, level=CENTROID_LEVEL * contrast)
