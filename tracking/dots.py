@@ -9,12 +9,16 @@ of the common size and of comparable contrast. Without a diameter hint the scale
 first pass with a generous background kernel, then a second pass at the estimated scale.
 
 Sub-pixel centres (`refine_centres`) work on small patches around each dot, for every dot at
-once: a plane fitted robustly to the patch's border ring is the local background, and the
-centre is either the intensity-weighted centroid, under a soft circular window that follows
-the estimate, of the darkness above 10 % of the dot's own ("centroid"), or a Gauss-Newton fit
-of a blurred disc to the darkness ("fit"), or Parthasarathy's radial-symmetry centre
-("radial"). Darkness is relative to the local light (1 - I / background), so a dot is evenly
-dark under an illumination gradient and its centre is not pulled towards the bright side.
+once: a plane fitted robustly to the patch's border ring is the local background (from the
+ring's brighter half, refitted without what lies off it: the bench beyond a plate's edge, a
+neighbour, a slit); darkness in the window that is not the dot's (a region apart from it, or
+what its mirror image through the centre lacks: a speck of dust, the bench's edge) is taken
+out; and the centre is either the intensity-weighted centroid, under a soft circular window
+that follows the estimate, of the darkness above 10 % of the dot's own ("centroid"), or a
+Gauss-Newton fit of a blurred disc to the darkness ("fit"), or Parthasarathy's
+radial-symmetry centre ("radial"). Darkness is relative to the local light (1 - I /
+background), so a dot is evenly dark under an illumination gradient and its centre is not
+pulled towards the bright side.
 "centroid" and "fit" return a per-dot standard error from the image noise (measured on the
 border rings) propagated through the estimator. `benchmarks/tracking.py` compares them.
 
