@@ -16,6 +16,10 @@ Tables (each a pandas DataFrame from its function; ``tables(quick)`` returns the
   record: converged (chi-square at the fit at most 5 above that at the truth) and errors.
 - ``truss_options``: fitting.truss_fit.fit_truss on 0D snaps with 1 % noise, over method and a
   fixed B: time and errors.
+- ``truss_video``: the truss fit on psi tracked from rendered cell clips (the shipped sample's
+  scene through H.264, varied in view, frame rate, crf, marker size, tau, beta and seed, and
+  lossless): beta's and tau's error and z = error / stderr with the stderr that allows for
+  noise correlated in time (the default) and with the white-noise one, and the fit's time.
 
 Times are wall-clock seconds on a shared machine: compare ratios within one run.
 """
@@ -213,6 +217,83 @@ def truss_options(n_seeds: int = 5) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+# (label, [simulate] values replaced in the sample's cell scene); the sample is crf 23, 10 fps,
+# 90 px markers viewed at 25 deg, tau 6 s, beta 0.05, seed 3
+TRUSS_VIDEOS = (
+    ("sample", {}),
+    ("sample, seed 9", {"seed": "9"}),
+    ("frontal", {"tilt_deg": "0.0", "azimuth_deg": "0.0", "roll_deg": "0.0"}),
+    ("frontal, seed 7", {"tilt_deg": "0.0", "azimuth_deg": "0.0", "roll_deg": "0.0",
+                         "seed": "7"}),
+    ("30 fps", {"fps": "30.0"}),
+    ("30 fps, seed 5", {"fps": "30.0", "seed": "5"}),
+    ("crf 26", {"crf": "26"}),
+    ("55 px markers", {"marker_px": "55.0"}),
+    ("tau 2 s, 25 fps", {"tau_s": "2.0", "fps": "25.0"}),
+    ("beta 0.12", {"beta": "0.12", "delta": "0.01"}),
+    ("lossless", {"codec": '"ffv1"'}),
+    ("lossless, 30 fps", {"fps": "30.0", "codec": '"ffv1"'}),
+)
+QUICK_TRUSS_VIDEOS = ("sample",)
+
+
+def _cell_scene(folder, values: dict):
+    """The shipped cell scene with some [simulate] values replaced, written to ``folder``."""
+    import re
+    from pathlib import Path
+
+    from slowkinks.scene import load_scene
+
+    sample = Path(__file__).resolve().parents[1] / "data_samples" / "cell.toml"
+    text = sample.read_text()
+    for key, value in values.items():
+        text, n = re.subn(rf"^{key} = .*$", f"{key} = {value}", text, flags=re.M)
+        if n != 1:
+            raise KeyError(f"{sample}: no single {key} line to replace")
+    path = Path(folder) / "scene.toml"
+    path.write_text(text)
+    return load_scene(path)
+
+
+def truss_video(quick: bool = False) -> pd.DataFrame:
+    """The truss fit on psi tracked from rendered cell clips, with and without the covariance
+    that allows for noise correlated in time (fitting.truss_fit.fit_truss's ``correlated``)."""
+    import tempfile
+    from pathlib import Path
+
+    from fitting.truss_fit import fit_truss
+    from slowkinks import pipeline
+    from slowkinks.render import render
+
+    rows = []
+    for label, values in TRUSS_VIDEOS:
+        if quick and label not in QUICK_TRUSS_VIDEOS:
+            continue
+        with tempfile.TemporaryDirectory() as tmp:
+            scene = _cell_scene(tmp, values)
+            made = render(scene, tmp, progress=False)
+            truth = pd.read_json(made.truth_json, typ="series")["truss"]
+            pipeline.track(made.video, scene, Path(tmp) / "out")
+            tracks = pd.read_csv(Path(tmp) / "out" / "tracks.csv")
+        pair = tracks[tracks["pair"] == truth["pair"]]
+        t = pair["t_s"].to_numpy(float)
+        y = pair["psi_frame_deg"].to_numpy(float)
+        sd = pair["psi_frame_stderr_deg"].to_numpy(float)
+        good = np.isfinite(y) & np.isfinite(sd) & (sd > 0)
+        row = {"clip": label, "frames": int(good.sum())}
+        for tag, correlated in (("", True), ("white_", False)):
+            start = time.process_time()
+            fit = fit_truss(t[good] - t[0], y[good], sigma=sd[good], correlated=correlated)
+            row[f"{tag}cpu_s"] = time.process_time() - start
+            v = fit.values()
+            for name in ("beta", "tau_s"):
+                val, err = v[name]["value"], v[name]["stderr"]
+                row[f"err_{name}_%"] = 100 * (val - truth[name]) / truth[name]  # same both ways
+                row[f"{tag}z_{name}"] = (val - truth[name]) / err
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
 def _summary_seeds(df: pd.DataFrame) -> str:
     lines = []
     for name in ("beta", "L", "tau_s", "h"):
@@ -242,10 +323,11 @@ def tables(quick: bool = False) -> dict[str, pd.DataFrame]:
     if quick:
         frames = {"chain_options": chain_options(1, options=QUICK_OPTIONS),
                   "chain_seeds": chain_seeds(2), "chain_truths": chain_truths(2),
-                  "truss_options": truss_options(1)}
+                  "truss_options": truss_options(1), "truss_video": truss_video(quick=True)}
     else:
         frames = {"chain_options": chain_options(3), "chain_seeds": chain_seeds(20),
-                  "chain_truths": chain_truths(50), "truss_options": truss_options(5)}
+                  "chain_truths": chain_truths(50), "truss_options": truss_options(5),
+                  "truss_video": truss_video()}
     n_opt = 1 if quick else 3
     frames["chain_options"].attrs["problem"] = f"bar case, mean over {n_opt} noise seed(s)"
     frames["chain_seeds"].attrs["problem"] = f"bar case, {len(frames['chain_seeds'])} noise seeds"
@@ -253,6 +335,10 @@ def tables(quick: bool = False) -> dict[str, pd.DataFrame]:
     frames["chain_truths"].attrs["problem"] = f"{len(frames['chain_truths'])} random truths"
     frames["chain_truths"].attrs["summary"] = _summary_truths(frames["chain_truths"])
     frames["truss_options"].attrs["problem"] = "beta 0.05, tau 6 s, delta 1e-3, 1 % noise"
+    frames["truss_video"].attrs["problem"] = (
+        "data_samples/cell.toml rendered and tracked (slowkinks.render, pipeline.track), varied "
+        "as the clip column says; the fit to psi_frame_deg weighted by psi_frame_stderr_deg; "
+        "z = error / stderr, white_ = every frame counted as independent")
     return frames
 
 
