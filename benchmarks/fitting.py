@@ -28,8 +28,11 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -239,9 +242,6 @@ QUICK_TRUSS_VIDEOS = ("sample",)
 
 def _cell_scene(folder, values: dict):
     """The shipped cell scene with some [simulate] values replaced, written to ``folder``."""
-    import re
-    from pathlib import Path
-
     from slowkinks.scene import load_scene
 
     sample = Path(__file__).resolve().parents[1] / "data_samples" / "cell.toml"
@@ -258,9 +258,6 @@ def _cell_scene(folder, values: dict):
 def truss_video(quick: bool = False) -> pd.DataFrame:
     """The truss fit on psi tracked from rendered cell clips, with and without the covariance
     that allows for noise correlated in time (fitting.truss_fit.fit_truss's ``correlated``)."""
-    import tempfile
-    from pathlib import Path
-
     from fitting.truss_fit import fit_truss
     from slowkinks import pipeline
     from slowkinks.render import render

@@ -4,6 +4,7 @@ robust to residuals correlated in time)."""
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
 
@@ -189,12 +190,23 @@ def correlated_warning(first: int, reach: int, unit: str) -> str:
             f"modelled out to {reach} {unit}, where larger than the white-noise one")
 
 
+class Widened(NamedTuple):
+    """What `correlated_noise_covariance` did: ``first`` the first lag (samples) at which the
+    residuals' autocorrelation fell below 0.1 and ``reach`` the last lag modelled (both None
+    when the residuals were white), ``extra`` whether the caller's extra covariance was used."""
+
+    first: int | None
+    reach: int | None
+    extra: bool
+
+
 def correlated_noise_covariance(
-    fit, residual: Callable, time_index: np.ndarray, series_index: np.ndarray
-) -> tuple[int, int] | None:
+    fit, residual: Callable, time_index: np.ndarray, series_index: np.ndarray,
+    *, extra: Callable[[np.ndarray, np.ndarray], np.ndarray | None] | None = None,
+) -> Widened | None:
     """Replace an lmfit result's covariance by one that allows for residuals correlated in
-    time; returns (first lag with autocorrelation below 0.1, the last lag modelled) in samples,
-    or None (white residuals, or no covariance to replace).
+    time (and, with ``extra``, for another source of error); None when nothing was replaced
+    (white residuals and no ``extra``, or no covariance to replace).
 
     The white-noise covariance (J^T J)^-1 counts every sample as independent. Compression, a
     tracker's slow errors and a misfit make neighbouring frames' residuals alike, so the data
@@ -204,12 +216,13 @@ def correlated_noise_covariance(
     AR(1) noise (rho 0.7 to 0.95) this gives rms z 1.2 to 1.5 per parameter, where the true C
     gives 1.0 to 1.4; Newey-West's tapered sum of the scores' autocovariances gave 1.5 to 2.2
     (the scores of a least-squares fit sum to zero, which biases long lags towards it). Each
-    stderr is the larger of the two estimates (this never makes one smaller), the correlations
-    those of the sandwich.
+    stderr is the largest of the estimates (this never makes one smaller), the correlations
+    those of the last one made (``extra``'s, else the sandwich's).
 
     residual: params -> weighted residual vector (m,), as minimised. time_index, series_index:
     (n_data,) integer sample number in time and series number of its first n_data entries;
-    entries past n_data (priors) count as independent.
+    entries past n_data (priors) count as independent. extra: (jacobian (m, k), residuals (m,))
+    -> a further covariance estimate (k, k) or None, e.g. a jackknife over series.
     """
     if not getattr(fit, "errorbars", False) or fit.covar is None:
         return None
@@ -218,13 +231,21 @@ def correlated_noise_covariance(
     if resid.size < n_data:
         return None
     timed = residual_correlation(resid[:n_data], time_index, series_index)
-    if timed is None:
+    if timed is None and extra is None:
         return None
-    first, autocov = timed
     jac = central_jacobian(residual, fit, resid)
     if jac is None:
         return None
-    sandwich = correlated_sandwich(jac, time_index, series_index, autocov)
-    if sandwich is None or not widen_covariance(fit, [np.asarray(fit.covar), sandwich], sandwich):
+    candidates = [np.asarray(fit.covar)]
+    if timed is not None:
+        sandwich = correlated_sandwich(jac, time_index, series_index, timed[1])
+        if sandwich is not None:
+            candidates.append(sandwich)
+    more = extra(jac, resid) if extra is not None else None
+    if more is not None:
+        candidates.append(more)
+    if len(candidates) == 1 or not widen_covariance(fit, candidates, candidates[-1]):
         return None
-    return first, autocov.size - 1
+    if timed is None:
+        return Widened(None, None, more is not None)
+    return Widened(timed[0], timed[1].size - 1, more is not None)

@@ -30,13 +30,11 @@ from models.fronts import nucleation_threshold
 from models.truss import roots
 
 from ._stats import (
-    central_jacobian,
-    correlated_sandwich,
+    Widened,
+    correlated_noise_covariance,
     correlated_warning,
     nan_moving_mean,
     noise_sigma,
-    residual_correlation,
-    widen_covariance,
 )
 from .kink import fit_kink
 from .report import (
@@ -573,67 +571,41 @@ def _fit(data: _Data, start: dict, rtol, atol, method, max_nfev, sigma_estimated
                          max_nfev=max_nfev)
 
 
-def _correlated_noise_covariance(fit, data: _Data, rtol, atol
-                                 ) -> tuple[int | None, int | None, bool] | None:
-    """Replace the fit's covariance by one allowing for residuals correlated in time, and for
-    lossy video by the leave-one-cell-out jackknife's where larger; returns (first lag with
-    autocorrelation below 0.1, the last lag modelled) in fitted frames (None, None: white
-    residuals) and whether the jackknife was used, or None (nothing replaced).
+def _correlated_noise_covariance(fit, data: _Data, rtol, atol) -> Widened | None:
+    """Replace the fit's covariance by one allowing for residuals correlated in time
+    (``_stats.correlated_noise_covariance``, as the truss fit does; pooled over cells, the
+    lags in fitted frames), and for lossy video by the leave-one-cell-out jackknife's where
+    larger (``Widened.extra``); None when nothing was replaced.
 
-    The white-noise covariance (J^T J)^-1 counts every sample as independent. Compression, the
-    tracker's slow errors and a misfit make neighbouring frames' residuals alike, so the data
-    hold fewer independent samples: ``_stats.correlated_sandwich`` with the residuals' own
-    autocorrelation, modelled and pooled over cells (``_stats.residual_correlation``; the
-    truss fit uses the same). Each stderr is the largest of the estimates (this never makes
-    one smaller).
-
-    Lossy inter-coded video (``data.per_cell``) leaves each cell errors of its own that last
-    the whole record: measured on 10 fps lab-look strips (tests/tracking's lab_clip, six
-    cells) at crf 23 and 28, the H.264 track minus a lossless track of the same frames has a
-    per-cell offset and gain (0.5 to 1.8 % of the jump on the plateaus), a per-cell delay (-0.7
-    to +4 frames) and a bend of the snap's slow end; fitted to the truth plus each part alone,
-    the offsets and gains moved L by +0.8 to +2.1 %, the bends by +0.9 to +1.1 %, the delays by
-    +0.1 to +0.3 %: L 1.9 to 4 % high, 2.2 to 3.9 stderr off, with the Newey-West bandwidth at
-    its cap. One lag per clip cannot undo that, nor a delay model fitted beside the chain
-    (tried: one growing with the speed's logarithm, and the codec's dead band; L moved by
-    under 0.3 %). The errors differ from cell to cell, so the clip itself measures what they
-    do to the parameters: the spread of the fits that leave out one cell at a time
-    (``_cell_jackknife``; a cluster-robust covariance summing each cell's scores came out
-    barely above Newey-West's: with 6 cells and 5 parameters the fit absorbs most of what
-    any one cell does); each stderr is then the largest of the three estimates. On 12 H.264
-    encodes of four such strips (crf 23 and 28, keyframes every 2 and 25 s) L's z went from
-    -1.1 to +3.9 to -0.7 to +2.4 (within 2: 7 to 9 of 12); on the 10 fps sample's six
-    encodes (crf 18 to 28) from -0.8 to +1.8 to -0.6 to +1.3.
+    Lossy inter-coded video (``data.per_cell``) leaves each cell errors of its own that last the
+    whole record: measured on 10 fps lab-look strips (tests/tracking's lab_clip, six cells) at
+    crf 23 and 28, the H.264 track minus a lossless track of the same frames has a per-cell
+    offset and gain (0.5 to 1.8 % of the jump on the plateaus), a per-cell delay (-0.7 to +4
+    frames) and a bend of the snap's slow end; fitted to the truth plus each part alone, the
+    offsets and gains moved L by +0.8 to +2.1 %, the bends by +0.9 to +1.1 %, the delays by +0.1
+    to +0.3 %: L 1.9 to 4 % high, 2.2 to 3.9 stderr off with the Newey-West covariance this
+    module used then. One lag per clip cannot undo that, nor a delay model fitted beside the
+    chain (tried: one growing with the speed's logarithm, and the codec's dead band; L moved by
+    under 0.3 %). The errors differ from cell to cell, so the clip itself measures what they do
+    to the parameters: the spread of the fits that leave out one cell at a time
+    (``_cell_jackknife``; a cluster-robust covariance summing each cell's scores came out barely
+    above Newey-West's: with 6 cells and 5 parameters the fit absorbs most of what any one cell
+    does); each stderr is then the largest of the three estimates. On 12 H.264 encodes of four
+    such strips (crf 23 and 28, keyframes every 2 and 25 s) L's z went from -1.1 to +3.9 to -0.7
+    to +2.4 (within 2: 7 to 9 of 12; 11 of 12 with the present correlated-noise covariance); on
+    the 10 fps sample's six encodes (crf 18 to 28) from -0.8 to +1.8 to -0.6 to +1.3.
     """
-    if not getattr(fit, "errorbars", False) or fit.covar is None:
-        return None
-    n = data.mask.shape[1]
-    resid = _residual(fit.params, data, rtol, atol)
     time_index, cell = np.nonzero(data.mask)  # the residual's order: frame-major over cells
     n_data = time_index.size
-    timed = residual_correlation(resid[:n_data], time_index, cell)
-    if timed is None and not data.per_cell:
-        return None
-    jac = central_jacobian(lambda p: _residual(p, data, rtol, atol), fit, resid)
-    if jac is None:
-        return None
-    candidates = [np.asarray(fit.covar)]
-    shape = None
-    if timed is not None:
-        shape = correlated_sandwich(jac, time_index, cell, timed[1])
-        if shape is not None:
-            candidates.append(shape)
-    cells = None
-    if data.per_cell:
+
+    def jackknife(jac, resid):
         prior = jac[n_data:]
-        cells = _cell_jackknife(jac[:n_data], resid[:n_data], cell, n, prior.T @ prior)
-    if cells is not None:
-        shape = cells
-        candidates.append(cells)
-    if shape is None or not widen_covariance(fit, candidates, shape):
-        return None
-    used = cells is not None
-    return (timed[0], timed[1].size - 1, used) if timed is not None else (None, None, used)
+        return _cell_jackknife(jac[:n_data], resid[:n_data], cell, data.mask.shape[1],
+                               prior.T @ prior)
+
+    return correlated_noise_covariance(fit, lambda p: _residual(p, data, rtol, atol),
+                                       time_index, cell,
+                                       extra=jackknife if data.per_cell else None)
 
 
 def _cell_jackknife(jac: np.ndarray, resid: np.ndarray, cell: np.ndarray, n: int,
@@ -740,14 +712,14 @@ def _finish(result: ChainFitResult, data: _Data, fit, pitch_mm, rtol, atol, sigm
                  "features of the data or sigma is too small; stderr scaled up by "
                  f"{result.stderr_scale:.3g}")
     hac = _correlated_noise_covariance(fit, data, rtol, atol)
-    if hac is not None and hac[2]:
+    if hac is not None and hac.extra:
         result.stderr_per_cell = True
         w.append("lossy inter-coded video: stderr at least the spread of the fits leaving out "
                  "one cell at a time (the codec gives each cell its own offset, gain and bend "
                  "of each snap)")
-    if hac is not None and hac[1] is not None:
-        result.stderr_lag_frames = hac[1]
-        w.append(correlated_warning(hac[0], hac[1], "fitted frames, per cell"))
+    if hac is not None and hac.reach is not None:
+        result.stderr_lag_frames = hac.reach
+        w.append(correlated_warning(hac.first, hac.reach, "fitted frames"))
     w.extend(fit_warnings(fit))
     acceptable = _acceptable(fit, sigma_estimated)
     if not acceptable and result.stderr_scale is None:

@@ -585,7 +585,7 @@ def _fit(
                         "misses features of the data or sigma is too small; stderr scaled up "
                         f"by {inflated:.3g}")
     if hac is not None:
-        warnings.append(correlated_warning(*hac, "samples"))
+        warnings.append(correlated_warning(hac.first, hac.reach, "samples"))
     return TrussFitResult(
         params=out.params, snap=snap, verdict=verdict, n_series=n_series, n_data=n_data,
         n_varys=k, chi2=chi2, chi2_red=float(out.redchi), aic=aic, bic=bic,

@@ -122,6 +122,11 @@ def test_strip_values_match_the_truth(demo):
     assert chain["touched_cell"] == truth["chain"]["touched_cell"]
     for name in ("beta", "L", "tau_s"):
         assert _rel(chain[name]["value"], truth["chain"][name]) < 0.05, name
+        # and within 2 stderr: through H.264 the stderr count each cell's own codec error
+        # (the pipeline passes the keyframes to the fit) and the residuals' correlation in time
+        assert abs(chain[name]["value"] - truth["chain"][name]) < 2 * chain[name]["stderr"], name
+    assert any("leaving out one cell" in w for w in fit["warnings"])
+    assert any("correlated in time" in w for w in fit["warnings"])
     # every cell snapped, in the truth's order (snap-time accuracy is the events' own bar)
     events = pd.read_csv(demo / "events.csv")
     true_t = np.array([e["t_snap_s"] for e in truth["events"]])
