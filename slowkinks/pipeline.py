@@ -406,6 +406,67 @@ class _Models:
     curves: np.ndarray | None = None  # (n_t, n) model of the series
 
 
+# A reference frame that measures the dots this many times less precisely than a typical frame
+# of the clip (median over cells) is worth a warning: its error is in every strain of the cell.
+# Clean clips give 0.8 to 1.1; the lab-look clip whose first frame has 3 % of the light 3.8.
+REF_PRECISION_RATIO = 2.0
+# A snapped cell whose jump from the reference is below this fraction of the snapped cells'
+# median was already moving at the reference frame. The lab-look clips give 0.93 to 1.13 for
+# every cell; the same clip starting while cell 1 snaps 0.70 (its snap then 41 frames late).
+JUMP_FRACTION = 0.75
+
+
+def _reference_warnings(series: Series, table: pd.DataFrame, scene: Scene) -> list[str]:
+    """What makes a strip's reference frame a poor zero for its strains (DESIGN section 4:
+    strain is measured from that frame, which should be a clear view before anything moves):
+    a cell that reached the snap threshold before it (then measured from its snapped state),
+    a snapped cell whose jump from it is short of the others' (the reference caught it
+    moving: its snap comes out late), a reference measured much less precisely than the
+    clip's other frames (dark, blurred, low contrast). Each names the cell or frame."""
+    strip = scene.strip
+    ref = strip.reference_frame
+    where = f"strip.reference_frame = {ref} in {scene.path}"
+    advice = "set strip.reference_frame to a clear frame before anything moves"
+    warnings = []
+    before = series.frames < ref
+    for j, cell in enumerate(series.labels):
+        hits = np.flatnonzero(before & (np.abs(series.values[:, j]) >= strip.snap_threshold))
+        if hits.size:
+            peak = np.nanmax(np.abs(series.values[before, j]))
+            warnings.append(
+                f"reference: cell {cell} reached |strain| {peak:.3g} before the reference frame "
+                f"(first at frame {series.frames[hits[0]]}; {where}): it had snapped, and is "
+                f"measured from its snapped state; {advice}")
+    t_snap = table["t_snap_s"].to_numpy(float)
+    snapped = np.flatnonzero(np.isfinite(t_snap))
+    if snapped.size >= 3:
+        after = series.t_s[:, None] >= t_snap[None, snapped]
+        with catch_warnings():
+            simplefilter("ignore", RuntimeWarning)
+            jumps = np.nanpercentile(np.where(after, np.abs(series.values[:, snapped]), np.nan),
+                                     95, axis=0)
+        median = float(np.nanmedian(jumps))
+        for k, j in enumerate(snapped):
+            # a cell's plateau is in the clip once the kink has passed two more cells
+            settled = np.sum(t_snap[snapped] > t_snap[j]) >= 2
+            if settled and jumps[k] < JUMP_FRACTION * median:
+                warnings.append(
+                    f"reference: cell {series.labels[j]}'s jump from the reference frame "
+                    f"({jumps[k]:.3g}) is {jumps[k] / median:.0%} of the snapped cells' median "
+                    f"({median:.3g}): it was already moving at frame {ref} ({where}), so its "
+                    f"snap time and the kink's onset come out late; {advice}")
+    if series.ref_stderr is not None and series.stderr is not None:
+        with np.errstate(all="ignore"), catch_warnings():
+            simplefilter("ignore", RuntimeWarning)
+            ratio = float(np.nanmedian(_reference_offset(series) / _noise_level(series)))
+        if np.isfinite(ratio) and ratio > REF_PRECISION_RATIO:
+            warnings.append(
+                f"reference: frame {ref} measures the dots {ratio:.1f} times less precisely "
+                f"than the clip's typical frame (dark, blurred or low contrast?), and its "
+                f"error is in every strain ({where}); {advice}")
+    return warnings
+
+
 def _fit_strip(series: Series, table: pd.DataFrame, scene: Scene, report: dict,
                progress: bool) -> _Models:
     from fitting.chain_fit import fit_chain
@@ -413,6 +474,7 @@ def _fit_strip(series: Series, table: pd.DataFrame, scene: Scene, report: dict,
     from slowkinks.plots import KinkLine
 
     warnings = report["warnings"]
+    warnings.extend(_reference_warnings(series, table, scene))
     models = _Models()
     x_mm = table["x_mm"].to_numpy(float)
     t_snap = table["t_snap_s"].to_numpy(float)

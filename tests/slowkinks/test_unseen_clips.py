@@ -1,0 +1,101 @@
+"""Clips unlike the ones the package was developed on (helper C's hunt, session 6): what a
+researcher gets when the video does not match what the scene promises. Measured end to end on
+the tests' own lab-look generator through `slowkinks analyze` (scripts in the session notes);
+the tests here rebuild each case's tracks.csv from logistic snaps, so they run in seconds."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from slowkinks import pipeline
+from slowkinks.scene import load_scene
+
+JUMP, WIDTH_S, FPS = 0.12, 0.6, 10.0
+
+
+def _strip(tmp_path, *, first_frame: int = 0, reference_frame: int = 0, noise: float = 5e-4,
+           ref_noise: float = 4e-4):
+    """tracks.csv of six cells snapping by JUMP in turn (cell 1 at 8 s, then every 3 s), seen
+    from ``first_frame`` on (the clip starts there, frames renumbered from 0), with strain
+    measured from ``reference_frame`` of that clip; strain_stderr holds a reference part
+    ``ref_noise`` beside the frame noise; returns the scene."""
+    (tmp_path / "strip.toml").write_text(
+        f'kind = "strip"\nfps = {FPS}\n[strip]\ncells = 6\npitch_mm = 13.0\n'
+        f"reference_frame = {reference_frame}\n")
+    scene = load_scene(tmp_path / "strip.toml")
+    t = (np.arange(300) + first_frame) / FPS
+    t_snap = 8.0 + 3.0 * np.arange(6)
+    lateral = -JUMP / (1.0 + np.exp(-(t[:, None] - t_snap) / WIDTH_S))  # from the rest state
+    d = 1.0 + lateral
+    strain = d / d[reference_frame] - 1.0
+    strain += np.random.default_rng(first_frame + reference_frame).normal(0, noise, d.shape)
+    frames, cells = np.meshgrid(np.arange(t.size), np.arange(1, 7), indexing="ij")
+    pd.DataFrame({"frame": frames.ravel(), "t_s": t[frames.ravel()] - t[0],
+                  "cell": cells.ravel(), "strain": strain.ravel(),
+                  "strain_stderr": np.hypot(noise, ref_noise),
+                  "strain_ref_stderr": ref_noise}).to_csv(tmp_path / "tracks.csv", index=False)
+    pipeline.events(tmp_path, scene)
+    return scene
+
+
+def _warnings(tmp_path, scene) -> list[str]:
+    return pipeline._reference_warnings(pipeline.read_tracks(tmp_path, scene),
+                                        pipeline.read_events(tmp_path, scene), scene)
+
+
+def test_a_clean_reference_gives_no_warning(tmp_path):
+    assert _warnings(tmp_path, _strip(tmp_path)) == []
+
+
+def test_a_clip_starting_while_the_first_cell_snaps_is_named(tmp_path):
+    """The lab-look clip cut to start while cell 1 snaps: its snap came out 41 frames late and
+    the kink 7 % fast, with no word of why (fit.json: only the chain's misfit)."""
+    scene = _strip(tmp_path, first_frame=80)  # cell 1 half way through its jump at frame 0
+    events = pd.read_csv(tmp_path / "events.csv")
+    assert events["t_snap_s"][0] - (8.0 - 80 / FPS) > 1.0  # over 10 frames late: the trap
+    (warning,) = _warnings(tmp_path, scene)
+    assert warning.startswith("reference: cell 1's jump")
+    assert "already moving at frame 0" in warning and "strip.reference_frame" in warning
+
+
+def test_a_cell_snapped_before_the_reference_frame_is_named(tmp_path):
+    """reference_frame set after cell 1 snapped: cell 1 then never reaches the threshold and
+    the kink seemed to start at cell 2 (19 % fast on the lab clip), with the only warning
+    that cell 1 never snapped."""
+    scene = _strip(tmp_path, reference_frame=110)
+    events = pd.read_csv(tmp_path / "events.csv")
+    assert np.isnan(events["t_snap_s"][0])
+    warnings = _warnings(tmp_path, scene)
+    assert warnings[0].startswith("reference: cell 1 reached |strain|")
+    assert "before the reference frame (first at frame 0" in warnings[0]
+    assert "reference_frame = 110" in warnings[0]
+
+
+@pytest.mark.parametrize("ref_noise, warned", [(5e-4, False), (2.5e-3, True)])
+def test_a_dark_reference_frame_is_named(tmp_path, ref_noise, warned):
+    """The lab-look clip with its first frame at 3 % of the light: the tracker found every dot
+    there, but the strain's RMS error was 0.0073 (L -10 %), and fit.json said nothing of the
+    reference frame. Its part of strain_stderr is what tells."""
+    warnings = _warnings(tmp_path, _strip(tmp_path, ref_noise=ref_noise))
+    assert bool(warnings) == warned
+    if warned:
+        assert "frame 0 measures the dots 5.0 times less precisely" in warnings[0]
+
+
+def test_fit_json_carries_the_reference_warning(tmp_path, monkeypatch):
+    """The warnings reach fit.json (the chain fit stubbed out: it is tested elsewhere, and on
+    these logistic snaps it takes half a minute)."""
+    from types import SimpleNamespace
+
+    from fitting import chain_fit
+
+    scene = _strip(tmp_path, first_frame=80)
+    monkeypatch.setattr(chain_fit, "fit_chain",
+                        lambda *a, **k: SimpleNamespace(warnings=[], values=lambda: {}))
+    pipeline.fit(tmp_path, scene)
+    saved = json.loads((tmp_path / "fit.json").read_text())
+    assert any(w.startswith("reference: cell 1's jump") for w in saved["warnings"])
