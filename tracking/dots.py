@@ -61,6 +61,13 @@ CENTROID_LEVEL = 0.1
 # plate's edge, noise-free, strain 0.06: magnitudes 0.54 % low with a single fit, 0.03 % with
 # 1 or 2 refits, 0.03 % when the bench has the plate's colour.
 BACKGROUND_REFITS = 1
+# A dot's picture is its own while its point asymmetry stays within this many robust spreads
+# (at least SELF_FLOOR of the median) of the median of its last SELF_HISTORY accepted frames:
+# see _SelfLikeness.
+SELF_HISTORY = 64
+SELF_SPREADS = 6.0
+SELF_FLOOR = 0.25
+ASYMMETRY_SECTORS = 8  # sectors of the disc and of its rim in the point asymmetry
 
 
 class DotError(ValueError):
@@ -411,6 +418,7 @@ class Centres:
     radius: np.ndarray  # sqrt(2 <r^2>) of the darkness: the disc radius for a sharp disc
     noise: np.ndarray  # grey-level noise measured on each patch's border ring
     offset: np.ndarray  # distance of the centre from the patch centre, px
+    asymmetry: np.ndarray  # darkness unlike its mirror through the centre (see _asymmetry)
 
 
 def _check_method(method: str) -> None:
@@ -716,12 +724,9 @@ MIRROR_REPAIRS = 4
 MIRROR_FRACTION = 0.25
 
 
-def _mirror_repaired(D: np.ndarray, cx: np.ndarray, cy: np.ndarray, contrast: np.ndarray,
-                     noise: np.ndarray) -> np.ndarray | None:
-    """The darkness patches D (n, P, P) with each pixel darker than its mirror image through
-    the centre (cx, cy) (n,) px from the patch centres, by over ``MIRROR_FRACTION`` of the
-    dot's ``contrast`` (n,) and 4 ``noise`` levels, set to the mirror's darkness (bilinear);
-    None when no pixel is."""
+def _mirror(D: np.ndarray, cx: np.ndarray, cy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each patch of D (n, P, P) mirrored through its point (cx, cy) (n,) px from the patch
+    centre (bilinear), and where the mirror falls inside the patch (n, P, P) bool."""
     n, P, _ = D.shape
     hw = (P - 1) / 2
     i = np.arange(P)
@@ -742,8 +747,18 @@ def _mirror_repaired(D: np.ndarray, cx: np.ndarray, cy: np.ndarray, contrast: np
                           + fx * D[rows, y0[:, :, None], x1[:, None, :]])
               + fy * ((1 - fx) * D[rows, y1[:, :, None], x0[:, None, :]]
                       + fx * D[rows, y1[:, :, None], x1[:, None, :]]))
+    return mirror, oky[:, :, None] & okx[:, None, :]
+
+
+def _mirror_repaired(D: np.ndarray, cx: np.ndarray, cy: np.ndarray, contrast: np.ndarray,
+                     noise: np.ndarray) -> np.ndarray | None:
+    """The darkness patches D (n, P, P) with each pixel darker than its mirror image through
+    the centre (cx, cy) (n,) px from the patch centres, by over ``MIRROR_FRACTION`` of the
+    dot's ``contrast`` (n,) and 4 ``noise`` levels, set to the mirror's darkness (bilinear);
+    None when no pixel is."""
+    mirror, inside = _mirror(D, cx, cy)
     thr = np.maximum(MIRROR_FRACTION * contrast, 4.0 * noise).astype(np.float32)
-    fix = (D - mirror > thr[:, None, None]) & oky[:, :, None] & okx[:, None, :]
+    fix = (D - mirror > thr[:, None, None]) & inside
     if not fix.any():
         return None
     return np.where(fix, mirror, D)
@@ -790,6 +805,7 @@ def _refine(image: np.ndarray, xy: np.ndarray, diameter_px: float, method: str,
     if odd.size:
         p.dark[odd] = _clear_clutter(p.dark[odd], dist[odd], p.r_disc, contrast[odd])
     cx, cy, vx, vy, _, _ = _centroid(p, cx, cy, 2, level=CENTROID_LEVEL * contrast)
+    asymmetry = _asymmetry(p, cx, cy)
     if odd.size:
         dark = p.dark[odd]
         for _ in range(MIRROR_REPAIRS):
@@ -809,12 +825,42 @@ def _refine(image: np.ndarray, xy: np.ndarray, diameter_px: float, method: str,
           / np.where(S > 1e-9, S, np.nan))
     bad = ~p.inside | ~np.isfinite(cx) | ~np.isfinite(cy)
     nan = np.where(bad, np.nan, 1.0)
+
     return Centres(
         x=(p.ix + cx) * nan, y=(p.iy + cy) * nan,
         x_err=np.sqrt(np.maximum(vx, 0)) * nan, y_err=np.sqrt(np.maximum(vy, 0)) * nan,
         mass=S, contrast=contrast / np.maximum(p.coef[:, 0], 1.0),
         radius=np.sqrt(2 * np.maximum(r2, 0)), noise=p.noise, offset=np.hypot(cx, cy),
+        asymmetry=asymmetry * nan,
     )
+
+
+def _asymmetry(p: _Patches, cx: np.ndarray, cy: np.ndarray) -> np.ndarray:
+    """Point asymmetry (n,) of each patch's darkness about the centre (cx, cy) (n,) px from
+    the patch centre: the darkness minus its mirror image through the centre, summed over
+    ``ASYMMETRY_SECTORS`` sectors of the disc and of the window's rim around it, each sum in
+    units of its standard deviation from the patch's noise alone, squared and averaged (1
+    for a symmetric dot in white noise). Sums, not single pixels: what covers part of a dot
+    is dark or bright together over many pixels, noise and a codec's blocks are not."""
+    mirror, inside = _mirror(p.dark, cx, cy)
+    dy = p.o32[None, :] - cy[:, None].astype(np.float32)
+    dx = p.o32[None, :] - cx[:, None].astype(np.float32)
+    dist = np.sqrt(dy[:, :, None] ** 2 + dx[:, None, :] ** 2)
+    angle = np.arctan2(dy[:, :, None], dx[:, None, :])
+    k = ASYMMETRY_SECTORS
+    sector = np.minimum(((angle + np.pi) * (k / (2 * np.pi))).astype(np.intp), k - 1)
+    sector += k * (dist >= np.float32(p.r_disc))
+    use = inside & (dist <= np.float32(p.r_in + 0.5))
+    n = len(cx)
+    label = (np.arange(n)[:, None, None] * 2 * k + sector)[use]
+    sums = np.bincount(label, (p.dark - mirror)[use], minlength=2 * k * n).reshape(n, 2 * k)
+    count = np.bincount(label, minlength=2 * k * n).reshape(n, 2 * k)
+    # the sum of a region's bilinear mirror carries about the region's own pixel noise: the
+    # difference's sum has twice the variance of the pixels' sum
+    var = 2.0 * count * (p.noise**2)[:, None]
+    z2 = np.where(count > 0, sums**2 / np.where(var > 0, var, 1.0), 0.0)
+    return z2.sum(1) / np.maximum((count > 0).sum(1), 1)
+
 
 # ----------------------------------------------------------------------------------------------
 # the strip tracker
@@ -905,7 +951,7 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
             ref_c, ref_r = cen.contrast.copy(), cen.radius.copy()
             linker = DotLinker(np.column_stack([cen.x, cen.y]), fr.index, memory=memory)
             follow = _Follower(d, method, ref_c, ref_r, ref_peak, min_relative_contrast,
-                               linker.gate, window_search)
+                               linker.gate, window_search, _SelfLikeness(cen.asymmetry))
             full = True
         else:
             pred = linker.predict(fr.index)
@@ -976,7 +1022,8 @@ class _Follower:
     """How the strip tracker finds its dots in a frame after the first: the dots' size (d,
     px), estimator, first-frame darkness and radius per dot (ref_c, ref_r), the darkness of
     the dot population (ref_peak), the least relative darkness of a dot that counts as found,
-    the linker's gate (px) and whether windows are searched."""
+    the linker's gate (px), whether windows are searched, and each dot's history of its
+    own look (``_SelfLikeness``: a dot unlike itself is lost in that frame)."""
 
     d: float
     method: str
@@ -986,10 +1033,11 @@ class _Follower:
     min_relative_contrast: float
     gate: float
     window_search: bool
+    likeness: _SelfLikeness
 
     def _ok(self, cen: Centres, idx: np.ndarray | slice = slice(None)) -> np.ndarray:
         return _plausible(cen, self.ref_c[idx], self.ref_r[idx], self.d,
-                          self.min_relative_contrast)
+                          self.min_relative_contrast) & self.likeness.alike(cen.asymmetry, idx)
 
     def _locate(self, g: np.ndarray, levels, at: np.ndarray, cen: Centres | None = None,
                 found: np.ndarray | None = None
@@ -1024,6 +1072,7 @@ class _Follower:
             if moved is not None and not found.all():
                 cen, found, moved = self._locate(g, levels, moved, cen, found)
         if found.all():
+            self.likeness.record(cen.asymmetry, found)
             return cen, found, moved, False
         cand, sel, _ = _detect(Frame(0, 0.0, g, levels).grey(), self.d, min_contrast=0.04,
                                max_axis_ratio=2.2, min_fill=0.8, darkness=self.ref_peak)
@@ -1034,7 +1083,12 @@ class _Follower:
         expect = pred if moved is None else moved
         relaid = _consensus_motion([pred] if moved is None else [pred, moved], cxy,
                                    0.5 * self.gate)
-        if np.median(np.linalg.norm(relaid - expect, axis=1)) > 0.3 * self.d:
+        # Only a pattern that lays more dots onto candidates than the expected one: with
+        # dots hidden (a hand over part of the strip) the pattern shifted by one cell's pitch
+        # often matches as many (a clamp's screw sockets beyond the strip's end).
+        tol = 0.5 * self.gate
+        if (np.median(np.linalg.norm(relaid - expect, axis=1)) > 0.3 * self.d
+                and _n_matched(relaid, cxy, tol) > _n_matched(expect, cxy, tol)):
             expect = relaid
             if self.window_search:
                 cen, found, moved = self._locate(g, levels, expect)
@@ -1052,7 +1106,60 @@ class _Follower:
                                 self.d, self.gate)
         for f in fields(Centres):
             getattr(cen, f.name)[~found] = np.nan
+        self.likeness.record(cen.asymmetry, found)
         return cen, found, moved, True
+
+
+class _SelfLikeness:
+    """Whether each tracked dot's picture in a frame is still the dot's own, judged by the
+    dot's history in the clip.
+
+    The measure is the dot's point asymmetry (``Centres.asymmetry``: its darkness, after the
+    clutter clearing and the mirror repair, unlike its mirror image through the centre, in
+    units of the noise's share). A dot stays point-symmetric whatever happens to it in a clip:
+    a shadow or a flicker darkens it all round, a panel that turns or a tilted plane makes it
+    an ellipse, blur and motion blur along a line spread it symmetrically, and the strain moves
+    it whole. What covers part of its disc, its edge or its ring (a finger, a probe's tip, a
+    hand, a shadow's edge) does not, and pulls its centre towards or away from the covered
+    side by far more than the centre's stated error (a probe's tip at a 14 px dot's edge 3 px,
+    a fingertip 0.1 to 0.25 px, against 0.02). What the asymmetry of an intact dot is depends
+    on the dot (a clamp, a slit or texture in its window, its pixel phase, the codec), so each
+    dot is compared with itself: a frame is unlike the dot when its asymmetry exceeds the
+    median of the dot's last ``SELF_HISTORY`` accepted frames by ``SELF_SPREADS`` times their
+    robust spread, the spread taken at least ``SELF_FLOOR`` of the median or of 1 (what the
+    noise alone gives), whichever is larger: the history's own spread is unknown at first and
+    noisy while short, and a dot whose first frames happen to be more symmetric than its noise
+    must not be locked out. Rejected frames stay out of the history, so a long occlusion
+    cannot teach the dot its occluded look.
+    """
+
+    def __init__(self, first: np.ndarray):
+        self.hist = np.full((SELF_HISTORY, len(first)), np.nan)
+        self.hist[0] = first
+        self.count = np.ones(len(first), int)
+        self._refresh()
+
+    def _refresh(self) -> None:
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            med = np.nanmedian(self.hist, axis=0)
+            sd = 1.4826 * np.nanmedian(np.abs(self.hist - med), axis=0)
+        self.limit = med + SELF_SPREADS * np.fmax(sd, SELF_FLOOR * np.fmax(med, 1.0))
+
+    def alike(self, asymmetry: np.ndarray, idx: np.ndarray | slice = slice(None)
+              ) -> np.ndarray:
+        """(k,) bool: the dots ``idx`` with this asymmetry (k,) look like themselves."""
+        with np.errstate(invalid="ignore"):
+            return ~(asymmetry > self.limit[idx])
+
+    def record(self, asymmetry: np.ndarray, found: np.ndarray) -> None:
+        """Add the frame's asymmetry (n,) of the dots ``found`` (n,) bool to their history."""
+        j = np.flatnonzero(found & np.isfinite(asymmetry))
+        if j.size == 0:
+            return
+        self.hist[self.count[j] % SELF_HISTORY, j] = asymmetry[j]
+        self.count[j] += 1
+        self._refresh()
 
 
 def _row_median(a: np.ndarray) -> np.ndarray:
@@ -1121,6 +1228,14 @@ def _carried(pred: np.ndarray, xy: np.ndarray, found: np.ndarray, d: float, gate
     if np.count_nonzero(found) < 3:
         return None, found
     return moved, found
+
+
+def _n_matched(points: np.ndarray, cand: np.ndarray, tol: float) -> int:
+    """How many of ``points`` (n, 2) have a candidate of ``cand`` (m, 2) within ``tol`` px."""
+    if len(cand) == 0:
+        return 0
+    dist, _ = cKDTree(cand).query(points, distance_upper_bound=tol)
+    return int(np.count_nonzero(np.isfinite(dist)))
 
 
 def _similarity(src: np.ndarray, dst: np.ndarray, points: np.ndarray) -> np.ndarray:

@@ -142,6 +142,34 @@ def test_truth_numbering_follows_the_contract():
 # signal-dependent noise and a gamma curve, encoded by libx264 as a lab camera would.
 
 
+OCCLUDERS = ("rod", "finger", "hand", "shadow")
+
+
+@dataclass
+class Occluder:
+    """Something between the camera and the strip over frames ``first`` to ``last``.
+
+    kind: "rod" (a dark probe's round tip, grey ``grey`` of the clip's 0..255 after the gamma
+    curve, pressing on ``cell`` beside its dot ``dot``, sharp-edged, a tremor of 0.3 px), "finger"
+    (a skin-toned soft-edged fingertip over that dot's edge), "hand" (a skin-toned hand a few
+    dots wide sweeping across the strip, from cell 1's end to the far one), "shadow" (a soft
+    shadow ``depth`` darker at its centre, 1.5 cell pitches wide, moving along the strip).
+    reach: distance of the rod's or the finger's edge from the dot's centre, in dot diameters
+    (0.5: touching the dot's edge; less: over the dot). Its own generator (``seed``) picks the
+    direction it comes from and its tremor, so the clip's other pixels stay as they were.
+    """
+
+    kind: str
+    cell: int = 1
+    dot: int = 0
+    first: int = 10
+    last: int = 40
+    reach: float = 0.5
+    grey: float = 50.0
+    depth: float = 0.3
+    seed: int = 0
+
+
 @dataclass
 class LabScene:
     """A strip seen by a lab camera (px, mm, degrees; colours BGR 0..1)."""
@@ -178,6 +206,7 @@ class LabScene:
     # the bench beyond the plate's edge comes into the dots' windows)
     dust: float = 0.0  # darkness of a static speck of dust (3 px) beside each dot, 0.7 to 0.8
     # diameters from its first-frame centre, as on a lens (0: none)
+    occluder: Occluder | None = None  # something in front of the strip (None: nothing)
     seed: int = 0
 
 
@@ -205,13 +234,15 @@ def _plane_maps(sc: LabScene, K, R, tvec, dist):
             world[:, 1].reshape(sc.height, sc.width).astype(np.float32))
 
 
-def lab_clip(sc: LabScene, strain: np.ndarray, *, hidden=None):
+def lab_clip(sc: LabScene, strain: np.ndarray, *, hidden=None, with_cover: bool = False):
     """Frames (n, h, w, 3) BGR uint8 (grey (n, h, w) when not ``sc.colour``) of a strip with
     lateral strains ``strain`` (n, n_cells), and the truth.
 
     Returns (frames, truth strain (n, n_cells) and dot centres (n, n_cells, 2, 2) image px, both
     in the contract's cell order). hidden: (cell, dot, first, last), cell 1-based in the
-    contract's numbering: a dot not drawn in those frames.
+    contract's numbering: a dot not drawn in those frames. with_cover: a fourth item, (n,
+    n_cells) bool, the frames and cells whose dots' surroundings (2 diameters from either
+    centre) ``sc.occluder`` covers or shades by over 1 %.
     """
     rng = np.random.default_rng(sc.seed)
     n_t, n = strain.shape
@@ -258,6 +289,12 @@ def lab_clip(sc: LabScene, strain: np.ndarray, *, hidden=None):
     cen = np.stack([project(centres_mm(k, k)) for k in range(n_t)])  # geometric pair order
     order = _contract_order(cen[0])
     skip = None if hidden is None else (int(order[hidden[0] - 1]), hidden[1], *hidden[2:])
+    occ_rng = np.random.default_rng(sc.seed + 15485863 + (sc.occluder.seed if sc.occluder
+                                                           else 0))
+    if sc.occluder is not None and sc.occluder.kind not in OCCLUDERS:
+        raise ValueError(f"unknown occluder {sc.occluder.kind!r}; one of {', '.join(OCCLUDERS)}")
+    occ_turn = occ_rng.uniform(-0.7, 0.7)
+    cover = []
     tex_bench = make_texture((sc.height, sc.width), 0.15, rng).astype(np.float32)
     tex_plate = make_texture((sc.height, sc.width), sc.texture, rng).astype(np.float32)
     yy, xx = np.mgrid[0:sc.height, 0:sc.width].astype(np.float32)
@@ -333,11 +370,25 @@ def lab_clip(sc: LabScene, strain: np.ndarray, *, hidden=None):
                 cov[y0:y1, x0:x1] += inside.reshape(y1 - y0, x1 - x0, 4, 4).mean((2, 3)) / \
                     len(sub_t)
         cov = np.minimum(cov, 1.0)
+        alpha, occ_bgr, shade = (None, None, None) if sc.occluder is None else \
+            _occluder_layers(sc, sc.occluder, cen[k], order, k, occ_rng, occ_turn)
+        if with_cover:
+            near = _dot_surroundings(sc, cen[k][order])
+            amount = np.zeros((sc.height, sc.width), np.float32)
+            if alpha is not None:
+                amount = np.maximum(amount, alpha)
+            if shade is not None:
+                amount = np.maximum(amount, 1.0 - shade)
+            cover.append([bool((amount[m] > 0.01).any()) for m in near])
         gain = sc.exposure * (1 + sc.flicker * np.sin(2 * np.pi * 0.37 * k)
                               + 0.3 * sc.flicker * rng.standard_normal())
         chans = []
         for c in range(3):
             lin = (gain * light * (refl[c] * (1 - cov) + sc.ink_bgr[c] * cov)).astype(np.float32)
+            if shade is not None:
+                lin *= shade
+            if alpha is not None:  # in front of the plate, lit by the same light
+                lin = lin * (1 - alpha) + (gain * occ_bgr[c]) * light * alpha
             if sc.blur > 0:
                 lin = cv2.GaussianBlur(lin, (0, 0), sc.blur)
             lin = lin + np.sqrt(sc.read_noise**2 + sc.shot * np.maximum(lin, 0)) * \
@@ -350,7 +401,68 @@ def lab_clip(sc: LabScene, strain: np.ndarray, *, hidden=None):
         frames.append(img if sc.colour else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))
     cen = cen[:, order]
     dist_px = np.linalg.norm(cen[:, :, 1] - cen[:, :, 0], axis=2)
+    if with_cover:
+        return np.stack(frames), dist_px / dist_px[0] - 1, cen, np.array(cover, bool)
     return np.stack(frames), dist_px / dist_px[0] - 1, cen
+
+
+def _dot_surroundings(sc: LabScene, cen_k: np.ndarray) -> list[np.ndarray]:
+    """Per cell (contract order), the pixels within 2 dot diameters of either dot's centre."""
+    yy, xx = np.mgrid[0:sc.height, 0:sc.width]
+    return [((xx - c[:, 0, None, None]) ** 2 + (yy - c[:, 1, None, None]) ** 2
+             <= (2 * sc.dot_px) ** 2).any(0) for c in cen_k]
+
+
+def _occluder_layers(sc: LabScene, oc: Occluder, cen_k: np.ndarray, order: np.ndarray, k: int,
+                     rng: np.random.Generator, turn: float):
+    """Frame k's occluder: its coverage alpha (h, w) and linear BGR reflectance (3,), and the
+    light's shading factor (h, w), each None when absent (before ``first``, after ``last``).
+    turn: the rod's or finger's direction from straight across the strip (radians)."""
+    if k < oc.first or k > oc.last:
+        return None, None, None
+    d = sc.dot_px
+    pair = int(order[oc.cell - 1])
+    dot = cen_k[pair, oc.dot]
+    mid = cen_k[pair].mean(0)
+    axis = cen_k[order[-1]].mean(0) - cen_k[order[0]].mean(0)
+    axis /= np.linalg.norm(axis)
+    out = (dot - mid) / np.linalg.norm(dot - mid)  # away from the strip's axis
+    e = np.array([[np.cos(turn), -np.sin(turn)], [np.sin(turn), np.cos(turn)]]) @ out
+    mask = np.zeros((sc.height, sc.width), np.float32)
+    frac = (k - oc.first) / max(oc.last - oc.first, 1)
+
+    def pt(p):
+        return int(round(p[0] * 16)), int(round(p[1] * 16))
+
+    skin = (0.38, 0.48, 0.66)  # BGR: between the ink (0.1) and the plate (0.8 to 0.9)
+    if oc.kind == "rod":
+        r = 0.4 * d
+        tip = dot + e * (oc.reach * d + r) + rng.normal(0, 0.3, 2)
+        cv2.line(mask, pt(tip), pt(tip + 4 * sc.width * e), 1.0, int(round(2 * r)),
+                 cv2.LINE_AA, 4)
+        cv2.circle(mask, pt(tip), int(round(r * 16)), 1.0, -1, cv2.LINE_AA, 4)
+        refl = (255.0 * (oc.grey / 255.0) ** 2.2 / sc.exposure,) * 3
+        return mask, refl, None
+    if oc.kind == "finger":
+        r = 1.1 * d
+        tip = dot + e * (oc.reach * d + r) + rng.normal(0, 0.3, 2)
+        cv2.line(mask, pt(tip), pt(tip + 4 * sc.width * e), 1.0, int(round(2 * r)),
+                 cv2.LINE_AA, 4)
+        cv2.circle(mask, pt(tip), int(round(r * 16)), 1.0, -1, cv2.LINE_AA, 4)
+        return cv2.GaussianBlur(mask, (0, 0), 0.25 * d), skin, None
+    centres = cen_k.mean(1)
+    ends = centres[order[0]] - 1.5 * d * axis, centres[order[-1]] + 1.5 * d * axis
+    here = ends[0] + frac * (ends[1] - ends[0])
+    if oc.kind == "hand":
+        across = np.array([-axis[1], axis[0]])
+        cv2.line(mask, pt(here - 4 * sc.width * across), pt(here + 4 * sc.width * across), 1.0,
+                 int(round(3 * d)), cv2.LINE_AA, 4)
+        return cv2.GaussianBlur(mask, (0, 0), 0.3 * d), skin, None
+    yy, xx = np.mgrid[0:sc.height, 0:sc.width].astype(np.float32)
+    pitch = float(np.median(np.linalg.norm(np.diff(centres[order], axis=0), axis=1)))
+    s = 0.75 * pitch
+    g = np.exp(-((xx - here[0]) ** 2 + (yy - here[1]) ** 2) / (2 * s * s))
+    return None, None, (1.0 - oc.depth * g).astype(np.float32)
 
 
 def _contract_order(c0: np.ndarray) -> np.ndarray:
