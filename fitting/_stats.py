@@ -193,11 +193,12 @@ def correlated_warning(first: int, reach: int, unit: str) -> str:
 class Widened(NamedTuple):
     """What `correlated_noise_covariance` did: ``first`` the first lag (samples) at which the
     residuals' autocorrelation fell below 0.1 and ``reach`` the last lag modelled (both None
-    when the residuals were white), ``extra`` whether the caller's extra covariance was used."""
+    when the residuals were white), ``extra`` the largest factor by which the caller's extra
+    covariance raised a stderr above the other estimates (None when it raised none)."""
 
     first: int | None
     reach: int | None
-    extra: bool
+    extra: float | None
 
 
 def correlated_noise_covariance(
@@ -217,7 +218,7 @@ def correlated_noise_covariance(
     gives 1.0 to 1.4; Newey-West's tapered sum of the scores' autocovariances gave 1.5 to 2.2
     (the scores of a least-squares fit sum to zero, which biases long lags towards it). Each
     stderr is the largest of the estimates (this never makes one smaller), the correlations
-    those of the last one made (``extra``'s, else the sandwich's).
+    those of the last one used (``extra``'s where it raised a stderr, else the sandwich's).
 
     residual: params -> weighted residual vector (m,), as minimised. time_index, series_index:
     (n_data,) integer sample number in time and series number of its first n_data entries;
@@ -242,10 +243,17 @@ def correlated_noise_covariance(
         if sandwich is not None:
             candidates.append(sandwich)
     more = extra(jac, resid) if extra is not None else None
+    factor = None
     if more is not None:
-        candidates.append(more)
+        # used only where it raises a stderr: its correlations (a jackknife's, from a dozen
+        # series) are noisier than the sandwich's
+        others = np.max([np.diag(c) for c in candidates], axis=0)
+        ratio = np.sqrt(np.diag(more) / others)
+        if np.all(np.isfinite(ratio)) and np.max(ratio) > 1.0:
+            candidates.append(more)
+            factor = float(np.max(ratio))
     if len(candidates) == 1 or not widen_covariance(fit, candidates, candidates[-1]):
         return None
     if timed is None:
-        return Widened(None, None, more is not None)
-    return Widened(timed[0], timed[1].size - 1, more is not None)
+        return Widened(None, None, factor)
+    return Widened(timed[0], timed[1].size - 1, factor)

@@ -72,8 +72,8 @@ class ChainFitResult:
     ``stderr_scale`` the factor applied to the stderr when the given sigma was too small for
     the residuals (None when not scaled); ``stderr_lag_frames`` the last lag (frames of the
     fit) of the correlated-noise covariance when it was used (None: white residuals);
-    ``stderr_per_cell``: True when the stderr are at least the leave-one-cell-out jackknife's
-    (lossy inter-coded video, see ``keyframe``).
+    ``stderr_per_cell``: True when the spread of the fits leaving out one cell at a time raised
+    a stderr (see :func:`_correlated_noise_covariance`).
     """
 
     params: lmfit.Parameters | None
@@ -155,7 +155,7 @@ class _Data:
     speed: float | None      # measured kink speed in cells/s
     width: float | None      # measured 20-80 % width of a snap in cells
     offset_sd: np.ndarray | None = None  # (n_cells,) prior sd of each cell's offset, 0 = none
-    per_cell: bool = False   # lossy inter-coded video: stderr robust to per-cell errors
+    per_cell: bool = True    # stderr at least the leave-one-cell-out jackknife's
     solutions: dict = field(default_factory=dict)  # (beta, L, h, rtol, atol) -> dense solution
 
 
@@ -176,6 +176,7 @@ def fit_chain(
     progress: bool = False,
     offset_sigma: float | np.ndarray | None = None,
     keyframe: np.ndarray | None = None,
+    per_cell_errors: bool = True,
 ) -> ChainFitResult:
     """Fit the kymograph ``strain`` (n_t, n_cells; NaN = masked) to the discrete chain.
 
@@ -193,12 +194,13 @@ def fit_chain(
     frame's error in every sample (tracks.csv's ``strain_ref_stderr``).  Each cell with a
     positive value then gets a strain offset fitted beside the chain, with that sd as a
     Gaussian prior (one extra residual per cell), so the chain parameters' stderr include
-    what the offsets leave uncertain.  ``keyframe`` (n_t,) bool: the frames coded on their
-    own, for strain tracked from lossy inter-coded video (tracks.csv's ``keyframe``): with
-    inter-coded frames among them, each stderr is at least the spread of the fits leaving out
-    one cell at a time (``stderr_per_cell``; see :func:`_correlated_noise_covariance`): the
-    codec leaves each cell its own offset, gain and bend of the snap's shape, which one lag
-    per clip does not undo.  When ``sigma`` is given and the reduced
+    what the offsets leave uncertain.  ``keyframe`` is accepted and ignored (it used to turn
+    on the per-cell stderr for lossy video only).  Each stderr allows for residuals
+    correlated in time and, with ``per_cell_errors``, is at least the spread of the fits
+    leaving out one cell at a time (``stderr_per_cell``; see
+    :func:`_correlated_noise_covariance`): every cell carries errors of its own (its tracking,
+    a codec's offset, gain and bend, the sample's own cell-to-cell differences), which the
+    chain's shared parameters cannot absorb.  When ``sigma`` is given and the reduced
     chi-square exceeds its expectation by more than three standard deviations, the covariance
     is scaled by the reduced chi-square (with a warning); it is never scaled down.  Never raises
     on hard data (nothing snapped, a pinned strip, gaps): the result then says why in
@@ -224,11 +226,7 @@ def fit_chain(
         sd = np.broadcast_to(np.asarray(offset_sigma, dtype=float), (y.shape[1],)).copy()
         sd[~(np.isfinite(sd) & (sd > 0))] = 0.0
         data.offset_sd = sd if np.any(sd > 0) else None
-    if keyframe is not None:
-        key = np.asarray(keyframe, dtype=bool)
-        if key.shape != t_s.shape:
-            raise ValueError(f"keyframe must be (n_t,) = {t_s.shape}, got {key.shape}")
-        data.per_cell = bool(key.any() and not key.all())
+    data.per_cell = per_cell_errors
     result = ChainFitResult(params=None, touched_cell=data.touched + 1, model_strain=None,
                             sigma=data.sigma, sigma_estimated=sigma is None, warnings=warnings)
     if data.speed is not None:
@@ -574,26 +572,29 @@ def _fit(data: _Data, start: dict, rtol, atol, method, max_nfev, sigma_estimated
 def _correlated_noise_covariance(fit, data: _Data, rtol, atol) -> Widened | None:
     """Replace the fit's covariance by one allowing for residuals correlated in time
     (``_stats.correlated_noise_covariance``, as the truss fit does; pooled over cells, the
-    lags in fitted frames), and for lossy video by the leave-one-cell-out jackknife's where
-    larger (``Widened.extra``); None when nothing was replaced.
+    lags in fitted frames) and for errors of each cell's own, by the leave-one-cell-out
+    jackknife's where larger (``Widened.extra``); None when nothing was replaced.
 
-    Lossy inter-coded video (``data.per_cell``) leaves each cell errors of its own that last the
-    whole record: measured on 10 fps lab-look strips (tests/tracking's lab_clip, six cells) at
-    crf 23 and 28, the H.264 track minus a lossless track of the same frames has a per-cell
-    offset and gain (0.5 to 1.8 % of the jump on the plateaus), a per-cell delay (-0.7 to +4
-    frames) and a bend of the snap's slow end; fitted to the truth plus each part alone, the
-    offsets and gains moved L by +0.8 to +2.1 %, the bends by +0.9 to +1.1 %, the delays by +0.1
-    to +0.3 %: L 1.9 to 4 % high, 2.2 to 3.9 stderr off with the Newey-West covariance this
-    module used then. One lag per clip cannot undo that, nor a delay model fitted beside the
-    chain (tried: one growing with the speed's logarithm, and the codec's dead band; L moved by
-    under 0.3 %). The errors differ from cell to cell, so the clip itself measures what they do
-    to the parameters: the spread of the fits that leave out one cell at a time
-    (``_cell_jackknife``; a cluster-robust covariance summing each cell's scores came out barely
-    above Newey-West's: with 6 cells and 5 parameters the fit absorbs most of what any one cell
-    does); each stderr is then the largest of the three estimates. On 12 H.264 encodes of four
-    such strips (crf 23 and 28, keyframes every 2 and 25 s) L's z went from -1.1 to +3.9 to -0.7
-    to +2.4 (within 2: 7 to 9 of 12; 11 of 12 with the present correlated-noise covariance); on
-    the 10 fps sample's six encodes (crf 18 to 28) from -0.8 to +1.8 to -0.6 to +1.3.
+    Every cell carries errors of its own that last the whole record, which the chain's shared
+    parameters cannot absorb and white or time-correlated noise models do not count:
+    - lossy inter-coded video: on 10 fps lab-look strips (tests/tracking's lab_clip, six cells)
+      at crf 23 and 28 the H.264 track minus a lossless track of the same frames has a per-cell
+      offset and gain (0.5 to 1.8 % of the jump), delay (-0.7 to +4 frames) and bend of the
+      snap's slow end, which put L 1.9 to 4 % high (a delay model fitted beside the chain moved
+      L by under 0.3 %);
+    - the tracker's own per-cell errors on lossless clips (a dot's background, its texture:
+      0.4 to 0.9 % of the strain's magnitude), and real samples' cell-to-cell differences;
+    - exact chain series plus white noise (12 cells, bar case) with a per-cell gain error of
+      sd 1 %: L's truth at rms z 4.7 (3 of 8 within 2 stderr) with the white and time-correlated
+      covariances, 1.25 with the jackknife; a per-cell delay of sd 0.3 s: rms z 3.7 to 4.3 ->
+      0.8; without per-cell errors the jackknife leaves the stderr as they were (median factor
+      1.00 over 10 seeds; tests/fitting/test_chain_fit.py).
+    The clip itself measures what those errors do to the parameters: the spread of the fits
+    that leave out one cell at a time (``_cell_jackknife``; a cluster-robust covariance summing
+    each cell's scores came out barely above the white one: with 6 cells and 5 parameters the
+    fit absorbs most of what any one cell does); each stderr is then the largest of the three
+    estimates. On 12 H.264 encodes of four lab-look strips L's z went from -1.1..+3.9 to within
+    2 stderr in 11 of 12; on five lossless lab-look tracks the worst |z| from 2.8 to 2.4.
     """
     time_index, cell = np.nonzero(data.mask)  # the residual's order: frame-major over cells
     n_data = time_index.size
@@ -712,11 +713,15 @@ def _finish(result: ChainFitResult, data: _Data, fit, pitch_mm, rtol, atol, sigm
                  "features of the data or sigma is too small; stderr scaled up by "
                  f"{result.stderr_scale:.3g}")
     hac = _correlated_noise_covariance(fit, data, rtol, atol)
-    if hac is not None and hac.extra:
+    if hac is not None and hac.extra is not None:
         result.stderr_per_cell = True
-        w.append("lossy inter-coded video: stderr at least the spread of the fits leaving out "
-                 "one cell at a time (the codec gives each cell its own offset, gain and bend "
-                 "of each snap)")
+        # a jackknife variance over g cells scatters by sqrt(2 / (g - 1)) of itself: say so
+        # only where the cells disagree beyond that (2 sd)
+        g = int(np.count_nonzero(data.mask.any(axis=0)))
+        if g > 1 and hac.extra**2 > 1.0 + 2.0 * math.sqrt(2.0 / (g - 1)):
+            w.append(f"the cells disagree beyond their noise: stderr raised up to {hac.extra:.2g} "
+                     "times, to the spread of the fits leaving out one cell at a time (each "
+                     "cell's own tracking or codec error, or cells that differ)")
     if hac is not None and hac.reach is not None:
         result.stderr_lag_frames = hac.reach
         w.append(correlated_warning(hac.first, hac.reach, "fitted frames"))

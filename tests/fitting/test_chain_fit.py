@@ -289,21 +289,60 @@ def _lab_h264_strain(tmp_path, crf: int):
 def test_lossy_video_stderr_allow_for_each_cells_codec_error(tmp_path):
     """Through H.264 each cell carries its own offset, gain and bend of the snap's shape, which
     moved L by 1.9 to 4 % on 10 fps lab-look strips (2.2 to 3.9 stderr): this clip's L is 2.6 %
-    high, 2.5 stderr with the white and Newey-West covariances. With the keyframes given, the
-    stderr are at least the leave-one-cell-out jackknife's (1.3 stderr); the
-    same strain marked as all keyframes keeps its stderr exactly."""
+    high, 2.5 stderr without the per-cell errors, within 2 with them (the leave-one-cell-out
+    jackknife's stderr); the fit itself is the same."""
     t, y, sigma, key, touched, truth = _lab_h264_strain(tmp_path, crf=23)
     assert key.any() and not key.all()
-    plain = fit_chain(t, y, sigma=sigma, touched_cell=touched)
-    lossy = fit_chain(t, y, sigma=sigma, touched_cell=touched, keyframe=key)
+    plain = fit_chain(t, y, sigma=sigma, touched_cell=touched, per_cell_errors=False)
+    lossy = fit_chain(t, y, sigma=sigma, touched_cell=touched)
     assert lossy.stderr_per_cell and not plain.stderr_per_cell
-    assert any("each snap" in w for w in lossy.warnings)
+    assert any("leaving out one cell" in w for w in lossy.warnings)
     z_plain = (plain.values()["L"]["value"] - 1.0) / plain.values()["L"]["stderr"]
     assert z_plain > 2.0  # the problem this fixes: L high beyond its stated stderr
     for name, value in truth.items():
         q = lossy.values()[name]
         assert q["value"] == plain.values()[name]["value"]  # the fit itself is the same
         assert abs(q["value"] - value) < 2 * q["stderr"], (name, q)
-    # every frame a keyframe (lossless or all-intra video): the stderr stay as they were
-    every = fit_chain(t, y, sigma=sigma, touched_cell=touched, keyframe=np.ones_like(key))
-    assert not every.stderr_per_cell and every.values() == plain.values()
+
+
+def _per_cell_z(seeds, *, gain_sd: float, **options) -> np.ndarray:
+    """|z| (seeds, beta L tau) of fits to the bar case (8 cells) with each cell's strain scaled
+    by a gain of its own (sd ``gain_sd``), plus white noise."""
+    truth = _truth()
+    z = []
+    for seed in seeds:
+        t, clean = bench.synthetic_strip(truth, sigma=0.0, n_cells=8, n_frames=900)
+        rng = np.random.default_rng(100 + seed)
+        gain = 1.0 + gain_sd * rng.standard_normal(8)
+        y = clean * gain + SIGMA * rng.standard_normal(clean.shape)
+        fit = fit_chain(t, y, sigma=SIGMA, touched_cell=1, **options)
+        assert fit.fitted
+        v = fit.values()
+        z.append([abs(v[n]["value"] - truth[n]) / v[n]["stderr"] for n in NAMES])
+    return np.array(z)
+
+
+def test_each_cells_own_error_is_in_the_stderr():
+    """Cells that differ (their tracking, a codec, the sample itself): a gain of sd 1 % or a
+    delay of sd 0.3 s per cell put L's truth at rms z 3.7 to 4.7 stderr with the white and
+    time-correlated covariances (12 cells, 8 seeds; here 8 cells and the gain, the first
+    assert); with the leave-one-cell-out jackknife's stderr, rms z 0.8 to 1.25."""
+    seeds = range(4)
+    without = _per_cell_z(seeds, gain_sd=0.01, per_cell_errors=False)
+    assert np.sqrt(np.mean(without[:, 1] ** 2)) > 2.0, without
+    z = _per_cell_z(seeds, gain_sd=0.01)
+    assert (z <= 2.0).mean() >= 0.9 and np.all(z <= 3.0), z
+
+
+def test_without_per_cell_errors_the_jackknife_keeps_the_stderr(bar_fits):
+    """White noise alone: the per-cell stderr leave the stderr as the plain fit's (median factor
+    1.00 over 10 seeds, at most 1.7 in one), so honest data keep their precision."""
+    truth, fits = bar_fits
+    ratios = []
+    for seed, fit in enumerate(fits[:3]):
+        t, y = bench.synthetic_strip(truth, seed=seed)
+        plain = fit_chain(t, y, sigma=SIGMA, touched_cell=1, pitch_mm=PITCH_MM,
+                          per_cell_errors=False)
+        ratios.append([fit.values()[n]["stderr"] / plain.values()[n]["stderr"] for n in NAMES])
+    ratios = np.array(ratios)
+    assert np.all(ratios >= 1.0 - 1e-9) and np.median(ratios) < 1.1, ratios
