@@ -26,6 +26,9 @@ it was not tuned to. ``tables(quick)`` returns:
   choice (each marker's IPPE solution nearest the truth, per frame and smoothed as ours is)
   and all-intra and no-B-frame encodes of the frontal clips: what the codec leaves of the
   perspective a frontal tile's fold rests on.
+- ``cell_keyframes``: psi's stated error through H.264 with keyframes every 1 and 3 s over
+  views, crf and seeds (300-frame clips): coverage per group and per clip, RMS z, and how
+  the per-frame error and the keyframe steps compare with their stated errors.
 - ``cell_knobs``: speed against error over the knobs of ``track_markers`` (corner refinement,
   region search on or off, downscaling) on the 1080p clip, decode included, each run's ratio
   against a plain decode measured just before it.
@@ -431,6 +434,95 @@ def cell_h264(*, quick: bool) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+KEYFRAME_VIEWS = {"face-on, f 6000, 90 px": dict(f=6000.0, px=90, tilt=0.0),
+                  "frontal, f 1400, 85 px": dict(f=1400.0, px=85, tilt=0.0),
+                  "20 deg, f 1400, 85 px": dict(f=1400.0, px=85, tilt=20.0, azimuth=-40.0),
+                  "40 deg, f 1400, 85 px": dict(f=1400.0, px=85, tilt=40.0, azimuth=30.0)}
+
+
+def keyframe_steps(frame: np.ndarray, y: np.ndarray, sd: np.ndarray, keyframe: np.ndarray, *,
+                   window: int = 45, min_side: int = 8) -> np.ndarray:
+    """The step of a per-frame series at each keyframe past the first: a quadratic plus a step
+    at the keyframe, weighted by 1 / sd^2, through the inter-coded frames on both sides (up to
+    ``window`` frames each way, within the neighbouring keyframes). Rows (k, 3): the step,
+    its variance under the stated sd, the mean sd^2 of the frames used. An error that the
+    codec renews at each keyframe (and holds through the inter frames) makes the steps
+    larger than their variance says; one common to intra and inter frames does not."""
+    keys = np.flatnonzero(keyframe)
+    rows = []
+    for i, k in enumerate(keys[1:], start=1):
+        stop = keys[i + 1] if i + 1 < len(keys) else len(y)
+        span = np.r_[max(keys[i - 1] + 1, k - window):k, k + 1:min(stop, k + window + 1)]
+        span = span[np.isfinite(y[span]) & np.isfinite(sd[span]) & (sd[span] > 0)]
+        dt = (frame[span] - frame[k]).astype(float)
+        if np.count_nonzero(dt < 0) < min_side or np.count_nonzero(dt > 0) < min_side:
+            continue
+        x = np.column_stack([np.ones_like(dt), dt, dt**2, dt > 0])
+        w = 1.0 / sd[span] ** 2
+        cov = np.linalg.inv((x.T * w) @ x)
+        rows.append((float((cov @ ((x.T * w) @ y[span]))[3]), cov[3, 3],
+                     float(np.mean(sd[span] ** 2))))
+    return np.array(rows).reshape(-1, 3)
+
+
+def cell_keyframes(*, quick: bool) -> pd.DataFrame:
+    """psi's stated error through H.264 with keyframes every 30 and 90 frames (1 and 3 s at 30
+    fps; libx264 ``-g``), over views, crf 18 / 23 / 28 and seeds (psi 24 cos through zero over
+    300 frames, 960x540), beside the lossless clip: per group the pooled coverage of the 95 %
+    interval, its range per clip, the RMS of error / stated error, and two diagnostics that
+    only the truth gives or that the clip gives: ``frame_z2`` the mean (error / stated)^2 of
+    the per-frame psi (the per-frame error's calibration: 1 if right; frames whose solution is
+    clear), and ``step_z2`` the mean (step / its stated sd)^2 at the keyframes
+    (:func:`keyframe_steps` on the per-frame psi: the part of the codec's error that each
+    keyframe renews)."""
+    n = 60 if quick else 300
+    seeds = (11,) if quick else (11, 12)
+    encodes = [(23, 30)] if quick else [(c, g) for c in (18, 23, 28) for g in (30, 90)]
+    views = dict(list(KEYFRAME_VIEWS.items())[:1]) if quick else KEYFRAME_VIEWS
+    psi = 24.0 * np.cos(np.linspace(0, np.pi, n))
+    clips: dict[tuple, list[dict]] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for view, kw in views.items():
+            for seed in seeds:
+                frames, truth, k = cell_clip(psi, size=(960, 540), seed=seed, **kw)
+                for crf, gop in [(None, None), *encodes]:
+                    source = open_frames(frames, fps=30.0)
+                    if crf is not None:
+                        source = open_frames(write_h264(frames, Path(tmp) / "kf.mp4", crf=crf,
+                                                        extra=("-g", str(gop))))
+                    key = np.asarray(source.keyframes)
+                    table = ours(source, k, [(0, 1)])
+                    err = table["psi_deg"].to_numpy() - truth.ravel()
+                    z = err / table["psi_stderr_deg"].to_numpy()
+                    frame_sd = table["psi_frame_stderr_deg"].to_numpy()
+                    clear = table["ambiguity"].to_numpy() < 0.05
+                    frame_z = (table["psi_frame_deg"].to_numpy() - truth.ravel()) / frame_sd
+                    steps = (keyframe_steps(table["frame"].to_numpy(),
+                                            table["psi_frame_deg"].to_numpy(),
+                                            np.where(clear, frame_sd, np.nan), key)
+                             if crf is not None else np.zeros((0, 3)))
+                    clips.setdefault((view, crf, gop), []).append({
+                        "z": z, "rms": float(np.sqrt(np.mean(err**2))),
+                        "signs": score(table, truth)["sign_errors"],
+                        "frame_z2": float(np.mean(frame_z[clear] ** 2)),
+                        "step_z2": float(np.mean(steps[:, 0] ** 2 / steps[:, 1]))
+                        if len(steps) else np.nan})
+    rows = []
+    for (view, crf, gop), runs in clips.items():
+        z = np.concatenate([r["z"] for r in runs])
+        per_clip = [float(np.mean(np.abs(r["z"]) < 1.96)) for r in runs]
+        rows.append({"view": view, "codec": "lossless" if crf is None else f"crf {crf}",
+                     "keyframes_every": gop, "clips": len(runs),
+                     "coverage95": float(np.mean(np.abs(z) < 1.96)),
+                     "coverage95_min": min(per_clip), "coverage95_max": max(per_clip),
+                     "rms_z": float(np.sqrt(np.mean(z**2))),
+                     "psi_rms_deg_max": max(r["rms"] for r in runs),
+                     "sign_errors": sum(r["signs"] for r in runs),
+                     "frame_z2": float(np.mean([r["frame_z2"] for r in runs])),
+                     "step_z2": float(np.mean([r["step_z2"] for r in runs]))})
+    return pd.DataFrame(rows)
+
+
 def cell_corners(*, quick: bool) -> pd.DataFrame:
     size = (640, 480)
     k = camera(1400.0, size)
@@ -482,6 +574,7 @@ def tables(quick: bool = False) -> dict[str, pd.DataFrame]:
     out["cell_peers"] = cell_peers(quick=quick)
     out["cell_coverage"] = cell_coverage(quick=quick)
     out["cell_h264"] = cell_h264(quick=quick)
+    out["cell_keyframes"] = cell_keyframes(quick=quick)
     out["cell_corners"] = cell_corners(quick=quick)
     return out
 
