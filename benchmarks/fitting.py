@@ -190,6 +190,46 @@ def chain_truths(n_truths: int = 50, seed: int = 1234) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+CELL_ERRORS = ({"gain_sd": 0.0, "delay_sd_s": 0.0}, {"gain_sd": 0.005, "delay_sd_s": 0.0},
+               {"gain_sd": 0.01, "delay_sd_s": 0.0}, {"gain_sd": 0.02, "delay_sd_s": 0.0},
+               {"gain_sd": 0.0, "delay_sd_s": 0.1}, {"gain_sd": 0.0, "delay_sd_s": 0.3})
+
+
+def chain_cell_errors(n_seeds: int = 8, cases: tuple[dict, ...] = CELL_ERRORS) -> pd.DataFrame:
+    """The bar case with errors of each cell's own (a gain of sd ``gain_sd`` on its strain, a
+    delay of sd ``delay_sd_s``), fitted with and without the leave-one-cell-out stderr
+    (``per_cell_errors``): share of the truth within 2 stderr and rms z per parameter, CPU
+    time ratio (with / without)."""
+    truth = bar_truth()
+    rows = []
+    for case in cases:
+        z = {True: [], False: []}
+        cpu = {True: 0.0, False: 0.0}
+        for seed in range(n_seeds):
+            t, clean = synthetic_strip(truth, sigma=0.0)
+            rng = np.random.default_rng(100 + seed)
+            n = clean.shape[1]
+            gain = 1.0 + case["gain_sd"] * rng.standard_normal(n)
+            delay = case["delay_sd_s"] * rng.standard_normal(n)
+            y = np.column_stack([g * np.interp(t - d, t, clean[:, c])
+                                 for c, (g, d) in enumerate(zip(gain, delay, strict=True))])
+            y = y + SIGMA * rng.standard_normal(y.shape)
+            for per_cell in (False, True):
+                fit, _, c = _timed_fit(t, y, truth, per_cell_errors=per_cell)
+                cpu[per_cell] += c
+                e = _errors(fit, truth)
+                z[per_cell].append([e[f"z_{name}"] for name in ("beta", "L", "tau_s")])
+        row = dict(case)
+        for per_cell, label in ((False, "without"), (True, "with")):
+            a = np.array(z[per_cell], dtype=float)
+            for i, name in enumerate(("beta", "L", "tau_s")):
+                row[f"{label}_within2_{name}"] = float(np.mean(a[:, i] <= 2.0))
+                row[f"{label}_rmsz_{name}"] = float(np.sqrt(np.mean(a[:, i] ** 2)))
+        row["cpu_ratio"] = cpu[True] / cpu[False]
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
 def truss_options(n_seeds: int = 5) -> pd.DataFrame:
     """fitting.truss_fit.fit_truss on 0D snaps with 1 % noise: time and errors by option."""
     from fitting.truss_fit import fit_truss
@@ -320,10 +360,12 @@ def tables(quick: bool = False) -> dict[str, pd.DataFrame]:
     if quick:
         frames = {"chain_options": chain_options(1, options=QUICK_OPTIONS),
                   "chain_seeds": chain_seeds(2), "chain_truths": chain_truths(2),
+                  "chain_cell_errors": chain_cell_errors(1, cases=CELL_ERRORS[2:3]),
                   "truss_options": truss_options(1), "truss_video": truss_video(quick=True)}
     else:
         frames = {"chain_options": chain_options(3), "chain_seeds": chain_seeds(20),
-                  "chain_truths": chain_truths(50), "truss_options": truss_options(5),
+                  "chain_truths": chain_truths(50), "chain_cell_errors": chain_cell_errors(),
+                  "truss_options": truss_options(5),
                   "truss_video": truss_video()}
     n_opt = 1 if quick else 3
     frames["chain_options"].attrs["problem"] = f"bar case, mean over {n_opt} noise seed(s)"
@@ -331,6 +373,9 @@ def tables(quick: bool = False) -> dict[str, pd.DataFrame]:
     frames["chain_seeds"].attrs["summary"] = _summary_seeds(frames["chain_seeds"])
     frames["chain_truths"].attrs["problem"] = f"{len(frames['chain_truths'])} random truths"
     frames["chain_truths"].attrs["summary"] = _summary_truths(frames["chain_truths"])
+    frames["chain_cell_errors"].attrs["problem"] = (
+        "bar case, each cell's strain scaled by its own gain and delayed by its own time, "
+        f"{8 if not quick else 1} seed(s); without / with the leave-one-cell-out stderr")
     frames["truss_options"].attrs["problem"] = "beta 0.05, tau 6 s, delta 1e-3, 1 % noise"
     frames["truss_video"].attrs["problem"] = (
         "data_samples/cell.toml rendered and tracked (slowkinks.render, pipeline.track), varied "
