@@ -411,8 +411,9 @@ class _Models:
 # Clean clips give 0.8 to 1.1; the lab-look clip whose first frame has 3 % of the light 3.8.
 REF_PRECISION_RATIO = 2.0
 # A snapped cell whose jump from the reference is below this fraction of the snapped cells'
-# median was already moving at the reference frame. The lab-look clips give 0.93 to 1.13 for
-# every cell; the same clip starting while cell 1 snaps 0.70 (its snap then 41 frames late).
+# median was already moving at the reference frame. Ten lab-look encodes (60 fps, 4K, HEVC
+# among them) and the shipped sample give 0.98 to 1.10 for every cell whose plateau is in the
+# clip; the lab clip starting while cell 1 snaps 0.70 (its snap then 41 frames late).
 JUMP_FRACTION = 0.75
 
 
