@@ -170,14 +170,16 @@ class _ArrayFrames(FrameSource):
 
 
 class _ImageFrames(FrameSource):
-    def __init__(self, name: str, files: list[Path], fps: float | None, progress: bool):
+    def __init__(self, name: str, files: list[Path | None], fps: float | None,
+                 progress: bool):
         super().__init__(name, len(files), _clock(len(files), fps), fps, progress)
         self.files = files
         self._gain: float | None = None  # 8-bit levels per stored level, from the first image
         self._probed = False  # image 0 read (it sets the gain of a high-depth sequence)
 
     def _read(self, i: int) -> np.ndarray | None:
-        """Image i as 8-bit grey or BGR (None when unreadable).
+        """Image i as 8-bit grey or BGR (None when unreadable or missing from a numbered
+        sequence).
 
         Scientific cameras store 10- to 14-bit samples in 16-bit (or float) files, often in the
         low bits: OpenCV's own 16-to-8-bit conversion (a shift by 8 bits) would leave such a
@@ -185,7 +187,9 @@ class _ImageFrames(FrameSource):
         whole sequence, so that the levels of every frame compare, set by the first such image
         read (the sequence's first: a seek reads it first): full scale at its bit depth (the
         smallest power of two above its largest sample), or 1.0 for float images in [0, 1]."""
-        image = cv2.imread(str(self.files[i]), cv2.IMREAD_ANYCOLOR | cv2.IMREAD_ANYDEPTH)
+        file = self.files[i]
+        image = (None if file is None
+                 else cv2.imread(str(file), cv2.IMREAD_ANYCOLOR | cv2.IMREAD_ANYDEPTH))
         self._probed |= i == 0
         if image is None:
             return None
@@ -480,6 +484,36 @@ def _packets(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return stamps_ms, np.asarray(key, dtype=bool)[first]
 
 
+_NUMBERED = re.compile(r"^(.*?)(\d+)(\D*)$")
+
+
+def _numbered_slots(files: list[Path]) -> list[Path | None]:
+    """The images of a numbered sequence in the slots of their numbers, None where a number
+    is missing (a frame the camera dropped: it is then a frame that fails to read, reported by
+    number, and the later frames keep their times), or ``files`` as they are.
+
+    Numbered: every name is one prefix, a number and one suffix, the numbers distinct; the
+    slot is (number - first) / step, step the numbers' greatest common step (a camera that
+    saves every other frame has step 2). A sequence with more missing numbers than images is
+    taken as not counting frames (time stamps, take numbers): its images follow one another.
+    """
+    parts = [_NUMBERED.match(p.name) for p in files]
+    if len(files) < 2 or not all(parts) or len({(m[1], m[3]) for m in parts}) != 1:
+        return list(files)
+    numbers = np.array([int(m[2]) for m in parts])
+    steps = np.diff(numbers)
+    if np.any(steps <= 0):
+        return list(files)
+    step = int(np.gcd.reduce(steps))
+    slots = (numbers - numbers[0]) // step
+    if slots[-1] + 1 > 2 * len(files):
+        return list(files)
+    out: list[Path | None] = [None] * int(slots[-1] + 1)
+    for slot, p in zip(slots, files, strict=True):
+        out[slot] = p
+    return out
+
+
 def _clock(n: int, fps: float | None) -> np.ndarray:
     if fps is None:
         return np.full(n, np.nan)
@@ -488,7 +522,9 @@ def _clock(n: int, fps: float | None) -> np.ndarray:
 
 def open_frames(source: str | os.PathLike | np.ndarray, *, fps: float | None = None,
                 progress: bool = False) -> FrameSource:
-    """Open a video file, a folder of images (PNG, TIFF, JPEG, natural order) or an array.
+    """Open a video file, a folder of images (PNG, TIFF, JPEG, natural order; hidden files
+    left out; a numbered sequence by its numbers, a missing number a frame that fails to read)
+    or an array.
 
     source: path of a video or an image, a folder, or a uint8 array (n, h, w) or (n, h, w, 3).
     fps: frames per second; when given ``t_s = index / fps`` instead of the container's times.
@@ -503,13 +539,15 @@ def open_frames(source: str | os.PathLike | np.ndarray, *, fps: float | None = N
     if not path.exists():
         raise FrameSourceError(f"{path}: no such file or folder")
     if path.is_dir():
-        files = sorted((p for p in path.iterdir()
-                        if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES),
+        # hidden files are not frames: a Mac writes "._name" beside each file it copies to a
+        # foreign disk (its metadata, with the image's suffix)
+        files = sorted((p for p in path.iterdir() if p.is_file() and not p.name.startswith(".")
+                        and p.suffix.lower() in IMAGE_SUFFIXES),
                        key=lambda p: _natural_key(p.name))
         if not files:
             raise FrameSourceError(
                 f"{path}: folder holds no images ({', '.join(IMAGE_SUFFIXES)})")
-        return _ImageFrames(str(path), files, fps, progress)
+        return _ImageFrames(str(path), _numbered_slots(files), fps, progress)
     if path.suffix.lower() in IMAGE_SUFFIXES:
         if cv2.imread(str(path), cv2.IMREAD_ANYCOLOR) is None:
             raise FrameSourceError(f"{path}: unreadable image")

@@ -182,6 +182,53 @@ def test_image_folder_natural_order_depths_and_broken_files(tmp_path):
     np.testing.assert_allclose([f.t_s for f in timed], [0.0, 0.1, 0.2, 0.3, 0.5])
 
 
+def test_a_numbered_sequence_keeps_its_numbers_where_images_are_missing(tmp_path):
+    """A camera that dropped frames under load: images 3 and 4 of frame_0001..0008 missing.
+    Counted one after another, every later image came a frame or two early (snaps 1.8 to 2.9
+    frames early on a lab-look strip); by number they are frames that fail to read."""
+    for n in (1, 2, 5, 6, 7, 8):
+        cv2.imwrite(str(tmp_path / f"frame_{n:04d}.png"), coded(n))
+    source = open_frames(tmp_path, fps=10.0)
+    frames = list(source)
+    assert len(source) == 8 and source.skipped == [2, 3]
+    assert [f.index for f in frames] == [0, 1, 4, 5, 6, 7]
+    assert [code_of(f.image) for f in frames] == [1, 2, 5, 6, 7, 8]
+    np.testing.assert_allclose([f.t_s for f in frames], [0.0, 0.1, 0.4, 0.5, 0.6, 0.7])
+    assert [code_of(f.image) for f in source.iter_range(4, 6)] == [5, 6]
+
+
+def test_sequences_that_do_not_count_frames_follow_one_another(tmp_path):
+    """Every other frame saved (step 2) counts in steps; numbers that are not frame counters
+    (time stamps, mostly missing), or names of two patterns, keep the plain order."""
+    for n in (10, 12, 16):
+        cv2.imwrite(str(tmp_path / f"f{n}.png"), coded(n))
+    source = open_frames(tmp_path)
+    assert len(source) == 4 and [f.index for f in source] == [0, 1, 3]
+    stamps = tmp_path / "stamps"
+    stamps.mkdir()
+    for n in (1700000000123, 1700000000157, 1700000000190):
+        cv2.imwrite(str(stamps / f"img_{n}.png"), coded(n % 100))
+    assert [code_of(f.image) for f in open_frames(stamps)] == [23, 57, 90]
+    mixed = tmp_path / "mixed"
+    mixed.mkdir()
+    for name, n in (("a_1.png", 1), ("b_5.png", 5)):
+        cv2.imwrite(str(mixed / name), coded(n))
+    assert len(open_frames(mixed)) == 2
+
+
+def test_hidden_files_in_an_image_folder_are_not_frames(tmp_path):
+    """A folder copied from a Mac to a foreign disk: "._frame_0001.png" beside each image
+    (its metadata, with the image's suffix) made frame 0 unreadable, and the strip tracker
+    stopped with "the reference frame failed to decode"."""
+    for n in range(3):
+        cv2.imwrite(str(tmp_path / f"frame_{n:04d}.png"), coded(n))
+        (tmp_path / f"._frame_{n:04d}.png").write_bytes(b"\x00\x05\x16\x07" + bytes(400))
+    (tmp_path / ".DS_Store").write_bytes(bytes(100))
+    source = open_frames(tmp_path)
+    assert len(source) == 3 and [code_of(f.image) for f in source] == [0, 1, 2]
+    assert source.skipped == []
+
+
 @pytest.mark.parametrize("kind", ["12-bit in 16", "float"])
 def test_high_depth_images_keep_their_contrast(tmp_path, kind):
     """A scientific camera's 12-bit samples in the low bits of 16-bit TIFFs (OpenCV alone would
