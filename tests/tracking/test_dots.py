@@ -156,6 +156,32 @@ def test_specks_of_dust_beside_the_dots_do_not_pull_the_centres():
     assert float(err.max()) < 0.25
 
 
+def test_point_asymmetry_sees_a_covered_dot_not_a_shadow_or_a_blur():
+    """A dot's point asymmetry (``Centres.asymmetry``, the strip tracker's test of whether a
+    dot still looks like itself) stays near the clean dots' under what darkens or spreads a
+    dot evenly (a soft shadow over it, motion blur), and rises by orders of magnitude when a
+    probe's dark tip touches the dot's edge (which pulls its centre by pixels)."""
+    rng = np.random.default_rng(12)
+    xy = np.column_stack([np.arange(50, 300, 50.0) + rng.uniform(-0.5, 0.5, 5),
+                          np.full(5, 120.0) + rng.uniform(-0.5, 0.5, 5)])
+
+    def asym(look, extra=np.zeros((0, 2))):
+        out = []
+        for _ in range(4):
+            img = render(SHAPE, np.vstack([xy, extra]), 14, look, rng)
+            out.append(refine_centres(img, xy + rng.uniform(-1, 1, xy.shape), 14).asymmetry)
+        return np.median(out, axis=0)
+
+    clean = asym(Look())
+    assert np.all(asym(Look(shadow=(150, 120, 30, 0.35))) < 2.0 * clean + 2.0)
+    assert np.all(asym(Look(motion_px=6)) < 2.0 * clean + 2.0)
+    # a disc of the dots' size (a rod's round tip) just touching dots 1 and 3 (0-based)
+    touch = xy[[1, 3]] + np.array([[0.0, 14.5], [10.3, -10.3]])
+    covered = asym(Look(), touch)
+    assert np.all(covered[[1, 3]] > 20.0 * clean[[1, 3]])
+    assert np.all(covered[[0, 2, 4]] < 2.0 * clean[[0, 2, 4]] + 2.0)
+
+
 def test_unknown_method_is_refused():
     with pytest.raises(ValueError, match="centre method"):
         locate_dots(np.zeros((20, 20), np.uint8), method="gauss")

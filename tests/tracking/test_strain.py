@@ -4,7 +4,16 @@ import cv2
 import imageio_ffmpeg
 import numpy as np
 import pytest
-from test_dots_synth import LabScene, Look, encode_h264, lab_clip, make_texture, render, strip_truth
+from test_dots_synth import (
+    LabScene,
+    Look,
+    Occluder,
+    encode_h264,
+    lab_clip,
+    make_texture,
+    render,
+    strip_truth,
+)
 
 from tracking.dots import DotError, track_strip
 
@@ -209,3 +218,55 @@ def test_camera_shake_keeps_every_dot_and_its_identity():
     df = track_strip(frames, n_cells=sc.n_cells)
     assert df["found"].all()
     _check(df, truth, 0.001)
+
+
+OCCLUDERS = [  # Occluder keywords (frames 0..17 of a 4-cell strip; cell 2 is the touched one)
+    {"kind": "rod", "cell": 2, "dot": 0, "first": 4, "last": 12, "reach": 0.5},
+    {"kind": "rod", "cell": 2, "dot": 1, "first": 4, "last": 12, "reach": 0.65, "grey": 30.0},
+    {"kind": "finger", "cell": 2, "dot": 1, "first": 4, "last": 12, "reach": 0.5},
+    {"kind": "hand", "first": 3, "last": 15},
+]
+
+
+def _occluded(occluder, seed=5):
+    """A 4-cell strip clip of 18 frames with ``occluder``: the tracks, truth and cover."""
+    sc = LabScene(width=480, height=270, n_cells=4, dot_px=14.0, seed=seed,
+                  occluder=Occluder(**occluder, seed=1))
+    frames, truth, _, cover = lab_clip(sc, _lab_strain(18, sc.n_cells), with_cover=True)
+    df = track_strip(frames, n_cells=sc.n_cells)
+    covered = cover.copy()
+    covered[0] = False
+    assert covered.any()
+    return df, truth, cover, covered
+
+
+@pytest.mark.parametrize("occluder", OCCLUDERS, ids=lambda o: f"{o['kind']}-{o.get('reach', '')}")
+def test_something_in_front_of_the_dots(occluder):
+    """A probe's dark tip pressing beside a dot, a fingertip over a dot's edge, a hand sweeping
+    across the strip: in every frame they cover, a cell's strain is either empty or within 3
+    of its stated stderr, and nothing they do not cover is lost. Before the dots were tested
+    against their own history, the probe's tip pulled its dot by 3 px (a strain 0.47 off: the
+    window followed the tip) and a fingertip by 0.1 to 0.25 px (11 stderr)."""
+    df, truth, cover, covered = _occluded(occluder)
+    s, se = _table(df, "strain"), _table(df, "strain_stderr")
+    measured = covered & np.isfinite(s)
+    z = np.abs(s - truth)[measured] / se[measured]
+    assert np.all(z <= 3.0), np.sort(z)[-3:]
+    assert np.isfinite(s[~cover]).all()  # nothing lost that was not covered
+    clear = ~cover.any(1)
+    _check(df[np.repeat(clear, 4)], truth[clear], 0.001, coverage=0.8)
+
+
+def test_a_soft_shadow_leaves_the_dots_measured():
+    """A shadow 35 % deep, 1.5 pitches wide, moving along the strip darkens the dots all round:
+    every one stays measured, within the strain bar. Its edge still pulls a dot towards the
+    dark side, through the curvature of the light that each patch's background plane does not
+    follow (noise-free, 0.06 px at most for this width and 0.2 px for one two thirds as wide;
+    a quadratic background halves it): on this clip the strain RMS is 0.00072 against
+    0.00050 without the shadow and the 95 % interval covers 0.82 of the frames against 0.93,
+    the worst 3.7 stderr off."""
+    df, truth, cover, covered = _occluded({"kind": "shadow", "first": 2, "last": 16,
+                                           "depth": 0.35})
+    assert np.isfinite(_table(df, "strain")).all()
+    assert covered.sum() >= 40
+    _check(df, truth, 0.001, coverage=0.8)
