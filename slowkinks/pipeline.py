@@ -410,20 +410,23 @@ class _Models:
 # of the clip (median over cells) is worth a warning: its error is in every strain of the cell.
 # Clean clips give 0.8 to 1.1; the lab-look clip whose first frame has 3 % of the light 3.8.
 REF_PRECISION_RATIO = 2.0
-# A snapped cell whose jump from the reference is below this fraction of the snapped cells'
-# median was already moving at the reference frame. Ten lab-look encodes (60 fps, 4K, HEVC
-# among them) and the shipped sample give 0.98 to 1.10 for every cell whose plateau is in the
-# clip; the lab clip starting while cell 1 snaps 0.70 (its snap then 41 frames late).
-JUMP_FRACTION = 0.75
+# A snapped cell whose jump from the reference falls short of the snapped cells' median by more
+# than this fraction of the snap threshold was already moving at the reference frame: its snap
+# is timed at a level that much further from its rest. Ten lab-look encodes (60 fps, 4K, HEVC
+# among them) and the shipped sample fall short by 0.0024 at most (2 % of the jump) for every
+# cell whose plateau is in the clip; the lab clip cut 3.3 s in (cell 1 a quarter of the way
+# down) by 0.020, its snap 21 frames late; started while cell 1 snaps by 0.035, 41 frames late.
+JUMP_DEFICIT = 0.25
 
 
 def _reference_warnings(series: Series, table: pd.DataFrame, scene: Scene) -> list[str]:
     """What makes a strip's reference frame a poor zero for its strains (DESIGN section 4:
     strain is measured from that frame, which should be a clear view before anything moves):
     a cell that reached the snap threshold before it (then measured from its snapped state),
-    a snapped cell whose jump from it is short of the others' (the reference caught it
-    moving: its snap comes out late), a reference measured much less precisely than the
-    clip's other frames (dark, blurred, low contrast). Each names the cell or frame."""
+    a snapped cell whose jump from it falls short of the others' by over a quarter of the
+    threshold (the reference caught it moving: its snap comes out late), a reference
+    measured much less precisely than the clip's other frames (dark, blurred, low contrast).
+    Each names the cell or frame."""
     strip = scene.strip
     ref = strip.reference_frame
     where = f"strip.reference_frame = {ref} in {scene.path}"
@@ -450,12 +453,13 @@ def _reference_warnings(series: Series, table: pd.DataFrame, scene: Scene) -> li
         for k, j in enumerate(snapped):
             # a cell's plateau is in the clip once the kink has passed two more cells
             settled = np.sum(t_snap[snapped] > t_snap[j]) >= 2
-            if settled and jumps[k] < JUMP_FRACTION * median:
+            if settled and median - jumps[k] > JUMP_DEFICIT * strip.snap_threshold:
                 warnings.append(
                     f"reference: cell {series.labels[j]}'s jump from the reference frame "
-                    f"({jumps[k]:.3g}) is {jumps[k] / median:.0%} of the snapped cells' median "
-                    f"({median:.3g}): it was already moving at frame {ref} ({where}), so its "
-                    f"snap time and the kink's onset come out late; {advice}")
+                    f"({jumps[k]:.3g}) falls short of the snapped cells' median "
+                    f"({median:.3g}) by {median - jumps[k]:.2g}: it was already moving at frame "
+                    f"{ref} ({where}), so its snap time and the kink's onset come out late; "
+                    f"{advice}")
     if series.ref_stderr is not None and series.stderr is not None:
         with np.errstate(all="ignore"), catch_warnings():
             simplefilter("ignore", RuntimeWarning)

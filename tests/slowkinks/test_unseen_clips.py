@@ -51,12 +51,15 @@ def test_a_clean_reference_gives_no_warning(tmp_path):
     assert _warnings(tmp_path, _strip(tmp_path)) == []
 
 
-def test_a_clip_starting_while_the_first_cell_snaps_is_named(tmp_path):
+@pytest.mark.parametrize("first_frame", [70, 80])
+def test_a_clip_starting_while_the_first_cell_moves_is_named(tmp_path, first_frame):
     """The lab-look clip cut to start while cell 1 snaps: its snap came out 41 frames late and
-    the kink 7 % fast, with no word of why (fit.json: only the chain's misfit)."""
-    scene = _strip(tmp_path, first_frame=80)  # cell 1 half way through its jump at frame 0
+    the kink 7 % fast, with no word of why (fit.json: only the chain's misfit); cut 3.3 s in,
+    cell 1 a quarter of the way down, 21 frames late. Here cell 1 is 16 % (frame 70) or half
+    (frame 80) of the way through its jump at the clip's first frame."""
+    scene = _strip(tmp_path, first_frame=first_frame)
     events = pd.read_csv(tmp_path / "events.csv")
-    assert events["t_snap_s"][0] - (8.0 - 80 / FPS) > 1.0  # over 10 frames late: the trap
+    assert events["t_snap_s"][0] - (8.0 - first_frame / FPS) > 0.3  # 3 frames late: the trap
     (warning,) = _warnings(tmp_path, scene)
     assert warning.startswith("reference: cell 1's jump")
     assert "already moving at frame 0" in warning and "strip.reference_frame" in warning
