@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 import os
 import re
+import struct
 import sys
 import threading
 from collections import deque
@@ -224,6 +225,7 @@ class _VideoFrames(FrameSource):
         pts_ms, keyframes = _packets(path)
         if pts_ms.size == 0:
             raise FrameSourceError(f"{path}: no video frames could be read")
+        pts_ms, keyframes = _shown_packets(path, pts_ms, keyframes)
         self._pts_ms = pts_ms
         cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
         container_fps = cap.get(cv2.CAP_PROP_FPS) if cap.isOpened() else 0.0
@@ -512,6 +514,120 @@ def _numbered_slots(files: list[Path]) -> list[Path | None]:
     for slot, p in zip(slots, files, strict=True):
         out[slot] = p
     return out
+
+
+def _mp4_boxes(buf: bytes, start: int = 0, end: int | None = None) -> Iterator[tuple]:
+    """(type, payload start, box end) of the ISO-BMFF boxes in ``buf[start:end]``."""
+    end = len(buf) if end is None else end
+    while start + 8 <= end:
+        size, kind = struct.unpack(">I4s", buf[start:start + 8])
+        head = 8
+        if size == 1:
+            size, head = struct.unpack(">Q", buf[start + 8:start + 16])[0], 16
+        elif size == 0:
+            size = end - start
+        if size < head:
+            return
+        yield kind, start + head, start + size
+        start += size
+
+
+def _hidden_video_s(path: Path) -> float:
+    """Seconds of an MP4/MOV video track that its edit list keeps off screen (0.0 for other
+    files): a clip cut without re-encoding (``ffmpeg -ss ... -c copy``, a phone's trim) keeps
+    the packets from the keyframe before the cut, and the decoder drops those frames."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(12)
+            if head[4:8] not in (b"ftyp", b"moov", b"mdat", b"wide", b"free", b"skip", b"pnot"):
+                return 0.0
+            fh.seek(0)
+            moov = None
+            while moov is None:  # the top-level boxes (moov often after a large mdat)
+                top = fh.read(16)
+                if len(top) < 8:
+                    return 0.0
+                size, kind = struct.unpack(">I4s", top[:8])
+                if size == 1:
+                    size = struct.unpack(">Q", top[8:16])[0]
+                if size < 8:
+                    return 0.0
+                if kind == b"moov":
+                    fh.seek(-len(top), os.SEEK_CUR)
+                    moov = fh.read(size)
+                else:
+                    fh.seek(size - len(top), os.SEEK_CUR)
+    except OSError:
+        return 0.0
+    _, start, end = next(_mp4_boxes(moov), (None, 8, len(moov)))
+    movie_scale, hidden = None, 0.0
+    for kind, a, b in _mp4_boxes(moov, start, end):
+        if kind == b"mvhd":
+            movie_scale = struct.unpack(">I", moov[a + (20 if moov[a] else 12):][:4])[0]
+        elif kind == b"trak" and movie_scale:
+            hidden = max(hidden, _track_hidden_s(moov, a, b, movie_scale))
+    return hidden
+
+
+def _track_hidden_s(moov: bytes, a: int, b: int, movie_scale: int) -> float:
+    """Seconds of a video ``trak`` box (``moov[a:b]``) outside its edit list (0.0 for other
+    tracks or without an edit list)."""
+    shown = media = None
+    handler = b""
+    for kind, c, d in _mp4_boxes(moov, a, b):
+        if kind == b"edts":
+            for sub, e, _ in _mp4_boxes(moov, c, d):
+                if sub == b"elst":
+                    version, count = moov[e], struct.unpack(">I", moov[e + 4:e + 8])[0]
+                    fmt = ">Qq" if version else ">Ii"
+                    step = 20 if version else 12
+                    entries = [struct.unpack(fmt, moov[e + 8 + i * step:][:struct.calcsize(fmt)])
+                               for i in range(count)]
+                    shown = sum(dur for dur, media_time in entries if media_time >= 0)
+        elif kind == b"mdia":
+            for sub, e, _ in _mp4_boxes(moov, c, d):
+                if sub == b"mdhd":
+                    fmt = ">IQ" if moov[e] else ">II"
+                    scale, duration = struct.unpack(fmt, moov[e + (20 if moov[e] else 12):]
+                                                    [:struct.calcsize(fmt)])
+                    media = duration / scale if scale else None
+                elif sub == b"hdlr":
+                    handler = moov[e + 8:e + 12]
+    if handler != b"vide" or shown is None or media is None:
+        return 0.0
+    return max(0.0, media - shown / movie_scale)
+
+
+def _shown_packets(path: Path, pts_ms: np.ndarray, keyframes: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """The packets' stamps and keyframe flags without the frames an edit list hides.
+
+    The demuxer alone lists every packet, the decoder shows only the edit, its first shown
+    frame at 0 ms: counted from the packets, every frame after a cut at the start would take
+    a hidden frame's keyframe flag (the codec-lag measurement then reads the jumps at the
+    wrong frames) and the last ones would be reported as failing to decode. Where the edit
+    list hides frames, the decoded clip's last stamp (one seek near the end) says how much was
+    cut at the start."""
+    interval = float(np.median(np.diff(pts_ms))) if pts_ms.size > 1 else 0.0
+    if pts_ms.size < 2 or _hidden_video_s(path) * 1000.0 < interval / 2:
+        return pts_ms, keyframes
+    last = None
+    back = interval
+    while last is None and back < 4 * (pts_ms[-1] - pts_ms[0]) + interval:
+        cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
+        cap.set(cv2.CAP_PROP_POS_MSEC, float(max(0.0, pts_ms[-1] - back)))
+        while cap.read()[0]:
+            last = cap.get(cv2.CAP_PROP_POS_MSEC)
+        cap.release()
+        back *= 2
+    if last is None:
+        return pts_ms, keyframes
+    cut = pts_ms[-1] - last  # at the start; the decoded stamps are the packets' minus this
+    keep = (pts_ms >= cut - interval / 2) & (pts_ms <= cut + last + interval / 2)
+    if not keep.any():
+        return pts_ms, keyframes
+    shown = pts_ms[keep]
+    return shown - shown[0], keyframes[keep]
 
 
 def _clock(n: int, fps: float | None) -> np.ndarray:

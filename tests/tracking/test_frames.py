@@ -264,6 +264,32 @@ def test_keyframes_are_the_intra_coded_frames(tmp_path, ext):
     assert np.flatnonzero(source.keyframes).tolist() == list(range(0, 40, 8))
 
 
+@pytest.mark.parametrize("ext", ["mp4", "mov"])
+def test_a_clip_cut_without_reencoding_shows_the_edit_only(tmp_path, ext):
+    """``ffmpeg -ss 3.3 -c copy`` (or a phone's trim) keeps the packets from the keyframe at
+    2.0 s and an edit list that hides the 13 frames before the cut. Counted from the packets,
+    frame k took packet k's keyframe flag (the codec-lag measurement read its jumps at frames
+    0, 20, 40, 60 where the keyframes are 7, 27, 47) and 13 frames at the end were reported as
+    failing to decode."""
+    exe = ffmpeg()
+    raw = b"".join(coded(i).tobytes() for i in range(100))
+    full = tmp_path / "full.mp4"
+    subprocess.run([exe, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "bgr24",
+                    "-s", f"{W}x{H}", "-r", "10", "-i", "-", "-c:v", "libx264", "-pix_fmt",
+                    "yuv420p", "-bf", "3", "-g", "20", "-sc_threshold", "0", str(full)],
+                   input=raw, check=True)
+    cut = tmp_path / f"cut.{ext}"
+    subprocess.run([exe, "-y", "-loglevel", "error", "-ss", "3.3", "-i", str(full), "-c", "copy",
+                    str(cut)], check=True)
+    source = open_frames(cut)
+    frames = list(source)
+    assert len(source) == 67 and source.skipped == []
+    assert [code_of(f.image) for f in frames] == list(range(33, 100))
+    np.testing.assert_allclose([f.t_s for f in frames], np.arange(67) / 10.0, atol=1e-6)
+    assert np.flatnonzero(source.keyframes).tolist() == [7, 27, 47]
+    assert len(open_frames(full)) == 100  # no edit hides a frame: nothing measured
+
+
 def test_images_and_arrays_are_all_keyframes(tmp_path):
     grey = np.stack([coded(i)[..., 0] for i in range(4)])
     assert open_frames(grey).keyframes.tolist() == [True] * 4
