@@ -255,6 +255,8 @@ def track(
         message = str(exc)
         if str(path) not in message and path.name not in message:
             message = f"{path}: {message}"
+        if isinstance(exc, MarkerError):
+            message += _markers_in_view(frames, scene)
         raise InputError(f"{message} (scene {scene.path})") from exc
     if frames.skipped:
         log.warning("%s: %d frames failed to decode (first: %d)", path, len(frames.skipped),
@@ -267,6 +269,53 @@ def track(
     _remove_derived(out, "track", scene.kind)
     log.info("wrote %s", target)
     return target
+
+
+# the predefined families, each probed with its largest dictionary (the smaller ones are its
+# first ids); AprilTag 16h5 left out: it finds markers in plain texture
+_FAMILIES = ("4X4", "5X5", "6X6", "7X7")
+_EXTRA_DICTIONARIES = ("DICT_ARUCO_ORIGINAL", "DICT_APRILTAG_25h9", "DICT_APRILTAG_36h11")
+
+
+def _markers_in_view(frames, scene: Scene, n_probe: int = 5) -> str:
+    """For a cell clip where none of the scene's markers was found: what markers the clip
+    shows instead (other ids of the scene's dictionary, or another dictionary's), read from a
+    few frames across it, as a clause to add to the error; "" when it shows none."""
+    import cv2
+
+    from tracking.aruco import get_dictionary
+
+    named = scene.cell.dictionary
+    family = next((f for f in _FAMILIES if f"_{f}_" in named), None)
+    probes = [named] + [f"DICT_{f}_1000" for f in _FAMILIES if f != family]
+    probes += [d for d in _EXTRA_DICTIONARIES if d != named]
+    found: dict[str, set[int]] = {}
+    for index in np.unique(np.linspace(0, len(frames) - 1, n_probe).astype(int)):
+        try:
+            grey = frames.read(int(index)).grey()
+        except ValueError:  # a frame that fails to decode: the others still tell
+            continue
+        for name in probes:
+            detector = cv2.aruco.ArucoDetector(get_dictionary(name))
+            _, ids, _ = detector.detectMarkers(grey)
+            if ids is not None and len(ids):
+                found.setdefault(name, set()).update(int(i) for i in ids.ravel())
+    if named in found:
+        return f"; the clip shows {named} markers {sorted(found[named])}: check cell.pairs"
+    others = [f"{_smallest(name, max(ids))} ids {sorted(ids)}" for name, ids in found.items()]
+    if others:
+        return (f"; the clip shows markers of another dictionary ({', '.join(others)}): check "
+                f"cell.dictionary = {named!r}")
+    return f"; no ArUco marker of any common dictionary was seen in {n_probe} frames across it"
+
+
+def _smallest(name: str, top_id: int) -> str:
+    """The smallest predefined dictionary of ``name``'s family (DICT_5X5_1000 -> DICT_5X5_50,
+    100, 250 or 1000) that holds ``top_id``; other names as they are."""
+    if not name.endswith("_1000"):
+        return name
+    size = next(n for n in (50, 100, 250, 1000) if top_id < n)
+    return f"{name[:-len('1000')]}{size}"
 
 
 def _psi_per_frame(series: Series) -> tuple[np.ndarray, np.ndarray | None]:

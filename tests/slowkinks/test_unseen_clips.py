@@ -102,3 +102,54 @@ def test_fit_json_carries_the_reference_warning(tmp_path, monkeypatch):
     pipeline.fit(tmp_path, scene)
     saved = json.loads((tmp_path / "fit.json").read_text())
     assert any(w.startswith("reference: cell 1's jump") for w in saved["warnings"])
+
+
+CELL_SCENE = """kind = "cell"
+fps = 10.0
+[cell]
+dictionary = "{dictionary}"
+marker_mm = 12.0
+pairs = {pairs}
+[camera]
+matrix = [[900.0, 0.0, 160.0], [0.0, 900.0, 120.0], [0.0, 0.0, 1.0]]
+"""
+
+
+@pytest.fixture(scope="module")
+def marker_folder(tmp_path_factory):
+    """Three frames of a DICT_4X4_50 pair, ids 0 and 1 (the tests' own tile renderer)."""
+    import sys
+    from pathlib import Path
+
+    import cv2
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tracking"))
+    from test_aruco_scene import draw_tiles, hinge_pair
+
+    folder = tmp_path_factory.mktemp("markers")
+    k = np.array([[900.0, 0.0, 160.0], [0.0, 900.0, 120.0], [0.0, 0.0, 1.0]])
+    rng = np.random.default_rng(0)
+    for i, psi in enumerate((20.0, 18.0, 15.0)):
+        tiles = hinge_pair(psi, offset_mm=9.6, view_deg=(20.0, 10.0, 5.0), distance_mm=150.0)
+        cv2.imwrite(str(folder / f"f{i}.png"),
+                    draw_tiles((320, 240), k, tiles, 12.0, noise=2.0, rng=rng))
+    return folder
+
+
+@pytest.mark.parametrize("dictionary, pairs, hint", [
+    ("DICT_5X5_50", "[[0, 1]]", "markers of another dictionary (DICT_4X4_50 ids [0, 1]): "
+     "check cell.dictionary = 'DICT_5X5_50'"),
+    ("DICT_4X4_50", "[[2, 3]]", "the clip shows DICT_4X4_50 markers [0, 1]: check cell.pairs"),
+])
+def test_markers_not_found_says_what_is_in_view(tmp_path, marker_folder, dictionary, pairs,
+                                                hint):
+    """A scene with the wrong dictionary or ids stopped with "none of the marker ids [0, 1]
+    was found", which reads like a lighting or focus problem; now it says what the clip
+    shows."""
+    from slowkinks.errors import InputError
+
+    (tmp_path / "cell.toml").write_text(CELL_SCENE.format(dictionary=dictionary, pairs=pairs))
+    with pytest.raises(InputError) as info:
+        pipeline.track(marker_folder, load_scene(tmp_path / "cell.toml"), tmp_path)
+    assert hint in str(info.value) and "none of the marker ids" in str(info.value)
+    assert not (tmp_path / "tracks.csv").exists()
