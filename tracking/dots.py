@@ -62,11 +62,12 @@ CENTROID_LEVEL = 0.1
 # 1 or 2 refits, 0.03 % when the bench has the plate's colour.
 BACKGROUND_REFITS = 1
 # A dot's picture is its own while its point asymmetry stays within this many robust spreads
-# (at least SELF_FLOOR of the median) of the median of its last SELF_HISTORY accepted frames:
-# see _SelfLikeness.
+# (at least the noise's own) of the median of its last SELF_HISTORY accepted frames: see
+# _SelfLikeness.
 SELF_HISTORY = 64
-SELF_SPREADS = 6.0
-SELF_FLOOR = 0.25
+SELF_SPREADS = 8.0
+SELF_RATIO = 6.0  # and at least this many times the median (a codec's blocks: up to 14)
+SELF_WARMUP = 8  # until a dot has this many frames, the median of all dots' is its floor
 ASYMMETRY_SECTORS = 8  # sectors of the disc and of its rim in the point asymmetry
 
 
@@ -1115,22 +1116,27 @@ class _SelfLikeness:
     dot's history in the clip.
 
     The measure is the dot's point asymmetry (``Centres.asymmetry``: its darkness, after the
-    clutter clearing and the mirror repair, unlike its mirror image through the centre, in
-    units of the noise's share). A dot stays point-symmetric whatever happens to it in a clip:
-    a shadow or a flicker darkens it all round, a panel that turns or a tilted plane makes it
-    an ellipse, blur and motion blur along a line spread it symmetrically, and the strain moves
-    it whole. What covers part of its disc, its edge or its ring (a finger, a probe's tip, a
-    hand, a shadow's edge) does not, and pulls its centre towards or away from the covered
-    side by far more than the centre's stated error (a probe's tip at a 14 px dot's edge 3 px,
-    a fingertip 0.1 to 0.25 px, against 0.02). What the asymmetry of an intact dot is depends
-    on the dot (a clamp, a slit or texture in its window, its pixel phase, the codec), so each
-    dot is compared with itself: a frame is unlike the dot when its asymmetry exceeds the
-    median of the dot's last ``SELF_HISTORY`` accepted frames by ``SELF_SPREADS`` times their
-    robust spread, the spread taken at least ``SELF_FLOOR`` of the median or of 1 (what the
-    noise alone gives), whichever is larger: the history's own spread is unknown at first and
-    noisy while short, and a dot whose first frames happen to be more symmetric than its noise
-    must not be locked out. Rejected frames stay out of the history, so a long occlusion
-    cannot teach the dot its occluded look.
+    clutter clearing and before the mirror repair, unlike its mirror image through the
+    centre, summed over sectors, in units of the noise). A dot stays point-symmetric whatever
+    happens to it in a clip: a shadow or a flicker darkens it all round, a panel that turns
+    or a tilted plane makes it an ellipse, blur and motion blur along a line spread it
+    symmetrically, and the strain moves it whole. What covers part of its disc, its edge or
+    its ring (a finger, a probe's tip, a hand) does not, and pulls its centre towards or away
+    from the covered side by far more than the centre's stated error (on the lab look, a
+    probe's tip at a 14 px dot's edge 3 px, a fingertip over its edge 0.1 to 0.25 px, against
+    0.02 to 0.05): their asymmetry is 7 to 150 times the dot's usual. What an intact dot's
+    asymmetry is depends on the dot (a clamp, a slit or texture in its window, its pixel
+    phase, the codec), so each dot is compared with itself: a frame is unlike the dot when its
+    asymmetry exceeds the median of the dot's last ``SELF_HISTORY`` accepted frames both by
+    ``SELF_SPREADS`` times their robust spread (at least what the image noise alone gives a
+    dot of that median: the history's own spread is unknown at first and noisy while short)
+    and ``SELF_RATIO`` times (H.264's blocks, which the noise measured on the ring does not
+    show, raise a few frames of intact dots to 6 to 14 times their median: on the team's
+    sample clip 11 of its 3600 cell-frames are lost so, with centres that were right).
+    Until a dot has ``SELF_WARMUP`` frames its median is at least that of all the dots'
+    frames so far, so that a dot whose first frame happens to be unusually symmetric is not
+    locked out. Rejected frames stay out of the history, so a long occlusion cannot teach
+    the dot its occluded look.
     """
 
     def __init__(self, first: np.ndarray):
@@ -1144,7 +1150,18 @@ class _SelfLikeness:
             warnings.simplefilter("ignore", RuntimeWarning)
             med = np.nanmedian(self.hist, axis=0)
             sd = 1.4826 * np.nanmedian(np.abs(self.hist - med), axis=0)
-        self.limit = med + SELF_SPREADS * np.fmax(sd, SELF_FLOOR * np.fmax(med, 1.0))
+            # a short history is no baseline yet: the clip's dots together are, at least
+            young = self.count < SELF_WARMUP
+            if young.any():
+                med = np.where(young, np.fmax(med, np.nanmedian(self.hist)), med)
+                sd = np.where(young, 0.0, sd)
+        # What the noise alone makes the measure scatter by about a dot of this median: the
+        # mean of k squared standard normals shifted by the dot's own static asymmetry (k
+        # independent sums: half of the sectors mirror the other half) has the variance
+        # (4 (median - 1) + 2) / k.
+        k = ASYMMETRY_SECTORS
+        noise_sd = np.sqrt((4.0 * np.fmax(med - 1.0, 0.0) + 2.0) / k)
+        self.limit = np.fmax(med + SELF_SPREADS * np.fmax(sd, noise_sd), SELF_RATIO * med)
 
     def alike(self, asymmetry: np.ndarray, idx: np.ndarray | slice = slice(None)
               ) -> np.ndarray:

@@ -165,10 +165,10 @@ def test_point_asymmetry_sees_a_covered_dot_not_a_shadow_or_a_blur():
     xy = np.column_stack([np.arange(50, 300, 50.0) + rng.uniform(-0.5, 0.5, 5),
                           np.full(5, 120.0) + rng.uniform(-0.5, 0.5, 5)])
 
-    def asym(look, extra=np.zeros((0, 2))):
+    def asym(look, extra=None):
         out = []
         for _ in range(4):
-            img = render(SHAPE, np.vstack([xy, extra]), 14, look, rng)
+            img = render(SHAPE, xy if extra is None else np.vstack([xy, extra]), 14, look, rng)
             out.append(refine_centres(img, xy + rng.uniform(-1, 1, xy.shape), 14).asymmetry)
         return np.median(out, axis=0)
 
