@@ -224,7 +224,7 @@ def track(
     ``frame,t_s,pair,psi_deg`` (+ extras). Raises the trackers' input errors with the video named.
     """
     from tracking.aruco import MarkerError, pair_psi, track_markers
-    from tracking.dots import DotError, track_strip
+    from tracking.dots import DotError
     from tracking.frames import open_frames
 
     out = Path(out)
@@ -235,11 +235,7 @@ def track(
     log.info("tracking %s (%d frames, %s)", path, len(frames), scene.kind)
     try:
         if scene.kind == "strip":
-            tracks = track_strip(
-                frames,
-                n_cells=scene.strip.cells,
-                reference_frame=scene.strip.reference_frame,
-            )
+            tracks = _track_strip(frames, scene, path)
         else:
             ids = sorted({i for pair in scene.cell.pairs for i in pair})
             poses = track_markers(
@@ -316,6 +312,28 @@ def _smallest(name: str, top_id: int) -> str:
         return name
     size = next(n for n in (50, 100, 250, 1000) if top_id < n)
     return f"{name[:-len('1000')]}{size}"
+
+
+def _track_strip(frames, scene: Scene, path: Path) -> pd.DataFrame:
+    """``track_strip`` over the clip; when its first frame does not show the strip (a hand
+    over it while the rig is set up) and the scene's reference frame is later, over the clip
+    from the reference frame on, with a warning naming the frames left out."""
+    from tracking.dots import DotError, track_strip
+
+    ref = scene.strip.reference_frame
+
+    def run(source):
+        return track_strip(source, n_cells=scene.strip.cells, reference_frame=ref)
+
+    try:
+        return run(frames)
+    except DotError as exc:
+        if ref == 0:
+            raise
+        tracks = run(frames.starting_at(ref))  # its own DotError if the reference fails too
+        log.warning("%s: frames 0..%d left out (%s); tracked from the reference frame %d",
+                    path, ref - 1, exc, ref)
+        return tracks
 
 
 def _psi_per_frame(series: Series) -> tuple[np.ndarray, np.ndarray | None]:

@@ -21,6 +21,7 @@ frame, fitted on the first frame and trusted only where it reproduces it (``_lum
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 import re
@@ -99,6 +100,7 @@ class FrameSource:
         self._n = n_frames
         self._progress = progress
         self._read_ahead = False
+        self._first = 0  # iterations begin here (see starting_at)
 
     def __len__(self) -> int:
         return self._n
@@ -120,7 +122,7 @@ class FrameSource:
         conversion would); ``Frame.grey()`` maps all of it.
         """
         stop = self._n if stop is None else min(stop, self._n)
-        start = max(0, start)
+        start = max(self._first, start)
         self.skipped = []
         frames = self._frames(start, stop, grey, grey and luma)
         if self._read_ahead:
@@ -132,6 +134,15 @@ class FrameSource:
             seen = frame.index + 1
             yield frame
         self.skipped.extend(range(seen, stop))
+
+    def starting_at(self, first: int) -> FrameSource:
+        """A view of this source whose iterations begin at frame ``first``; frame numbers,
+        times and ``len()`` stay this source's (a clip whose opening frames cannot be
+        tracked: a hand over the strip while the rig is set up)."""
+        view = copy.copy(self)
+        view.skipped = []
+        view._first = max(0, int(first))
+        return view
 
     def read(self, index: int) -> Frame:
         """The one frame ``index``; FrameSourceError when it is out of range or undecodable."""

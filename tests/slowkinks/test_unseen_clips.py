@@ -153,3 +153,45 @@ def test_markers_not_found_says_what_is_in_view(tmp_path, marker_folder, diction
         pipeline.track(marker_folder, load_scene(tmp_path / "cell.toml"), tmp_path)
     assert hint in str(info.value) and "none of the marker ids" in str(info.value)
     assert not (tmp_path / "tracks.csv").exists()
+
+
+def test_a_strip_hidden_in_the_first_frames_is_tracked_from_the_reference(tmp_path, caplog):
+    """A hand over the strip while the rig is set up: with the scene's reference_frame after
+    it, the track stage stopped anyway with "frame 0: found 7 dots, expected 12" (the lab
+    clip: now strain 0.0012 RMS from frame 15 on); it now tracks from the reference frame and
+    says which frames it left out. With reference_frame = 0 the error stands."""
+    import sys
+    from pathlib import Path
+
+    import cv2
+
+    from slowkinks.errors import InputError
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tracking"))
+    from test_dots_synth import LabScene, lab_clip
+
+    strain = np.zeros((12, 3))
+    strain[:, 0] = np.linspace(0.0, -0.05, 12)
+    look = LabScene(width=320, height=180, n_cells=3, dot_px=12.0, angle_deg=10.0,
+                    drift_px=(0.0, 0.0), stretch=0.0, seed=3)
+    frames, truth, centres = lab_clip(look, strain)
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    x, y = centres[0, 1].mean(axis=0).astype(int)  # cell 2
+    for i, image in enumerate(frames):
+        if i < 4:  # the hand
+            cv2.circle(image, (int(x), int(y)), 28, (60, 80, 110), -1, cv2.LINE_AA)
+        cv2.imwrite(str(folder / f"img_{i:03d}.png"), image)
+    scene_text = 'kind = "strip"\nfps = 10.0\n[strip]\ncells = 3\npitch_mm = 13.0\n'
+    (tmp_path / "ref0.toml").write_text(scene_text)
+    with pytest.raises(InputError, match="frame 0: found"):
+        pipeline.track(folder, load_scene(tmp_path / "ref0.toml"), tmp_path)
+    (tmp_path / "ref5.toml").write_text(scene_text + "reference_frame = 5\n")
+    with caplog.at_level("WARNING", logger="slowkinks"):
+        pipeline.track(folder, load_scene(tmp_path / "ref5.toml"), tmp_path)
+    assert "frames 0..4 left out (frame 0: found" in caplog.text
+    tracks = pd.read_csv(tmp_path / "tracks.csv")
+    wide = tracks.pivot(index="frame", columns="cell", values="strain")
+    assert wide.index.tolist() == list(range(5, 12))
+    expect = (1 + truth[5:]) / (1 + truth[5]) - 1
+    assert np.sqrt(np.mean((wide.to_numpy() - expect) ** 2)) < 0.001

@@ -290,6 +290,20 @@ def test_a_clip_cut_without_reencoding_shows_the_edit_only(tmp_path, ext):
     assert len(open_frames(full)) == 100  # no edit hides a frame: nothing measured
 
 
+def test_a_view_starting_later_keeps_numbers_times_and_length(tmp_path):
+    for i in range(6):
+        cv2.imwrite(str(tmp_path / f"f{i}.png"), coded(i))
+    (tmp_path / "f4.png").write_bytes(b"broken")
+    source = open_frames(tmp_path, fps=10.0)
+    view = source.starting_at(2)
+    frames = list(view)
+    assert len(view) == 6 and [f.index for f in frames] == [2, 3, 5]
+    assert [code_of(f.image) for f in frames] == [2, 3, 5] and view.skipped == [4]
+    np.testing.assert_allclose([f.t_s for f in frames], [0.2, 0.3, 0.5])
+    assert [f.index for f in view.iter_range(0, 3)] == [2]
+    assert [f.index for f in source] == [0, 1, 2, 3, 5]  # the source itself unchanged
+
+
 def test_images_and_arrays_are_all_keyframes(tmp_path):
     grey = np.stack([coded(i)[..., 0] for i in range(4)])
     assert open_frames(grey).keyframes.tolist() == [True] * 4
