@@ -231,7 +231,8 @@ def track(
     path = _video_of(video, scene)
     frames = open_frames(path, fps=scene.fps, progress=progress)
     if len(frames) and not np.isfinite(frames.times_s).any():
-        raise InputError(f"{path}: images without a clock; set `fps` in {scene.path}")
+        raise InputError(f"{path}: frames without a clock (images, or a raw stream such as "
+                         f"a Raspberry Pi camera's .h264); set `fps` in {scene.path}")
     log.info("tracking %s (%d frames, %s)", path, len(frames), scene.kind)
     try:
         if scene.kind == "strip":

@@ -236,7 +236,14 @@ class _VideoFrames(FrameSource):
         pts_ms, keyframes = _packets(path)
         if pts_ms.size == 0:
             raise FrameSourceError(f"{path}: no video frames could be read")
-        pts_ms, keyframes = _shown_packets(path, pts_ms, keyframes)
+        # a raw elementary stream (a Raspberry Pi camera's .h264) stamps nothing: every packet
+        # at 0 ms. Its frames come in order, numbered by count, without a clock unless the
+        # caller gives fps (the 25 fps OpenCV reports is FFmpeg's guess)
+        self._clockless = bool(pts_ms.size > 1 and np.ptp(pts_ms) == 0)
+        if self._clockless:
+            pts_ms = np.arange(pts_ms.size, dtype=float)
+        else:
+            pts_ms, keyframes = _shown_packets(path, pts_ms, keyframes)
         self._pts_ms = pts_ms
         cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
         container_fps = cap.get(cv2.CAP_PROP_FPS) if cap.isOpened() else 0.0
@@ -246,8 +253,12 @@ class _VideoFrames(FrameSource):
             # these code every frame on its own; their "keyframes" only reset entropy contexts
             keyframes = np.ones_like(keyframes)
         n = pts_ms.size
-        times = _clock(n, fps) if fps is not None else (pts_ms - pts_ms[0]) / 1000.0
-        nominal = fps if fps is not None else (container_fps if container_fps > 0 else None)
+        if fps is not None or self._clockless:
+            times = _clock(n, fps)
+        else:
+            times = (pts_ms - pts_ms[0]) / 1000.0
+        nominal = fps if fps is not None or self._clockless else (
+            container_fps if container_fps > 0 else None)
         super().__init__(str(path), n, times, nominal, progress, keyframes)
         # decoding releases the GIL: decode the next frames while the caller works on this one
         self._read_ahead = True
@@ -306,7 +317,7 @@ class _VideoFrames(FrameSource):
         """A capture positioned at or before ``start``, the last frame number it read (-1 when
         none) and, if that is ``start``, its image."""
         cap = self._open(luma)
-        target = start
+        target = 0 if self._clockless else start  # (no stamps to seek to: read from the start)
         while target > 0:
             cap.set(cv2.CAP_PROP_POS_MSEC, float(self._pts_ms[target]))
             ok, image = _read(cap, luma)
@@ -494,6 +505,8 @@ def _packets(path: Path) -> tuple[np.ndarray, np.ndarray]:
     finally:
         cap.release()
     stamps_ms, first = np.unique(np.asarray(stamps, dtype=float), return_index=True)
+    if stamps_ms.size == 1 and len(stamps) > 1:  # a stream without stamps: every packet
+        return np.asarray(stamps, dtype=float), np.asarray(key, dtype=bool)
     return stamps_ms, np.asarray(key, dtype=bool)[first]
 
 

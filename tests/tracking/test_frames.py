@@ -304,6 +304,25 @@ def test_a_view_starting_later_keeps_numbers_times_and_length(tmp_path):
     assert [f.index for f in source] == [0, 1, 2, 3, 5]  # the source itself unchanged
 
 
+def test_a_raw_h264_stream_has_every_frame_in_order_and_no_clock(tmp_path):
+    """A Raspberry Pi camera's .h264 (an Annex B stream, no container) stamps no frame: read
+    by its stamps it was one frame long (a strip clip: exit 0, one frame, "no cell snapped")."""
+    exe = ffmpeg()
+    raw = b"".join(coded(i).tobytes() for i in range(60))
+    clip = tmp_path / "pi.h264"
+    subprocess.run([exe, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "bgr24",
+                    "-s", f"{W}x{H}", "-r", "30", "-i", "-", "-c:v", "libx264", "-pix_fmt",
+                    "yuv420p", "-bf", "3", "-g", "20", "-sc_threshold", "0", "-f", "h264",
+                    str(clip)], input=raw, check=True)
+    source = open_frames(clip)
+    assert len(source) == 60 and source.fps is None and np.isnan(source.times_s).all()
+    assert [code_of(f.image) for f in source] == list(range(60)) and source.skipped == []
+    assert np.flatnonzero(source.keyframes).tolist() == [0, 20, 40]
+    timed = open_frames(clip, fps=30.0)
+    assert [(f.index, code_of(f.image)) for f in timed.iter_range(37, 39)] == [(37, 37), (38, 38)]
+    assert timed.read(45).t_s == pytest.approx(1.5)
+
+
 def test_images_and_arrays_are_all_keyframes(tmp_path):
     grey = np.stack([coded(i)[..., 0] for i in range(4)])
     assert open_frames(grey).keyframes.tolist() == [True] * 4
