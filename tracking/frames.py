@@ -229,6 +229,7 @@ class _ImageFrames(FrameSource):
 
 
 _INTRA_ONLY = {"ffv1", "mjpg", "hfyu", "ffvh", "utvd", "png "}
+_RAW_MJPEG = (".mjpeg", ".mjpg")  # a bare MJPEG stream: no container, no clock
 
 
 class _VideoFrames(FrameSource):
@@ -236,13 +237,15 @@ class _VideoFrames(FrameSource):
         pts_ms, keyframes = _packets(path)
         if pts_ms.size == 0:
             raise FrameSourceError(f"{path}: no video frames could be read")
-        # a raw elementary stream (a Raspberry Pi camera's .h264) stamps nothing: every packet
-        # at 0 ms. Its frames come in order, numbered by count, without a clock unless the
-        # caller gives fps (the 25 fps OpenCV reports is FFmpeg's guess)
-        self._clockless = bool(pts_ms.size > 1 and np.ptp(pts_ms) == 0)
-        if self._clockless:
+        # a raw elementary stream (a Raspberry Pi camera's .h264 or .mjpeg) has no clock: an
+        # H.264 or HEVC one stamps every packet at 0 ms, a raw MJPEG one gets FFmpeg's guess
+        # of 25 fps. Its frames come in order, numbered by count, without a clock unless the
+        # caller gives fps
+        unstamped = bool(pts_ms.size > 1 and np.ptp(pts_ms) == 0)
+        self._clockless = unstamped or path.suffix.lower() in _RAW_MJPEG
+        if unstamped:
             pts_ms = np.arange(pts_ms.size, dtype=float)
-        else:
+        elif not self._clockless:
             pts_ms, keyframes = _shown_packets(path, pts_ms, keyframes)
         self._pts_ms = pts_ms
         cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)

@@ -304,20 +304,24 @@ def test_a_view_starting_later_keeps_numbers_times_and_length(tmp_path):
     assert [f.index for f in source] == [0, 1, 2, 3, 5]  # the source itself unchanged
 
 
-def test_a_raw_h264_stream_has_every_frame_in_order_and_no_clock(tmp_path):
-    """A Raspberry Pi camera's .h264 (an Annex B stream, no container) stamps no frame: read
-    by its stamps it was one frame long (a strip clip: exit 0, one frame, "no cell snapped")."""
+@pytest.mark.parametrize("fmt, codec, keys", [("h264", "libx264", [0, 20, 40]),
+                                               ("mjpeg", "mjpeg", list(range(60)))])
+def test_a_raw_stream_has_every_frame_in_order_and_no_clock(tmp_path, fmt, codec, keys):
+    """A Raspberry Pi camera's .h264 or .mjpeg (a bare stream, no container) carries no
+    clock: read by its stamps the .h264 was one frame long (a strip clip: exit 0, one frame,
+    "no cell snapped"), and the .mjpeg ran at FFmpeg's guess of 25 fps."""
     exe = ffmpeg()
     raw = b"".join(coded(i).tobytes() for i in range(60))
-    clip = tmp_path / "pi.h264"
+    clip = tmp_path / f"pi.{fmt}"
+    options = (["-pix_fmt", "yuvj420p", "-q:v", "3"] if fmt == "mjpeg" else
+               ["-pix_fmt", "yuv420p", "-bf", "3", "-g", "20", "-sc_threshold", "0"])
     subprocess.run([exe, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "bgr24",
-                    "-s", f"{W}x{H}", "-r", "30", "-i", "-", "-c:v", "libx264", "-pix_fmt",
-                    "yuv420p", "-bf", "3", "-g", "20", "-sc_threshold", "0", "-f", "h264",
-                    str(clip)], input=raw, check=True)
+                    "-s", f"{W}x{H}", "-r", "30", "-i", "-", "-c:v", codec, *options,
+                    "-f", fmt, str(clip)], input=raw, check=True)
     source = open_frames(clip)
     assert len(source) == 60 and source.fps is None and np.isnan(source.times_s).all()
     assert [code_of(f.image) for f in source] == list(range(60)) and source.skipped == []
-    assert np.flatnonzero(source.keyframes).tolist() == [0, 20, 40]
+    assert np.flatnonzero(source.keyframes).tolist() == keys
     timed = open_frames(clip, fps=30.0)
     assert [(f.index, code_of(f.image)) for f in timed.iter_range(37, 39)] == [(37, 37), (38, 38)]
     assert timed.read(45).t_s == pytest.approx(1.5)
