@@ -26,6 +26,9 @@ tables of ``benchmarks/tracking_cell.py`` when that file is present):
   features, ``invert=True``) beside it on the first 20 frames of the same clips.
 - ``strip_trackpy``: trackpy beside ``track_strip`` on the 720p clip: strain error and frames
   per second (both including decode).
+- ``strip_occluders``: something in front of the dots (a probe's tip, a fingertip, a hand, a
+  shadow) on the lab generator, raw and through H.264, beside the same clip without it: the
+  covered cell-frames that are empty, or over 3 stderr off.
 - ``centroid_level``: the centroid's darkness level (``tracking.dots.CENTROID_LEVEL``) against
   the centre error over dot sizes and blur.
 
@@ -378,6 +381,69 @@ def _lab_generator():
     return LabScene, encode_h264, lab_clip
 
 
+OCCLUDER_CONDITIONS = [  # name, test_dots_synth.Occluder keywords (frames of a 60-frame clip)
+    ("probe tip touching a dot's edge", {"kind": "rod", "cell": 1, "first": 5, "last": 40}),
+    ("probe tip 2 px from a dot's edge, grey 30",
+     {"kind": "rod", "cell": 3, "dot": 1, "first": 5, "last": 40, "reach": 0.65, "grey": 30.0}),
+    ("fingertip over a dot's edge", {"kind": "finger", "cell": 1, "first": 5, "last": 40}),
+    ("fingertip 0.3 dots over a dot", {"kind": "finger", "cell": 3, "dot": 1, "first": 5,
+                                       "last": 40, "reach": 0.2}),
+    ("hand sweeping across the strip", {"kind": "hand", "first": 20, "last": 45}),
+    ("shadow 30 % deep moving along", {"kind": "shadow", "first": 10, "last": 50}),
+]
+
+
+def strip_occluders(*, n_frames: int = 60, quick: bool = False, tmp: Path) -> pd.DataFrame:
+    """Something in front of the dots (the lab generator's occluders: a probe's dark tip
+    pressing beside a dot, a fingertip, a hand, a shadow), raw and through libx264 crf 23,
+    each beside the same clip without it (same seed, same noise): the cell-frames it covers
+    (within 2 dot diameters of a dot), how many of them have an empty strain, how many a
+    strain over 3 stderr off (``beyond_3se``; ``beyond_3se_clean``: the same cell-frames of
+    the clip without the occluder), the cell-frames not covered that were lost, and the
+    strain RMS over those."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "tracking"))
+    from test_dots_synth import LabScene, Occluder, encode_h264, lab_clip
+
+    scale = n_frames / 60.0
+    rows = []
+    for seed in (0,) if quick else (0, 1):
+        strain = kink_strain(n_frames, 6)
+        clean = {}
+        for name, kw in [("none", None)] + OCCLUDER_CONDITIONS[: 2 if quick else None]:
+            occ = None
+            if kw is not None:
+                kw = dict(kw, first=int(kw["first"] * scale), last=int(kw["last"] * scale))
+                occ = Occluder(**kw, seed=seed)
+            sc = LabScene(seed=seed + 20, occluder=occ)
+            frames, truth, _, cover = lab_clip(sc, strain, with_cover=True)
+            for video in ("raw", "H.264 crf 23"):
+                src = frames if video == "raw" else encode_h264(
+                    frames, tmp / f"occ{seed}_{len(rows)}.mp4", crf=23)
+                df = track_strip(src, n_cells=sc.n_cells)
+                s = df.pivot(index="frame", columns="cell", values="strain").to_numpy()
+                se = df.pivot(index="frame", columns="cell", values="strain_stderr").to_numpy()
+                with np.errstate(invalid="ignore"):
+                    beyond = np.abs(s - truth) > 3 * se
+                if kw is None:
+                    clean[video] = beyond
+                    continue
+                covered = cover.copy()
+                covered[0] = False
+                free = ~cover
+                free[0] = False
+                err = (s - truth)[free]
+                rows.append({
+                    "occluder": name, "seed": seed, "video": video,
+                    "covered": int(covered.sum()),
+                    "empty": int((covered & np.isnan(s)).sum()),
+                    "beyond_3se": int((covered & beyond).sum()),
+                    "beyond_3se_clean": int((covered & clean[video]).sum()),
+                    "lost_elsewhere": int((free & np.isnan(s)).sum()),
+                    "rms_elsewhere": float(np.sqrt(np.nanmean(err**2))),
+                })
+    return pd.DataFrame(rows)
+
+
 def lab_throughput(tmp: Path, *, repeats: int, n_frames: int = 120, passes: int = 5
                    ) -> list[pd.DataFrame]:
     """strip_throughput on the lab generator's 1080p colour clip (crf 23, preset veryfast:
@@ -435,7 +501,7 @@ def _cell_tables(quick: bool) -> dict[str, pd.DataFrame]:
 
 
 STRIP_TABLES = ("strip_throughput", "strip_knobs", "strip_trackpy", "strip_conditions",
-                "centroid_level", "strip_lab")
+                "centroid_level", "strip_lab", "strip_occluders")
 
 
 def tables(quick: bool = False, parts: tuple[str, ...] = ("strip", "cell"),
@@ -489,6 +555,9 @@ def strip_tables(quick: bool = False, *, only: tuple[str, ...] = (),
             out["centroid_level"] = centroid_level(n_frames=1 if quick else 6)
         if "strip_lab" in want:
             out["strip_lab"] = strip_lab(n_frames=15 if quick else 60, quick=quick, tmp=tmp)
+        if "strip_occluders" in want:
+            out["strip_occluders"] = strip_occluders(n_frames=20 if quick else 60, quick=quick,
+                                                     tmp=tmp)
     return out
 
 

@@ -435,21 +435,15 @@ def _occluder_layers(sc: LabScene, oc: Occluder, cen_k: np.ndarray, order: np.nd
         return int(round(p[0] * 16)), int(round(p[1] * 16))
 
     skin = (0.38, 0.48, 0.66)  # BGR: between the ink (0.1) and the plate (0.8 to 0.9)
-    if oc.kind == "rod":
-        r = 0.4 * d
+    if oc.kind in ("rod", "finger"):  # a round-ended bar from beyond the frame to its tip
+        r = (0.4 if oc.kind == "rod" else 1.1) * d
         tip = dot + e * (oc.reach * d + r) + rng.normal(0, 0.3, 2)
         cv2.line(mask, pt(tip), pt(tip + 4 * sc.width * e), 1.0, int(round(2 * r)),
                  cv2.LINE_AA, 4)
         cv2.circle(mask, pt(tip), int(round(r * 16)), 1.0, -1, cv2.LINE_AA, 4)
-        refl = (255.0 * (oc.grey / 255.0) ** 2.2 / sc.exposure,) * 3
-        return mask, refl, None
-    if oc.kind == "finger":
-        r = 1.1 * d
-        tip = dot + e * (oc.reach * d + r) + rng.normal(0, 0.3, 2)
-        cv2.line(mask, pt(tip), pt(tip + 4 * sc.width * e), 1.0, int(round(2 * r)),
-                 cv2.LINE_AA, 4)
-        cv2.circle(mask, pt(tip), int(round(r * 16)), 1.0, -1, cv2.LINE_AA, 4)
-        return cv2.GaussianBlur(mask, (0, 0), 0.25 * d), skin, None
+        if oc.kind == "rod":  # sharp, as dark as asked
+            return mask, (255.0 * (oc.grey / 255.0) ** 2.2 / sc.exposure,) * 3, None
+        return cv2.GaussianBlur(mask, (0, 0), 0.25 * d), skin, None  # out of focus
     centres = cen_k.mean(1)
     ends = centres[order[0]] - 1.5 * d * axis, centres[order[-1]] + 1.5 * d * axis
     here = ends[0] + frac * (ends[1] - ends[0])
