@@ -576,9 +576,15 @@ def load_scene(path: str | os.PathLike) -> Scene:
     """Read and validate the scene file ``path``; raises :class:`SceneError` (one line)."""
     try:
         with open(path, "rb") as fh:
-            data = tomllib.load(fh)
+            raw = fh.read()
+        # Windows editors (Notepad before 2019) start UTF-8 files with a byte-order mark,
+        # which TOML does not allow ("invalid statement at line 1, column 1")
+        data = tomllib.loads(raw.decode("utf-8-sig"))
     except OSError as exc:
         raise SceneError(f"{path}: cannot read scene file: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise SceneError(f"{path}: not UTF-8 text (byte {exc.start}); save the scene as "
+                         "UTF-8") from None
     except tomllib.TOMLDecodeError as exc:
         raise SceneError(f"{path}: invalid TOML: {exc}") from None
     return parse_scene(data, path)

@@ -136,6 +136,20 @@ def test_scene_with_an_unknown_key_is_exit_2(tmp_path, capsys):
     assert not out.exists()
 
 
+def test_scene_saved_by_windows_editors(tmp_path, capsys):
+    """A byte-order mark (Notepad's UTF-8 before 2019) read as "invalid TOML at line 1,
+    column 1"; a Windows-1252 comment ("Müller") was a traceback, exit 1."""
+    bom = tmp_path / "bom.toml"
+    bom.write_bytes(b"\xef\xbb\xbf" + STRIP_SCENE.encode())
+    assert main(["events", str(tmp_path), "--scene", str(bom)]) == 2
+    assert "tracks.csv" in _one_error_line(capsys)  # read: the stage's own input is missing
+    latin = tmp_path / "latin.toml"
+    latin.write_bytes(("# Messung Müller\n" + STRIP_SCENE).encode("cp1252"))
+    assert main(["events", str(tmp_path), "--scene", str(latin)]) == 2
+    line = _one_error_line(capsys)
+    assert "latin.toml" in line and "not UTF-8" in line
+
+
 def test_missing_video_is_exit_2(scene, tmp_path, capsys):
     out = tmp_path / "out"
     assert main(["track", str(tmp_path / "nope.mp4"), "--scene", str(scene),
