@@ -24,7 +24,10 @@ border rings) propagated through the estimator. `benchmarks/tracking.py` compare
 
 `track_strip` runs the whole chain over a video: full-frame detection in the first frame, then
 windows around the predicted positions (tracking.link), with a full-frame search whenever a dot
-is lost.
+is lost. A dot whose picture in a frame is not the dot's own (something in front of part of it:
+a finger, a probe's tip, a hand) is lost in that frame: each dot's point asymmetry is judged
+against its own history in the clip (`_SelfLikeness`), so its strain is empty there, never a
+guess pulled towards the occluder.
 """
 
 from __future__ import annotations
@@ -826,7 +829,6 @@ def _refine(image: np.ndarray, xy: np.ndarray, diameter_px: float, method: str,
           / np.where(S > 1e-9, S, np.nan))
     bad = ~p.inside | ~np.isfinite(cx) | ~np.isfinite(cy)
     nan = np.where(bad, np.nan, 1.0)
-
     return Centres(
         x=(p.ix + cx) * nan, y=(p.iy + cy) * nan,
         x_err=np.sqrt(np.maximum(vx, 0)) * nan, y_err=np.sqrt(np.maximum(vy, 0)) * nan,
@@ -842,7 +844,8 @@ def _asymmetry(p: _Patches, cx: np.ndarray, cy: np.ndarray) -> np.ndarray:
     ``ASYMMETRY_SECTORS`` sectors of the disc and of the window's rim around it, each sum in
     units of its standard deviation from the patch's noise alone, squared and averaged (1
     for a symmetric dot in white noise). Sums, not single pixels: what covers part of a dot
-    is dark or bright together over many pixels, noise and a codec's blocks are not."""
+    is dark or bright together over many pixels, noise is not (a codec's blocks partly are:
+    see _SelfLikeness)."""
     mirror, inside = _mirror(p.dark, cx, cy)
     dy = p.o32[None, :] - cy[:, None].astype(np.float32)
     dx = p.o32[None, :] - cx[:, None].astype(np.float32)
@@ -892,7 +895,8 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
     positions (a full-frame search only for lost dots); off, every frame is searched whole.
     downscale: shrink frames by this factor first (speed against accuracy). memory: frames a
     lost dot is extrapolated. min_relative_contrast: a dot whose darkness falls below this
-    fraction of its first-frame darkness counts as lost (hidden or partly covered).
+    fraction of its first-frame darkness counts as lost (hidden or partly covered); so does a
+    dot whose point asymmetry leaves its own history (``_SelfLikeness``: part of it covered).
 
     Returns one row per frame and cell: frame, t_s, cell (1-based), strain, strain_stderr,
     strain_ref_stderr (the part of strain_stderr from the reference frame's distance: common
