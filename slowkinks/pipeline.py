@@ -79,6 +79,9 @@ def _read_csv(path: Path, columns: Sequence[str], stage: str) -> pd.DataFrame:
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
         raise InputError(f"{path}: not a readable CSV file ({exc})") from None
     missing = [c for c in columns if c not in frame.columns]
+    if missing and len(frame.columns) == 1 and ";" in str(frame.columns[0]):
+        raise InputError(f"{path}: fields separated by ';' (saved by a spreadsheet set to "
+                         "decimal commas?): save it as comma-separated with decimal points")
     if missing:
         raise InputError(
             f"{path}: column {missing[0]!r} missing (expected {', '.join(columns)}; "

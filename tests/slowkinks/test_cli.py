@@ -171,6 +171,15 @@ def test_stage_without_its_input_is_exit_2(scene, tmp_path, capsys):
     assert "tracks.csv" in _one_error_line(capsys)
 
 
+def test_tracks_saved_by_a_spreadsheet_with_decimal_commas_is_exit_2(scene, tmp_path, capsys):
+    """tracks.csv opened and saved by a spreadsheet set to decimal commas: ';' between the
+    fields. It read as "column 'frame' missing (... a scene of another kind?)"."""
+    (tmp_path / "tracks.csv").write_text("frame;t_s;cell;strain\n0;0;1;0\n1;0,1;1;0,001\n")
+    assert main(["events", str(tmp_path), "--scene", str(scene)]) == 2
+    line = _one_error_line(capsys)
+    assert "tracks.csv" in line and "';'" in line and "another kind" not in line
+
+
 def test_truth_of_the_wrong_kind_is_exit_2_before_any_work(scene, tmp_path, capsys):
     (tmp_path / "truth.json").write_text('{"kind": "cell"}')
     out = tmp_path / "out"
