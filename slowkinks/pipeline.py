@@ -74,14 +74,16 @@ def _remove_derived(out: Path, stage: str, kind: str) -> None:
 def _read_csv(path: Path, columns: Sequence[str], stage: str) -> pd.DataFrame:
     if not path.is_file():
         raise InputError(f"{path}: not found (run `slowkinks {stage}` first)")
+    with open(path, encoding="utf-8", errors="replace") as fh:
+        header = fh.readline()
+    if ";" in header and "," not in header:
+        raise InputError(f"{path}: fields separated by ';' (saved by a spreadsheet set to "
+                         "decimal commas?): save it as comma-separated with decimal points")
     try:
         frame = pd.read_csv(path)
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
         raise InputError(f"{path}: not a readable CSV file ({exc})") from None
     missing = [c for c in columns if c not in frame.columns]
-    if missing and len(frame.columns) == 1 and ";" in str(frame.columns[0]):
-        raise InputError(f"{path}: fields separated by ';' (saved by a spreadsheet set to "
-                         "decimal commas?): save it as comma-separated with decimal points")
     if missing:
         raise InputError(
             f"{path}: column {missing[0]!r} missing (expected {', '.join(columns)}; "
