@@ -187,8 +187,12 @@ def test_a_strip_hidden_in_the_first_frames_is_tracked_from_the_reference(tmp_pa
     with pytest.raises(InputError, match="frame 0: found"):
         pipeline.track(folder, load_scene(tmp_path / "ref0.toml"), tmp_path)
     (tmp_path / "ref5.toml").write_text(scene_text + "reference_frame = 5\n")
-    with caplog.at_level("WARNING", logger="slowkinks"):
+    # on the package's logger itself: the CLI's tests stop it propagating to pytest's
+    pipeline.log.addHandler(caplog.handler)
+    try:
         pipeline.track(folder, load_scene(tmp_path / "ref5.toml"), tmp_path)
+    finally:
+        pipeline.log.removeHandler(caplog.handler)
     assert "frames 0..4 left out (frame 0: found" in caplog.text
     tracks = pd.read_csv(tmp_path / "tracks.csv")
     wide = tracks.pivot(index="frame", columns="cell", values="strain")
