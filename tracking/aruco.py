@@ -1037,11 +1037,15 @@ def _pair_series(ra: pd.DataFrame, rb: pd.DataFrame, frames: NDArray,
         var = sd**2 + (1.0 - white) * coherent_all[rows, state]
     sse = [np.where(states[state, m] == 0, r["reproj_px"], r["alt_reproj_px"]) ** 2
            for m, r in enumerate((ra, rb))]
+    # both tiles flipped is the mirrored combination (index 3 - s in _joint_states(2)): near
+    # weak perspective an exact second solution of the pair, told apart only by these costs
+    mirror = data[rows, 3 - state] - data[rows, state]
     return {"psi_deg": psi, "psi_stderr_deg": np.sqrt(var),
             "psi_frame_deg": frame_psi, "psi_frame_stderr_deg": frame_sd,
             "reproj_px": np.sqrt(np.maximum(*sse)),
             "size_px": np.minimum(ra["size_px"].to_numpy(), rb["size_px"].to_numpy()),
-            "ambiguity": 1.0 - weight[rows, state]}
+            "ambiguity": 1.0 - weight[rows, state],
+            "mirror_nats": np.where(np.isfinite(mirror), mirror, np.nan)}
 
 
 def _trend_states(frames: NDArray, cand_a: list[tuple], cand_b: list[tuple], states: NDArray,
@@ -1089,8 +1093,8 @@ def pair_psi(poses: pd.DataFrame, pairs: Sequence[Sequence[int]], *, smooth: boo
     geometry), then, with ``smooth``, again for the whole clip at once against smooth trends
     of psi and of the pair's mean normal (tracking.pose.trend_path).
     Returns ``frame, t_s, pair, psi_deg, psi_stderr_deg, found, reproj_px, size_px,
-    ambiguity, marker_a, marker_b, psi_frame_deg, psi_frame_stderr_deg``: found is True when
-    both markers were found (psi and the rest are NaN otherwise). psi_frame_deg is each
+    ambiguity, marker_a, marker_b, psi_frame_deg, psi_frame_stderr_deg, mirror_nats``: found
+    is True when both markers were found (psi and the rest are NaN otherwise). psi_frame_deg is each
     frame's own psi and psi_frame_stderr_deg its standard error, propagated from the corner
     noise through the poses, plus the spread of the other solution combinations where a
     frame alone cannot rule them out; psi_deg and psi_stderr_deg are the same after
@@ -1101,13 +1105,18 @@ def pair_psi(poses: pd.DataFrame, pairs: Sequence[Sequence[int]], *, smooth: boo
     correlated from frame to frame, most where a frame alone says little), or
     equal to the per-frame ones without ``smooth``. ambiguity is
     the probability of the other combinations from the frame's own data, reproj_px the
-    larger marker's RMS corner residual, size_px the smaller marker's size.
+    larger marker's RMS corner residual, size_px the smaller marker's size. mirror_nats is
+    the frame's own evidence for psi's sign: the cost (negative log-likelihood, nats) of the
+    mirrored combination (both tiles' solutions flipped, psi of the other sign) less the
+    chosen one's, positive where the frame favours the chosen sign; through a long lens
+    nearly face-on it is small and, through lossy video, correlated over tens of frames
+    (fitting.sign.sign_verdict turns it into the clip's verdict).
     """
     tables = []
     frames = np.sort(poses["frame"].unique())
     times = poses.groupby("frame")["t_s"].first().reindex(frames).to_numpy()
     columns = ("psi_deg", "psi_stderr_deg", "reproj_px", "size_px", "ambiguity",
-               "psi_frame_deg", "psi_frame_stderr_deg")
+               "psi_frame_deg", "psi_frame_stderr_deg", "mirror_nats")
     for number, (a, b) in enumerate(pairs, start=1):
         out = pd.DataFrame({"frame": frames, "t_s": times, "pair": number})
         for name in columns:
@@ -1125,5 +1134,5 @@ def pair_psi(poses: pd.DataFrame, pairs: Sequence[Sequence[int]], *, smooth: boo
             out.loc[idx, "found"] = True
         tables.append(out[["frame", "t_s", "pair", "psi_deg", "psi_stderr_deg", "found",
                            "reproj_px", "size_px", "ambiguity", "marker_a", "marker_b",
-                           "psi_frame_deg", "psi_frame_stderr_deg"]])
+                           "psi_frame_deg", "psi_frame_stderr_deg", "mirror_nats"]])
     return pd.concat(tables, ignore_index=True)
