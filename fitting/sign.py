@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from fitting._stats import residual_correlation
+from fitting._stats import residual_acf, residual_correlation
 
 DECIDED_NATS = 10.0
 """Effective evidence (nats) a stretch needs for its sign to count as decided. The effective
@@ -60,22 +60,34 @@ class SignVerdict:
     message: str
 
 
-def effective_evidence(frame: ArrayLike, evidence: ArrayLike) -> tuple[float, float]:
+def effective_evidence(frame: ArrayLike, evidence: ArrayLike, shape: ArrayLike | None = None
+                       ) -> tuple[float, float]:
     """The evidence of frames whose errors are correlated in time: (effective nats, effective
     number of independent frames).
 
-    frame (n,) frame numbers (gaps allowed); evidence (n,) nats per frame. The fluctuations
-    about the mean get a white-plus-AR(1) autocorrelation (fitting._stats.residual_correlation);
-    its integral 1 + 2 sum_k rho_k is how many frames make one independent look, and the summed
-    evidence is worth that share of itself (the log-likelihood ratio of a shift seen through
-    correlated noise, to first order)."""
+    frame (n,) frame numbers (gaps allowed); evidence (n,) nats per frame; shape (n,) or (n, k)
+    what the evidence's expected value follows (None: a constant), so that its fluctuations are
+    taken about a least-squares fit of a constant plus ``shape`` (a trend of the expected
+    evidence left in would read as correlated noise). The fluctuations get a
+    white-plus-AR(1) autocorrelation (fitting._stats.residual_correlation); its integral
+    1 + 2 sum_k rho_k is how many frames make one independent look, and the summed evidence is
+    worth that share of itself (the log-likelihood ratio of a shift seen through correlated
+    noise, to first order)."""
     frame = np.asarray(frame, dtype=int)
     e = np.asarray(evidence, dtype=float)
     total = float(np.sum(e))
     if e.size == 0:
         return 0.0, 0.0
-    found = residual_correlation(e - e.mean(), frame - frame.min(), np.zeros(e.size, int))
-    if found is None:
+    basis = np.ones((e.size, 1))
+    if shape is not None:
+        basis = np.column_stack([basis, np.asarray(shape, dtype=float).reshape(e.size, -1)])
+    fluctuation = e - basis @ np.linalg.lstsq(basis, e, rcond=None)[0]
+    found = residual_correlation(fluctuation, frame - frame.min(), np.zeros(e.size, int))
+    # white unless the lag-one autocorrelation stands out of its own sampling noise (Bartlett:
+    # 1/sqrt(n)); residual_correlation's fixed 0.1 is within the noise of a stretch of a few
+    # dozen independent frames, whose chance correlation it would model as persistent
+    white = residual_acf(fluctuation[:, None], 1)[1] < 2.0 / np.sqrt(e.size)
+    if found is None or white:
         return total, float(e.size)
     autocov = found[1]
     inflation = max(float(2.0 * autocov.sum() - autocov[0]) / float(autocov[0]), 1.0)
@@ -107,7 +119,9 @@ def sign_verdict(frame: ArrayLike, psi_deg: ArrayLike, psi_stderr_deg: ArrayLike
         rows = np.flatnonzero(label == number)
         if rows.size < MIN_STRETCH_FRAMES:
             continue
-        eff, n_eff = effective_evidence(frame[rows], e[rows])
+        # the perspective that tells a tile from its mirror grows with the tilt: the expected
+        # evidence with about psi squared
+        eff, n_eff = effective_evidence(frame[rows], e[rows], psi[rows] ** 2)
         stretches.append(SignStretch(int(frame[rows[0]]), int(frame[rows[-1]]), int(rows.size),
                                      float(np.sum(e[rows])), n_eff, eff, eff >= decided_nats))
     if not stretches:
