@@ -503,3 +503,41 @@ def test_a_corner_moved_by_an_occluder_is_not_measured(gate, monkeypatch):
         assert np.nanmax(np.abs(err)) < 0.5
     else:
         assert found[moved].all() and np.nanmax(np.abs(err[moved])) > 2.0
+
+
+def _pair_from_corners(f: float, view, px: float, seed: int, n: int = 80) -> tuple:
+    """pair_psi of a hinged pair folding from +24 through zero to -24 degrees, 0.3 px of
+    independent corner noise, and the true psi."""
+    rng = np.random.default_rng(seed)
+    k = camera(f, (1920, 1080))
+    frame, marker, corners, truth = [], [], [], []
+    for i, p in enumerate(24.0 * np.cos(np.linspace(0.0, np.pi, n))):
+        tiles = hinge_pair(p, offset_mm=10.0, view_deg=view, distance_mm=f * MM / px)
+        truth.append(psi_deg(tiles[0][0][:, 2], tiles[1][0][:, 2], tiles[0][1], tiles[1][1]))
+        for m, tile in enumerate(tiles):
+            frame.append(i), marker.append(m)
+            corners.append(marker_corners(tile, k, MM) + rng.normal(0.0, 0.3, (4, 2)))
+    poses = poses_from_corners(frame, marker, np.array(corners), marker_mm=MM, camera_matrix=k)
+    return pair_psi(poses, [(0, 1)]), np.array(truth)
+
+
+def test_sign_evidence_says_when_the_clip_cannot_tell_the_mirror():
+    """Through a lens so long that the view is orthographic (f = 1e6 px, 100 px tiles), the
+    mirrored pair (both tiles flipped, psi of the other sign) fits every frame exactly as well:
+    mirror_nats is nil, and the verdict is undecided however psi came out (here half the clip
+    has the wrong sign: a bounce at zero). An oblique view (40 deg, f = 1400 px) rules the
+    mirror out in every frame and decides."""
+    from fitting.sign import sign_verdict
+
+    def verdict(table):
+        return sign_verdict(table["frame"], table["psi_deg"], table["psi_stderr_deg"],
+                            table["mirror_nats"])
+
+    flat, truth = _pair_from_corners(1e6, (3.0, 2.0, 10.0), 100, seed=1)
+    assert np.nanmax(np.abs(flat["mirror_nats"])) < 0.1
+    assert not verdict(flat).decided
+    oblique, truth = _pair_from_corners(1400.0, (40.0, 0.0, -20.0), 90, seed=1)
+    assert sign_errors(oblique, truth[:, None]) == 0
+    assert np.nanmin(oblique["mirror_nats"]) > 0.0
+    decided = verdict(oblique)
+    assert decided.decided and decided.effective_nats > 100.0
