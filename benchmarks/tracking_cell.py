@@ -55,6 +55,7 @@ if __package__ in (None, ""):  # run as a script: make the checkout importable
 
 from benchmarks._common import main as run_main  # noqa: E402
 from benchmarks._common import timed, write_h264  # noqa: E402
+from fitting.sign import NEAR_ZERO_SD, sign_verdict  # noqa: E402
 from slowkinks.render.cell import (  # noqa: E402
     camera_pose,
     cell_background,
@@ -474,7 +475,10 @@ def cell_keyframes(*, quick: bool) -> pd.DataFrame:
     the per-frame psi (the per-frame error's calibration: 1 if right; frames whose solution is
     clear), and ``step_z2`` the mean (step / its stated sd)^2 at the keyframes
     (:func:`keyframe_steps` on the per-frame psi: the part of the codec's error that each
-    keyframe renews)."""
+    keyframe renews). The sign's verdict (fitting.sign.sign_verdict): ``clips_flipped`` the
+    clips with psi of the wrong sign beyond its 2-stderr band about zero (a mirrored stretch),
+    ``clips_undecided`` those the verdict calls undecided, ``flipped_but_decided`` the misses,
+    ``sign_nats_min`` the weakest stretch's effective evidence (nats)."""
     n = 60 if quick else 300
     seeds = (11,) if quick else (11, 12)
     encodes = [(23, 30)] if quick else [(c, g) for c in (18, 23, 28) for g in (30, 90)]
@@ -501,9 +505,17 @@ def cell_keyframes(*, quick: bool) -> pd.DataFrame:
                                             table["psi_frame_deg"].to_numpy(),
                                             np.where(clear, frame_sd, np.nan), key)
                              if crf is not None else np.zeros((0, 3)))
+                    verdict = sign_verdict(table["frame"], table["psi_deg"],
+                                           table["psi_stderr_deg"], table["mirror_nats"])
+                    est, sd = table["psi_deg"].to_numpy(), table["psi_stderr_deg"].to_numpy()
+                    true = truth.ravel()
+                    flipped = ((np.abs(true) > 2) & (np.sign(est) != np.sign(true))
+                               & (np.abs(est) > NEAR_ZERO_SD * sd))
                     clips.setdefault((view, crf, gop), []).append({
                         "z": z, "rms": float(np.sqrt(np.mean(err**2))),
                         "signs": score(table, truth)["sign_errors"],
+                        "flipped": bool(flipped.any()), "undecided": not verdict.decided,
+                        "weakest": verdict.effective_nats,
                         "frame_z2": float(np.mean(frame_z[clear] ** 2)),
                         "step_z2": float(np.mean(steps[:, 0] ** 2 / steps[:, 1]))
                         if len(steps) else np.nan})
@@ -518,6 +530,11 @@ def cell_keyframes(*, quick: bool) -> pd.DataFrame:
                      "rms_z": float(np.sqrt(np.mean(z**2))),
                      "psi_rms_deg_max": max(r["rms"] for r in runs),
                      "sign_errors": sum(r["signs"] for r in runs),
+                     "clips_flipped": sum(r["flipped"] for r in runs),
+                     "clips_undecided": sum(r["undecided"] for r in runs),
+                     "flipped_but_decided": sum(r["flipped"] and not r["undecided"]
+                                                for r in runs),
+                     "sign_nats_min": min(r["weakest"] for r in runs),
                      "frame_z2": float(np.mean([r["frame_z2"] for r in runs])),
                      "step_z2": float(np.mean([r["step_z2"] for r in runs]))})
     return pd.DataFrame(rows)
