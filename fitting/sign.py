@@ -130,18 +130,19 @@ def sign_verdict(frame: ArrayLike, psi_deg: ArrayLike, psi_stderr_deg: ArrayLike
     weakest = min(stretches, key=lambda s: s.effective_nats)
     if weakest.decided:
         return SignVerdict(True, weakest.effective_nats, tuple(stretches), "")
+    side = "psi's sign" if weakest.effective_nats >= 0 else "the mirrored sign"
     return SignVerdict(False, weakest.effective_nats, tuple(stretches), (
-        f"frames {weakest.first_frame}-{weakest.last_frame}: the clip favours psi's sign over "
-        f"its mirror by {weakest.effective_nats:.1f} nats allowing for errors correlated in "
-        f"time ({weakest.nats:.0f} nats as if independent, {weakest.n_effective:.1f} "
-        f"independent frames of {weakest.n_frames}), below {decided_nats:g}"))
+        f"frames {weakest.first_frame} to {weakest.last_frame} favour {side} by "
+        f"{abs(weakest.effective_nats):.1f} nats allowing for errors correlated in time "
+        f"({weakest.nats:.0f} as if independent; {weakest.n_effective:.1f} independent frames "
+        f"of {weakest.n_frames}), below the {decided_nats:g} that decide"))
 
 
 def sign_warning(verdict: SignVerdict, pair: int) -> str | None:
     """The warning for fit.json when a pair's sign is undecided (None when decided)."""
     if verdict.decided:
         return None
-    return (f"psi sign: pair {pair}: the video does not decide the sign of psi (the tiles' "
-            f"mirrored poses, a Necker reversal of a nearly face-on long-lens view, fit almost "
-            f"as well); psi may have the wrong sign, and a snap found as a crossing may be a "
-            f"bounce or the reverse: {verdict.message}")
+    return (f"psi sign: pair {pair}: the video does not decide psi's sign (the tiles' mirrored "
+            f"poses fit almost as well, as in a nearly face-on view through a long lens): psi "
+            f"may have the wrong sign there, and a snap may be a bounce or the reverse; "
+            f"{verdict.message}")

@@ -42,7 +42,7 @@ def test_correlated_evidence_that_sums_to_46_nats_does_not_decide():
         assert verdict.effective_nats < DECIDED_NATS
         assert len(verdict.stretches) == 2  # one each side of zero
         text = sign_warning(verdict, 1)
-        assert text.startswith("psi sign: pair 1:") and "frames " in text
+        assert text.startswith("psi sign: pair 1:") and "frames " in text and "nats" in text
         white = 46.0 / 300 + np.random.default_rng(seed).normal(0.0, 0.5, 300)
         assert sign_verdict(frame, psi, sd, white).decided
 
