@@ -1,15 +1,18 @@
 """Fit a strip's kymograph to the finite discrete chain (DESIGN sections 2, 4 and 5).
 
-Model (DESIGN section 2): every cell starts at ``u_up``, the touched cell carries the bias ``h``,
+Model (DESIGN section 2): every cell starts at ``u_up``, the touched cell carries the bias ``h``
+from the touch at ``t_touch`` on,
 
-    dU_i/dt_bar = f(U_i) + L**2 lap(U)_i - h [i == touched],   strain_i(t) = g (U_i(t / tau) - u_up)
+    dU_i/dt_bar = f(U_i) + L**2 lap(U)_i - h [i == touched],
+    strain_i(t) = g (U_i(max(t - t_touch, 0) / tau) - u_up)
 
 with free ends.  The fit is a least-squares fit (lmfit, Levenberg-Marquardt) of every finite
-sample of the kymograph, residuals divided by the strain noise ``sigma``, of beta, L, tau_s, h and
-the jump ``g (u_down - u_up)`` (g itself is derived: fitted directly it is correlated with beta
-beyond 0.999).  Starting values come from the data, for each beta of a grid: the jump gives g;
-the width of a snap in cells (its 20-80 % duration times the measured kink speed) gives L; the
-measured kink speed against the model's gives tau; the delay of the first snap gives h.  In the
+sample of the kymograph, residuals divided by the strain noise ``sigma``, of beta, L, tau_s, h,
+the touch time and the jump ``g (u_down - u_up)`` (g itself is derived: fitted directly it is
+correlated with beta beyond 0.999).  Starting values come from the data, for each beta of a
+grid: the jump gives g; the width of a snap in cells (its 20-80 % duration times the measured
+kink speed) gives L; the measured kink speed against the model's gives tau; the touched cell's
+rise from 20 to 50 % of the jump gives h, and its half-jump time then the touch time.  In the
 continuum limit the front is a tanh whose shape does not depend on beta, so beta is fixed only
 by the discreteness, the free ends and the creep before the first snap, and chi-square has local
 minima along beta: the grid's starts are ranked by chi-square and the fit runs from the best.
@@ -109,7 +112,8 @@ class ChainFitResult:
         return self.params is not None
 
     def values(self) -> dict[str, dict[str, float | None]]:
-        """``{"beta", "L", "tau_s", "h", "g"}`` each ``{"value", "stderr"}``; {} if not fitted."""
+        """``{"beta", "L", "tau_s", "h", "g", "t_touch_s"}`` each ``{"value", "stderr"}`` ({} if
+        not fitted); t_touch_s the fitted touch time, s from ``t_s[0]``."""
         return dict(self.quantities)
 
     def report(self) -> str:
@@ -175,14 +179,17 @@ def fit_chain(
     max_nfev: int = 1000,
     progress: bool = False,
     offset_sigma: float | np.ndarray | None = None,
-    keyframe: np.ndarray | None = None,
     per_cell_errors: bool = True,
 ) -> ChainFitResult:
     """Fit the kymograph ``strain`` (n_t, n_cells; NaN = masked) to the discrete chain.
 
-    ``t_s`` (n_t,) are frame times in seconds; the model starts (all cells up, bias on) at
-    ``t_s[0]``.  ``sigma`` is the strain noise per sample (estimated from the frame-to-frame
-    scatter when None, and said so in ``warnings``).  ``touched_cell`` is 1-based (default: the
+    ``t_s`` (n_t,) are frame times in seconds; every cell rests up until the touch, when the
+    bias comes on: its time ``t_touch_s`` (s from ``t_s[0]``) is fitted beside the chain's
+    parameters, since a clip seldom starts at the touch (fitted with the touch at ``t_s[0]``, a
+    still lead-in of 2 s put h 6 % low at 3.4 stderr, one of 10 s beta 26 % and tau 11 % high;
+    with it fitted they come out as without a lead-in).  ``sigma`` is the strain noise per
+    sample (estimated from the frame-to-frame scatter when None, and said so in
+    ``warnings``).  ``touched_cell`` is 1-based (default: the
     first cell to snap).  ``pitch_mm`` converts cells to mm for the kink speeds.  ``stride``
     fits every stride-th frame only; ``rtol`` and ``atol`` are the ODE tolerances (rtol is
     capped at 1e-8).  ``beta_grid``: the beta values at which starting values are built; the
@@ -194,8 +201,7 @@ def fit_chain(
     frame's error in every sample (tracks.csv's ``strain_ref_stderr``).  Each cell with a
     positive value then gets a strain offset fitted beside the chain, with that sd as a
     Gaussian prior (one extra residual per cell), so the chain parameters' stderr include
-    what the offsets leave uncertain.  ``keyframe`` is accepted and ignored (it used to turn
-    on the per-cell stderr for lossy video only).  Each stderr allows for residuals
+    what the offsets leave uncertain.  Each stderr allows for residuals
     correlated in time and, with ``per_cell_errors``, is at least the spread of the fits
     leaving out one cell at a time (``stderr_per_cell``; see
     :func:`_correlated_noise_covariance`): every cell carries errors of its own (its tracking,
@@ -330,7 +336,9 @@ def _prepare(t_s, y, sigma, touched_cell, stride, warnings) -> _Data:
     sigma = float(sigma)
     idx = np.arange(0, n_t, stride)
     mask = np.isfinite(y[idx])
-    tail = y[-max(10, n_t // 20):]
+    # the final plateaus: the record's last 5 %, at most 100 frames (a median of 100 is
+    # within 0.13 sigma), so that a long still record before the push cannot swamp them
+    tail = y[-min(max(10, n_t // 20), 100):]
     final = np.zeros(n)
     seen = np.isfinite(tail).any(axis=0)
     final[seen] = np.nanmedian(tail[:, seen], axis=0)
@@ -435,51 +443,84 @@ def _start_values(data: _Data, beta: float) -> dict | None:
     if speed is None:
         return None
     tau = speed / data.speed
-    h = _bias_for_onset(data, beta, L, tau)
-    if h is None:
+    onset = _bias_for_onset(data, beta, L, tau)
+    if onset is None:
         return None
-    return {"beta": beta, "L": L, "tau_s": tau, "h": h, "jump": data.jump}
+    h, t_touch = onset
+    return {"beta": beta, "L": L, "tau_s": tau, "h": h, "jump": data.jump, "t_touch_s": t_touch}
 
 
-def _bias_for_onset(data: _Data, beta: float, L: float, tau: float) -> float | None:
-    """h such that the touched cell's half-jump time matches the measured onset, solved in
-    x = log(h - h_c) by a safeguarded secant on log(time): the delay is a power of h - h_c near
-    the threshold and about 1/h far above it."""
+def _bias_for_onset(data: _Data, beta: float, L: float, tau: float
+                    ) -> tuple[float, float] | None:
+    """h and the touch time (s) from the touched cell's measured snap: h such that the model's
+    20-to-50 % time of the touched cell matches the measured one, then the touch time such
+    that its half-jump time matches; when that puts the touch before the record (or the
+    20 % time is not measured), the touch at the record's start and h from the half-jump time
+    alone. The delay is a power of h - h_c near the threshold and about 1/h far above it, so
+    both are solved in x = log(h - h_c) by a safeguarded secant on log(time)."""
     n = data.y.shape[1]
-    t_on = data.cross[1, data.touched] / tau
+    t20, t50 = data.cross[0, data.touched], data.cross[1, data.touched]
     h_c = nucleation_threshold(beta, L, n_cells=n, touched=data.touched + 1, tol=1e-4)
 
-    def mismatch(x: float) -> float | None:
-        cross = _model_crossings(beta, L, h_c + math.exp(x), n, data.touched, 4.0 * t_on + 2.0,
+    def model_times(x: float) -> tuple[float, float] | None:
+        horizon = 4.0 * t50 / tau + 2.0
+        cross = _model_crossings(beta, L, h_c + math.exp(x), n, data.touched, horizon,
                                  n_out=400)
         if cross is None:
             return None
-        tk = cross[1, data.touched]
-        return math.log(tk / t_on) if np.isfinite(tk) and tk > 0 else math.log(4.0)
+        a, b = cross[0, data.touched], cross[1, data.touched]
+        return (a, b) if np.isfinite(b) and b > 0 else (horizon, horizon)
 
-    x, fx = math.log(h_c), mismatch(math.log(h_c))
-    x_prev = fx_prev = None
-    for _ in range(8):
-        if fx is None:
+    def solve(mismatch) -> float | None:
+        x, fx = math.log(h_c), mismatch(math.log(h_c))
+        x_prev = fx_prev = None
+        for _ in range(8):
+            if fx is None:
+                return None
+            if abs(fx) < 0.01:
+                break
+            slope = -0.5 if x_prev is None or fx == fx_prev else (fx - fx_prev) / (x - x_prev)
+            slope = min(slope, -0.05)  # the delay falls as the bias grows
+            x_prev, fx_prev = x, fx
+            x = x - float(np.clip(fx / slope, -3.0, 3.0))
+            fx = mismatch(x)
+        return x
+
+    def by_half(x: float) -> float | None:
+        times = model_times(x)
+        return None if times is None else math.log(times[1] * tau / t50)
+
+    def by_rise(x: float) -> float | None:
+        times = model_times(x)
+        if times is None:
             return None
-        if abs(fx) < 0.01:
-            break
-        slope = -0.5 if x_prev is None or fx == fx_prev else (fx - fx_prev) / (x - x_prev)
-        slope = min(slope, -0.05)  # the delay falls as the bias grows
-        x_prev, fx_prev = x, fx
-        x = x - float(np.clip(fx / slope, -3.0, 3.0))
-        fx = mismatch(x)
-    return h_c + math.exp(x)
+        rise = (times[1] - times[0]) * tau
+        return math.log(max(rise, 1e-9) / (t50 - t20))
+
+    if np.isfinite(t20) and t50 > t20:
+        x = solve(by_rise)
+        times = None if x is None else model_times(x)
+        if times is not None and t50 - times[1] * tau > 0:
+            return h_c + math.exp(x), t50 - times[1] * tau
+    x = solve(by_half)
+    return None if x is None else (h_c + math.exp(x), 0.0)
 
 
 def chain_strain(t_s: np.ndarray, *, beta: float, L: float, tau_s: float, h: float, g: float,
-                 n_cells: int, touched_cell: int, rtol: float = 1e-8,
+                 n_cells: int, touched_cell: int, t_touch_s: float = 0.0, rtol: float = 1e-8,
                  atol: float = 1e-10) -> np.ndarray | None:
-    """The chain's kymograph ``g (U_i(t / tau_s) - u_up)`` at times ``t_s`` (s, from the start,
-    ascending): (n_t, n_cells), touched_cell 1-based; None when the solver fails."""
-    t_bar = np.asarray(t_s, dtype=float) / tau_s
+    """The chain's kymograph ``g (U_i((t - t_touch_s) / tau_s) - u_up)`` at times ``t_s`` (s,
+    ascending), every cell up until the touch at ``t_touch_s`` (s): (n_t, n_cells),
+    touched_cell 1-based; None when the solver fails."""
+    t_bar = _since_touch(np.asarray(t_s, dtype=float), t_touch_s) / tau_s
     u = _model_u(beta, L, h, int(n_cells), int(touched_cell) - 1, t_bar, rtol, atol)
     return None if u is None else g * (u - roots(beta)[2])
+
+
+def _since_touch(t: np.ndarray, t_touch: float) -> np.ndarray:
+    """Time since the touch (s), 0 before it: the chain rests in its initial state (every cell
+    at u_up, which the bias has not yet moved) until the touch."""
+    return np.maximum(t - t_touch, 0.0)
 
 
 def _g(v: dict) -> float:
@@ -509,7 +550,8 @@ def _dense_u(data: _Data, beta, L, h, t_bar, rtol, atol) -> np.ndarray | None:
 def _residual(params, data: _Data, rtol, atol):
     v = params.valuesdict()
     y = data.y[data.idx]
-    u = _dense_u(data, v["beta"], v["L"], v["h"], data.t[data.idx] / v["tau_s"], rtol, atol)
+    t_bar = _since_touch(data.t[data.idx], v["t_touch_s"]) / v["tau_s"]
+    u = _dense_u(data, v["beta"], v["L"], v["h"], t_bar, rtol, atol)
     off, prior = _offsets(v, data)
     if u is None:  # solver failure: a large but finite residual steers the fit away
         r = (-y / data.sigma)[data.mask]
@@ -552,6 +594,8 @@ def _params(start: dict, data: _Data) -> lmfit.Parameters:
     p.add("tau_s", value=start["tau_s"], min=0.0)
     p.add("h", value=start["h"], min=0.0)
     p.add("jump", value=start["jump"])
+    # unbounded: a touch before the record's first frame is possible (the clip started late)
+    p.add("t_touch_s", value=start["t_touch_s"])
     for name in _offset_names(data):
         p.add(name, value=0.0)
     return p
@@ -740,9 +784,10 @@ def _finish(result: ChainFitResult, data: _Data, fit, pitch_mm, rtol, atol, sigm
     v = fit.params.valuesdict()
     result.quantities = param_quantities(fit.params, _PARAM_NAMES[:4])
     result.quantities["g"] = quantity(*derived_stderr(_g, fit.params, covar, names))
+    result.quantities.update(param_quantities(fit.params, ["t_touch_s"]))
     result.model_strain = chain_strain(
         data.t, beta=v["beta"], L=v["L"], tau_s=v["tau_s"], h=v["h"], g=_g(v), n_cells=n,
-        touched_cell=data.touched + 1, rtol=rtol, atol=atol)
+        touched_cell=data.touched + 1, t_touch_s=v["t_touch_s"], rtol=rtol, atol=atol)
     if data.offset_sd is not None:
         off, _ = _offsets(v, data)
         if result.model_strain is not None:

@@ -582,9 +582,6 @@ def _fit_strip(series: Series, table: pd.DataFrame, scene: Scene, report: dict,
         touched_cell=kink.origin_cell,
         pitch_mm=scene.strip.pitch_mm,
         progress=progress,
-        # lossy inter-coded video leaves each cell a codec error of its own: stderr at least
-        # the leave-one-cell-out spread
-        keyframe=series.keyframe,
     )
     warnings.extend(f"chain: {w}" for w in chain.warnings)
     values = chain.values()
@@ -594,6 +591,10 @@ def _fit_strip(series: Series, table: pd.DataFrame, scene: Scene, report: dict,
     part = {name: values[name] for name in ("beta", "L", "tau_s", "h")}
     part["touched_cell"] = int(chain.touched_cell)
     part["g"] = values["g"]
+    # the touch, on the clip's clock like the kink's onset
+    touch = values["t_touch_s"]
+    part["t_touch_s"] = {"value": touch["value"] + float(series.t_s[0]),
+                         "stderr": touch["stderr"]}
     if chain.kink_speed_mm_s is not None:
         part["model_kink_speed_mm_s"] = chain.kink_speed_mm_s
     report["chain"] = _checked(part, "chain", warnings)
@@ -644,6 +645,8 @@ def fit(out: str | Path, scene: Scene, *, progress: bool = False) -> dict:
     log.info("fitting %s", out)
     report: dict = {"kind": scene.kind, "warnings": []}
     _codec_report(series, report, scene.kind)
+    if scene.kind == "cell":
+        report["warnings"].extend(_sign_warnings(out / TRACKS))
     if scene.kind == "strip":
         models = _fit_strip(series, table, scene, report, progress)
     else:
@@ -662,6 +665,20 @@ def _as_tracked(series: Series) -> np.ndarray:
     if series.lag_correction is None:
         return series.values
     return series.values - np.nan_to_num(series.lag_correction)
+
+
+def _sign_warnings(path: Path) -> list[str]:
+    """psi's sign per pair where the video does not decide it (fitting.sign), from tracks.csv's
+    ``mirror_nats``; none for a tracks.csv written before that column."""
+    from fitting.sign import sign_verdict, sign_warning
+
+    tracks = pd.read_csv(path)
+    if "mirror_nats" not in tracks.columns:
+        return []
+    texts = [sign_warning(sign_verdict(rows["frame"], rows["psi_deg"], rows["psi_stderr_deg"],
+                                       rows["mirror_nats"]), int(pair))
+             for pair, rows in tracks.groupby("pair")]
+    return [t for t in texts if t]
 
 
 def _codec_report(series: Series, report: dict, kind: str) -> None:
@@ -762,7 +779,8 @@ def summary(report: dict, out: Path) -> str:
         c = report["chain"]
         lines.append(
             f"chain: beta {_pm(c['beta'])}, L {_pm(c['L'])}, tau {_pm(c['tau_s'], unit=' s')}, "
-            f"h {_pm(c['h'])}, touched cell {c['touched_cell']}"
+            f"h {_pm(c['h'])}, touched cell {c['touched_cell']} at "
+            f"{_pm(c['t_touch_s'], unit=' s')}"
         )
     if "truss" in report:
         c = report["truss"]

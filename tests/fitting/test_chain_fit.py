@@ -62,9 +62,11 @@ def test_bar_case_within_5_percent(bar_fits):
     for fit in fits:
         assert fit.success and fit.fitted
         v = fit.values()
-        assert set(v) == {"beta", "L", "tau_s", "h", "g"}
+        assert set(v) == {"beta", "L", "tau_s", "h", "g", "t_touch_s"}
         for name in NAMES:
             assert abs(v[name]["value"] / truth[name] - 1) < 0.05, (name, v[name])
+        # the bar case is touched at its first frame
+        assert abs(v["t_touch_s"]["value"]) < 2.5 * v["t_touch_s"]["stderr"], v["t_touch_s"]
         assert fit.touched_cell == 1
         assert fit.model_strain.shape == (1500, 12)
 
@@ -250,7 +252,7 @@ def test_per_cell_offsets_with_a_prior():
     assert np.sum(np.abs(got - off) <= 2 * err) >= 7, (got, off, err)
     for name in NAMES:
         assert abs(fit.values()[name]["value"] / truth[name] - 1) < 0.05
-    assert set(fit.values()) == {"beta", "L", "tau_s", "h", "g"}
+    assert set(fit.values()) == {"beta", "L", "tau_s", "h", "g", "t_touch_s"}
     assert np.allclose(fit.model_strain[0], got, atol=5e-4)  # the model includes the offsets
 
 
@@ -346,3 +348,22 @@ def test_without_per_cell_errors_the_jackknife_keeps_the_stderr(bar_fits):
         ratios.append([fit.values()[n]["stderr"] / plain.values()[n]["stderr"] for n in NAMES])
     ratios = np.array(ratios)
     assert np.all(ratios >= 1.0 - 1e-9) and np.median(ratios) < 1.1, ratios
+
+
+def test_a_still_lead_in_before_the_touch_is_fitted():
+    """A clip seldom starts at the touch: 10 s of still strip before it. With the touch at the
+    record's start, beta came out 26 % high, tau 11 % and h 30 % low; with the touch time
+    fitted, every parameter as without the lead-in, and the touch at 10 s."""
+    truth = _truth()
+    t, y = bench.synthetic_strip(truth, seed=0)
+    lead = 100  # frames at 10 fps
+    still = SIGMA * np.random.default_rng(5).standard_normal((lead, y.shape[1]))
+    t_lead = np.arange(lead + t.size) / 10.0
+    fit = fit_chain(t_lead, np.vstack([still, y]), sigma=SIGMA, touched_cell=1)
+    v = fit.values()
+    for name in (*NAMES, "h"):
+        assert abs(v[name]["value"] / truth[name] - 1) < 0.05, (name, v[name])
+        assert abs(v[name]["value"] - truth[name]) < 2 * v[name]["stderr"], (name, v[name])
+    assert abs(v["t_touch_s"]["value"] - 10.0) < max(2 * v["t_touch_s"]["stderr"], 0.1), v
+    # the model's kymograph rests until the touch
+    assert np.all(fit.model_strain[: lead - 1] == 0.0)
