@@ -139,7 +139,8 @@ def test_truth_numbering_follows_the_contract():
 # with barrel distortion, every pixel cast back onto the plane (cv2.undistortPoints, then the
 # ray-plane intersection), dots as 4 x 4 supersampled disc tests in plane millimetres (tilted
 # dots come out elliptical), colour, vignetting, mains flicker, exposure-time motion blur,
-# signal-dependent noise and a gamma curve, encoded by libx264 as a lab camera would.
+# signal-dependent noise and a gamma curve, encoded by libx264 as a lab camera would; optionally
+# something in front of the strip (Occluder: a probe's tip, a fingertip, a hand, a shadow).
 
 
 OCCLUDERS = ("rod", "finger", "hand", "shadow")
