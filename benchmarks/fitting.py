@@ -113,6 +113,14 @@ def _errors(fit, truth: dict) -> dict:
     return out
 
 
+def _error_summary(errs: pd.DataFrame, prefix: str = "") -> dict:
+    """RMS error (%) of each parameter over the rows of ``_errors`` and the largest |z|."""
+    out = {f"{prefix}rms_err_{name}_%": float(np.sqrt(np.mean(errs[f"err_{name}_%"] ** 2)))
+           for name in ("beta", "L", "tau_s", "h")}
+    out[f"{prefix}max_z"] = float(errs[[c for c in errs if c.startswith("z_")]].to_numpy().max())
+    return out
+
+
 def _timed_fit(t, y, truth, **kw):
     """The fit, its wall time and its CPU time (the machine is shared: CPU time is steadier)."""
     t0, c0 = time.perf_counter(), time.process_time()
@@ -150,9 +158,7 @@ def chain_options(n_seeds: int = 3, options: tuple[dict, ...] = OPTIONS) -> pd.D
         row = {"options": ", ".join(f"{k}={v}" for k, v in opt.items()) or "default",
                "time_s": float(np.mean([w for _, w, _ in runs])), "cpu_s": cpu,
                "cpu_ratio": cpu / ref, "nfev": float(np.mean([f.nfev for f, _, _ in runs]))}
-        for name in ("beta", "L", "tau_s", "h"):
-            row[f"rms_err_{name}_%"] = float(np.sqrt(np.mean(errs[f"err_{name}_%"] ** 2)))
-        row["max_z"] = float(errs[[c for c in errs if c.startswith("z_")]].to_numpy().max())
+        row.update(_error_summary(errs))
         rows.append(row)
     return pd.DataFrame(rows)
 
@@ -226,6 +232,39 @@ def chain_cell_errors(n_seeds: int = 8, cases: tuple[dict, ...] = CELL_ERRORS) -
                 row[f"{label}_within2_{name}"] = float(np.mean(a[:, i] <= 2.0))
                 row[f"{label}_rmsz_{name}"] = float(np.sqrt(np.mean(a[:, i] ** 2)))
         row["cpu_ratio"] = cpu[True] / cpu[False]
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+LEAD_INS_S = (0.0, 2.0, 5.0, 10.0, 30.0)
+
+
+def chain_lead_in(n_seeds: int = 3, leads_s: tuple[float, ...] = LEAD_INS_S) -> pd.DataFrame:
+    """The bar case after a still lead-in of ``leads_s`` seconds before the touch (white noise
+    only), fitted with the touch time fixed at the record's start (``t_touch_s=0``, the model
+    before session 6) and fitted (the default): RMS error of each parameter over the seeds,
+    the largest |z|, the fitted touch's error and the CPU time ratio (fitted / fixed)."""
+    truth = bar_truth()
+    rows = []
+    for lead in leads_s:
+        n = int(round(lead * FPS))
+        runs = {"fixed": [], "fitted": []}
+        cpu = {"fixed": 0.0, "fitted": 0.0}
+        for seed in range(n_seeds):
+            t, y = synthetic_strip(truth, seed=seed)
+            still = SIGMA * np.random.default_rng(500 + seed).standard_normal((n, y.shape[1]))
+            t_all = np.arange(n + t.size) / FPS
+            for label, touch in (("fixed", 0.0), ("fitted", None)):
+                fit, _, c = _timed_fit(t_all, np.vstack([still, y]), truth, t_touch_s=touch)
+                cpu[label] += c
+                runs[label].append((_errors(fit, truth), fit.values().get("t_touch_s")))
+        row = {"lead_in_s": lead}
+        for label, got in runs.items():
+            row.update(_error_summary(pd.DataFrame([e for e, _ in got]), f"{label}_"))
+        touch_err = [q["value"] - lead for _, q in runs["fitted"] if q is not None]
+        row["touch_rms_err_s"] = (float(np.sqrt(np.mean(np.square(touch_err))))
+                                  if touch_err else np.nan)
+        row["cpu_ratio"] = cpu["fitted"] / cpu["fixed"]
         rows.append(row)
     return pd.DataFrame(rows)
 
@@ -361,10 +400,12 @@ def tables(quick: bool = False) -> dict[str, pd.DataFrame]:
         frames = {"chain_options": chain_options(1, options=QUICK_OPTIONS),
                   "chain_seeds": chain_seeds(2), "chain_truths": chain_truths(2),
                   "chain_cell_errors": chain_cell_errors(1, cases=CELL_ERRORS[2:3]),
+                  "chain_lead_in": chain_lead_in(1, leads_s=(10.0,)),
                   "truss_options": truss_options(1), "truss_video": truss_video(quick=True)}
     else:
         frames = {"chain_options": chain_options(3), "chain_seeds": chain_seeds(20),
                   "chain_truths": chain_truths(50), "chain_cell_errors": chain_cell_errors(),
+                  "chain_lead_in": chain_lead_in(),
                   "truss_options": truss_options(5),
                   "truss_video": truss_video()}
     n_opt = 1 if quick else 3
@@ -376,6 +417,9 @@ def tables(quick: bool = False) -> dict[str, pd.DataFrame]:
     frames["chain_cell_errors"].attrs["problem"] = (
         "bar case, each cell's strain scaled by its own gain and delayed by its own time, "
         f"{8 if not quick else 1} seed(s); without / with the leave-one-cell-out stderr")
+    frames["chain_lead_in"].attrs["problem"] = (
+        "bar case after a still lead-in before the touch; the touch fixed at the record's start "
+        "against fitted")
     frames["truss_options"].attrs["problem"] = "beta 0.05, tau 6 s, delta 1e-3, 1 % noise"
     frames["truss_video"].attrs["problem"] = (
         "data_samples/cell.toml rendered and tracked (slowkinks.render, pipeline.track), varied "

@@ -160,6 +160,7 @@ class _Data:
     width: float | None      # measured 20-80 % width of a snap in cells
     offset_sd: np.ndarray | None = None  # (n_cells,) prior sd of each cell's offset, 0 = none
     per_cell: bool = True    # stderr at least the leave-one-cell-out jackknife's
+    t_touch: float | None = None  # the touch time (s from t_s[0]) when given, else fitted
     solutions: dict = field(default_factory=dict)  # (beta, L, h, rtol, atol) -> dense solution
 
 
@@ -180,6 +181,7 @@ def fit_chain(
     progress: bool = False,
     offset_sigma: float | np.ndarray | None = None,
     per_cell_errors: bool = True,
+    t_touch_s: float | None = None,
 ) -> ChainFitResult:
     """Fit the kymograph ``strain`` (n_t, n_cells; NaN = masked) to the discrete chain.
 
@@ -206,7 +208,8 @@ def fit_chain(
     leaving out one cell at a time (``stderr_per_cell``; see
     :func:`_correlated_noise_covariance`): every cell carries errors of its own (its tracking,
     a codec's offset, gain and bend, the sample's own cell-to-cell differences), which the
-    chain's shared parameters cannot absorb.  When ``sigma`` is given and the reduced
+    chain's shared parameters cannot absorb.  ``t_touch_s`` (s from ``t_s[0]``) fixes the touch
+    time where it is known (a trigger); None fits it.  When ``sigma`` is given and the reduced
     chi-square exceeds its expectation by more than three standard deviations, the covariance
     is scaled by the reduced chi-square (with a warning); it is never scaled down.  Never raises
     on hard data (nothing snapped, a pinned strip, gaps): the result then says why in
@@ -233,6 +236,7 @@ def fit_chain(
         sd[~(np.isfinite(sd) & (sd > 0))] = 0.0
         data.offset_sd = sd if np.any(sd > 0) else None
     data.per_cell = per_cell_errors
+    data.t_touch = None if t_touch_s is None else float(t_touch_s)
     result = ChainFitResult(params=None, touched_cell=data.touched + 1, model_strain=None,
                             sigma=data.sigma, sigma_estimated=sigma is None, warnings=warnings)
     if data.speed is not None:
@@ -456,8 +460,9 @@ def _bias_for_onset(data: _Data, beta: float, L: float, tau: float
     20-to-50 % time of the touched cell matches the measured one, then the touch time such
     that its half-jump time matches; when that puts the touch before the record (or the
     20 % time is not measured), the touch at the record's start and h from the half-jump time
-    alone. The delay is a power of h - h_c near the threshold and about 1/h far above it, so
-    both are solved in x = log(h - h_c) by a safeguarded secant on log(time)."""
+    alone (or from the touch time when it is given). The delay is a power of h - h_c near the
+    threshold and about 1/h far above it, so both are solved in x = log(h - h_c) by a
+    safeguarded secant on log(time)."""
     n = data.y.shape[1]
     t20, t50 = data.cross[0, data.touched], data.cross[1, data.touched]
     h_c = nucleation_threshold(beta, L, n_cells=n, touched=data.touched + 1, tol=1e-4)
@@ -486,9 +491,13 @@ def _bias_for_onset(data: _Data, beta: float, L: float, tau: float
             fx = mismatch(x)
         return x
 
+    touch = 0.0 if data.t_touch is None else data.t_touch
+    if not t50 > touch:
+        return None
+
     def by_half(x: float) -> float | None:
         times = model_times(x)
-        return None if times is None else math.log(times[1] * tau / t50)
+        return None if times is None else math.log(times[1] * tau / (t50 - touch))
 
     def by_rise(x: float) -> float | None:
         times = model_times(x)
@@ -497,13 +506,13 @@ def _bias_for_onset(data: _Data, beta: float, L: float, tau: float
         rise = (times[1] - times[0]) * tau
         return math.log(max(rise, 1e-9) / (t50 - t20))
 
-    if np.isfinite(t20) and t50 > t20:
+    if data.t_touch is None and np.isfinite(t20) and t50 > t20:
         x = solve(by_rise)
         times = None if x is None else model_times(x)
         if times is not None and t50 - times[1] * tau > 0:
             return h_c + math.exp(x), t50 - times[1] * tau
     x = solve(by_half)
-    return None if x is None else (h_c + math.exp(x), 0.0)
+    return None if x is None else (h_c + math.exp(x), touch)
 
 
 def chain_strain(t_s: np.ndarray, *, beta: float, L: float, tau_s: float, h: float, g: float,
@@ -595,7 +604,7 @@ def _params(start: dict, data: _Data) -> lmfit.Parameters:
     p.add("h", value=start["h"], min=0.0)
     p.add("jump", value=start["jump"])
     # unbounded: a touch before the record's first frame is possible (the clip started late)
-    p.add("t_touch_s", value=start["t_touch_s"])
+    p.add("t_touch_s", value=start["t_touch_s"], vary=data.t_touch is None)
     for name in _offset_names(data):
         p.add(name, value=0.0)
     return p

@@ -359,7 +359,10 @@ def test_a_still_lead_in_before_the_touch_is_fitted():
     lead = 100  # frames at 10 fps
     still = SIGMA * np.random.default_rng(5).standard_normal((lead, y.shape[1]))
     t_lead = np.arange(lead + t.size) / 10.0
-    fit = fit_chain(t_lead, np.vstack([still, y]), sigma=SIGMA, touched_cell=1)
+    y_lead = np.vstack([still, y])
+    at_start = fit_chain(t_lead, y_lead, sigma=SIGMA, touched_cell=1, t_touch_s=0.0).values()
+    assert at_start["beta"]["value"] / truth["beta"] - 1 > 0.1  # the problem this fixes
+    fit = fit_chain(t_lead, y_lead, sigma=SIGMA, touched_cell=1)
     v = fit.values()
     for name in (*NAMES, "h"):
         assert abs(v[name]["value"] / truth[name] - 1) < 0.05, (name, v[name])
