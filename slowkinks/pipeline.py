@@ -779,8 +779,8 @@ def summary(report: dict, out: Path) -> str:
         c = report["chain"]
         lines.append(
             f"chain: beta {_pm(c['beta'])}, L {_pm(c['L'])}, tau {_pm(c['tau_s'], unit=' s')}, "
-            f"h {_pm(c['h'])}, touched cell {c['touched_cell']} at "
-            f"{_pm(c['t_touch_s'], unit=' s')}"
+            f"h {_pm(c['h'])}, touched cell {c['touched_cell']}"
+            + (f" at {_pm(c['t_touch_s'], unit=' s')}" if "t_touch_s" in c else "")
         )
     if "truss" in report:
         c = report["truss"]

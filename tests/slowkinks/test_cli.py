@@ -84,7 +84,7 @@ def test_summary_printed_without_quiet(scene, tmp_path, monkeypatch, capsys):
                  "origin_cell": 1, "onset_s": {"value": 3.0, "stderr": None}},
         "chain": {"beta": {"value": 0.05, "stderr": 0.001}, "L": {"value": 1.0, "stderr": 0.01},
                   "tau_s": {"value": 6.0, "stderr": 0.05}, "h": {"value": 3.0, "stderr": 0.1},
-                  "touched_cell": 1},
+                  "touched_cell": 1, "t_touch_s": {"value": 2.5, "stderr": 0.06}},
         "warnings": ["kink.onset_s: stderr could not be estimated"],
     }
     monkeypatch.setattr(pipeline, "analyze", lambda *a, **k: report)
@@ -94,7 +94,12 @@ def test_summary_printed_without_quiet(scene, tmp_path, monkeypatch, capsys):
     assert "kink speed 12.50 +- 0.10 mm/s towards higher cells, from cell 1 at 3 s" in out
     assert "beta 0.0500 +- 0.0010" in out and "L 1.000 +- 0.010" in out
     assert "tau 6.000 +- 0.050 s" in out
+    assert "touched cell 1 at 2.500 +- 0.060 s" in out
     assert "warning: kink.onset_s: stderr could not be estimated" in out
+    del report["chain"]["t_touch_s"]  # a report from before the touch time was fitted
+    assert main(["analyze", "x.mp4", "--scene", str(scene), "--out", str(tmp_path)]) == 0
+    line = next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("chain:"))
+    assert line.endswith("touched cell 1"), line
 
 
 @pytest.mark.parametrize(
