@@ -730,27 +730,35 @@ MIRROR_FRACTION = 0.25
 
 def _mirror(D: np.ndarray, cx: np.ndarray, cy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Each patch of D (n, P, P) mirrored through its point (cx, cy) (n,) px from the patch
-    centre (bilinear), and where the mirror falls inside the patch (n, P, P) bool."""
+    centre (bilinear), and where the mirror falls inside the patch (n, P, P) bool.
+
+    The mirror of index j about s / 2 is s - j: the patch flipped and shifted, so patches that
+    share the integer part of their shifts are sliced together (a few groups; no gathers)."""
     n, P, _ = D.shape
     hw = (P - 1) / 2
     i = np.arange(P)
-    rows = np.arange(n)[:, None, None]
-
-    def taps(c):
-        s = 2.0 * (c + hw)  # the mirror of index j is s - j
-        base = np.floor(s).astype(int)
-        i0 = base[:, None] - i[None, :]
-        ok = (i0 >= 0) & (i0 + 1 <= P - 1)
-        return (np.clip(i0, 0, P - 1), np.clip(i0 + 1, 0, P - 1),
-                (s - base).astype(np.float32)[:, None], ok)
-
-    x0, x1, fx, okx = taps(cx)
-    y0, y1, fy, oky = taps(cy)
-    fx, fy = fx[:, None, :], fy[:, :, None]
-    mirror = ((1 - fy) * ((1 - fx) * D[rows, y0[:, :, None], x0[:, None, :]]
-                          + fx * D[rows, y0[:, :, None], x1[:, None, :]])
-              + fy * ((1 - fx) * D[rows, y1[:, :, None], x0[:, None, :]]
-                      + fx * D[rows, y1[:, :, None], x1[:, None, :]]))
+    sx, sy = 2.0 * (np.asarray(cx) + hw), 2.0 * (np.asarray(cy) + hw)
+    bx, by = np.floor(sx).astype(int), np.floor(sy).astype(int)
+    fx = (sx - bx).astype(np.float32)[:, None, None]
+    fy = (sy - by).astype(np.float32)[:, None, None]
+    # D[b - j] is the flipped patch F at j + P - 1 - b; F padded by m on every side
+    b = np.concatenate([bx, by])
+    m = int(max(1, (b - P + 2).max(), (P - 1 - b).max()))
+    F = np.pad(D[:, ::-1, ::-1], ((0, 0), (m, m), (m, m)))
+    ox, oy = P - 1 - bx + m, P - 1 - by + m
+    mirror = np.empty_like(D)
+    keys = oy * (P + 2 * m) + ox
+    for key in np.unique(keys):
+        g = np.flatnonzero(keys == key)
+        y0, x0 = int(oy[g[0]]), int(ox[g[0]])
+        t00 = F[g, y0:y0 + P, x0:x0 + P]  # taps (b - j, b - i)
+        t01 = F[g, y0:y0 + P, x0 - 1:x0 - 1 + P]  # (b + 1 - j, b - i)
+        t10 = F[g, y0 - 1:y0 - 1 + P, x0:x0 + P]
+        t11 = F[g, y0 - 1:y0 - 1 + P, x0 - 1:x0 - 1 + P]
+        gx, gy = fx[g], fy[g]
+        mirror[g] = (1 - gy) * ((1 - gx) * t00 + gx * t01) + gy * ((1 - gx) * t10 + gx * t11)
+    okx = (bx[:, None] - i[None, :] >= 0) & (bx[:, None] - i[None, :] + 1 <= P - 1)
+    oky = (by[:, None] - i[None, :] >= 0) & (by[:, None] - i[None, :] + 1 <= P - 1)
     return mirror, oky[:, :, None] & okx[:, None, :]
 
 
@@ -838,6 +846,23 @@ def _refine(image: np.ndarray, xy: np.ndarray, diameter_px: float, method: str,
     )
 
 
+@functools.lru_cache(maxsize=16)
+def _sectors(P: int, r_disc: float, r_in: float) -> np.ndarray:
+    """One-hot (P * P, 2 k) float32 of each patch pixel's sector (k = ASYMMETRY_SECTORS by
+    angle, in the disc or in the rim beyond it, out to the centroid's window ``r_in``; pixels
+    beyond it in none), about the patch centre."""
+    k = ASYMMETRY_SECTORS
+    o = np.arange(P) - (P - 1) / 2
+    dy, dx = np.meshgrid(o, o, indexing="ij")
+    dist = np.hypot(dx, dy)
+    sector = np.minimum(((np.arctan2(dy, dx) + np.pi) * (k / (2 * np.pi))).astype(int), k - 1)
+    sector += k * (dist >= r_disc)
+    onehot = np.zeros((P * P, 2 * k), np.float32)
+    inside = (dist <= r_in + 0.5).ravel()
+    onehot[np.flatnonzero(inside), sector.ravel()[inside]] = 1.0
+    return onehot
+
+
 def _asymmetry(p: _Patches, cx: np.ndarray, cy: np.ndarray) -> np.ndarray:
     """Point asymmetry (n,) of each patch's darkness about the centre (cx, cy) (n,) px from
     the patch centre: the darkness minus its mirror image through the centre, summed over
@@ -845,20 +870,17 @@ def _asymmetry(p: _Patches, cx: np.ndarray, cy: np.ndarray) -> np.ndarray:
     units of its standard deviation from the patch's noise alone, squared and averaged (1
     for a symmetric dot in white noise). Sums, not single pixels: what covers part of a dot
     is dark or bright together over many pixels, noise is not (a codec's blocks partly are:
-    see _SelfLikeness)."""
-    mirror, inside = _mirror(p.dark, cx, cy)
-    dy = p.o32[None, :] - cy[:, None].astype(np.float32)
-    dx = p.o32[None, :] - cx[:, None].astype(np.float32)
-    dist = np.sqrt(dy[:, :, None] ** 2 + dx[:, None, :] ** 2)
-    angle = np.arctan2(dy[:, :, None], dx[:, None, :])
-    k = ASYMMETRY_SECTORS
-    sector = np.minimum(((angle + np.pi) * (k / (2 * np.pi))).astype(np.intp), k - 1)
-    sector += k * (dist >= np.float32(p.r_disc))
-    use = inside & (dist <= np.float32(p.r_in + 0.5))
-    n = len(cx)
-    label = (np.arange(n)[:, None, None] * 2 * k + sector)[use]
-    sums = np.bincount(label, (p.dark - mirror)[use], minlength=2 * k * n).reshape(n, 2 * k)
-    count = np.bincount(label, minlength=2 * k * n).reshape(n, 2 * k)
+    see _SelfLikeness). The sectors are the patch's, not the centre's: under noise alone any
+    grouping of the pixels gives the same statistic, and the centre is within a pixel or two
+    of the patch's."""
+    e = max(0, p.hw - int(math.ceil(p.r_in + 1.5)))  # the ring beyond the window: unused
+    dark = p.dark[:, e:p.dark.shape[1] - e, e:p.dark.shape[2] - e]
+    mirror, inside = _mirror(dark, cx, cy)
+    n, P, _ = dark.shape
+    onehot = _sectors(P, p.r_disc, p.r_in)
+    diff = np.where(inside, dark - mirror, np.float32(0)).reshape(n, P * P)
+    sums = (diff @ onehot).astype(np.float64)
+    count = (inside.reshape(n, P * P).astype(np.float32) @ onehot).astype(np.float64)
     # the sum of a region's bilinear mirror carries about the region's own pixel noise: the
     # difference's sum has twice the variance of the pixels' sum
     var = 2.0 * count * (p.noise**2)[:, None]
