@@ -24,7 +24,7 @@ ACCURACY = "accuracy.csv"
 COLUMNS = ("quantity", "unit", "truth", "value", "stderr", "error", "z", "rms_z", "cover95",
            "sign_errors", "n")
 # the fitted parameters that truth.json holds, per fit.json part
-_PARAMETERS = {"chain": (("beta", ""), ("L", ""), ("tau_s", "s"), ("h", "")),
+_PARAMETERS = {"chain": (("beta", ""), ("L", ""), ("tau_s", "s"), ("h", ""), ("t_touch_s", "s")),
                "truss": (("beta", ""), ("tau_s", "s"), ("delta", ""))}
 _UNITS = {"strip": "", "cell": "deg"}  # of each kind's series (pipeline._SERIES)
 # psi's sign is judged only where the truth is this far from zero (the contract's bar)

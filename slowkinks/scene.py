@@ -57,6 +57,8 @@ Strip (kind = "strip"); the chain model of DESIGN section 2,
 ``tau_s``           time scale tau in s, > 0; default 6.0 (a kink of about 1 mm/s at 13 mm pitch).
 ``h``               bias on the touched cells, >= 0; default 3.0.
 ``touched``         1-based touched cells, distinct, inside 1..cells; default [1].
+``touch_s``         time of the touch in s, >= 0: the strip rests until then (a clip started
+                    before the touch, as most are); default 0.
 ``g``               strain gain, non-zero; default 0.0137 (a strain jump of about -0.12 as the
                     cell snaps from the anti-symmetric to the symmetric mode).
                     The jump |g| (U+ - U-) must exceed ``strip.snap_threshold`` and stay below 0.9.
@@ -183,6 +185,7 @@ class StripSimulate(Simulate):
     tau_s: float = 6.0
     h: float = 3.0
     touched: tuple[int, ...] = (1,)
+    touch_s: float = 0.0
     g: float = 0.0137
     dot_px: float = 14.0
     dot_gap_mm: float = 7.8
@@ -482,6 +485,7 @@ def _read_strip_simulate(t: _Table, strip: StripSpec, common: dict) -> StripSimu
         tau_s=t.number("tau_s", 6.0, lo=0.0, lo_open=True),
         h=t.number("h", 3.0, lo=0.0),
         touched=tuple(touched_raw),
+        touch_s=t.number("touch_s", 0.0, lo=0.0),
         g=g,
         dot_px=t.number("dot_px", 14.0, lo=3.0, hi=500.0),
         dot_gap_mm=t.number("dot_gap_mm", 0.6 * strip.pitch_mm, lo=0.0, lo_open=True),

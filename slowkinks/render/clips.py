@@ -96,7 +96,7 @@ def _strip_duration(scene: Scene, warnings: list[str]) -> float:
     if np.any(np.isnan(crossings)):
         warnings.append(f"{int(np.sum(np.isnan(crossings)))} cells never snap "
                         f"within {horizon * sim.tau_s:.0f} s")
-    return min((last + max(0.1 * last, 2.0)) * sim.tau_s, MAX_AUTO_DURATION_S)
+    return min(sim.touch_s + (last + max(0.1 * last, 2.0)) * sim.tau_s, MAX_AUTO_DURATION_S)
 
 
 def prepare_strip(scene: Scene, seed: int) -> Clip:
@@ -110,15 +110,19 @@ def prepare_strip(scene: Scene, seed: int) -> Clip:
         raise SceneError(f"{scene.path}: strip.reference_frame: {strip.reference_frame} is past "
                          f"the rendered clip's last frame {n_frames - 1}")
     t_s = np.arange(n_frames) / sim.fps
-    t_bar = t_s / sim.tau_s
+    # dimensionless time since the touch; every cell rests up before it
+    t_bar = np.maximum(t_s - sim.touch_s, 0.0) / sim.tau_s
+    after = t_s > sim.touch_s
     u_down, u_mid, u_up = roots(sim.beta)
     levels = _strip_levels(sim, strip.snap_threshold, np.full(strip.cells, u_up))
-    sol = simulate_chain(sim.beta, sim.L, strip.cells, t_bar, h=sim.h, touched=sim.touched,
-                         level=float(levels[0]))
+    sol = simulate_chain(sim.beta, sim.L, strip.cells, np.concatenate(([0.0], t_bar[after])),
+                         h=sim.h, touched=sim.touched, level=float(levels[0]))
     if not sol.success:
         raise RuntimeError(f"chain simulation failed: {sol.message}")
     crossings = sol.crossing_times.copy()
-    model_strain = sim.g * (sol.u - u_up)  # (n_frames, n_cells)
+    u = np.full((n_frames, strip.cells), u_up)
+    u[after] = sol.u[1:]
+    model_strain = sim.g * (u - u_up)  # (n_frames, n_cells)
 
     layout = stripdraw.StripLayout.fit(
         size, strip.cells, strip.pitch_mm, rotation_deg=sim.rotation_deg,
@@ -136,10 +140,10 @@ def prepare_strip(scene: Scene, seed: int) -> Clip:
     strain = d / d[strip.reference_frame] - 1.0
 
     if strip.reference_frame > 0:  # strain from a later frame: each cell has its own level
-        levels = _strip_levels(sim, strip.snap_threshold, sol.u[strip.reference_frame])
+        levels = _strip_levels(sim, strip.snap_threshold, u[strip.reference_frame])
         crossings = _chain_crossings(scene, t_bar, levels)
         crossings[crossings < t_bar[strip.reference_frame]] = np.nan
-    t_snap = crossings * sim.tau_s
+    t_snap = sim.touch_s + crossings * sim.tau_s
     kink = kink_truth(t_snap, strip.pitch_mm, sim.touched)
     warnings += kink.pop("warnings")
 
@@ -170,6 +174,7 @@ def prepare_strip(scene: Scene, seed: int) -> Clip:
                   "rotation_deg": sim.rotation_deg, "drift_px": list(sim.drift_px),
                   "centre_px": list(layout.centre_px)},
         "chain": {"beta": sim.beta, "L": sim.L, "tau_s": sim.tau_s, "h": sim.h,
+                  "t_touch_s": sim.touch_s,
                   "touched_cell": int(sim.touched[0]), "touched_cells": list(sim.touched),
                   "g": sim.g, "u_down": u_down, "u_mid": u_mid, "u_up": u_up},
         "kink": kink,

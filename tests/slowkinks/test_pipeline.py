@@ -247,3 +247,24 @@ def test_cell_events_and_fit_use_psi_per_frame(cell_run, tmp_path):
     truss = pipeline.fit(tmp_path, scene)["truss"]
     for name in ("beta", "tau_s", "delta"):
         assert truss[name]["value"] == pytest.approx(report["truss"][name]["value"], rel=1e-6)
+
+
+def test_strip_touched_after_the_clip_started(tmp_path):
+    """A clip started 8 s before the touch (most are): the chain fit finds the touch time on
+    the clip's clock and the parameters as without the lead-in (``slowkinks render``'s
+    ``touch_s``; the truth's strain plus noise of 0.001, through the events and fit stages)."""
+    from slowkinks.render.clips import prepare
+
+    (tmp_path / "strip.toml").write_text(STRIP_SCENE + "[simulate]\ntouch_s = 8.0\n")
+    scene = load_scene(tmp_path / "strip.toml")
+    clip = prepare(scene)
+    tracks = clip.tracks[["frame", "t_s", "cell", "strain"]].copy()
+    tracks["strain"] += np.random.default_rng(4).normal(0.0, 0.001, len(tracks))
+    tracks.to_csv(tmp_path / "tracks.csv", index=False)
+    pipeline.events(tmp_path, scene)
+    chain = pipeline.fit(tmp_path, scene)["chain"]
+    truth = clip.truth["chain"]
+    for name in ("beta", "L", "tau_s", "h", "t_touch_s"):
+        q = chain[name]
+        assert abs(q["value"] - truth[name]) < 2.5 * q["stderr"], (name, q, truth[name])
+    assert abs(chain["t_touch_s"]["value"] - 8.0) < 0.5

@@ -296,3 +296,17 @@ def test_negative_seed_is_an_input_error(tmp_path):
     with pytest.raises(InputError, match="seed must be an integer >= 0, got -1"):
         render(scene, tmp_path / "out", seed=-1, progress=False)
     assert not (tmp_path / "out").exists()
+
+
+def test_a_touch_after_the_first_frame(tmp_path):
+    """``touch_s``: the strip rests until the touch, then runs as a clip touched at its first
+    frame does, its snaps later by exactly the touch time; the truth holds the touch."""
+    base = prepare(load_scene(_strip_scene(tmp_path))).truth
+    clip = prepare(load_scene(_strip_scene(tmp_path, "touch_s = 4.0\n")))
+    strain = clip.tracks.strain.to_numpy().reshape(clip.n_frames, -1)
+    assert np.all(strain[clip.t_s <= 4.0] == 0.0) and np.any(strain[clip.t_s > 4.0] != 0.0)
+    late = [e["t_snap_s"] for e in clip.truth["events"]]
+    early = [e["t_snap_s"] for e in base["events"]]
+    assert np.allclose(late, np.add(early, 4.0), atol=1e-6)
+    assert clip.truth["chain"]["t_touch_s"] == 4.0 and base["chain"]["t_touch_s"] == 0.0
+    assert clip.truth["kink"]["onset_s"] == pytest.approx(base["kink"]["onset_s"] + 4.0, abs=1e-6)
