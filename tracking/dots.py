@@ -846,23 +846,6 @@ def _refine(image: np.ndarray, xy: np.ndarray, diameter_px: float, method: str,
     )
 
 
-@functools.lru_cache(maxsize=16)
-def _sectors(P: int, r_disc: float, r_in: float) -> np.ndarray:
-    """One-hot (P * P, 2 k) float32 of each patch pixel's sector (k = ASYMMETRY_SECTORS by
-    angle, in the disc or in the rim beyond it, out to the centroid's window ``r_in``; pixels
-    beyond it in none), about the patch centre."""
-    k = ASYMMETRY_SECTORS
-    o = np.arange(P) - (P - 1) / 2
-    dy, dx = np.meshgrid(o, o, indexing="ij")
-    dist = np.hypot(dx, dy)
-    sector = np.minimum(((np.arctan2(dy, dx) + np.pi) * (k / (2 * np.pi))).astype(int), k - 1)
-    sector += k * (dist >= r_disc)
-    onehot = np.zeros((P * P, 2 * k), np.float32)
-    inside = (dist <= r_in + 0.5).ravel()
-    onehot[np.flatnonzero(inside), sector.ravel()[inside]] = 1.0
-    return onehot
-
-
 def _asymmetry(p: _Patches, cx: np.ndarray, cy: np.ndarray) -> np.ndarray:
     """Point asymmetry (n,) of each patch's darkness about the centre (cx, cy) (n,) px from
     the patch centre: the darkness minus its mirror image through the centre, summed over
@@ -870,17 +853,23 @@ def _asymmetry(p: _Patches, cx: np.ndarray, cy: np.ndarray) -> np.ndarray:
     units of its standard deviation from the patch's noise alone, squared and averaged (1
     for a symmetric dot in white noise). Sums, not single pixels: what covers part of a dot
     is dark or bright together over many pixels, noise is not (a codec's blocks partly are:
-    see _SelfLikeness). The sectors are the patch's, not the centre's: under noise alone any
-    grouping of the pixels gives the same statistic, and the centre is within a pixel or two
-    of the patch's."""
+    see _SelfLikeness)."""
     e = max(0, p.hw - int(math.ceil(p.r_in + 1.5)))  # the ring beyond the window: unused
     dark = p.dark[:, e:p.dark.shape[1] - e, e:p.dark.shape[2] - e]
     mirror, inside = _mirror(dark, cx, cy)
     n, P, _ = dark.shape
-    onehot = _sectors(P, p.r_disc, p.r_in)
-    diff = np.where(inside, dark - mirror, np.float32(0)).reshape(n, P * P)
-    sums = (diff @ onehot).astype(np.float64)
-    count = (inside.reshape(n, P * P).astype(np.float32) @ onehot).astype(np.float64)
+    o = p.o32[e:len(p.o32) - e]
+    dy = o[None, :] - cy[:, None].astype(np.float32)
+    dx = o[None, :] - cx[:, None].astype(np.float32)
+    dist = np.sqrt(dy[:, :, None] ** 2 + dx[:, None, :] ** 2)
+    k = ASYMMETRY_SECTORS
+    angle = np.arctan2(dy[:, :, None], dx[:, None, :])
+    sector = np.minimum(((angle + np.pi) * (k / (2 * np.pi))).astype(np.intp), k - 1)
+    sector += k * (dist >= np.float32(p.r_disc))
+    use = inside & (dist <= np.float32(p.r_in + 0.5))
+    label = (np.arange(n)[:, None, None] * 2 * k + sector)[use]
+    sums = np.bincount(label, (dark - mirror)[use], minlength=2 * k * n).reshape(n, 2 * k)
+    count = np.bincount(label, minlength=2 * k * n).reshape(n, 2 * k)
     # the sum of a region's bilinear mirror carries about the region's own pixel noise: the
     # difference's sum has twice the variance of the pixels' sum
     var = 2.0 * count * (p.noise**2)[:, None]
