@@ -1087,8 +1087,17 @@ class _Follower:
             # shakes, a bench that vibrates): look where the dots found say it went.
             if moved is not None and not found.all():
                 cen, found, moved = self._locate(g, levels, moved, cen, found)
-        if found.all():
+        # Dots found where the strip's motion puts them but unlike themselves are covered
+        # (a finger, a probe), not lost: a full-frame search could not find them either.
+        covered = np.zeros(n, bool)
+        if self.window_search and moved is not None:
+            covered = ~found & _plausible(cen, self.ref_c, self.ref_r, self.d,
+                                          self.min_relative_contrast)
+            covered &= ~self.likeness.alike(cen.asymmetry)
+        if (found | covered).all():
             self.likeness.record(cen.asymmetry, found)
+            for f in fields(Centres):
+                getattr(cen, f.name)[~found] = np.nan
             return cen, found, moved, False
         cand, sel, _ = _detect(Frame(0, 0.0, g, levels).grey(), self.d, min_contrast=0.04,
                                max_axis_ratio=2.2, min_fill=0.8, darkness=self.ref_peak)
