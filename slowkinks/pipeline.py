@@ -36,6 +36,7 @@ LAG_STDERR = "lag_stderr"  # optional tracks.csv column: see Series.lag_stderr
 LAG_CORRECTION = "lag_correction"  # optional tracks.csv column: see _undo_codec_lag
 # optional cell columns: psi per frame before the tracker's smoothing along the clip
 PSI_FRAME, PSI_FRAME_STDERR = "psi_frame_deg", "psi_frame_stderr_deg"
+MIRROR_NATS = "mirror_nats"  # optional cell column: see Series.mirror_nats
 PLOTS = {
     "strip": ("kymograph.png", "strain.png", "snap_times.png"),
     "cell": ("psi.png",),
@@ -110,7 +111,8 @@ class Series:
     a cell's psi per frame before the tracker smoothed it along the clip (tracks.csv's
     optional ``psi_frame_deg``, ``psi_frame_stderr_deg``), whose errors the smoothing has not
     spread over neighbouring frames (lossy video still correlates them: the truss fit measures
-    that from its residuals).
+    that from its residuals); ``mirror_nats`` (n_t, n) or None: each frame's evidence for
+    psi's sign against the tiles' mirrored poses (tracks.csv's optional ``mirror_nats``).
     """
 
     t_s: np.ndarray
@@ -124,6 +126,7 @@ class Series:
     lag_correction: np.ndarray | None = None
     frame_values: np.ndarray | None = None
     frame_stderr: np.ndarray | None = None
+    mirror_nats: np.ndarray | None = None
 
 
 def read_tracks(out: Path, scene: Scene) -> Series:
@@ -160,7 +163,8 @@ def read_tracks(out: Path, scene: Scene) -> Series:
         stderr = tracks.pivot(index="frame", columns=label, values=err)
         stderr = stderr.reindex(index=wide.index, columns=expected).to_numpy(float)
     parts = {}
-    for column in (REF_STDERR, LAG_STDERR, LAG_CORRECTION, PSI_FRAME, PSI_FRAME_STDERR):
+    for column in (REF_STDERR, LAG_STDERR, LAG_CORRECTION, PSI_FRAME, PSI_FRAME_STDERR,
+                   MIRROR_NATS):
         if column in tracks.columns and pd.api.types.is_numeric_dtype(tracks[column]):
             part = tracks.pivot(index="frame", columns=label, values=column)
             parts[column] = part.reindex(index=wide.index, columns=expected).to_numpy(float)
@@ -172,7 +176,7 @@ def read_tracks(out: Path, scene: Scene) -> Series:
             keyframe = flags.to_numpy(bool)
     return Series(t_s, wide.index.to_numpy(int), expected, wide.to_numpy(float), stderr,
                   ref_stderr, keyframe, parts.get(LAG_STDERR), parts.get(LAG_CORRECTION),
-                  parts.get(PSI_FRAME), parts.get(PSI_FRAME_STDERR))
+                  parts.get(PSI_FRAME), parts.get(PSI_FRAME_STDERR), parts.get(MIRROR_NATS))
 
 
 def _noise_level(series: Series) -> np.ndarray | None:
@@ -646,7 +650,7 @@ def fit(out: str | Path, scene: Scene, *, progress: bool = False) -> dict:
     report: dict = {"kind": scene.kind, "warnings": []}
     _codec_report(series, report, scene.kind)
     if scene.kind == "cell":
-        report["warnings"].extend(_sign_warnings(out / TRACKS))
+        report["warnings"].extend(_sign_warnings(series))
     if scene.kind == "strip":
         models = _fit_strip(series, table, scene, report, progress)
     else:
@@ -667,17 +671,16 @@ def _as_tracked(series: Series) -> np.ndarray:
     return series.values - np.nan_to_num(series.lag_correction)
 
 
-def _sign_warnings(path: Path) -> list[str]:
-    """psi's sign per pair where the video does not decide it (fitting.sign), from tracks.csv's
-    ``mirror_nats``; none for a tracks.csv written before that column."""
+def _sign_warnings(series: Series) -> list[str]:
+    """psi's sign per pair where the video does not decide it (fitting.sign); none for a
+    tracks.csv written before ``mirror_nats``."""
     from fitting.sign import sign_verdict, sign_warning
 
-    tracks = pd.read_csv(path)
-    if "mirror_nats" not in tracks.columns:
+    if series.mirror_nats is None or series.stderr is None:
         return []
-    texts = [sign_warning(sign_verdict(rows["frame"], rows["psi_deg"], rows["psi_stderr_deg"],
-                                       rows["mirror_nats"]), int(pair))
-             for pair, rows in tracks.groupby("pair")]
+    texts = [sign_warning(sign_verdict(series.frames, series.values[:, j], series.stderr[:, j],
+                                       series.mirror_nats[:, j]), int(pair))
+             for j, pair in enumerate(series.labels)]
     return [t for t in texts if t]
 
 

@@ -249,6 +249,20 @@ def test_cell_events_and_fit_use_psi_per_frame(cell_run, tmp_path):
         assert truss[name]["value"] == pytest.approx(report["truss"][name]["value"], rel=1e-6)
 
 
+def test_fit_says_where_the_video_does_not_decide_psis_sign(cell_run, tmp_path):
+    """tracks.csv's mirror_nats reaches fit.json: pair 1 with next to no evidence for its sign
+    (a face-on long lens through strong compression) is named, pair 2 with ample is not, and
+    a tracks.csv without the column gives no such warning."""
+    scene, out, report, _, _ = cell_run
+    assert not any(w.startswith("psi sign") for w in report["warnings"])
+    tracks = pd.read_csv(out / "tracks.csv")
+    tracks["mirror_nats"] = np.where(tracks["pair"] == 1, 0.01, 50.0)
+    tracks.to_csv(tmp_path / "tracks.csv", index=False)
+    pipeline.events(tmp_path, scene)
+    signs = [w for w in pipeline.fit(tmp_path, scene)["warnings"] if w.startswith("psi sign")]
+    assert len(signs) == 1 and "pair 1" in signs[0], signs
+
+
 def test_strip_touched_after_the_clip_started(tmp_path):
     """A clip started 8 s before the touch (most are): the chain fit finds the touch time on
     the clip's clock and the parameters as without the lead-in (``slowkinks render``'s
