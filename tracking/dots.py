@@ -1207,13 +1207,12 @@ def _row_median(a: np.ndarray) -> np.ndarray:
     """Median of the finite values of each row of ``a`` (m, k) (NaN for a row without any):
     by one sort, NaN last (np.nanmedian's masked path cost the tracker 14 % of a 1080p clip,
     called twice a frame on the dots' histories)."""
-    a = np.where(np.isfinite(a), a, np.nan)
-    s = np.sort(a, axis=1)
-    c = np.count_nonzero(np.isfinite(a), axis=1)
+    finite = np.isfinite(a)
+    s = np.sort(np.where(finite, a, np.nan), axis=1)
+    c = np.count_nonzero(finite, axis=1)
     rows = np.arange(a.shape[0])
-    k = a.shape[1]
-    lo = s[rows, np.clip((c - 1) // 2, 0, max(k - 1, 0))] if k else np.full(len(rows), np.nan)
-    hi = s[rows, np.clip(c // 2, 0, max(k - 1, 0))] if k else lo
+    lo = s[rows, np.maximum(c - 1, 0) // 2]
+    hi = s[rows, np.minimum(c // 2, a.shape[1] - 1)]
     return np.where(c > 0, 0.5 * (lo + hi), np.nan)
 
 

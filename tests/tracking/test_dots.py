@@ -238,3 +238,18 @@ def test_a_jumped_pattern_is_relaid_whole_not_by_one_cell():
     relaid = _consensus_motion([pred], np.vstack([truth, clutter]), 7.6)
     assert np.abs(relaid - truth).max() < 0.5
     assert np.array_equal(_consensus_motion([pred], np.empty((0, 2)), 7.6), pred)
+
+
+def test_row_median_is_the_median_of_each_rows_finite_values():
+    from tracking.dots import _row_median
+
+    rng = np.random.default_rng(0)
+    for trial in range(50):
+        a = rng.normal(size=(rng.integers(1, 20), rng.integers(1, 70)))
+        a[rng.random(a.shape) < 0.4] = np.nan
+        a[0, : trial % 3] = np.inf  # not finite: left out like NaN
+        if trial % 5 == 0:
+            a[-1] = np.nan  # no finite value: NaN
+        ref = np.array([np.median(r[np.isfinite(r)]) if np.isfinite(r).any() else np.nan
+                        for r in a])
+        assert np.allclose(_row_median(a), ref, equal_nan=True), trial
