@@ -196,6 +196,21 @@ def chain_truths(n_truths: int = 50, seed: int = 1234) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def per_cell_strip(truth: dict, *, seed: int = 0, gain_sd: float = 0.0,
+                   delay_sd_s: float = 0.0, **size) -> tuple[np.ndarray, np.ndarray]:
+    """(t_s, strain) of the exact chain with each cell's strain scaled by a gain of its own (sd
+    ``gain_sd``) and delayed by its own time (sd ``delay_sd_s``, s), plus white noise of
+    SIGMA; ``size``: synthetic_strip's n_cells, n_frames, fps."""
+    t, clean = synthetic_strip(truth, sigma=0.0, **size)
+    rng = np.random.default_rng(100 + seed)
+    n = clean.shape[1]
+    gain = 1.0 + gain_sd * rng.standard_normal(n)
+    delay = delay_sd_s * rng.standard_normal(n)
+    y = np.column_stack([g * np.interp(t - d, t, clean[:, c])
+                         for c, (g, d) in enumerate(zip(gain, delay, strict=True))])
+    return t, y + SIGMA * rng.standard_normal(y.shape)
+
+
 CELL_ERRORS = ({"gain_sd": 0.0, "delay_sd_s": 0.0}, {"gain_sd": 0.005, "delay_sd_s": 0.0},
                {"gain_sd": 0.01, "delay_sd_s": 0.0}, {"gain_sd": 0.02, "delay_sd_s": 0.0},
                {"gain_sd": 0.0, "delay_sd_s": 0.1}, {"gain_sd": 0.0, "delay_sd_s": 0.3})
@@ -212,14 +227,7 @@ def chain_cell_errors(n_seeds: int = 8, cases: tuple[dict, ...] = CELL_ERRORS) -
         z = {True: [], False: []}
         cpu = {True: 0.0, False: 0.0}
         for seed in range(n_seeds):
-            t, clean = synthetic_strip(truth, sigma=0.0)
-            rng = np.random.default_rng(100 + seed)
-            n = clean.shape[1]
-            gain = 1.0 + case["gain_sd"] * rng.standard_normal(n)
-            delay = case["delay_sd_s"] * rng.standard_normal(n)
-            y = np.column_stack([g * np.interp(t - d, t, clean[:, c])
-                                 for c, (g, d) in enumerate(zip(gain, delay, strict=True))])
-            y = y + SIGMA * rng.standard_normal(y.shape)
+            t, y = per_cell_strip(truth, seed=seed, **case)
             for per_cell in (False, True):
                 fit, _, c = _timed_fit(t, y, truth, per_cell_errors=per_cell)
                 cpu[per_cell] += c

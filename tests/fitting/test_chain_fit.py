@@ -313,10 +313,7 @@ def _per_cell_z(seeds, *, gain_sd: float, **options) -> np.ndarray:
     truth = _truth()
     z = []
     for seed in seeds:
-        t, clean = bench.synthetic_strip(truth, sigma=0.0, n_cells=8, n_frames=900)
-        rng = np.random.default_rng(100 + seed)
-        gain = 1.0 + gain_sd * rng.standard_normal(8)
-        y = clean * gain + SIGMA * rng.standard_normal(clean.shape)
+        t, y = bench.per_cell_strip(truth, seed=seed, gain_sd=gain_sd, n_cells=8, n_frames=900)
         fit = fit_chain(t, y, sigma=SIGMA, touched_cell=1, **options)
         assert fit.fitted
         v = fit.values()
