@@ -153,13 +153,14 @@ def summary(table: pd.DataFrame, truth_json: Path) -> str:
     for r in table.itertuples(index=False):
         if r.quantity.startswith("t_snap_s"):
             continue
+        unit = f" {r.unit}" if r.unit else ""
         if math.isfinite(r.truth):
-            rel = 100 * r.error / r.truth if r.truth else math.nan
-            lines.append(f"  {r.quantity}: {r.value:.5g} vs {r.truth:.5g} ({rel:+.2f} %, "
-                         f"z {r.z:+.1f})")
+            # a truth of zero (the touch at the first frame) has no relative error
+            off = (f"{100 * r.error / r.truth:+.2f} %" if r.truth
+                   else f"{r.error:+.3g}{unit}")
+            lines.append(f"  {r.quantity}: {r.value:.5g} vs {r.truth:.5g} ({off}, z {r.z:+.1f})")
         else:
             extra = f", {r.sign_errors:.0f} sign errors" if math.isfinite(r.sign_errors) else ""
-            unit = f" {r.unit}" if r.unit else ""
             lines.append(f"  {r.quantity}: RMS error {r.error:.3g}{unit}, RMS z {r.rms_z:.2f}, "
                          f"{100 * r.cover95:.0f} % inside the 95 % interval{extra}"
                          + (f"; mean lateness {r.value:+.2f} frames"

@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from slowkinks.accuracy import ACCURACY, compare, read_truth, truth_tracks_path
+from slowkinks.accuracy import ACCURACY, COLUMNS, compare, read_truth, summary, truth_tracks_path
 from slowkinks.errors import InputError
 
 
@@ -66,3 +66,14 @@ def test_truth_files_are_checked(tmp_path):
         read_truth(tmp_path / "bad.json")
     with pytest.raises(InputError, match="missing.json: cannot read"):
         read_truth(tmp_path / "missing.json")
+
+
+def test_summary_gives_a_zero_truth_its_difference_not_a_percentage(tmp_path):
+    rows = [{"quantity": "chain beta", "unit": "", "truth": 0.05, "value": 0.051,
+             "stderr": 0.001, "error": 0.001, "z": 1.0},
+            {"quantity": "chain t_touch_s", "unit": "s", "truth": 0.0, "value": -0.06,
+             "stderr": 0.15, "error": -0.06, "z": -0.4}]
+    text = summary(pd.DataFrame(rows).reindex(columns=COLUMNS), tmp_path / "truth.json")
+    assert "chain beta: 0.051 vs 0.05 (+2.00 %, z +1.0)" in text
+    assert "chain t_touch_s: -0.06 vs 0 (-0.06 s, z -0.4)" in text
+    assert "nan" not in text
