@@ -183,3 +183,59 @@ def test_per_sample_noise_weights_the_crossing_and_covers_it():
     Y = np.column_stack([true, true])
     both = detect_snaps(t, Y, level=0.0, sigma=np.column_stack([sd, sd]))
     assert both[0].t_snap == both[1].t_snap == detect_snap(t, true, level=0.0, sigma=sd).t_snap
+
+
+@pytest.fixture(scope="module")
+def fast_snaps():
+    """Chain snaps at 10 fps with tau 0.2, 0.6 and 2 s: a rise (jump over slope at the
+    crossing) of about 12, 34 and 110 frames, the fast ones where a tracker loses the dot in
+    the snap's blur. Truth: the root-found crossing of |strain| = 0.06."""
+    u_down, _, u_up = roots(BETA)
+    out = []
+    for tau in (0.2, 0.6, 2.0):
+        t_s = np.arange(0.0, 60.0 * tau, 1.0 / FPS)
+        sol = simulate_chain(BETA, np.sqrt(L2), N_CELLS, t_s / tau, h=2.0, touched=(1,),
+                             level=0.5 * (u_up + u_down))
+        out.append((t_s, JUMP / (u_up - u_down) * (sol.u - u_up), sol.crossing_times * tau))
+    return out
+
+
+def _gapped(t_s, series, truth, gap, rng):
+    """The series with `gap` frames missing somewhere over its crossing."""
+    y = series + rng.normal(0.0, NOISE, t_s.size)
+    k = int(np.floor(truth * FPS)) + 1 - int(rng.integers(0, gap))
+    y[k : k + gap] = np.nan
+    return y, t_s[k - 1], t_s[k + gap]
+
+
+def test_a_crossing_inside_a_gap_gets_a_stderr_that_covers_it(fast_snaps):
+    """1 to 10 frames missing over the crossing (the dot lost in the blur, a covered frame):
+    the local fit found no rising root in up to 31 of 40 fast snaps (stderr NaN) and, where it
+    gave a stderr, rms pulls up to 4.5. Now every event has one, the estimate lies inside the
+    gap, and the truth is within 2 stderr in at least 90 % of events at each rise time."""
+    for t_s, strain, truth in fast_snaps:
+        pulls, inside = [], []
+        for gap in range(1, 11):
+            for seed in range(8):
+                rng = np.random.default_rng(1000 * gap + seed)
+                j = 3 + seed % 6
+                y, lo, hi = _gapped(t_s, strain[:, j], truth[j], gap, rng)
+                ev = detect_snap(t_s, y, threshold=THRESHOLD, sigma=NOISE)
+                assert ev.snapped and np.isfinite(ev.stderr) and ev.stderr > 0
+                pulls.append((ev.t_snap - truth[j]) / ev.stderr)
+                inside.append(lo - 0.5 / FPS <= ev.t_snap <= hi + 0.5 / FPS)
+        pulls = np.abs(pulls)
+        assert np.all(inside)
+        assert np.mean(pulls < 2.0) >= 0.9
+        assert 0.6 < np.sqrt(np.mean(pulls**2)) < 1.4
+
+
+def test_a_long_gap_over_a_fast_snap_gives_the_gap_itself():
+    """A step within one frame, 8 frames unseen around it: the midpoint, gap / sqrt(12)."""
+    t_s = np.arange(200) / FPS
+    y = np.where(t_s < 10.03, 0.0, -0.12) + np.random.default_rng(5).normal(0, NOISE, 200)
+    y[97:105] = np.nan  # samples 96 (t 9.6 s) and 105 (10.5 s) bracket the step
+    ev = detect_snap(t_s, y, threshold=THRESHOLD, sigma=NOISE)
+    assert abs(ev.t_snap - 10.05) < 0.01
+    assert abs(ev.stderr - 0.9 / np.sqrt(12.0)) < 0.01
+    assert "gap of 8" in ev.message

@@ -158,3 +158,34 @@ def test_interior_cells_at_one_distance_give_no_speed():
     res = fit_kink(x, t, np.full(9, 0.1))
     assert res.speed_mm_s is None and res.stderr is None
     assert any("one distance" in w for w in res.warnings)
+
+
+def test_snaps_unseen_in_gaps_keep_their_weight():
+    """Fast snaps (tau 0.2 s at 10 fps: a rise of about 12 frames) with 2 to 8 frames missing
+    over three interior cells' crossings, as detect_snaps times them: each keeps a stderr
+    (the gap's), so the fit stays weighted. When the events gave those cells no stderr, the
+    fit fell back to the scatter in 21 of 30 seeds and the speed's rms error was 0.60 %
+    (0.12 % now, as 0.09 % without gaps)."""
+    from fitting.events import detect_snaps
+    from models.truss import roots
+
+    tau, fps, noise = 0.2, 10.0, 0.001
+    u_down, _, u_up = roots(BETA)
+    t_s = np.arange(0.0, 12.0, 1.0 / fps)
+    sol = simulate_chain(BETA, L, N_CELLS, t_s / tau, h=H, touched=(1,),
+                         level=0.5 * (u_up + u_down))
+    strain = 0.12 / (u_up - u_down) * (sol.u - u_up)
+    truth = fit_kink(X_MM, sol.crossing_times * tau).speed_mm_s
+    errors = []
+    for seed in range(12):
+        rng = np.random.default_rng(seed)
+        y = strain + rng.normal(0.0, noise, strain.shape)
+        for j in rng.choice(np.arange(3, 10), 3, replace=False):
+            gap = int(rng.integers(2, 9))
+            k = int(np.floor(sol.crossing_times[j] * tau * fps)) + 1 - int(rng.integers(0, gap))
+            y[k : k + gap, j] = np.nan
+        ev = detect_snaps(t_s, y, threshold=0.06, sigma=noise)
+        k = fit_kink(X_MM, np.array([e.t_snap for e in ev]), np.array([e.stderr for e in ev]))
+        assert not any("stderr missing" in w for w in k.warnings)
+        errors.append(k.speed_mm_s / truth - 1.0)
+    assert np.sqrt(np.mean(np.square(errors))) < 0.003
