@@ -311,6 +311,15 @@ def _level_crossings(t: np.ndarray, frac: np.ndarray) -> np.ndarray:
     return np.array([first_crossings(t, frac, level) for level in _LEVELS])
 
 
+def _last_seen_below_half(t: np.ndarray, frac: np.ndarray) -> float:
+    """The last time (s) a cell's jump fraction ``frac`` (n_t,) was seen below one half before
+    it first reached it (its last time if never); -inf when it was never seen below."""
+    reached = np.flatnonzero(frac >= _LEVELS[1])
+    before = frac[: reached[0]] if reached.size else frac
+    below = np.flatnonzero(before < _LEVELS[1])
+    return float(t[below[-1]]) if below.size else -math.inf
+
+
 def _kink_speed_width(cross: np.ndarray, n: int) -> tuple[float | None, float | None, np.ndarray]:
     """Steady speed (cells per time unit of ``cross``), 20-80 % snap width (cells), cells used.
 
@@ -352,6 +361,7 @@ def _prepare(t_s, y, sigma, touched_cell, stride, warnings) -> _Data:
         sign = np.sign(final[big])
         jump = float(np.median(final[sign * final >= 0.5 * abs(final[big])]))
     cross = np.full((len(_LEVELS), n), np.nan)
+    frac = np.full((n_t, n), np.nan)
     if jump != 0.0:
         # smooth until the fraction's noise is ~0.3 % of the jump: a snap is slow per frame
         win = int(np.clip(math.ceil((sigma / abs(jump) / 0.003) ** 2), 1, max(1, n_t // 30)))
@@ -365,7 +375,11 @@ def _prepare(t_s, y, sigma, touched_cell, stride, warnings) -> _Data:
         if not 1 <= touched_cell <= n:
             raise ValueError(f"touched_cell must be in 1..{n}, got {touched_cell}")
         touched = touched_cell - 1
-        if first is not None and first != touched:
+        # another cell snapped first only if it did so while the touched cell was still seen
+        # short of half its jump: a touched cell without data then (a finger over its dots)
+        # says nothing about the order
+        if first is not None and first != touched \
+                and half[first] < _last_seen_below_half(t, frac[:, touched]):
             warnings.append(f"touched cell {touched_cell} is not the first to snap "
                             f"(cell {first + 1} is)")
     speed, width, used = _kink_speed_width(cross, n)
@@ -462,9 +476,14 @@ def _bias_for_onset(data: _Data, beta: float, L: float, tau: float
     20 % time is not measured), the touch at the record's start and h from the half-jump time
     alone (or from the touch time when it is given). The delay is a power of h - h_c near the
     threshold and about 1/h far above it, so both are solved in x = log(h - h_c) by a
-    safeguarded secant on log(time)."""
+    safeguarded secant on log(time). When the touched cell's snap was not seen (a finger over
+    its dots), the nearest cell whose snap was stands in for it."""
     n = data.y.shape[1]
-    t20, t50 = data.cross[0, data.touched], data.cross[1, data.touched]
+    seen = np.flatnonzero(np.isfinite(data.cross[1]))
+    if seen.size == 0:
+        return None
+    ref = int(seen[np.argmin(np.abs(seen - data.touched))])
+    t20, t50 = data.cross[0, ref], data.cross[1, ref]
     h_c = nucleation_threshold(beta, L, n_cells=n, touched=data.touched + 1, tol=1e-4)
 
     def model_times(x: float) -> tuple[float, float] | None:
@@ -473,7 +492,7 @@ def _bias_for_onset(data: _Data, beta: float, L: float, tau: float
                                  n_out=400)
         if cross is None:
             return None
-        a, b = cross[0, data.touched], cross[1, data.touched]
+        a, b = cross[0, ref], cross[1, ref]
         return (a, b) if np.isfinite(b) and b > 0 else (horizon, horizon)
 
     def solve(mismatch) -> float | None:

@@ -367,3 +367,30 @@ def test_a_still_lead_in_before_the_touch_is_fitted():
     assert abs(v["t_touch_s"]["value"] - 10.0) < max(2 * v["t_touch_s"]["stderr"], 0.1), v
     # the model's kymograph rests until the touch
     assert np.all(fit.model_strain[: lead - 1] == 0.0)
+
+
+def test_a_touched_cell_unseen_during_the_touch():
+    """A finger over the touched cell's dots: the tracker blanks its strain from just before
+    the touch (at 10 s, after a still lead-in) to past its snap. The fit warned "touched cell 1
+    is not the first to snap" and found no starting values (no chain parameters at all); now
+    the next cell's snap stands in for the start, the parameters come out within 5 % and 2
+    stderr, and the warning is left for a strip where another cell really snaps first."""
+    truth = _truth()
+    t, y = bench.synthetic_strip(truth, seed=0)
+    lead = 100  # frames at 10 fps
+    still = SIGMA * np.random.default_rng(5).standard_normal((lead, y.shape[1]))
+    t_lead = np.arange(lead + t.size) / 10.0
+    y_lead = np.vstack([still, y])
+    # cell 2 snapping first while cell 1 is seen resting: the warning stays
+    swapped = y_lead[:, [1, 0, *range(2, y.shape[1])]]
+    y_lead[lead - 5 : lead + 320, 0] = np.nan  # cell 1 reaches 80 % of its jump at 26.6 s
+    fit = fit_chain(t_lead, y_lead, sigma=SIGMA, touched_cell=1)
+    assert not any("not the first" in w for w in fit.warnings), fit.warnings
+    v = fit.values()
+    for name in (*NAMES, "h"):
+        assert abs(v[name]["value"] / truth[name] - 1) < 0.05, (name, v[name])
+        assert abs(v[name]["value"] - truth[name]) < 2 * v[name]["stderr"], (name, v[name])
+    assert abs(v["t_touch_s"]["value"] - 10.0) < max(2 * v["t_touch_s"]["stderr"], 0.1), v
+    quick = fit_chain(t_lead, swapped, sigma=SIGMA, touched_cell=1, beta_grid=(0.05,),
+                      max_nfev=5, per_cell_errors=False)
+    assert any("touched cell 1 is not the first to snap (cell 2 is)" in w for w in quick.warnings)
