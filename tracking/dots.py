@@ -59,11 +59,16 @@ METHODS = ("centroid", "fit", "radial")
 # dots to the pixel grid; 0.1 was best or near it over blur 0.3 to 2 px, 7 to 20 px dots and
 # textured or plain backgrounds (benchmarks/tracking.py prints the study).
 CENTROID_LEVEL = 0.1
-# Refits of each patch's background plane without the pixels off the previous fit and their
+# Refits of each patch's background without the pixels off the previous fit and their
 # neighbours (see _Patches._fit_background). Measured on the lab look with its bench beyond the
 # plate's edge, noise-free, strain 0.06: magnitudes 0.54 % low with a single fit, 0.03 % with
-# 1 or 2 refits, 0.03 % when the bench has the plate's colour.
-BACKGROUND_REFITS = 1
+# 1 or 2 refits, 0.03 % when the bench has the plate's colour. Two: under a soft shadow (the
+# lab look's, 50 % deep) one refit kept 73 to 76 % of a shaded dot's ring (its dark side cut
+# as "off" the plane from the brighter half), two re-admit it.
+BACKGROUND_REFITS = 2
+# The background may curve (a quadratic over the ring) where the ring's residuals say so: see
+# _Patches._fit_background. Off: a plane everywhere.
+CURVED_BACKGROUND = True
 # A dot's picture is its own while its point asymmetry stays within this many robust spreads
 # (at least the noise's own) of the median of its last SELF_HISTORY accepted frames: see
 # _SelfLikeness.
@@ -432,12 +437,18 @@ def _check_method(method: str) -> None:
 
 @functools.lru_cache(maxsize=16)
 def _geometry(hw: int, r_in: float):
-    """Patch offsets, border-ring mask and the ring's plane design matrix (cached per size)."""
+    """Patch offsets, border-ring mask, the ring's design matrix (plane, then quadratic
+    columns), its rows' outer products (the plane's and all), the plane's pseudo-inverse and
+    the ring's neighbours (cached per size)."""
     o = np.arange(-hw, hw + 1, dtype=np.float64)
     ring = np.hypot(o[None, :], o[:, None]) >= r_in
     oy, ox = np.nonzero(ring)
-    A = np.column_stack([np.ones(ox.size), ox - hw, oy - hw]).astype(np.float64)  # (m, 3)
-    AA = (A[:, :, None] * A[:, None, :]).reshape(-1, 9)  # (m, 9) outer products
+    x, y = (ox - hw).astype(np.float64), (oy - hw).astype(np.float64)
+    # plane columns first; the quadratic's over hw, so that its coefficients are grey levels
+    # at the ring's scale and its normal matrix stays well conditioned
+    A = np.column_stack([np.ones(ox.size), x, y, x * x / hw, x * y / hw, y * y / hw])  # (m, 6)
+    AA = (A[:, :, None] * A[:, None, :]).reshape(-1, 36)  # (m, 36) outer products
+    AA3 = (A[:, :3, None] * A[:, None, :3]).reshape(-1, 9)  # the plane's
     # each ring pixel's four neighbours as ring indices (itself where a neighbour is not in
     # the ring): growing a mask of ring pixels by one without the whole patch
     index = np.full(ring.shape, -1)
@@ -448,7 +459,7 @@ def _geometry(hw: int, r_in: float):
         ny, nx = np.clip(oy + dy, 0, P - 1), np.clip(ox + dx, 0, P - 1)
         j = index[ny, nx]
         nb.append(np.where(j >= 0, j, np.arange(ox.size)))
-    return o, ring, A, AA, np.linalg.pinv(A).T, np.stack(nb)
+    return o, ring, A, AA3, AA, np.linalg.pinv(A[:, :3]).T, np.stack(nb)
 
 
 class _Patches:
@@ -460,7 +471,7 @@ class _Patches:
         self.r_disc = r
         self.r_in = 1.25 * r + 2.0  # the window holds the blurred dot
         self.hw = hw = int(math.ceil(self.r_in + max(3.0, 0.4 * r)))
-        self.o, self.ring, A, AA, A_pinv_t, self.ring_nb = _geometry(hw, self.r_in)
+        self.o, self.ring, A, AA3, AA, A_pinv_t, self.ring_nb = _geometry(hw, self.r_in)
         self.o32 = self.o.astype(np.float32)
         self.ox, self.oy = self.o[None, :], self.o[:, None]
         h, w = image.shape[:2]
@@ -477,10 +488,10 @@ class _Patches:
             np.clip(self.img, 0, 255, out=self.img)
         self.inside = ((self.iy - hw >= 0) & (self.iy + hw < h)
                        & (self.ix - hw >= 0) & (self.ix + hw < w))
-        self._fit_background(A, AA, A_pinv_t)
+        self._fit_background(A, AA3, AA, A_pinv_t)
 
-    def _fit_background(self, A, AA, A_pinv_t) -> None:
-        """Robust plane on the border ring: local background under illumination gradients.
+    def _fit_background(self, A, AA3, AA, A_pinv_t) -> None:
+        """Robust surface on the border ring: local background under illumination gradients.
 
         A neighbouring dot, a slit or the bench beyond the plate's edge in the ring is dark
         and is left out. The plane starts from the ring's brighter half (the plate, where the
@@ -493,33 +504,64 @@ class _Patches:
         grey levels per px and pulled each dot away from an edge 15 px from its centre by 0.03
         to 0.05 px: strains read 0.5 % low in magnitude on the lab look, about a frame late at
         the snap threshold at 30 fps.
+
+        Each refit is, with ``CURVED_BACKGROUND``, a plane and a quadratic averaged by the
+        quadratic's posterior weight from the Bayesian information criterion on the ring's kept
+        pixels (``_curved``; a weight, not a choice: a dot switching between the two from frame
+        to frame would jump). The light curves across a window under a soft shadow (one or two
+        cell pitches wide), where a plane threw noise-free 14 px dots 0.13 to 0.52 px RMS
+        towards the shadow's dark side (the quadratic 0.04 to 0.1) and cut the ring's shaded
+        side as "off" it; where the ring is flat the plane keeps its weight. The plate's own
+        texture on the dots' scale (the lab look's 4 %) is neither: its error is in the dot's
+        edge as much as in the ring and no smooth surface over the ring removes it (a slow
+        lab-look snap clip, 30 fps: its texture alone took 6 of 6 snaps within a frame to 1 of
+        6, and the curved background left them within 0.1 frame of where they were).
         """
         v = self.img[:, self.ring].astype(np.float64)  # (n, m)
+        P3 = A[:, :3]
         coef = v @ A_pinv_t
-        res = v - coef @ A.T
+        res = v - coef @ P3.T
         mad = 1.4826 * _median_rows(np.abs(res))[:, None] + 1e-3
         wgt = (np.abs(res) < 3.0 * mad) & (v >= _median_rows(v)[:, None])
+        cov3 = None
         for refit in range(BACKGROUND_REFITS + 1):
-            coef, self.cov_unit, res, sd = _plane_fit(v, wgt.astype(np.float64), A, AA)
+            w = wgt.astype(np.float64)
+            coef, cov3, res, sd = _plane_fit(v, w, P3, AA3)
             if refit == 0:
                 # the brighter half scatters about its own plane by sqrt(1 - 2 / pi) = 0.6 of
                 # the noise: the cut is on the noise's scale
                 sd = sd / 0.6
+            plane_res = res
+            if refit and CURVED_BACKGROUND:
+                coef, cov3, res, sd = _curved(v, w, A, AA, self.ring_nb, coef, cov3, res,
+                                              sd)
             if refit < BACKGROUND_REFITS:
                 # floor: a flat ring of a clean or low-bit image must keep its pixels
                 off = np.abs(res) >= 3.0 * np.maximum(sd, 0.5)[:, None]
                 wgt = ~(off | off[:, self.ring_nb].any(1))
+        self.cov_unit = cov3
         # The noise for the stated errors: the scatter about the plane within 3 MADs of it,
         # the rims left in (texture on the dots' scale and the rim of an edge move a centre
         # as noise would: the refits' own scatter gave 10 % smaller errors and a 95 %
-        # coverage of 0.89 on a shaken lab clip, 0.93 with this), the bench left out.
+        # coverage of 0.89 on a shaken lab clip, 0.93 with this), the bench left out. About
+        # the plane even where the background curves: what the quadratic takes out of the
+        # ring's scatter is mostly texture, which it does not take out of the dot's edge (its
+        # own scatter covered a slow lab-look snap clip's strain 0.81 of the time against
+        # 0.84 for the plane's, and left 6 cell-frames of six soft-shadow clips beyond 3
+        # stderr against 3).
+        res = plane_res
         near = np.abs(res) < 3.0 * 1.4826 * _median_rows(np.abs(res))[:, None] + 1e-3
         noise = np.sqrt((near * res**2).sum(1) / np.maximum(near.sum(1) - 3, 1))
         b0 = np.maximum(coef[:, 0], 1.0)
         self.coef = coef
         c32 = coef.astype(np.float32)
-        bg = (c32[:, 0, None, None] + c32[:, 1, None, None] * self.o32[None, None, :]
-              + c32[:, 2, None, None] * self.o32[None, :, None])
+        X, Y = self.o32[None, None, :], self.o32[None, :, None]
+        bg = c32[:, 0, None, None] + c32[:, 1, None, None] * X + c32[:, 2, None, None] * Y
+        curved = np.flatnonzero(np.any(coef[:, 3:] != 0, axis=1))
+        if curved.size:
+            q = c32[curved] / np.float32(self.hw)
+            bg[curved] += (q[:, 3, None, None] * X * X + q[:, 4, None, None] * X * Y
+                           + q[:, 5, None, None] * Y * Y)
         # Darkness relative to the local light, in grey levels at the patch centre: a dot's
         # darkness is then even across it under an illumination gradient.
         scale = b0.astype(np.float32)[:, None, None] / np.maximum(bg, np.float32(1))
@@ -529,6 +571,49 @@ class _Patches:
         # grey levels; at least the 1/sqrt(12) of quantisation (a flat ring of a low-bit image
         # has no scatter, and a zero noise would give zero weights their say in the stderr)
         self.noise = np.maximum(noise, 12**-0.5)
+
+
+def _curved(v: np.ndarray, wgt: np.ndarray, A: np.ndarray, AA: np.ndarray, nb: np.ndarray,
+            coef: np.ndarray, cov3: np.ndarray, res: np.ndarray, sd: np.ndarray):
+    """Given the planes (coef (n, 3), cov3, res, sd of _plane_fit) through the ring values v
+    (n, m) with weights wgt, the background averaged over the plane and the quadratic on the
+    design A (m, 6) (AA: its rows' outer products), the quadratic weighted by its posterior
+    probability 1 / (1 + exp(dBIC / 2)) against the plane: coefficients (n, 6), the plane
+    part's covariance over the noise's variance (n, 3, 3), residuals (n, m) and residual
+    standard deviations (n,).
+
+    The criterion counts the ring's pixels as independent only as far as the quadratic's
+    residuals are uncorrelated between neighbours (nb (4, m): each ring pixel's neighbours as
+    ring indices, itself where none): texture on the dots' scale is a smooth surface at the
+    scale of a pixel, and with every pixel counted the quadratic won on most dots of a
+    textured plate and followed the texture into the window (the lab look's strain RMS 5 to
+    8 % worse over its conditions, faint ink 28 %; a shaken lab clip's coverage 0.916 ->
+    0.893). On the lab look the residuals' correlation is about 0.6 (20 to 26 independent
+    pixels of 400), under a shadow on a plain plate about 0.
+    """
+    N = (wgt @ AA).reshape(-1, 6, 6) + 1e-9 * np.eye(6)
+    cov = np.linalg.inv(N)
+    c6 = np.einsum("nij,nj->ni", cov, (wgt * v) @ A)
+    r6 = v - c6 @ A.T
+    m = np.maximum(wgt.sum(1), 7.0)
+    # lag-one correlation of the weighted residuals along rows and columns of the ring
+    wr = wgt * r6
+    pair = (nb[[1, 3]] != np.arange(v.shape[1])).astype(np.float64)  # (2, m) a neighbour
+    cross = sum((wr * wr[:, j] * p).sum(1) for j, p in zip(nb[[1, 3]], pair, strict=True))
+    norm = sum((wr * wr * wgt[:, j] * p).sum(1) for j, p in zip(nb[[1, 3]], pair, strict=True))
+    rho = np.clip(cross / np.maximum(norm, 1e-12), 0.0, 0.95)
+    m_eff = np.maximum(m * ((1 - rho) / (1 + rho)) ** 2, 7.0)
+    rss3 = np.maximum((wgt * res**2).sum(1), 1e-12)
+    rss6 = np.maximum((wgt * r6**2).sum(1), 1e-12)
+    bic = m_eff * np.log(rss6 / rss3) + 3.0 * np.log(m_eff)  # quadratic less plane
+    p = 0.5 * (1.0 - np.tanh(np.clip(0.25 * bic, -30.0, 30.0)))  # 1 / (1 + exp(bic / 2))
+    p = np.where(p > 1e-3, p, 0.0)
+    coef = np.pad(coef, ((0, 0), (0, 3)))
+    coef += p[:, None] * (c6 - coef)
+    cov3 = cov3 + p[:, None, None] * (cov[:, :3, :3] - cov3)
+    res = v - coef @ A.T
+    sd = np.sqrt((wgt * res**2).sum(1) / np.maximum(m - 3 - 3 * p, 1))
+    return coef, cov3, res, sd
 
 
 def _plane_fit(v: np.ndarray, wgt: np.ndarray, A: np.ndarray, AA: np.ndarray

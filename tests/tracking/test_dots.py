@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from test_dots_synth import LabScene, Look, lab_clip, make_texture, render, strip_truth
 
+from tracking import dots
 from tracking.dots import locate_dots, refine_centres
 
 SHAPE = (240, 320)
@@ -129,6 +130,36 @@ def test_a_dark_bench_beyond_the_plates_edge_does_not_pull_the_centres(gap):
     err = np.concatenate(err)
     assert abs(float(err.mean())) < 0.008  # towards the edge; the noise: 0.0017 px
     assert float(err.std()) < 0.02
+
+
+def _shadowed_centre_errors(sigma_px: float, depth: float) -> np.ndarray:
+    """Centre errors (px) of noise-free 14 px dots on the flank of a soft round shadow of
+    ``sigma_px`` and ``depth``, 0.6 to 1.4 sigma from its centre, on every side."""
+    rng = np.random.default_rng(0)
+    err = []
+    for k in range(16):
+        ang, dist = 2 * np.pi * k / 16, sigma_px * (0.6 + 0.8 * (k % 4) / 3)
+        xy = np.array([[100.0, 100.0]]) + rng.uniform(-0.5, 0.5, (1, 2))
+        look = Look(noise=0.0, shadow=(xy[0, 0] + dist * np.cos(ang),
+                                       xy[0, 1] + dist * np.sin(ang), sigma_px, depth))
+        c = refine_centres(render((200, 200), xy, 14.0, look, rng), xy + 0.3, 14.0)
+        err.append(np.hypot(c.x[0] - xy[0, 0], c.y[0] - xy[0, 1]))
+    return np.array(err)
+
+
+@pytest.mark.parametrize("sigma_px, depth, bound, plane", [(30.0, 0.5, 0.07, 0.1),
+                                                         (22.0, 0.5, 0.15, 0.35)])
+def test_a_soft_shadow_across_a_dot_does_not_pull_its_centre(sigma_px, depth, bound, plane,
+                                                             monkeypatch):
+    """The light curves across a dot's window on the flank of a soft shadow (one or two
+    cell pitches wide): a plane over the ring left the curvature in the darkness and threw
+    the centre towards the shadow's dark side (noise-free: 0.13 px RMS, 0.22 at most, for a
+    shadow of 30 px sigma, 50 % deep; 0.52 / 0.99 px at 22 px). Where the ring's residuals
+    say the light curves, the background is a quadratic: 0.041 / 0.056 and 0.098 / 0.13 px."""
+    err = _shadowed_centre_errors(sigma_px, depth)
+    assert err.max() < bound, err.max()
+    monkeypatch.setattr(dots, "CURVED_BACKGROUND", False)
+    assert float(np.sqrt(np.mean(_shadowed_centre_errors(sigma_px, depth) ** 2))) > plane
 
 
 def test_specks_of_dust_beside_the_dots_do_not_pull_the_centres():

@@ -259,14 +259,17 @@ def test_something_in_front_of_the_dots(occluder):
 
 def test_a_soft_shadow_leaves_the_dots_measured():
     """A shadow 35 % deep, 1.5 pitches wide, moving along the strip darkens the dots all round:
-    every one stays measured, within the strain bar. Its edge still pulls a dot towards the
-    dark side, through the curvature of the light that each patch's background plane does not
-    follow (noise-free, 0.06 px at most for this width and 0.2 px for one two thirds as wide;
-    a quadratic background halves it): on this clip the strain RMS is 0.00072 against
-    0.00050 without the shadow and the 95 % interval covers 0.82 of the frames against 0.93,
-    the worst 3.7 stderr off."""
+    every one stays measured, within the strain bar, and within 3 of its stated stderr in
+    every frame the shadow covers. Its edge bends the light across a dot: a plane over each
+    patch's ring did not follow it and cut the ring's shaded side as off the plane (strain RMS
+    0.00072 against 0.00050 without the shadow, the worst covered frame 3.7 stderr off); the
+    background curves where the ring says so (tracking.dots.CURVED_BACKGROUND), refitted
+    twice: RMS 0.00060, the worst 2.6 stderr off."""
     df, truth, cover, covered = _occluded({"kind": "shadow", "first": 2, "last": 16,
                                            "depth": 0.35})
-    assert np.isfinite(_table(df, "strain")).all()
+    s, se = _table(df, "strain"), _table(df, "strain_stderr")
+    assert np.isfinite(s).all()
     assert covered.sum() >= 40
+    z = np.abs(s - truth)[covered] / se[covered]
+    assert z.max() <= 3.0, np.sort(z)[-3:]
     _check(df, truth, 0.001, coverage=0.8)
