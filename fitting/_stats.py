@@ -93,27 +93,72 @@ def _acf_model(acf: np.ndarray, first: int, n_t: int) -> np.ndarray:
     return np.concatenate([[1.0], a * phi ** np.arange(1, reach + 1)])
 
 
-def residual_correlation(resid: np.ndarray, time_index: np.ndarray, series_index: np.ndarray
+# residuals count as correlated in time when their lag-one autocorrelation stands this many
+# of its own sampling errors (1 / sqrt(n_eff) for white noise) above zero
+_WHITE_SIGMAS = 2.0
+
+
+def residual_correlation(resid: np.ndarray, time_index: np.ndarray, series_index: np.ndarray,
+                         weights: np.ndarray | None = None
                          ) -> tuple[int, np.ndarray] | None:
     """How long residuals stay alike: (the first lag at which their autocorrelation, pooled
-    over series, falls below 0.1; their modelled autocovariance per lag 0..K, `_acf_model`),
-    or None when they are white (below 0.1 from lag one) or too few.
+    over series, falls below `white_level`; their modelled autocovariance per lag 0..K,
+    `_acf_model`), or None when they are white (below it from lag one) or too few.
 
     resid (n_data,): weighted residuals; time_index, series_index (n_data,): each one's sample
-    number in time and its series."""
+    number in time and its series. weights (n_data,) >= 0: how much each residual counts in
+    the estimate (None: alike), e.g. its influence on the fitted parameters
+    (`influence_weights`), so that a long still stretch, where the parameters are not
+    determined and a codec's noise is weaker and less correlated, cannot dilute the
+    correlation and the variance of the stretch that determines them."""
     ti = np.asarray(time_index, dtype=int)
     si = np.asarray(series_index, dtype=int)
     n_t = int(ti.max()) + 1 if ti.size else 0
     if n_t < 8:
         return None
+    w = np.ones(ti.size) if weights is None else np.clip(np.asarray(weights, float), 0, None)
+    if not np.sum(w) > 0:
+        return None
     r_grid = np.zeros((n_t, int(si.max()) + 1))
-    r_grid[ti, si] = resid
+    r_grid[ti, si] = np.sqrt(w) * resid
     acf = residual_acf(r_grid, max(n_t // 4, 1))
-    low = np.flatnonzero(acf[1:] < 0.1)
+    low = np.flatnonzero(acf[1:] < white_level(w))
     first = int(low[0]) + 1 if low.size else acf.size - 1
     if first <= 1:
         return None
-    return first, _acf_model(acf, first, n_t) * float(np.sum(r_grid**2)) / ti.size
+    return first, _acf_model(acf, first, n_t) * float(np.sum(r_grid**2)) / float(np.sum(w))
+
+
+def white_level(weights: np.ndarray) -> float:
+    """The autocorrelation that residuals with these weights (n,) reach by chance when white:
+    `_WHITE_SIGMAS` sampling errors, 1 / sqrt(n_eff), n_eff = (sum w)^2 / sum w^2 (Kish's
+    effective sample size; n for equal weights). A fixed level (0.1) read correlation into
+    chance on a few dozen samples and missed it on thousands."""
+    w = np.asarray(weights, dtype=float)
+    n_eff = float(np.sum(w)) ** 2 / max(float(np.sum(w * w)), 1e-300)
+    return _WHITE_SIGMAS / np.sqrt(max(n_eff, 1.0))
+
+
+def influence_weights(jac: np.ndarray, share: float = 0.999) -> np.ndarray:
+    """Which residuals determine the fitted parameters (m,) 1.0 or 0.0, from the Jacobian jac
+    (m, k): the fewest that hold ``share`` of every parameter's influence together, the
+    influence of residual i on parameter p being (J B)_ip^2 / sum_i (J B)_ip^2 with
+    B = (J^T J)^-1 (all of them when J^T J is singular). An estimate's variance under
+    correlated noise is sum_ij (JB)_ip (JB)_jp C_ij: the noise counts where the influence
+    is. Equal weights over that set, not the influence itself, because a fit absorbs the slow
+    part of the noise most where its influence peaks (the residuals' correlation there is
+    biased low: weighting by influence put a 0D snap's rms z at 1.65 to 1.94, from 1.24 to
+    1.66, on AR(1) noise of lag-one correlation 0.9)."""
+    try:
+        infl = jac @ np.linalg.inv(jac.T @ jac)
+    except np.linalg.LinAlgError:
+        return np.ones(jac.shape[0])
+    total = (infl**2 / np.maximum(np.sum(infl**2, axis=0), 1e-300)).sum(axis=1)
+    order = np.argsort(total)[::-1]
+    held = np.cumsum(total[order]) / max(float(total.sum()), 1e-300)
+    w = np.zeros(total.size)
+    w[order[: int(np.searchsorted(held, share)) + 1]] = 1.0
+    return w
 
 
 def correlated_sandwich(jac: np.ndarray, time_index: np.ndarray, series_index: np.ndarray,
@@ -185,16 +230,17 @@ def widen_covariance(fit, candidates: list[np.ndarray], shape: np.ndarray) -> bo
 
 def correlated_warning(first: int, reach: int, unit: str) -> str:
     """The fit's warning when its stderr allow for residuals correlated in time."""
-    return (f"residuals correlated in time (autocorrelation above 0.1 out to {first} {unit}: "
+    return (f"residuals correlated in time (autocorrelation beyond chance out to {first} {unit}: "
             "compression, slow tracking errors or misfit): stderr from their autocorrelation, "
             f"modelled out to {reach} {unit}, where larger than the white-noise one")
 
 
 class Widened(NamedTuple):
     """What `correlated_noise_covariance` did: ``first`` the first lag (samples) at which the
-    residuals' autocorrelation fell below 0.1 and ``reach`` the last lag modelled (both None
-    when the residuals were white), ``extra`` the largest factor by which the caller's extra
-    covariance raised a stderr above the other estimates (None when it raised none)."""
+    residuals' autocorrelation fell to chance (`white_level`) and ``reach`` the last lag
+    modelled (both None when the residuals were white), ``extra`` the largest factor by which
+    the caller's extra covariance raised a stderr above the other estimates (None when it
+    raised none)."""
 
     first: int | None
     reach: int | None
@@ -231,11 +277,12 @@ def correlated_noise_covariance(
     n_data = np.asarray(time_index).size
     if resid.size < n_data:
         return None
-    timed = residual_correlation(resid[:n_data], time_index, series_index)
-    if timed is None and extra is None:
-        return None
     jac = central_jacobian(residual, fit, resid)
     if jac is None:
+        return None
+    timed = residual_correlation(resid[:n_data], time_index, series_index,
+                                 influence_weights(jac)[:n_data])
+    if timed is None and extra is None:
         return None
     candidates = [np.asarray(fit.covar)]
     if timed is not None:

@@ -394,3 +394,24 @@ def test_a_touched_cell_unseen_during_the_touch():
     quick = fit_chain(t_lead, swapped, sigma=SIGMA, touched_cell=1, beta_grid=(0.05,),
                       max_nfev=5, per_cell_errors=False)
     assert any("touched cell 1 is not the first to snap (cell 2 is)" in w for w in quick.warnings)
+
+
+def test_a_still_lead_in_does_not_shrink_the_correlated_stderr():
+    """150 s of still strip before the touch, its codec noise weak and white (sd 0.0005), then
+    the bar case in AR(1) noise (lag-one 0.9): pooled over the record, the still frames halved
+    the residuals' variance and correlation, and every stderr came out 0.707 of the same fit
+    without the lead-in (rms z of beta, L, tau 1.13, 1.41, 1.19 over 12 seeds with 300 s of it,
+    against 0.65, 0.82, 0.69 without). Counted where the parameters are determined, the
+    stderr are those without the lead-in."""
+    truth = _truth()
+    t = np.arange(1500) / 10.0
+    clean = chain_strain(t, **{k: truth[k] for k in ("beta", "L", "tau_s", "h", "g")},
+                         n_cells=12, touched_cell=1)
+    y = clean + ar1(clean.shape, 0.9, SIGMA, 0)
+    still = 0.25 * SIGMA * np.random.default_rng(100).standard_normal((1500, 12))
+    y_lead = np.vstack([still, y])
+    t_lead = np.arange(y_lead.shape[0]) / 10.0
+    plain = fit_chain(t, y, sigma=SIGMA, touched_cell=1, per_cell_errors=False).values()
+    lead = fit_chain(t_lead, y_lead, sigma=SIGMA, touched_cell=1, per_cell_errors=False).values()
+    for name in (*NAMES, "h"):
+        assert abs(lead[name]["stderr"] / plain[name]["stderr"] - 1.0) < 0.05, name

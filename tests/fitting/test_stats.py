@@ -1,0 +1,98 @@
+"""fitting._stats: the covariance for residuals correlated in time, on records with still
+stretches and on short and long ones (white and AR(1) noise of known correlation)."""
+
+from __future__ import annotations
+
+import lmfit
+import numpy as np
+from correlated_noise import ar1
+
+from fitting._stats import correlated_noise_covariance, residual_correlation
+
+
+def _fit(t: np.ndarray, y: np.ndarray, model, start: dict):
+    params = lmfit.Parameters()
+    for name, value in start.items():
+        params.add(name, value=value)
+
+    def residual(p):
+        return model(t, **p.valuesdict()) - y  # unit noise: residuals in its units
+
+    return lmfit.minimize(residual, params, scale_covar=False), residual
+
+
+def _line(t, a, b):
+    return a + b * t
+
+
+def _step(t, t0, w, jump):
+    return jump / (1.0 + np.exp(-(t - t0) / w))
+
+
+STEP = {"t0": 0.0, "w": 20.0, "jump": 10.0}  # a snap over about 100 samples
+
+
+def _step_z(lead: int, seed: int) -> tuple[float, float]:
+    """A snap in 600 samples of AR(1) noise (lag-one 0.9, sd 1) after ``lead`` samples of a
+    still strip, whose codec noise is weaker and white (sd 0.25): (t0's z, its stderr)."""
+    t_move = np.arange(-300.0, 300.0)
+    t = np.concatenate([np.arange(-300.0 - lead, -300.0), t_move])
+    y = _step(t, **STEP)
+    y[lead:] += ar1(t_move.shape, 0.9, 1.0, seed)
+    y[:lead] += 0.25 * np.random.default_rng(1000 + seed).standard_normal(lead)
+    fit, residual = _fit(t, y, _step, STEP)
+    n = t.size
+    assert correlated_noise_covariance(fit, residual, np.arange(n), np.zeros(n, int))
+    p = fit.params["t0"]
+    return (p.value - STEP["t0"]) / p.stderr, p.stderr
+
+
+def test_a_long_still_stretch_does_not_dilute_the_correlation():
+    """Minutes of a strip at rest before the snap: pooled over the whole record, the residuals'
+    correlation and variance were those of the still stretch, and t0's rms z went from 1.5
+    without it to 3.6 (3000 still samples; 0.42 of seeds within 2 stderr, its stderr 2.3 times
+    too small). Counted where the parameters are determined, the stderr are as without the
+    lead-in (rms z 1.56 both: the AR(1) model's own shortfall on 600 samples)."""
+    z, z_plain = [], []
+    for seed in range(24):
+        z.append(_step_z(3000, seed)[0])
+        z_plain.append(_step_z(0, seed)[0])
+    rms, rms_plain = np.sqrt(np.mean(np.square(z))), np.sqrt(np.mean(np.square(z_plain)))
+    assert rms < 1.8 and abs(rms / rms_plain - 1.0) < 0.1, (rms, rms_plain)
+    assert np.mean(np.abs(z) < 2.0) >= 0.7
+    assert abs(_step_z(3000, 0)[1] / _step_z(0, 0)[1] - 1.0) < 0.02
+
+
+def test_white_residuals_keep_the_white_stderr_at_any_length():
+    """The white-noise test scales with the record: a lag-one autocorrelation of 0.1 is chance
+    on 30 samples (sd 0.18) and real on 5000 (sd 0.014). With the fixed 0.1, white residuals
+    of a line fit were called correlated in 20 % of 30-sample and 14 % of 100-sample records
+    (a false warning, a stderr from noise); now in under 5 % at every length."""
+    for n in (30, 100, 300, 1000, 5000):
+        t = np.linspace(-1.0, 1.0, n)
+        widened = 0
+        seeds = 100 if n <= 300 else 30
+        for seed in range(seeds):
+            y = 0.5 * t + np.random.default_rng(seed).standard_normal(n)
+            fit, residual = _fit(t, y, _line, {"a": 0.0, "b": 0.0})
+            white = fit.params["b"].stderr
+            done = correlated_noise_covariance(fit, residual, np.arange(n), np.zeros(n, int))
+            widened += done is not None
+            if done is None:
+                assert fit.params["b"].stderr == white
+        assert widened <= 0.05 * seeds, (n, widened)
+
+
+def test_weak_correlation_on_a_long_record_is_not_white():
+    """AR(1) noise of lag-one correlation 0.08 over 5000 samples: below the fixed 0.1, so it
+    was taken for white in every seed; its own sampling error is 0.014, and now it counts
+    (the slope's stderr 8 % wider, as (1 + rho) / (1 - rho) says), while 0.3 and 0.9 still
+    count from 300 samples on."""
+    ti, si = np.arange(5000), np.zeros(5000, int)
+    found = [residual_correlation(ar1((5000,), 0.08, 1.0, seed), ti, si) for seed in range(20)]
+    assert sum(f is not None for f in found) >= 18
+    for rho in (0.3, 0.9):
+        for n in (300, 1000, 5000):
+            ti, si = np.arange(n), np.zeros(n, int)
+            hits = [residual_correlation(ar1((n,), rho, 1.0, s), ti, si) for s in range(20)]
+            assert sum(h is not None for h in hits) >= 19, (rho, n)
