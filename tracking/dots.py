@@ -62,13 +62,19 @@ CENTROID_LEVEL = 0.1
 # Refits of each patch's background without the pixels off the previous fit and their
 # neighbours (see _Patches._fit_background). Measured on the lab look with its bench beyond the
 # plate's edge, noise-free, strain 0.06: magnitudes 0.54 % low with a single fit, 0.03 % with
-# 1 or 2 refits, 0.03 % when the bench has the plate's colour. Two: under a soft shadow (the
-# lab look's, 50 % deep) one refit kept 73 to 76 % of a shaded dot's ring (its dark side cut
-# as "off" the plane from the brighter half), two re-admit it.
-BACKGROUND_REFITS = 2
-# The background may curve (a quadratic over the ring) where the ring's residuals say so: see
-# _Patches._fit_background. Off: a plane everywhere.
+# 1 or 2 refits, 0.03 % when the bench has the plate's colour (a second refit made the lab
+# look's strain RMS 2 to 6 % worse over its conditions).
+BACKGROUND_REFITS = 1
+# The background may curve (a quadratic over the ring) where the ring's residuals say so
+# strongly (see _Patches._fit_background and _curved; off: a plane everywhere): the quadratic
+# is refitted CURVED_REFITS times on its own kept pixels (under a soft shadow 50 % deep the
+# plane's cut kept 73 to 76 % of a shaded dot's ring), and must gain CURVED_EVIDENCE in the
+# BIC for even odds against the plane (at 5 it took weight on the lab look's textured plate
+# and its strain RMS rose 2 to 7 % over four conditions; at 20 the lab look's figures are
+# the plane's to 4 digits, and a plain plate's shadow still curves: dBIC -100 to -290).
 CURVED_BACKGROUND = True
+CURVED_REFITS = 2
+CURVED_EVIDENCE = 20.0
 # A dot's picture is its own while its point asymmetry stays within this many robust spreads
 # (at least the noise's own) of the median of its last SELF_HISTORY accepted frames: see
 # _SelfLikeness.
@@ -490,6 +496,13 @@ class _Patches:
                        & (self.ix - hw >= 0) & (self.ix + hw < w))
         self._fit_background(A, AA3, AA, A_pinv_t)
 
+    def _kept(self, res: np.ndarray, sd: np.ndarray) -> np.ndarray:
+        """The ring pixels (n, m) within 3 ``sd`` of a fit's residuals ``res`` (n, m), less
+        the neighbours of those beyond (floor: a flat ring of a clean or low-bit image must
+        keep its pixels)."""
+        off = np.abs(res) >= 3.0 * np.maximum(sd, 0.5)[:, None]
+        return ~(off | off[:, self.ring_nb].any(1))
+
     def _fit_background(self, A, AA3, AA, A_pinv_t) -> None:
         """Robust surface on the border ring: local background under illumination gradients.
 
@@ -505,17 +518,19 @@ class _Patches:
         to 0.05 px: strains read 0.5 % low in magnitude on the lab look, about a frame late at
         the snap threshold at 30 fps.
 
-        Each refit is, with ``CURVED_BACKGROUND``, a plane and a quadratic averaged by the
-        quadratic's posterior weight from the Bayesian information criterion on the ring's kept
-        pixels (``_curved``; a weight, not a choice: a dot switching between the two from frame
-        to frame would jump). The light curves across a window under a soft shadow (one or two
-        cell pitches wide), where a plane threw noise-free 14 px dots 0.13 to 0.52 px RMS
-        towards the shadow's dark side (the quadratic 0.04 to 0.1) and cut the ring's shaded
-        side as "off" it; where the ring is flat the plane keeps its weight. The plate's own
-        texture on the dots' scale (the lab look's 4 %) is neither: its error is in the dot's
-        edge as much as in the ring and no smooth surface over the ring removes it (a slow
-        lab-look snap clip, 30 fps: its texture alone took 6 of 6 snaps within a frame to 1 of
-        6, and the curved background left them within 0.1 frame of where they were).
+        With ``CURVED_BACKGROUND`` the background is that plane plus a quadratic's difference
+        from it, weighted by the quadratic's posterior probability from the Bayesian
+        information criterion on the ring's kept pixels (``_curved``; a weight, not a choice:
+        a dot switching between the two from frame to frame would jump). The light curves
+        across a window under a soft shadow (one or two cell pitches wide), where a plane
+        threw noise-free 14 px dots 0.14 to 0.55 px RMS towards the shadow's dark side (the
+        quadratic 0.04 to 0.15) and cut the ring's shaded side as "off" it; where the ring is
+        flat the plane keeps its weight. The plate's own texture on the dots' scale (the lab
+        look's 4 %) is neither: its error is in the dot's edge as much as in the ring, no
+        smooth surface over the ring removes it, and it hides a shadow's curvature from the
+        criterion (a slow lab-look snap clip at 30 fps: the texture alone took the snaps
+        within a frame from 6 of 6 to 1 of 6; a quadratic everywhere left them within 0.3
+        frame of where they were, and made the lab look's strain 5 to 19 % worse).
         """
         v = self.img[:, self.ring].astype(np.float64)  # (n, m)
         P3 = A[:, :3]
@@ -523,33 +538,26 @@ class _Patches:
         res = v - coef @ P3.T
         mad = 1.4826 * _median_rows(np.abs(res))[:, None] + 1e-3
         wgt = (np.abs(res) < 3.0 * mad) & (v >= _median_rows(v)[:, None])
-        cov3 = None
         for refit in range(BACKGROUND_REFITS + 1):
-            w = wgt.astype(np.float64)
-            coef, cov3, res, sd = _plane_fit(v, w, P3, AA3)
+            coef, cov3, res, sd = _plane_fit(v, wgt.astype(np.float64), P3, AA3)
             if refit == 0:
                 # the brighter half scatters about its own plane by sqrt(1 - 2 / pi) = 0.6 of
                 # the noise: the cut is on the noise's scale
                 sd = sd / 0.6
-            plane_res = res
-            if refit and CURVED_BACKGROUND:
-                coef, cov3, res, sd = _curved(v, w, A, AA, self.ring_nb, coef, cov3, res,
-                                              sd)
             if refit < BACKGROUND_REFITS:
-                # floor: a flat ring of a clean or low-bit image must keep its pixels
-                off = np.abs(res) >= 3.0 * np.maximum(sd, 0.5)[:, None]
-                wgt = ~(off | off[:, self.ring_nb].any(1))
+                wgt = self._kept(res, sd)
+        if CURVED_BACKGROUND:
+            coef, cov3 = _curved(v, self._kept(res, sd), A, AA, AA3, self.ring_nb, coef, cov3,
+                                 self._kept)
         self.cov_unit = cov3
         # The noise for the stated errors: the scatter about the plane within 3 MADs of it,
         # the rims left in (texture on the dots' scale and the rim of an edge move a centre
         # as noise would: the refits' own scatter gave 10 % smaller errors and a 95 %
         # coverage of 0.89 on a shaken lab clip, 0.93 with this), the bench left out. About
-        # the plane even where the background curves: what the quadratic takes out of the
-        # ring's scatter is mostly texture, which it does not take out of the dot's edge (its
-        # own scatter covered a slow lab-look snap clip's strain 0.81 of the time against
-        # 0.84 for the plane's, and left 6 cell-frames of six soft-shadow clips beyond 3
-        # stderr against 3).
-        res = plane_res
+        # the plane even where the background curves: what a quadratic takes out of the
+        # ring's scatter is mostly texture, which it does not take out of the dot's edge
+        # (with a quadratic on every dot, its own scatter covered a slow lab-look snap clip's
+        # strain 0.81 of the time against 0.84 for the plane's).
         near = np.abs(res) < 3.0 * 1.4826 * _median_rows(np.abs(res))[:, None] + 1e-3
         noise = np.sqrt((near * res**2).sum(1) / np.maximum(near.sum(1) - 3, 1))
         b0 = np.maximum(coef[:, 0], 1.0)
@@ -573,47 +581,49 @@ class _Patches:
         self.noise = np.maximum(noise, 12**-0.5)
 
 
-def _curved(v: np.ndarray, wgt: np.ndarray, A: np.ndarray, AA: np.ndarray, nb: np.ndarray,
-            coef: np.ndarray, cov3: np.ndarray, res: np.ndarray, sd: np.ndarray):
-    """Given the planes (coef (n, 3), cov3, res, sd of _plane_fit) through the ring values v
-    (n, m) with weights wgt, the background averaged over the plane and the quadratic on the
-    design A (m, 6) (AA: its rows' outer products), the quadratic weighted by its posterior
-    probability 1 / (1 + exp(dBIC / 2)) against the plane: coefficients (n, 6), the plane
-    part's covariance over the noise's variance (n, 3, 3), residuals (n, m) and residual
-    standard deviations (n,).
+def _curved(v: np.ndarray, wgt: np.ndarray, A: np.ndarray, AA: np.ndarray, AA3: np.ndarray,
+            nb: np.ndarray, coef: np.ndarray, cov3: np.ndarray, kept) -> tuple[np.ndarray,
+                                                                               np.ndarray]:
+    """The background of the ring values v (n, m) as the plane (coef (n, 3), cov3 (n, 3, 3)
+    of _plane_fit) plus the quadratic's difference from it, on the design A (m, 6) (AA, AA3:
+    its rows' outer products, all and the plane's), weighted by the quadratic's posterior
+    probability against a plane through the same pixels, ``1 / (1 + exp((dBIC +
+    CURVED_EVIDENCE) / 2))``: coefficients (n, 6) and the plane part's covariance over the
+    noise's variance (n, 3, 3). The quadratic starts from the pixels ``wgt`` (n, m) bool
+    that the plane keeps and is refitted ``CURVED_REFITS`` times on those ``kept(res, sd)``
+    keeps of its own fit (a plane cut the shaded side of a ring as off it).
 
     The criterion counts the ring's pixels as independent only as far as the quadratic's
     residuals are uncorrelated between neighbours (nb (4, m): each ring pixel's neighbours as
     ring indices, itself where none): texture on the dots' scale is a smooth surface at the
-    scale of a pixel, and with every pixel counted the quadratic won on most dots of a
-    textured plate and followed the texture into the window (the lab look's strain RMS 5 to
-    8 % worse over its conditions, faint ink 28 %; a shaken lab clip's coverage 0.916 ->
-    0.893). On the lab look the residuals' correlation is about 0.6 (20 to 26 independent
-    pixels of 400), under a shadow on a plain plate about 0.
+    scale of a pixel. On the lab look the residuals' correlation is about 0.6 (20 to 26
+    independent pixels of 400), under a shadow on a plain plate about 0 (dBIC -100 to -290).
     """
-    N = (wgt @ AA).reshape(-1, 6, 6) + 1e-9 * np.eye(6)
-    cov = np.linalg.inv(N)
-    c6 = np.einsum("nij,nj->ni", cov, (wgt * v) @ A)
-    r6 = v - c6 @ A.T
-    m = np.maximum(wgt.sum(1), 7.0)
+    w = wgt.astype(np.float64)
+    for refit in range(CURVED_REFITS + 1):
+        N = (w @ AA).reshape(-1, 6, 6) + 1e-9 * np.eye(6)
+        cov = np.linalg.inv(N)
+        c6 = np.einsum("nij,nj->ni", cov, (w * v) @ A)
+        r6 = v - c6 @ A.T
+        m = np.maximum(w.sum(1), 7.0)
+        rss6 = np.maximum((w * r6**2).sum(1), 1e-12)
+        if refit < CURVED_REFITS:
+            w = kept(r6, np.sqrt(rss6 / np.maximum(m - 6, 1))).astype(np.float64)
+    _, _, r3, _ = _plane_fit(v, w, A[:, :3], AA3)
+    rss3 = np.maximum((w * r3**2).sum(1), 1e-12)
     # lag-one correlation of the weighted residuals along rows and columns of the ring
-    wr = wgt * r6
+    wr = w * r6
     pair = (nb[[1, 3]] != np.arange(v.shape[1])).astype(np.float64)  # (2, m) a neighbour
     cross = sum((wr * wr[:, j] * p).sum(1) for j, p in zip(nb[[1, 3]], pair, strict=True))
-    norm = sum((wr * wr * wgt[:, j] * p).sum(1) for j, p in zip(nb[[1, 3]], pair, strict=True))
+    norm = sum((wr * wr * w[:, j] * p).sum(1) for j, p in zip(nb[[1, 3]], pair, strict=True))
     rho = np.clip(cross / np.maximum(norm, 1e-12), 0.0, 0.95)
     m_eff = np.maximum(m * ((1 - rho) / (1 + rho)) ** 2, 7.0)
-    rss3 = np.maximum((wgt * res**2).sum(1), 1e-12)
-    rss6 = np.maximum((wgt * r6**2).sum(1), 1e-12)
     bic = m_eff * np.log(rss6 / rss3) + 3.0 * np.log(m_eff)  # quadratic less plane
-    p = 0.5 * (1.0 - np.tanh(np.clip(0.25 * bic, -30.0, 30.0)))  # 1 / (1 + exp(bic / 2))
+    p = 0.5 * (1.0 - np.tanh(np.clip(0.25 * (bic + CURVED_EVIDENCE), -30.0, 30.0)))
     p = np.where(p > 1e-3, p, 0.0)
     coef = np.pad(coef, ((0, 0), (0, 3)))
     coef += p[:, None] * (c6 - coef)
-    cov3 = cov3 + p[:, None, None] * (cov[:, :3, :3] - cov3)
-    res = v - coef @ A.T
-    sd = np.sqrt((wgt * res**2).sum(1) / np.maximum(m - 3 - 3 * p, 1))
-    return coef, cov3, res, sd
+    return coef, cov3 + p[:, None, None] * (cov[:, :3, :3] - cov3)
 
 
 def _plane_fit(v: np.ndarray, wgt: np.ndarray, A: np.ndarray, AA: np.ndarray
