@@ -147,8 +147,9 @@ def influence_weights(jac: np.ndarray, share: float = 0.999) -> np.ndarray:
     correlated noise is sum_ij (JB)_ip (JB)_jp C_ij: the noise counts where the influence
     is. Equal weights over that set, not the influence itself, because a fit absorbs the slow
     part of the noise most where its influence peaks (the residuals' correlation there is
-    biased low: weighting by influence put a 0D snap's rms z at 1.65 to 1.94, from 1.24 to
-    1.66, on AR(1) noise of lag-one correlation 0.9)."""
+    biased low: weighting by the influence itself put a 0D snap's rms z per parameter at
+    1.28 to 1.94, against 1.15 to 1.66 unweighted and 1.13 to 1.64 over this set, on AR(1)
+    noise of lag-one correlation 0.9; tests/fitting/test_truss_fit.py)."""
     try:
         infl = jac @ np.linalg.inv(jac.T @ jac)
     except np.linalg.LinAlgError:

@@ -324,11 +324,14 @@ def _per_cell_z(seeds, *, gain_sd: float, **options) -> np.ndarray:
 def test_each_cells_own_error_is_in_the_stderr():
     """Cells that differ (their tracking, a codec, the sample itself): a gain of sd 1 % or a
     delay of sd 0.3 s per cell put L's truth at rms z 3.7 to 4.7 stderr with the white and
-    time-correlated covariances (12 cells, 8 seeds; here 8 cells and the gain, the first
-    assert); with the leave-one-cell-out jackknife's stderr, rms z 0.8 to 1.25."""
+    time-correlated covariances (12 cells, 8 seeds); with the leave-one-cell-out jackknife's
+    stderr, rms z 0.8 to 1.25. Since the residuals' correlation in time is counted where the
+    parameters are determined (fitting._stats.influence_weights), the time-correlated
+    covariance alone carries most of a per-cell gain's misfit (here 8 cells and the gain: L's
+    rms z 1.1 without the jackknife, where it was above 2)."""
     seeds = range(4)
     without = _per_cell_z(seeds, gain_sd=0.01, per_cell_errors=False)
-    assert np.sqrt(np.mean(without[:, 1] ** 2)) > 2.0, without
+    assert np.sqrt(np.mean(without[:, 1] ** 2)) < 1.6, without
     z = _per_cell_z(seeds, gain_sd=0.01)
     assert (z <= 2.0).mean() >= 0.9 and np.all(z <= 3.0), z
 
