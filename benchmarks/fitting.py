@@ -14,6 +14,9 @@ Tables (each a pandas DataFrame from its function; ``tables(quick)`` returns the
 - ``chain_truths``: random truths, beta in [0.01, 0.14], L^2 in [0.3, 5] (log-uniform), bias
   h = (1.15 .. 2) h_c, touched cell 1 or N, tau so that the last cell snaps at 55 to 85 % of the
   record: converged (chi-square at the fit at most 5 above that at the truth) and errors.
+- ``chain_still_noise``: the bar case in AR(1) noise after a still lead-in of 0 to 300 s whose
+  noise is weaker and white (as a codec gives still frames): rms z per parameter of the
+  time-correlated stderr alone, which the still frames must not dilute.
 - ``truss_options``: fitting.truss_fit.fit_truss on 0D snaps with 1 % noise, over method and a
   fixed B: time and errors.
 - ``truss_video``: the truss fit on psi tracked from rendered cell clips (the shipped sample's
@@ -277,6 +280,51 @@ def chain_lead_in(n_seeds: int = 3, leads_s: tuple[float, ...] = LEAD_INS_S) -> 
     return pd.DataFrame(rows)
 
 
+STILL_LEADS_S = (0.0, 150.0, 300.0)
+
+
+def _ar1(shape: tuple[int, ...], rho: float, sd: float, rng: np.random.Generator) -> np.ndarray:
+    """Stationary AR(1) noise along axis 0: marginal sd ``sd``, lag-one correlation ``rho``."""
+    from scipy.signal import lfilter
+
+    e = rng.standard_normal(shape)
+    e[1:] *= math.sqrt(1.0 - rho**2)
+    return sd * lfilter([1.0], [1.0, -rho], e, axis=0)
+
+
+def chain_still_noise(n_seeds: int = 8, leads_s: tuple[float, ...] = STILL_LEADS_S,
+                      rho: float = 0.9, still_sd: float = 0.25) -> pd.DataFrame:
+    """The bar case in AR(1) noise (lag-one ``rho``, sd SIGMA) after a still lead-in of
+    ``leads_s`` seconds whose noise is white and weaker (sd ``still_sd`` SIGMA: a codec codes
+    still frames almost perfectly), without the jackknife (``per_cell_errors=False``, so the
+    time-correlated covariance alone is measured): rms z and share within 2 stderr per
+    parameter, the modelled lag (frames) and the CPU time per fit."""
+    truth = bar_truth()
+    rows = []
+    for lead in leads_s:
+        n = int(round(lead * FPS))
+        z, lags, cpu = [], [], []
+        for seed in range(n_seeds):
+            t, clean = synthetic_strip(truth, sigma=0.0)
+            rng = np.random.default_rng(700 + seed)
+            y = np.vstack([still_sd * SIGMA * rng.standard_normal((n, clean.shape[1])),
+                           clean + _ar1(clean.shape, rho, SIGMA, rng)])
+            fit, _, c = _timed_fit(np.arange(y.shape[0]) / FPS, y, truth, per_cell_errors=False)
+            e = _errors(fit, truth)
+            z.append([e[f"z_{name}"] for name in ("beta", "L", "tau_s", "h")])
+            lags.append(fit.stderr_lag_frames)
+            cpu.append(c)
+        a = np.array(z, dtype=float)
+        row = {"lead_in_s": lead}
+        for i, name in enumerate(("beta", "L", "tau_s", "h")):
+            row[f"rmsz_{name}"] = float(np.sqrt(np.mean(a[:, i] ** 2)))
+            row[f"within2_{name}"] = float(np.mean(a[:, i] <= 2.0))
+        row["median_lag_frames"] = float(np.median([g if g is not None else 0 for g in lags]))
+        row["cpu_s"] = float(np.median(cpu))
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
 def truss_options(n_seeds: int = 5) -> pd.DataFrame:
     """fitting.truss_fit.fit_truss on 0D snaps with 1 % noise: time and errors by option."""
     from fitting.truss_fit import fit_truss
@@ -409,11 +457,12 @@ def tables(quick: bool = False) -> dict[str, pd.DataFrame]:
                   "chain_seeds": chain_seeds(2), "chain_truths": chain_truths(2),
                   "chain_cell_errors": chain_cell_errors(1, cases=CELL_ERRORS[2:3]),
                   "chain_lead_in": chain_lead_in(1, leads_s=(10.0,)),
+                  "chain_still_noise": chain_still_noise(1, leads_s=(0.0, 150.0)),
                   "truss_options": truss_options(1), "truss_video": truss_video(quick=True)}
     else:
         frames = {"chain_options": chain_options(3), "chain_seeds": chain_seeds(20),
                   "chain_truths": chain_truths(50), "chain_cell_errors": chain_cell_errors(),
-                  "chain_lead_in": chain_lead_in(),
+                  "chain_lead_in": chain_lead_in(), "chain_still_noise": chain_still_noise(),
                   "truss_options": truss_options(5),
                   "truss_video": truss_video()}
     n_opt = 1 if quick else 3
@@ -428,6 +477,9 @@ def tables(quick: bool = False) -> dict[str, pd.DataFrame]:
     frames["chain_lead_in"].attrs["problem"] = (
         "bar case after a still lead-in before the touch; the touch fixed at the record's start "
         "against fitted")
+    frames["chain_still_noise"].attrs["problem"] = (
+        "bar case in AR(1) noise (lag-one 0.9) after a still lead-in whose noise is white and a "
+        "quarter as strong; the time-correlated stderr alone (no jackknife)")
     frames["truss_options"].attrs["problem"] = "beta 0.05, tau 6 s, delta 1e-3, 1 % noise"
     frames["truss_video"].attrs["problem"] = (
         "data_samples/cell.toml rendered and tracked (slowkinks.render, pipeline.track), varied "

@@ -158,18 +158,19 @@ def _local_crossing(
     return None
 
 
-def _gap_bracket(t: np.ndarray, z: np.ndarray, t_est: float, sigma: float
+def _gap_bracket(t: np.ndarray, z: np.ndarray, t_est: float, sigma: float, min_missing: int
                  ) -> tuple[int, int] | None:
-    """The finite samples (a, b) on either side of ``t_est`` when samples are missing between
-    them and z[a], z[b] lie on the level's two sides (within two noise levels): the crossing
-    then happened unseen between t[a] and t[b] (a dot lost in the snap's blur, a covered
-    frame). None otherwise."""
+    """The finite samples (a, b) on either side of ``t_est`` when at least ``min_missing``
+    samples are missing between them and z[a], z[b] lie on the level's two sides (within two
+    noise levels): the crossing then happened unseen between t[a] and t[b] (a dot lost in the
+    snap's blur, a covered frame; or between two frames, with ``min_missing`` 0). None
+    otherwise."""
     finite = np.flatnonzero(np.isfinite(z))
     k = int(np.searchsorted(t[finite], t_est, side="right"))
     if k == 0 or k == finite.size:
         return None
     a, b = int(finite[k - 1]), int(finite[k])
-    if b - a < 2 or z[a] > 2.0 * sigma or z[b] < -2.0 * sigma:
+    if b - a < 1 + min_missing or z[a] > 2.0 * sigma or z[b] < -2.0 * sigma:
         return None
     return a, b
 
@@ -235,7 +236,9 @@ def _oriented_snap(
     t_guess = t[i0] + float(np.clip(frac, 0.0, 1.0)) * (t[min(nxt, t.size - 1)] - t[i0])
     keep_sigma = None if sample_sigma is None else sample_sigma[keep]
     local = _local_crossing(t[keep], z[keep], t_guess, sigma, keep_sigma)
-    gap = _gap_bracket(t, z, t_guess if local is None else local[0], sigma)
+    # without a local fit, even a crossing between two neighbouring samples is timed by them
+    gap = _gap_bracket(t, z, t_guess if local is None else local[0], sigma,
+                       min_missing=0 if local is None else 1)
     if gap is not None:
         return _gap_snap(t, z, gap, sigma, local, keep, keep_sigma, t_guess, orientation,
                          offset, offset_sigma)
@@ -298,20 +301,22 @@ def _gap_snap(t: np.ndarray, z: np.ndarray, gap: tuple[int, int], sigma: float,
     local = _local_crossing(t[keep], z[keep], t_guess if local is None else local[0], sigma,
                             keep_sigma, degree=degree) if degree >= 2 else local
     if local is not None and local[3] >= 2 and b - a <= _GAP_OF_WINDOW * span:
-        lower = _local_crossing(t[keep], z[keep], local[0], sigma, keep_sigma,
-                                degree=local[3] + 1)
-        if lower is not None:
-            fit = (local[0], math.hypot(local[1], local[0] - lower[0]), local[2])
+        higher = _local_crossing(t[keep], z[keep], local[0], sigma, keep_sigma,
+                                 degree=local[3] + 1)
+        if higher is not None and higher[3] > local[3]:
+            fit = (local[0], math.hypot(local[1], local[0] - higher[0]), local[2])
     if fit is not None and offset_sigma > 0.0:
         fit = (fit[0], math.hypot(fit[1], offset_sigma / abs(fit[2])), fit[2])
     t_snap, stderr = _within_gap(t, z, a, b, sigma, fit)
     missing = b - a - 1
     how = "the local fit" if fit is not None else "the gap alone (no usable local fit)"
+    where = (f"within a gap of {missing} missing samples" if missing else
+             "between two samples, the local fit finding no rising root")
     return SnapEvent(
         t_snap=t_snap,
         stderr=stderr,
         snapped=True,
-        message=f"crossing unseen, within a gap of {missing} missing samples: from {how}",
+        message=f"crossing unseen, {where}: from {how}",
         index=offset + int(np.argmin(np.abs(t - t_snap))),
         slope=float(orientation * local[2]) if local is not None else math.nan,
         window=(float(t[keep[0]]), float(t[keep[-1]])),
