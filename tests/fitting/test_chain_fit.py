@@ -350,26 +350,37 @@ def test_without_per_cell_errors_the_jackknife_keeps_the_stderr(bar_fits):
     assert np.all(ratios >= 1.0 - 1e-9) and np.median(ratios) < 1.1, ratios
 
 
-def test_a_still_lead_in_before_the_touch_is_fitted():
-    """A clip seldom starts at the touch: 10 s of still strip before it. With the touch at the
-    record's start, beta came out 26 % high, tau 11 % and h 30 % low; with the touch time
-    fitted, every parameter as without the lead-in, and the touch at 10 s."""
-    truth = _truth()
+LEAD = 100  # frames at 10 fps: the touch at 10 s
+
+
+def _lead_in_strip(truth: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(t_s, strain) of the bar case (seed 0) after LEAD frames of still strip."""
     t, y = bench.synthetic_strip(truth, seed=0)
-    lead = 100  # frames at 10 fps
-    still = SIGMA * np.random.default_rng(5).standard_normal((lead, y.shape[1]))
-    t_lead = np.arange(lead + t.size) / 10.0
-    y_lead = np.vstack([still, y])
-    at_start = fit_chain(t_lead, y_lead, sigma=SIGMA, touched_cell=1, t_touch_s=0.0).values()
-    assert at_start["beta"]["value"] / truth["beta"] - 1 > 0.1  # the problem this fixes
-    fit = fit_chain(t_lead, y_lead, sigma=SIGMA, touched_cell=1)
+    still = SIGMA * np.random.default_rng(5).standard_normal((LEAD, y.shape[1]))
+    return np.arange(LEAD + t.size) / 10.0, np.vstack([still, y])
+
+
+def _assert_lead_in_fit(fit, truth: dict) -> None:
+    """Every parameter within 5 % and 2 stderr of the truth, the touch at 10 s."""
     v = fit.values()
     for name in (*NAMES, "h"):
         assert abs(v[name]["value"] / truth[name] - 1) < 0.05, (name, v[name])
         assert abs(v[name]["value"] - truth[name]) < 2 * v[name]["stderr"], (name, v[name])
     assert abs(v["t_touch_s"]["value"] - 10.0) < max(2 * v["t_touch_s"]["stderr"], 0.1), v
+
+
+def test_a_still_lead_in_before_the_touch_is_fitted():
+    """A clip seldom starts at the touch: 10 s of still strip before it. With the touch at the
+    record's start, beta came out 26 % high, tau 11 % and h 30 % low; with the touch time
+    fitted, every parameter as without the lead-in, and the touch at 10 s."""
+    truth = _truth()
+    t_lead, y_lead = _lead_in_strip(truth)
+    at_start = fit_chain(t_lead, y_lead, sigma=SIGMA, touched_cell=1, t_touch_s=0.0).values()
+    assert at_start["beta"]["value"] / truth["beta"] - 1 > 0.1  # the problem this fixes
+    fit = fit_chain(t_lead, y_lead, sigma=SIGMA, touched_cell=1)
+    _assert_lead_in_fit(fit, truth)
     # the model's kymograph rests until the touch
-    assert np.all(fit.model_strain[: lead - 1] == 0.0)
+    assert np.all(fit.model_strain[: LEAD - 1] == 0.0)
 
 
 def test_a_touched_cell_unseen_during_the_touch():
@@ -379,21 +390,13 @@ def test_a_touched_cell_unseen_during_the_touch():
     the next cell's snap stands in for the start, the parameters come out within 5 % and 2
     stderr, and the warning is left for a strip where another cell really snaps first."""
     truth = _truth()
-    t, y = bench.synthetic_strip(truth, seed=0)
-    lead = 100  # frames at 10 fps
-    still = SIGMA * np.random.default_rng(5).standard_normal((lead, y.shape[1]))
-    t_lead = np.arange(lead + t.size) / 10.0
-    y_lead = np.vstack([still, y])
+    t_lead, y_lead = _lead_in_strip(truth)
     # cell 2 snapping first while cell 1 is seen resting: the warning stays
-    swapped = y_lead[:, [1, 0, *range(2, y.shape[1])]]
-    y_lead[lead - 5 : lead + 320, 0] = np.nan  # cell 1 reaches 80 % of its jump at 26.6 s
+    swapped = y_lead[:, [1, 0, *range(2, y_lead.shape[1])]]
+    y_lead[LEAD - 5 : LEAD + 320, 0] = np.nan  # cell 1 reaches 80 % of its jump at 26.6 s
     fit = fit_chain(t_lead, y_lead, sigma=SIGMA, touched_cell=1)
     assert not any("not the first" in w for w in fit.warnings), fit.warnings
-    v = fit.values()
-    for name in (*NAMES, "h"):
-        assert abs(v[name]["value"] / truth[name] - 1) < 0.05, (name, v[name])
-        assert abs(v[name]["value"] - truth[name]) < 2 * v[name]["stderr"], (name, v[name])
-    assert abs(v["t_touch_s"]["value"] - 10.0) < max(2 * v["t_touch_s"]["stderr"], 0.1), v
+    _assert_lead_in_fit(fit, truth)
     quick = fit_chain(t_lead, swapped, sigma=SIGMA, touched_cell=1, beta_grid=(0.05,),
                       max_nfev=5, per_cell_errors=False)
     assert any("touched cell 1 is not the first to snap (cell 2 is)" in w for w in quick.warnings)
