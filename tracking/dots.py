@@ -444,8 +444,8 @@ def _check_method(method: str) -> None:
 @functools.lru_cache(maxsize=16)
 def _geometry(hw: int, r_in: float):
     """Patch offsets, border-ring mask, the ring's design matrix (plane, then quadratic
-    columns), its rows' outer products (the plane's and all), the plane's pseudo-inverse and
-    the ring's neighbours (cached per size)."""
+    columns), its rows' outer products (the plane's and all), the plane's pseudo-inverse, the
+    ring's neighbours and its pairs of neighbours along rows (cached per size)."""
     o = np.arange(-hw, hw + 1, dtype=np.float64)
     ring = np.hypot(o[None, :], o[:, None]) >= r_in
     oy, ox = np.nonzero(ring)
@@ -465,7 +465,10 @@ def _geometry(hw: int, r_in: float):
         ny, nx = np.clip(oy + dy, 0, P - 1), np.clip(ox + dx, 0, P - 1)
         j = index[ny, nx]
         nb.append(np.where(j >= 0, j, np.arange(ox.size)))
-    return o, ring, A, AA3, AA, np.linalg.pinv(A[:, :3]).T, np.stack(nb)
+    nb = np.stack(nb)
+    # ring pixels with their right-hand neighbour in the ring: (2, k) ring indices
+    left = np.flatnonzero(nb[3] != np.arange(ox.size))
+    return o, ring, A, AA3, AA, np.linalg.pinv(A[:, :3]).T, nb, np.stack([left, nb[3][left]])
 
 
 class _Patches:
@@ -477,7 +480,8 @@ class _Patches:
         self.r_disc = r
         self.r_in = 1.25 * r + 2.0  # the window holds the blurred dot
         self.hw = hw = int(math.ceil(self.r_in + max(3.0, 0.4 * r)))
-        self.o, self.ring, A, AA3, AA, A_pinv_t, self.ring_nb = _geometry(hw, self.r_in)
+        (self.o, self.ring, A, AA3, AA, A_pinv_t, self.ring_nb,
+         self.ring_pairs) = _geometry(hw, self.r_in)
         self.o32 = self.o.astype(np.float32)
         self.ox, self.oy = self.o[None, :], self.o[:, None]
         h, w = image.shape[:2]
@@ -547,7 +551,7 @@ class _Patches:
             if refit < BACKGROUND_REFITS:
                 wgt = self._kept(res, sd)
         if CURVED_BACKGROUND:
-            coef, cov3 = _curved(v, self._kept(res, sd), A, AA, AA3, self.ring_nb, coef, cov3,
+            coef, cov3 = _curved(v, wgt, res, A, AA, AA3, self.ring_pairs, coef, cov3,
                                  self._kept)
         self.cov_unit = cov3
         # The noise for the stated errors: the scatter about the plane within 3 MADs of it,
@@ -581,49 +585,82 @@ class _Patches:
         self.noise = np.maximum(noise, 12**-0.5)
 
 
-def _curved(v: np.ndarray, wgt: np.ndarray, A: np.ndarray, AA: np.ndarray, AA3: np.ndarray,
-            nb: np.ndarray, coef: np.ndarray, cov3: np.ndarray, kept) -> tuple[np.ndarray,
-                                                                               np.ndarray]:
+def _curved(v: np.ndarray, wgt: np.ndarray, res: np.ndarray, A: np.ndarray, AA: np.ndarray,
+            AA3: np.ndarray, pairs: np.ndarray, coef: np.ndarray, cov3: np.ndarray, kept
+            ) -> tuple[np.ndarray, np.ndarray]:
     """The background of the ring values v (n, m) as the plane (coef (n, 3), cov3 (n, 3, 3)
-    of _plane_fit) plus the quadratic's difference from it, on the design A (m, 6) (AA, AA3:
-    its rows' outer products, all and the plane's), weighted by the quadratic's posterior
-    probability against a plane through the same pixels, ``1 / (1 + exp((dBIC +
-    CURVED_EVIDENCE) / 2))``: coefficients (n, 6) and the plane part's covariance over the
-    noise's variance (n, 3, 3). The quadratic starts from the pixels ``wgt`` (n, m) bool
-    that the plane keeps and is refitted ``CURVED_REFITS`` times on those ``kept(res, sd)``
-    keeps of its own fit (a plane cut the shaded side of a ring as off it).
+    and residuals res (n, m) of _plane_fit on the pixels ``wgt`` (n, m) bool) plus the
+    quadratic's difference from it, on the design A (m, 6) (AA, AA3: its rows' outer
+    products, all and the plane's), weighted by the quadratic's posterior probability against
+    a plane through the same pixels, ``1 / (1 + exp((dBIC + CURVED_EVIDENCE) / 2))``:
+    coefficients (n, 6) and the plane part's covariance over the noise's variance (n, 3, 3).
+    The quadratic is fitted to the plane's pixels; where it may win, it is refitted
+    ``CURVED_REFITS`` times on those ``kept(res, sd)`` keeps of its own fit (a plane cut the
+    shaded side of a ring as off it).
 
     The criterion counts the ring's pixels as independent only as far as the quadratic's
-    residuals are uncorrelated between neighbours (nb (4, m): each ring pixel's neighbours as
-    ring indices, itself where none): texture on the dots' scale is a smooth surface at the
+    residuals are uncorrelated between neighbours (``pairs`` (2, k): ring indices of
+    neighbours along the patch's rows): texture on the dots' scale is a smooth surface at the
     scale of a pixel. On the lab look the residuals' correlation is about 0.6 (20 to 26
     independent pixels of 400), under a shadow on a plain plate about 0 (dBIC -100 to -290).
     """
     w = wgt.astype(np.float64)
-    for refit in range(CURVED_REFITS + 1):
-        N = (w @ AA).reshape(-1, 6, 6) + 1e-9 * np.eye(6)
-        cov = np.linalg.inv(N)
-        c6 = np.einsum("nij,nj->ni", cov, (w * v) @ A)
-        r6 = v - c6 @ A.T
-        m = np.maximum(w.sum(1), 7.0)
-        rss6 = np.maximum((w * r6**2).sum(1), 1e-12)
-        if refit < CURVED_REFITS:
-            w = kept(r6, np.sqrt(rss6 / np.maximum(m - 6, 1))).astype(np.float64)
-    _, _, r3, _ = _plane_fit(v, w, A[:, :3], AA3)
-    rss3 = np.maximum((w * r3**2).sum(1), 1e-12)
-    # lag-one correlation of the weighted residuals along rows and columns of the ring
-    wr = w * r6
-    pair = (nb[[1, 3]] != np.arange(v.shape[1])).astype(np.float64)  # (2, m) a neighbour
-    cross = sum((wr * wr[:, j] * p).sum(1) for j, p in zip(nb[[1, 3]], pair, strict=True))
-    norm = sum((wr * wr * w[:, j] * p).sum(1) for j, p in zip(nb[[1, 3]], pair, strict=True))
-    rho = np.clip(cross / np.maximum(norm, 1e-12), 0.0, 0.95)
-    m_eff = np.maximum(m * ((1 - rho) / (1 + rho)) ** 2, 7.0)
-    bic = m_eff * np.log(rss6 / rss3) + 3.0 * np.log(m_eff)  # quadratic less plane
+    c6, cov, r6, sd6 = _quadratic_fit(v, w, A, AA)
+    # The criterion is concave in the independent pixels' number: at its ends (7 and all the
+    # pixels) it bounds it from below, so where both ends leave the quadratic no weight its
+    # correlation is not worth measuring (on a plain plate every dot, on the lab look's
+    # textured plate 22 to 38 % of them).
+    m = np.maximum(w.sum(1), 7.0)
+    gain = np.log(np.maximum((w * r6**2).sum(1), 1e-12) / np.maximum((w * res**2).sum(1),
+                                                                      1e-12))
+    bic = np.minimum(7.0 * gain + 3.0 * np.log(7.0), m * gain + 3.0 * np.log(m))
+    maybe = np.flatnonzero(bic + CURVED_EVIDENCE < 10.0)
+    if maybe.size:
+        bic[maybe] = _curvature_bic(w[maybe], r6[maybe], (w[maybe] * res[maybe]**2).sum(1),
+                                    pairs)
+    # only where the quadratic may take weight (p above 0.7 % after this fit) is it refitted
+    todo = np.flatnonzero(bic + CURVED_EVIDENCE < 10.0)
+    if todo.size:
+        vt, wt = v[todo], w[todo]
+        ct, cvt, rt, st = c6[todo], cov[todo], r6[todo], sd6[todo]
+        for _ in range(CURVED_REFITS):
+            wt = kept(rt, st).astype(np.float64)
+            ct, cvt, rt, st = _quadratic_fit(vt, wt, A, AA)
+        _, _, r3, _ = _plane_fit(vt, wt, A[:, :3], AA3)
+        c6[todo], cov[todo] = ct, cvt
+        bic[todo] = _curvature_bic(wt, rt, (wt * r3**2).sum(1), pairs)
     p = 0.5 * (1.0 - np.tanh(np.clip(0.25 * (bic + CURVED_EVIDENCE), -30.0, 30.0)))
     p = np.where(p > 1e-3, p, 0.0)
     coef = np.pad(coef, ((0, 0), (0, 3)))
     coef += p[:, None] * (c6 - coef)
     return coef, cov3 + p[:, None, None] * (cov[:, :3, :3] - cov3)
+
+
+def _quadratic_fit(v: np.ndarray, w: np.ndarray, A: np.ndarray, AA: np.ndarray):
+    """Weighted least-squares quadratics through v (n, m), weights w (n, m), on the design A
+    (m, 6) (AA (m, 36) its rows' outer products): coefficients (n, 6), their covariance over
+    the noise's variance (n, 6, 6), residuals (n, m), residual standard deviations (n,)."""
+    cov = np.linalg.inv((w @ AA).reshape(-1, 6, 6) + 1e-9 * np.eye(6))
+    c6 = np.einsum("nij,nj->ni", cov, (w * v) @ A)
+    r6 = v - c6 @ A.T
+    return c6, cov, r6, np.sqrt((w * r6**2).sum(1) / np.maximum(w.sum(1) - 6, 1))
+
+
+def _curvature_bic(w: np.ndarray, r6: np.ndarray, rss3: np.ndarray, pairs: np.ndarray
+                   ) -> np.ndarray:
+    """BIC of the quadratics (residuals r6 (n, m) on weights w) less the planes' (residual
+    sums of squares rss3 (n,) on the same weights), over the pixels' independent number: the
+    lag-one correlation of the weighted residuals between neighbours along the patch's rows
+    (``pairs`` (2, k) ring indices) shrinks it as a correlated series' does (as the square
+    of a series' factor: the correlation runs along columns too)."""
+    wr = w * r6
+    a, b = wr[:, pairs[0]], wr[:, pairs[1]]
+    rho = (a * b).sum(1) / np.maximum((a * a * w[:, pairs[1]]).sum(1), 1e-12)
+    rho = np.clip(rho, 0.0, 0.95)
+    m = np.maximum(w.sum(1), 7.0)
+    m_eff = np.maximum(m * ((1 - rho) / (1 + rho)) ** 2, 7.0)
+    rss6 = np.maximum((wr * r6).sum(1), 1e-12)
+    return m_eff * np.log(rss6 / np.maximum(rss3, 1e-12)) + 3.0 * np.log(m_eff)
 
 
 def _plane_fit(v: np.ndarray, wgt: np.ndarray, A: np.ndarray, AA: np.ndarray
