@@ -29,6 +29,9 @@ tables of ``benchmarks/tracking_cell.py`` when that file is present):
 - ``strip_occluders``: something in front of the dots (a probe's tip, a fingertip, a hand, a
   shadow) on the lab generator, raw and through H.264, beside the same clip without it: the
   covered cell-frames that are empty, or over 3 stderr off.
+- ``strip_shadow``: the background under each dot curved where the ring says so, or a
+  plane (``tracking.dots.CURVED_BACKGROUND``), under a soft shadow on the lab generator's
+  textured and plain plates: strain error, coverage, covered cell-frames over 3 stderr off.
 - ``centroid_level``: the centroid's darkness level (``tracking.dots.CENTROID_LEVEL``) against
   the centre error over dot sizes and blur.
 
@@ -40,6 +43,7 @@ Times are wall-clock on a shared machine: compare ratios within one run.
 from __future__ import annotations
 
 import importlib
+import itertools
 import os
 import sys
 import tempfile
@@ -444,6 +448,48 @@ def strip_occluders(*, n_frames: int = 60, quick: bool = False, tmp: Path) -> pd
     return pd.DataFrame(rows)
 
 
+def strip_shadow(*, n_frames: int = 18, quick: bool = False) -> pd.DataFrame:
+    """The background under each dot, curved or a plane (``tracking.dots.CURVED_BACKGROUND``),
+    on the lab generator's soft shadow moving along a 4-cell strip (480x270, 14 px dots), on
+    its textured plate (4 %) and on a plain one, two depths, three seeds: strain RMS, the
+    95 % interval's coverage, and the cell-frames the shadow covers that are over 3 stderr
+    off (``beyond_3se``) and the worst of them in stderr (``max_z``)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "tracking"))
+    from test_dots_synth import LabScene, Occluder, lab_clip
+
+    rows = []
+    for texture, depth, seed in itertools.product((0.04, 0.0), (0.35, 0.5),
+                                                  (5,) if quick else (5, 6, 7)):
+        sc = LabScene(width=480, height=270, n_cells=4, dot_px=14.0, seed=seed,
+                      texture=texture, occluder=Occluder(kind="shadow", first=2,
+                                                         last=n_frames - 2, depth=depth,
+                                                         seed=1))
+        t = np.arange(n_frames)[:, None]
+        strain = -0.04 * (1 + np.tanh((t - 0.2 * n_frames - 0.15 * n_frames * np.arange(4))
+                                      / 12.0))
+        frames, truth, _, cover = lab_clip(sc, strain - strain[0], with_cover=True)
+        cover[0] = False
+        row = {"plate": "plain" if texture == 0 else f"texture {texture:g}", "depth": depth,
+               "seed": seed, "covered": int(cover.sum())}
+        for curved in (False, True):
+            saved = dots.CURVED_BACKGROUND
+            dots.CURVED_BACKGROUND = curved
+            try:
+                df = track_strip(frames, n_cells=sc.n_cells)
+            finally:
+                dots.CURVED_BACKGROUND = saved
+            s = score(df, truth)
+            piv = df.pivot(index="frame", columns="cell", values="strain").to_numpy()
+            se = df.pivot(index="frame", columns="cell", values="strain_stderr").to_numpy()
+            z = (np.abs(piv - truth) / se)[cover]
+            key = "curved" if curved else "plane"
+            row.update({f"{key}_rms": s["rms_strain"], f"{key}_cover95": s["cover95"],
+                        f"{key}_beyond_3se": int((z > 3).sum()),
+                        f"{key}_max_z": float(np.nanmax(z))})
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
 def lab_throughput(tmp: Path, *, repeats: int, n_frames: int = 120, passes: int = 5
                    ) -> list[pd.DataFrame]:
     """strip_throughput on the lab generator's 1080p colour clip (crf 23, preset veryfast:
@@ -501,7 +547,7 @@ def _cell_tables(quick: bool) -> dict[str, pd.DataFrame]:
 
 
 STRIP_TABLES = ("strip_throughput", "strip_knobs", "strip_trackpy", "strip_conditions",
-                "centroid_level", "strip_lab", "strip_occluders")
+                "centroid_level", "strip_lab", "strip_occluders", "strip_shadow")
 
 
 def tables(quick: bool = False, parts: tuple[str, ...] = ("strip", "cell"),
@@ -558,6 +604,8 @@ def strip_tables(quick: bool = False, *, only: tuple[str, ...] = (),
         if "strip_occluders" in want:
             out["strip_occluders"] = strip_occluders(n_frames=20 if quick else 60, quick=quick,
                                                      tmp=tmp)
+        if "strip_shadow" in want:
+            out["strip_shadow"] = strip_shadow(n_frames=12 if quick else 18, quick=quick)
     return out
 
 
