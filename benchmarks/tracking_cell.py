@@ -34,6 +34,13 @@ it was not tuned to. ``tables(quick)`` returns:
   against a plain decode measured just before it.
 - ``cell_corners``: corner error of each refinement method against the projected truth over
   marker sizes and blur: the measurement behind the default (``edges``).
+- ``cell_stress``: the corner-noise stress case of ``cell_peers`` (a long lens face-on) over
+  thirty seeds: our psi's RMS error, sign errors and coverage beside the oracle's.
+- ``cell_ambiguity``: single markers nearly face-on under Gaussian corner noise over lenses,
+  marker sizes, noise and tilt ranges: each pose's normal error along the direction to its
+  other IPPE solution, in units of its stated variance, linearised alone and with the spread
+  towards the other solution (``tracking.aruco._ambiguity_spread``), by how far apart the two
+  solutions are in units of that stated error.
 
 Times are wall-clock on a shared machine: compare ratios within one run.
 """
@@ -68,6 +75,7 @@ from slowkinks.render.cell import (  # noqa: E402
 )
 from tracking.aruco import (  # noqa: E402
     MarkerDetector,
+    _ambiguity_spread,
     _candidates,
     get_dictionary,
     pair_psi,
@@ -576,6 +584,74 @@ def cell_corners(*, quick: bool) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def cell_stress(*, quick: bool) -> pd.DataFrame:
+    """The long-lens corner stress case (:func:`long_lens_corners`) per seed: psi's RMS and max
+    error, sign errors where |psi| > 2 deg and coverage of the 95 % interval, beside the
+    oracle's (each marker's IPPE solution nearest the truth, per frame)."""
+    rows = []
+    for seed in range(2 if quick else 30):
+        k, (frame, marker, corners), truth, oracle = long_lens_corners(seed, 60 if quick else 240)
+        table = pair_psi(poses_from_corners(frame, marker, corners, marker_mm=MM,
+                                            camera_matrix=k), [(0, 1)])
+        floor = score(pd.DataFrame({"psi_deg": oracle}), truth)
+        rows.append({"seed": seed, **score(table, truth),
+                     "oracle_rms_deg": floor["psi_rms_deg"],
+                     "oracle_sign_errors": floor["sign_errors"]})
+    return pd.DataFrame(rows)
+
+
+AMBIGUITY_CASES = ((6000.0, 100.0, 0.3, 4.0), (6000.0, 100.0, 0.3, 8.0), (3000.0, 100.0, 0.3, 8.0),
+                   (10000.0, 150.0, 0.5, 6.0), (2000.0, 80.0, 0.5, 10.0), (6000.0, 100.0, 0.1, 5.0),
+                   (1400.0, 50.0, 0.2, 20.0), (1400.0, 85.0, 0.05, 40.0))
+_KAPPA_BINS = (0.0, 1.0, 4.0, 16.0, 64.0, 256.0, 1024.0, np.inf)
+
+
+def cell_ambiguity(*, quick: bool) -> pd.DataFrame:
+    """One marker, random tilts up to ``tilt_max_deg`` from face-on about random axes, random
+    roll and a shift across the view, corners with Gaussian noise of ``noise_px`` through a
+    lens of ``f`` px (``marker_px`` on the image); each record's IPPE solution nearest the
+    truth, its normal error along u (the direction from the other solution's normal to this
+    one's) as z^2 against the stated variance along u: the linearised covariance alone
+    (``z2_linear``) and with ``_ambiguity_spread`` (``z2_stated``), both 1 if right; binned by
+    kappa, the solutions' half distance squared over the linearised variance along u."""
+    obj = square_points(MM)
+    rng = np.random.default_rng(3)
+    flip = cv2.Rodrigues(np.array([np.pi, 0.0, 0.0]))[0]  # the marker's face to the camera
+    rows = []
+    for f, px, noise, tilt_max in AMBIGUITY_CASES[:2] if quick else AMBIGUITY_CASES:
+        k = camera(f, (1920, 1080))
+        distance = f * MM / px
+        records = []
+        for _ in range(200 if quick else 1500):
+            axis = np.append(rng.normal(size=2), 0.0)
+            tilt = np.radians(rng.uniform(0.0, tilt_max)) * axis / np.linalg.norm(axis)
+            rot = flip @ cv2.Rodrigues(tilt)[0] @ cv2.Rodrigues(
+                np.array([0.0, 0.0, rng.uniform(0.0, 2 * np.pi)]))[0]
+            tvec = np.append(rng.uniform(-0.3, 0.3, 2) * distance * 540 / f, distance)
+            truth = cv2.projectPoints(obj, cv2.Rodrigues(rot)[0], tvec, k, None)[0].reshape(4, 2)
+            cands = pose_candidates(truth + rng.normal(0.0, noise, (4, 2)), k, MM)
+            if len(cands) < 2:
+                continue
+            near = int(np.argmax([c.normal @ rot[:, 2] for c in cands]))
+            a, b = cands[near], cands[1 - near]
+            chi2 = np.array([a.sse_px2, b.sse_px2]) / noise**2
+            spread = _ambiguity_spread(a.normal[None], b.normal[None], chi2[:1], chi2[1:])[0]
+            u = (a.normal - b.normal) / np.linalg.norm(a.normal - b.normal)
+            linear = u @ a.normal_cov @ u * noise**2
+            err2 = ((a.normal - rot[:, 2]) @ u) ** 2
+            records.append((np.sum((a.normal - b.normal) ** 2) / 4 / linear, err2 / linear,
+                            err2 / (linear + u @ spread @ u)))
+        kappa, z2_linear, z2_stated = np.array(records).T
+        for lo, hi in zip(_KAPPA_BINS[:-1], _KAPPA_BINS[1:], strict=True):
+            inside = (kappa >= lo) & (kappa < hi)
+            if np.count_nonzero(inside) >= 20:
+                rows.append({"f": f, "marker_px": px, "noise_px": noise, "tilt_max_deg": tilt_max,
+                             "kappa": f"{lo:g} to {hi:g}", "n": int(np.count_nonzero(inside)),
+                             "z2_linear": float(np.mean(z2_linear[inside])),
+                             "z2_stated": float(np.mean(z2_stated[inside]))})
+    return pd.DataFrame(rows)
+
+
 def tables(quick: bool = False) -> dict[str, pd.DataFrame]:
     """Every cell table by name. Quick: a 960x540 clip of 20 frames (f 1100 px, 45 px markers)
     in place of 1920x1080, 150 frames (f 2200 px, 90 px); one repeat; 8 frames per peer
@@ -593,6 +669,8 @@ def tables(quick: bool = False) -> dict[str, pd.DataFrame]:
     out["cell_h264"] = cell_h264(quick=quick)
     out["cell_keyframes"] = cell_keyframes(quick=quick)
     out["cell_corners"] = cell_corners(quick=quick)
+    out["cell_stress"] = cell_stress(quick=quick)
+    out["cell_ambiguity"] = cell_ambiguity(quick=quick)
     return out
 
 

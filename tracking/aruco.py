@@ -695,15 +695,16 @@ def track_markers(frames, *, dictionary, marker_mm: float, camera_matrix: ArrayL
     four corners only).
     Returns one row per frame and marker: ``frame, t_s, marker, found, cx, cy, cz`` (centre, mm,
     camera coordinates), ``nx, ny, nz`` (unit normal, the marker's +z axis), ``reproj_px`` (RMS
-    corner residual), ``chi2`` (residual against the corner noise), ``size_px`` (longest side
-    in the image), ``u0, v0 .. u3, v3`` (refined image corners), ``sigma_px`` (corner noise
+    corner residual), ``chi2`` (residual against the corner noise), ``size_px`` (longest side in
+    the image), ``u0, v0 .. u3, v3`` (refined image corners), ``sigma_px`` (corner noise
     estimated from the pose residuals), the covariances of the normal ``ncov_*`` and of the
-    centre ``ccov_*`` (mm^2), and the same for the other IPPE solution as ``alt_*``. The
-    solution given first is the one chosen by the marker's own Viterbi path (error and
-    continuity); pair_psi chooses again per pair. Frames that failed to decode get rows with
-    found False, and so does a marker whose pose misses its own corners by a chi-square over
-    ``_GROSS_CHI2`` under both solutions (an occluder moving a corner). Raises MarkerError
-    when none of ``ids`` is seen in any frame.
+    centre ``ccov_*`` (mm^2), and the same for the other IPPE solution as ``alt_*``;
+    ``edge_fit`` True where the pose was fitted to the face's edges (its ``chi2`` is then the
+    corners', not the fit's own). The solution given first is the one chosen by the marker's own
+    Viterbi path (error and continuity); pair_psi chooses again per pair. Frames that failed to
+    decode get rows with found False, and so does a marker whose pose misses its own corners by
+    a chi-square over ``_GROSS_CHI2`` under both solutions (an occluder moving a corner). Raises
+    MarkerError when none of ``ids`` is seen in any frame.
     """
     if isinstance(frames, (str, np.ndarray)) or hasattr(frames, "__fspath__"):
         frames = open_frames(frames, progress=progress)
@@ -712,12 +713,13 @@ def track_markers(frames, *, dictionary, marker_mm: float, camera_matrix: ArrayL
                               downscale=downscale, camera_matrix=camera_matrix,
                               distortion=distortion)
     k = detector.camera_matrix
-    records: list[tuple] = []  # (frame, marker, raw corners, pose candidates)
+    records: list[tuple] = []  # (frame, marker, raw corners, pose candidates, edge fit)
     frame_times: dict[int, float] = {}
     for frame in frames:
         frame_times[frame.index] = frame.t_s
         found = detector.find(frame.image, frame.index)
-        if found.edges is not None and lines and found.ids:
+        edge_fit = found.edges is not None and lines and bool(found.ids)
+        if edge_fit:
             candidates = line_pose_candidates(
                 found.corners, [(e.points, e.lines_mm(marker_mm), e.weight, e.cluster)
                                 for e in found.edges], k, marker_mm, corner_cov=found.cov)
@@ -728,7 +730,7 @@ def track_markers(frames, *, dictionary, marker_mm: float, camera_matrix: ArrayL
         for marker, raw, cands in zip(found.ids, found.raw, candidates, strict=True):
             if cands[0].tvec[2] <= 0:
                 continue
-            records.append((frame.index, marker, raw, cands))
+            records.append((frame.index, marker, raw, cands, edge_fit))
     skipped = list(getattr(frames, "skipped", []))
     times = getattr(frames, "times_s", None)
     for i in skipped:
@@ -758,7 +760,7 @@ def poses_from_corners(frame: ArrayLike, marker: ArrayLike, corners: ArrayLike, 
     for f, m, c, cov in zip(frame, marker, corners, covs, strict=True):
         cands = pose_candidates(c, k, marker_mm, corner_cov=cov)
         if cands[0].tvec[2] > 0:
-            records.append((int(f), int(m), c, cands))
+            records.append((int(f), int(m), c, cands, False))
     if not records:
         raise MarkerError("no marker pose could be solved from the corners given")
     frame_times = {int(f): float(t) for f, t in zip(frame, times, strict=True)}
@@ -774,7 +776,7 @@ def _poses_table(records, frame_times: dict[int, float], ids: list[int]) -> pd.D
     sol = np.full((n_rec, 2, 8), np.nan)  # centre (3), normal (3), sse, chi2
     cov = np.full((n_rec, 2, 3, 3), np.nan)
     ccov = np.full((n_rec, 2, 3, 3), np.nan)
-    for j, (_, _, _, cands) in enumerate(records):
+    for j, (_, _, _, cands, _) in enumerate(records):
         for s, c in enumerate(cands[:2]):
             sol[j, s] = [*c.tvec, *c.normal, c.sse_px2, c.chi2]
             cov[j, s], ccov[j, s] = c.normal_cov, c.centre_cov
@@ -808,13 +810,14 @@ def _poses_table(records, frame_times: dict[int, float], ids: list[int]) -> pd.D
         return _poses_table([rec for rec, g in zip(records, gross, strict=True) if not g],
                             frame_times, ids)
     best, alt = sol[r, choice], sol[r, 1 - choice]
-    cov_best, cov_alt = ncov[r, choice], ncov[r, 1 - choice]
     ccov = ccov * scale
     ccov_best, ccov_alt = ccov[r, choice], ccov[r, 1 - choice]
     chi2_best, chi2_alt = chi2[r, choice], chi2[r, 1 - choice]
+    cov_best, cov_alt = ncov[r, choice], ncov[r, 1 - choice]
     sides = np.linalg.norm(np.roll(corners.reshape(n_rec, 4, 2), -1, axis=1)
                            - corners.reshape(n_rec, 4, 2), axis=2)
-    data = {"frame": frame, "marker": marker, "found": np.ones(n_rec, bool)}
+    data = {"frame": frame, "marker": marker, "found": np.ones(n_rec, bool),
+            "edge_fit": np.array([rec[4] for rec in records], dtype=bool)}
     for name, col in zip(("cx", "cy", "cz", "nx", "ny", "nz"), range(6), strict=True):
         data[name] = best[:, col]
     data["reproj_px"] = np.sqrt(best[:, 6] / 4.0)
@@ -837,6 +840,29 @@ def _poses_table(records, frame_times: dict[int, float], ids: list[int]) -> pd.D
     table["found"] = table["found"].eq(True)
     table.insert(1, "t_s", table["frame"].map(frame_times).astype(float))
     return table
+
+
+def _ambiguity_spread(normal: NDArray, other: NDArray, chi2: NDArray, chi2_other: NDArray
+                      ) -> NDArray[np.float64]:
+    """What a marker's normal covariance (n, 3, 3) misses where its two pose solutions are not
+    told apart: ``w (D / 2)^2 u u^T``, u the unit direction from the other solution's normal to
+    this one's, D their distance and w the other's probability from the corners' chi-square.
+
+    Near face-on to a long lens the two solutions are mirror tilts about the line of sight and
+    the likelihood between them is flat: the linearised covariance at one minimum misses that
+    the truth may lie towards the other (the zero-tilt saddle midway, half the distance away),
+    so each solution's error along u is biased away from the line of sight by 1.3 to 3.6 of
+    its stated sd (Gaussian corner noise through f 2000 to 10000 px, 60 to 150 px markers,
+    tilts under 4 to 10 deg: z^2 along u 1.7 to 4.8 times its stated variance, 0.44 to 0.86
+    with this term; 1.0 at 40 deg through f 1400 px, where w is 0). Zero where the
+    solutions coincide (one solution) or one is clearly better."""
+    diff = normal - other
+    dist2 = np.sum(diff**2, axis=1)
+    u = diff / np.sqrt(np.where(dist2 > 0, dist2, 1.0))[:, None]
+    with np.errstate(over="ignore"):
+        w = 1.0 / (1.0 + np.exp(np.clip((chi2_other - chi2) / 2.0, -50.0, 50.0)))
+    add = np.where(np.isfinite(w) & np.isfinite(dist2), w * dist2 / 4.0, 0.0)
+    return add[:, None, None] * u[:, :, None] * u[:, None, :]
 
 
 def _noise_variance(frame: NDArray, sse: NDArray, window: int = 51) -> NDArray:
@@ -963,6 +989,9 @@ def _pair_series(ra: pd.DataFrame, rb: pd.DataFrame, frames: NDArray,
     """psi, its stderr and quality of one pair over the frames where both markers were found
     (rows of the poses table indexed by frame)."""
     cand_a, cand_b = _candidates(ra), _candidates(rb)
+    # the corners' chi2 weighs a pose's two solutions only where the pose was fitted to them
+    corner_fit = [~r["edge_fit"].to_numpy(dtype=bool) if "edge_fit" in r else
+                  np.ones(len(r), dtype=bool) for r in (ra, rb)]
     states = _joint_states(2)
     data = np.stack([(cand_a[i][1] + cand_b[j][1]) / 2.0 for i, j in states], axis=1)
     data += _hinge_cost(cand_a, cand_b, states)
@@ -976,7 +1005,13 @@ def _pair_series(ra: pd.DataFrame, rb: pd.DataFrame, frames: NDArray,
         g_a, g_b = psi_gradient(n_a, n_b, c_a, c_b)
         part_a = np.einsum("ti,tij,tj->t", g_a, cov_a, g_a)
         part_b = np.einsum("ti,tij,tj->t", g_b, cov_b, g_b)
-        var_all[:, s] = part_a + part_b
+        # psi only: the pair's mean normal (the trend search's other channels) keeps the
+        # linearised error, which tells a tile flipped alone from the right one
+        ambiguous = sum(np.where(use, np.einsum("ti,tij,tj->t", g, _ambiguity_spread(
+            cand[k][0], cand[1 - k][0], cand[k][1], cand[1 - k][1]), g), 0.0)
+            for g, cand, k, use in ((g_a, cand_a, i, corner_fit[0]),
+                                    (g_b, cand_b, j, corner_fit[1])))
+        var_all[:, s] = part_a + part_b + ambiguous
         # the same variance if the two tiles' errors add up in psi rather than in quadrature
         coherent_all[:, s] = (np.sqrt(part_a) + np.sqrt(part_b)) ** 2
     rows = np.arange(len(frames))
