@@ -28,12 +28,13 @@ from slowkinks.render.cell import (
 from tracking.aruco import (
     MarkerDetector,
     MarkerError,
+    _ambiguity_spread,
     pair_psi,
     poses_from_corners,
     track_markers,
 )
 from tracking.frames import open_frames
-from tracking.pose import pose_candidates, psi_deg
+from tracking.pose import pose_candidates, psi_deg, square_points
 
 DICT = "DICT_4X4_50"
 MM = 12.0
@@ -214,15 +215,16 @@ def long_lens_face_on(seed: int, n: int = 240, *, renderer: str = "own"):
             np.array(oracle), np.array(naive), float(np.mean(lower_wrong)))
 
 
-@pytest.mark.parametrize("renderer", ["own", "package"])
-def test_long_lens_ambiguity_against_the_oracle_and_the_peer(renderer):
+@pytest.mark.parametrize(("renderer", "seeds"), [("own", (0, 1, 9)), ("package", (0, 4, 24))])
+def test_long_lens_ambiguity_against_the_oracle_and_the_peer(renderer, seeds):
     """0.3 px of corner noise on a 100 px marker at f = 6000 px leaves each frame's psi several
     degrees uncertain near the snap even for an oracle that always picks the right IPPE
     solution (4 to 8 sign errors a clip). The combinations are chosen for the whole clip
-    against smooth trends of psi and of the pair's mean normal: no sign error in any of three
-    seeds, a lower RMS than the oracle's and under 2 degrees in each (the naive first-solution
-    peer: 17 to 18 degrees)."""
-    for seed in (0, 1, 2):
+    against smooth trends of psi and of the pair's mean normal: no sign error in any seed, a
+    lower RMS than the oracle's and under 2 degrees in each (the naive first-solution peer: 17
+    to 18 degrees). Seeds own 9, package 4 and 24 had 2, 9 and 11 sign errors while each
+    frame's psi variance left out the spread towards each tile's other solution."""
+    for seed in seeds:
         k, frame, marker, corners, truth, oracle, naive, lower_wrong = long_lens_face_on(
             seed, renderer=renderer)
         assert 0.2 <= lower_wrong <= 0.4  # the premise: the lower-error pose is often wrong
@@ -237,6 +239,47 @@ def test_long_lens_ambiguity_against_the_oracle_and_the_peer(renderer):
         assert wrong_sign(naive) >= 40
         assert rms(est - truth) < min(rms(oracle - truth), 2.0), f"{renderer} seed {seed}"
         assert np.mean(np.abs(est - truth) < 1.96 * sd) >= 0.85
+
+
+def test_ambiguity_spread_states_the_error_towards_the_other_solution():
+    """Single markers within 6 deg of face-on through f = 6000 px, 0.3 px Gaussian corner
+    noise: each pose's normal error along the direction to its other IPPE solution, where the
+    two are 2 to 8 linearised sd apart, is 3 to 14 times its linearised variance (biased away
+    from the line of sight); with the spread towards the other solution it is stated within a
+    factor of 2 either way, and untouched where the solutions are far apart (tilts of 30 to 40
+    deg through f = 1400 px)."""
+    rng = np.random.default_rng(21)
+    obj = square_points(MM)
+    for tilt_min, tilt_max, lens in ((0.0, 6.0, 6000.0), (30.0, 40.0, 1400.0)):
+        k = camera(lens, (1920, 1080))
+        z2_linear, z2_stated, kappa = [], [], []
+        for _ in range(400):
+            axis = np.append(rng.normal(size=2), 0.0)
+            tilt = np.radians(rng.uniform(tilt_min, tilt_max)) * axis / np.linalg.norm(axis)
+            rot = np.diag([1.0, -1.0, -1.0]) @ cv2.Rodrigues(tilt)[0]
+            tvec = np.array([rng.uniform(-5, 5), rng.uniform(-5, 5), lens * MM / 100.0])
+            exact = cv2.projectPoints(obj, cv2.Rodrigues(rot)[0], tvec, k, None)[0].reshape(4, 2)
+            cands = pose_candidates(exact + rng.normal(0.0, 0.3, (4, 2)), k, MM)
+            near = int(np.argmax([c.normal @ rot[:, 2] for c in cands]))
+            a, b = cands[near], cands[1 - near]
+            chi2 = np.array([a.sse_px2, b.sse_px2]) / 0.09
+            u = (a.normal - b.normal) / np.linalg.norm(a.normal - b.normal)
+            linear = u @ a.normal_cov @ u * 0.09
+            spread = u @ _ambiguity_spread(a.normal[None], b.normal[None], chi2[:1],
+                                           chi2[1:])[0] @ u
+            err2 = ((a.normal - rot[:, 2]) @ u) ** 2
+            kappa.append(np.sum((a.normal - b.normal) ** 2) / 4 / linear)
+            z2_linear.append(err2 / linear)
+            z2_stated.append(err2 / (linear + spread))
+        kappa, z2_linear, z2_stated = map(np.array, (kappa, z2_linear, z2_stated))
+        if tilt_max < 10:
+            weak = (kappa > 4) & (kappa < 64)
+            assert np.count_nonzero(weak) > 100
+            assert np.mean(z2_linear[weak]) > 2.5  # the premise: linearised, understated
+            assert 0.5 <= np.mean(z2_stated[weak]) <= 2.0
+        else:
+            assert np.allclose(z2_stated, z2_linear, rtol=1e-3)
+            assert 0.7 <= np.mean(z2_stated) <= 1.4
 
 
 def encode_h264(frames: np.ndarray, path, crf: int, *, colour: bool = False):
