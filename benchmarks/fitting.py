@@ -306,9 +306,10 @@ def chain_still_noise(n_seeds: int = 8, leads_s: tuple[float, ...] = STILL_LEADS
         z, lags, cpu = [], [], []
         for seed in range(n_seeds):
             t, clean = synthetic_strip(truth, sigma=0.0)
-            rng = np.random.default_rng(700 + seed)
-            y = np.vstack([still_sd * SIGMA * rng.standard_normal((n, clean.shape[1])),
-                           clean + _ar1(clean.shape, rho, SIGMA, rng)])
+            # the same moving record at every lead-in: the rows differ by the lead-in alone
+            moving = _ar1(clean.shape, rho, SIGMA, np.random.default_rng(700 + seed))
+            still = np.random.default_rng(800 + seed).standard_normal((n, clean.shape[1]))
+            y = np.vstack([still_sd * SIGMA * still, clean + moving])
             fit, _, c = _timed_fit(np.arange(y.shape[0]) / FPS, y, truth, per_cell_errors=False)
             e = _errors(fit, truth)
             z.append([e[f"z_{name}"] for name in ("beta", "L", "tau_s", "h")])
