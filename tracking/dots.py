@@ -629,7 +629,8 @@ def _curved(v: np.ndarray, wgt: np.ndarray, res: np.ndarray, A: np.ndarray, AA: 
         _, _, r3, _ = _plane_fit(vt, wt, A[:, :3], AA3)
         c6[todo], cov[todo] = ct, cvt
         bic[todo] = _curvature_bic(wt, rt, (wt * r3**2).sum(1), pairs)
-    p = 0.5 * (1.0 - np.tanh(np.clip(0.25 * (bic + CURVED_EVIDENCE), -30.0, 30.0)))
+    p = np.zeros(len(v))  # elsewhere at most 0.7 %, and from a bound: the plane's
+    p[todo] = 0.5 * (1.0 - np.tanh(np.clip(0.25 * (bic[todo] + CURVED_EVIDENCE), -30, 30)))
     p = np.where(p > 1e-3, p, 0.0)
     coef = np.pad(coef, ((0, 0), (0, 3)))
     coef += p[:, None] * (c6 - coef)
