@@ -549,6 +549,28 @@ def _reference_warnings(series: Series, table: pd.DataFrame, scene: Scene) -> li
     return warnings
 
 
+def _unseen_neighbours(series: Series, table: pd.DataFrame, origin: int | None,
+                       onset_s: float | None) -> list[str]:
+    """Warnings for cells beside the kink's origin that never snapped and have no strain from
+    the onset on: such a cell may be the one touched (a finger or probe over its dots for the
+    rest of the clip, which the tracker blanks), and the chain is then fitted as touched one
+    cell off."""
+    if origin is None or onset_s is None or not math.isfinite(onset_s):
+        return []
+    out = []
+    after = series.t_s >= onset_s
+    for nb in (origin - 1, origin + 1):
+        row = table.loc[table["cell"] == nb]
+        col = np.flatnonzero(series.labels == nb)
+        if row.empty or col.size == 0 or np.isfinite(row["t_snap_s"].to_numpy(float)).any():
+            continue
+        if not np.isfinite(series.values[after, col[0]]).any():
+            out.append(f"kink: cell {nb} beside the origin has no strain from the onset on: it "
+                       f"may be the touched cell (a finger or probe over its dots); the chain "
+                       f"is fitted as touched at cell {origin}")
+    return out
+
+
 def _fit_strip(series: Series, table: pd.DataFrame, scene: Scene, report: dict,
                progress: bool) -> _Models:
     from fitting.chain_fit import fit_chain
@@ -564,6 +586,7 @@ def _fit_strip(series: Series, table: pd.DataFrame, scene: Scene, report: dict,
     kink = fit_kink(x_mm, t_snap, table["t_snap_stderr_s"].to_numpy(float), cells=cells,
                     n_cells=scene.strip.cells)
     warnings.extend(f"kink: {w}" for w in kink.warnings)
+    warnings.extend(_unseen_neighbours(series, table, kink.origin_cell, kink.onset_s))
     if kink.speed_mm_s is None:
         warnings.append("kink: not fitted (no steady speed)")
     else:

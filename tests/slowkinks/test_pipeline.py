@@ -282,3 +282,30 @@ def test_strip_touched_after_the_clip_started(tmp_path):
         q = chain[name]
         assert abs(q["value"] - truth[name]) < 2.5 * q["stderr"], (name, q, truth[name])
     assert abs(chain["t_touch_s"]["value"] - 8.0) < 0.5
+
+
+def test_a_touched_cell_hidden_from_the_touch_on_is_named(tmp_path):
+    """A finger left on the touched cell (cell 1) from the touch to the end: its strain is empty
+    there, the kink starts from cell 2, and fit.json says that cell 1 may be the touched one;
+    with cell 1 seen, no such warning."""
+    from slowkinks.render.clips import prepare
+
+    (tmp_path / "strip.toml").write_text(STRIP_SCENE + "[simulate]\ntouch_s = 8.0\n")
+    scene = load_scene(tmp_path / "strip.toml")
+    clip = prepare(scene)
+    tracks = clip.tracks[["frame", "t_s", "cell", "strain"]].copy()
+    tracks["strain"] += np.random.default_rng(5).normal(0.0, 0.001, len(tracks))
+    for hidden, folder in ((True, tmp_path / "hidden"), (False, tmp_path / "seen")):
+        folder.mkdir()
+        part = tracks.copy()
+        if hidden:
+            part.loc[(part["cell"] == 1) & (part["t_s"] >= 8.0), "strain"] = np.nan
+        part.to_csv(folder / "tracks.csv", index=False)
+        pipeline.events(folder, scene)
+        report = pipeline.fit(folder, scene)
+        named = [w for w in report["warnings"] if "may be the touched cell" in w]
+        if hidden:
+            assert report["kink"]["origin_cell"] == 2
+            assert len(named) == 1 and "cell 1 beside the origin" in named[0], report["warnings"]
+        else:
+            assert report["kink"]["origin_cell"] == 1 and not named, report["warnings"]
