@@ -587,7 +587,10 @@ def cell_corners(*, quick: bool) -> pd.DataFrame:
 def cell_stress(*, quick: bool) -> pd.DataFrame:
     """The long-lens corner stress case (:func:`long_lens_corners`) per seed: psi's RMS and max
     error, sign errors where |psi| > 2 deg and coverage of the 95 % interval, beside the
-    oracle's (each marker's IPPE solution nearest the truth, per frame)."""
+    oracle's (each marker's IPPE solution nearest the truth, per frame). Measured over seeds 0
+    to 29 with the ambiguity spread in psi's variance: sign errors in 5 seeds, 9 frames, every
+    one at |psi| 2.2 to 3.0 deg and within 2.1 stated sd of the truth (the crossing 6 to 8
+    frames off); without it 10 seeds, 160 frames (seed 27 the mirrored path)."""
     rows = []
     for seed in range(2 if quick else 30):
         k, (frame, marker, corners), truth, oracle = long_lens_corners(seed, 60 if quick else 240)
