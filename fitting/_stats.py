@@ -7,6 +7,9 @@ from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
+from scipy.fft import next_fast_len
+from scipy.optimize import nnls
+from scipy.signal import lfilter
 
 # 1.4826 * MAD estimates a Gaussian standard deviation.
 _MAD_TO_SIGMA = 1.482602218505602
@@ -162,28 +165,115 @@ def influence_weights(jac: np.ndarray, share: float = 0.999) -> np.ndarray:
     return w
 
 
-def correlated_sandwich(jac: np.ndarray, time_index: np.ndarray, series_index: np.ndarray,
-                        autocov: np.ndarray) -> np.ndarray | None:
-    """The parameters' covariance B J^T C J B (k, k) for noise correlated in time: B =
-    (J^T J)^-1, C the autocovariance ``autocov`` per lag within each series (zero across
-    series and beyond its last lag). jac (m, k): d residual / d parameter, its first n_data
-    rows the samples at (time_index, series_index), any further rows (priors) independent.
-    None when J^T J is singular."""
+def _ar1_filter(grid: np.ndarray, phi: float) -> np.ndarray:
+    """R grid along axis 0, R_ts = phi**|t - s| (an AR(1) correlation): a forward and a
+    backward recursion, O(n) where the Toeplitz product is O(n^2)."""
+    ahead = lfilter([1.0], [1.0, -phi], grid, axis=0)
+    behind = lfilter([1.0], [1.0, -phi], grid[::-1], axis=0)[::-1]
+    return ahead + behind - grid
+
+
+class _LagSums:
+    """Sums over pairs of samples k apart in time within a series, k = 0..max_lag, of grids
+    (n_t, n_series, ...): ``cross(x, y)[k] = sum x[t + k] y[t]`` by FFT (zero-padded, so
+    not circular)."""
+
+    def __init__(self, n_t: int, max_lag: int):
+        self.n = next_fast_len(n_t + max_lag + 1)
+        self.max_lag = max_lag
+
+    def spectrum(self, grid: np.ndarray) -> np.ndarray:
+        return np.fft.rfft(grid, self.n, axis=0)
+
+    def back(self, spectrum: np.ndarray) -> np.ndarray:
+        return np.fft.irfft(spectrum, self.n, axis=0)[: self.max_lag + 1]
+
+
+# the residuals' autocovariance is matched out to this many times the first lag at which it
+# falls to chance (beyond it, mostly sampling noise)
+_MATCHED_LAGS = 2
+
+
+def _phi_grid() -> np.ndarray:
+    """AR(1) lag-one correlations tried, even in log(1 - phi) from 0.05 to 0.998."""
+    return 1.0 - np.geomspace(0.95, 0.002, 28)
+
+
+def absorbed_noise_covariance(jac: np.ndarray, resid: np.ndarray, time_index: np.ndarray,
+                              series_index: np.ndarray, weights: np.ndarray, max_lag: int
+                              ) -> tuple[np.ndarray, np.ndarray] | None:
+    """The noise's white-plus-AR(1) autocovariance C (per lag within each series, zero across
+    series) whose EXPECTED residual autocovariance after the fit, (I - H) C (I - H) with
+    H = J B J^T and B = (J^T J)^-1, matches the residuals' measured one over lags
+    0..max_lag, and the parameters' covariance B J^T C J B (k, k) under it: (autocov out to
+    where it falls below 1e-3 of its lag-0 value, covariance), None when J^T J is singular.
+
+    A least-squares fit absorbs the part of the noise its parameters can follow: its residuals
+    show less variance and less correlation than the noise (the slow part most), so a C
+    matched to the residuals themselves made the stderr too small (a snap's t0 at rms z 1.5
+    on AR(1) noise of lag-one 0.9). Here C = c0 I + c1 R_phi, R_phi the AR(1) correlation:
+    c0, c1 >= 0 by least squares for each phi (the expectation is linear in them), phi the
+    best fit. (I - H) C (I - H) = C - HC - CH + HCH is summed per lag from J and C J (a
+    recursion per series) by FFT, never as an n x n matrix.
+
+    jac (m, k): d residual / d parameter, its first n_data rows the samples at
+    (time_index, series_index) (n_data,), further rows (priors) independent and of unit
+    variance; resid (n_data,) those samples' residuals; weights (n_data,) >= 0 how much each
+    counts in the measured autocovariance (`influence_weights`)."""
     ti = np.asarray(time_index, dtype=int)
     si = np.asarray(series_index, dtype=int)
+    n_data, k = ti.size, jac.shape[1]
     try:
         bread = np.linalg.inv(jac.T @ jac)
     except np.linalg.LinAlgError:
         return None
-    j_grid = np.zeros((int(ti.max()) + 1, int(si.max()) + 1, jac.shape[1]))
-    j_grid[ti, si] = jac[: ti.size]
-    meat = autocov[0] * np.einsum("tjk,tjm->km", j_grid, j_grid)
-    for lag in range(1, autocov.size):
-        g = np.einsum("tjk,tjm->km", j_grid[lag:], j_grid[:-lag])
-        meat += autocov[lag] * (g + g.T)
-    prior = jac[ti.size:]
-    meat += prior.T @ prior
-    return bread @ meat @ bread
+    n_t = int(ti.max()) + 1
+    lags = _LagSums(n_t, max_lag)
+    root_w = np.zeros((n_t, int(si.max()) + 1))
+    root_w[ti, si] = np.sqrt(np.clip(np.asarray(weights, dtype=float), 0.0, None))
+    j_grid = np.zeros((*root_w.shape, k))
+    j_grid[ti, si] = jac[:n_data]
+    r_grid = np.zeros(root_w.shape)
+    r_grid[ti, si] = resid[:n_data]
+    r_spec = lags.spectrum(root_w * r_grid)
+    measured = lags.back(np.sum(np.abs(r_spec) ** 2, axis=1))
+    w_spec = lags.spectrum(root_w)
+    pairs = lags.back(np.sum(np.abs(w_spec) ** 2, axis=1))  # weight of the pairs per lag
+    wj = root_w[..., None] * j_grid
+    wj_spec = lags.spectrum(wj)
+    # P_k[a, b] = sum wJ[t + k, a] wJ[t, b]: HCH's sum over pairs is sum Q * P_k
+    j_pairs = lags.back(np.einsum("fja,fjb->fab", wj_spec, wj_spec.conj()))
+    wu_spec = lags.spectrum(wj @ bread)
+    prior = jac[n_data:]
+
+    def expected(cj: np.ndarray, lag_cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For a noise covariance C with C J = cj (grid) and C's value per lag lag_cov: the
+        expected weighted residual pair sums per lag, and B J^T C J B."""
+        q = bread @ np.einsum("tja,tjb->ab", j_grid, cj) @ bread
+        g_spec = lags.spectrum(root_w[..., None] * cj)
+        hc = np.einsum("fja,fja->f", wu_spec, g_spec.conj())
+        hc_ch = lags.back(hc + hc.conj())
+        return lag_cov * pairs - hc_ch + np.einsum("kab,ab->k", j_pairs, q), q
+
+    e_white, q_white = expected(j_grid, np.eye(1, max_lag + 1)[0])
+    q_prior = bread @ prior.T @ prior @ bread
+    target = measured - np.einsum("kab,ab->k", j_pairs, q_prior)
+
+    def best(phi: float) -> tuple[float, np.ndarray, np.ndarray]:
+        e_ar, q_ar = expected(_ar1_filter(j_grid, phi), phi ** np.arange(max_lag + 1))
+        c, misfit = nnls(np.column_stack([e_white, e_ar]), target)
+        return misfit, c, q_ar
+
+    fits = [best(phi) for phi in _phi_grid()]
+    i = int(np.argmin([f[0] for f in fits]))
+    phi = float(_phi_grid()[i])
+    _, (c_white, c_ar), q_ar = fits[i]
+    total = c_white + c_ar
+    if not total > 0:
+        return None
+    reach = 0 if c_ar <= 1e-3 * total else int(np.log(1e-3 * total / c_ar) / np.log(phi)) + 1
+    autocov = np.concatenate([[total], c_ar * phi ** np.arange(1, min(reach, n_t // 2) + 1)])
+    return autocov, c_white * q_white + c_ar * q_ar + q_prior
 
 
 def central_jacobian(residual: Callable, fit, resid: np.ndarray) -> np.ndarray | None:
@@ -259,11 +349,14 @@ def correlated_noise_covariance(
     The white-noise covariance (J^T J)^-1 counts every sample as independent. Compression, a
     tracker's slow errors and a misfit make neighbouring frames' residuals alike, so the data
     hold fewer independent samples. The estimator's covariance is then B J^T C J B with
-    B = (J^T J)^-1 and C the noise covariance in time, here the residuals' variance times a
-    white-plus-AR(1) autocorrelation fitted to theirs (`_acf_model`), within each series. On
-    AR(1) noise (rho 0.7 to 0.95) this gives rms z 1.2 to 1.5 per parameter, where the true C
-    gives 1.0 to 1.4; Newey-West's tapered sum of the scores' autocovariances gave 1.5 to 2.2
-    (the scores of a least-squares fit sum to zero, which biases long lags towards it). Each
+    B = (J^T J)^-1 and C the noise covariance in time within each series: white plus AR(1),
+    chosen so that the residuals' autocovariance it predicts after the fit, (I - H) C (I - H),
+    matches theirs (`absorbed_noise_covariance`; the fit absorbs the slow part of the noise).
+    On AR(1) noise (rho 0.7 to 0.95) the truss fit's rms z per parameter went from 1.0 to 1.9
+    with C matched to the residuals themselves to 0.8 to 1.5, a snap's stderr from 0.80 to
+    1.00 of the true C's (median); Newey-West's tapered sum of the scores' autocovariances
+    gave 1.5 to 2.2 (the scores of a least-squares fit sum to zero, which biases long lags
+    towards it). Each
     stderr is the largest of the estimates (this never makes one smaller), the correlations
     those of the last one used (``extra``'s where it raised a stderr, else the sandwich's).
 
@@ -281,15 +374,18 @@ def correlated_noise_covariance(
     jac = central_jacobian(residual, fit, resid)
     if jac is None:
         return None
-    timed = residual_correlation(resid[:n_data], time_index, series_index,
-                                 influence_weights(jac)[:n_data])
+    weights = influence_weights(jac)[:n_data]
+    timed = residual_correlation(resid[:n_data], time_index, series_index, weights)
     if timed is None and extra is None:
         return None
     candidates = [np.asarray(fit.covar)]
     if timed is not None:
-        sandwich = correlated_sandwich(jac, time_index, series_index, timed[1])
-        if sandwich is not None:
-            candidates.append(sandwich)
+        max_lag = min(_MATCHED_LAGS * timed[0], timed[1].size - 1)
+        absorbed = absorbed_noise_covariance(jac, resid[:n_data], time_index, series_index,
+                                             weights, max_lag)
+        if absorbed is not None:
+            timed = (timed[0], absorbed[0])
+            candidates.append(absorbed[1])
     more = extra(jac, resid) if extra is not None else None
     factor = None
     if more is not None:

@@ -96,3 +96,41 @@ def test_weak_correlation_on_a_long_record_is_not_white():
             ti, si = np.arange(n), np.zeros(n, int)
             hits = [residual_correlation(ar1((n,), rho, 1.0, s), ti, si) for s in range(20)]
             assert sum(h is not None for h in hits) >= 19, (rho, n)
+
+
+
+def _true_stderr(t: np.ndarray, value: dict, rho: float) -> np.ndarray:
+    """The step's stderr under AR(1) noise of unit sd and lag-one ``rho`` (the true C, dense):
+    sqrt diag B J^T C J B at the parameters ``value``."""
+    jac = []
+    for name, v in value.items():
+        h = 1e-5 * max(abs(v), 1.0)
+        jac.append((_step(t, **dict(value, **{name: v + h}))
+                    - _step(t, **dict(value, **{name: v - h}))) / (2 * h))
+    jac = np.column_stack(jac)
+    bread = np.linalg.inv(jac.T @ jac)
+    c = rho ** np.abs(np.subtract.outer(t, t))
+    return np.sqrt(np.diag(bread @ jac.T @ c @ jac @ bread))
+
+
+def test_the_noise_a_fit_absorbs_is_counted():
+    """A snap fitted in 600 samples of AR(1) noise (lag-one 0.9): the fit follows part of the
+    slow noise, so its residuals show less variance and correlation than the noise has. C
+    matched to the residuals themselves gave stderr 0.80 of those from the true C (median over
+    24 seeds) and rms z 1.38 to 1.57 per parameter; C whose expected residual autocovariance
+    (I - H) C (I - H) matches theirs gives 0.99 to 1.00 and rms z 1.19 to 1.33 (the true C:
+    t0's 1.25)."""
+    t = np.arange(-300.0, 300.0)
+    z, ratio = [], []
+    for seed in range(24):
+        fit, residual = _fit(t, _step(t, **STEP) + ar1(t.shape, 0.9, 1.0, seed), _step, STEP)
+        white = np.array([fit.params[n].stderr for n in STEP])
+        assert correlated_noise_covariance(fit, residual, np.arange(t.size), np.zeros(t.size, int))
+        value = {n: fit.params[n].value for n in STEP}
+        stderr = np.array([fit.params[n].stderr for n in STEP])
+        assert np.all(stderr >= white)
+        z.append((np.array(list(value.values())) - np.array(list(STEP.values()))) / stderr)
+        ratio.append(stderr / _true_stderr(t, value, 0.9))
+    rms = np.sqrt(np.mean(np.square(z), axis=0))
+    assert np.all(rms < 1.45), rms
+    assert np.all(np.abs(np.median(ratio, axis=0) - 1.0) < 0.08), np.median(ratio, axis=0)
