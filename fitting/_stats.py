@@ -195,26 +195,33 @@ _MATCHED_LAGS = 2
 
 
 def _phi_grid() -> np.ndarray:
-    """AR(1) lag-one correlations tried, even in log(1 - phi) from 0.05 to 0.998."""
+    """The AR(1) lag-one correlations C may mix, even in log(1 - phi) from 0.05 to 0.998."""
     return 1.0 - np.geomspace(0.95, 0.002, 28)
 
 
 def absorbed_noise_covariance(jac: np.ndarray, resid: np.ndarray, time_index: np.ndarray,
                               series_index: np.ndarray, weights: np.ndarray, max_lag: int
                               ) -> tuple[np.ndarray, np.ndarray] | None:
-    """The noise's white-plus-AR(1) autocovariance C (per lag within each series, zero across
-    series) whose EXPECTED residual autocovariance after the fit, (I - H) C (I - H) with
-    H = J B J^T and B = (J^T J)^-1, matches the residuals' measured one over lags
-    0..max_lag, and the parameters' covariance B J^T C J B (k, k) under it: (autocov out to
-    where it falls below 1e-3 of its lag-0 value, covariance), None when J^T J is singular.
+    """The noise's autocovariance C (per lag within each series, zero across series), white
+    plus a mixture of AR(1) processes, whose EXPECTED residual autocovariance after the fit,
+    (I - H) C (I - H) with H = J B J^T and B = (J^T J)^-1, matches the residuals' measured
+    one over lags 0..max_lag, and the parameters' covariance B J^T C J B (k, k) under it:
+    (autocov out to where it falls below 1e-3 of its lag-0 value, covariance), None when J^T J
+    is singular.
 
     A least-squares fit absorbs the part of the noise its parameters can follow: its residuals
     show less variance and less correlation than the noise (the slow part most), so a C
-    matched to the residuals themselves made the stderr too small (a snap's t0 at rms z 1.5
-    on AR(1) noise of lag-one 0.9). Here C = c0 I + c1 R_phi, R_phi the AR(1) correlation:
-    c0, c1 >= 0 by least squares for each phi (the expectation is linear in them), phi the
-    best fit. (I - H) C (I - H) = C - HC - CH + HCH is summed per lag from J and C J (a
-    recursion per series) by FFT, never as an n x n matrix.
+    matched to the residuals themselves made the stderr too small (a snap's stderr 0.80 of the
+    true C's on AR(1) noise of lag-one 0.9; tests/fitting/test_stats.py). Here
+    C = c_0 I + sum_i c_i R(phi_i), R(phi) the AR(1) correlation phi**|lag|, phi_i on a fixed
+    grid (`_phi_grid`) and c >= 0 by non-negative least squares (the expectation is linear in
+    them): positive definite, and able to hold a codec's fast error and a tracker's slow one
+    together, which one AR(1) does not (9 rendered H.264 cell clips, crf 23 to 26: rms z of
+    beta / tau 2.0 / 2.4 with C matched to the residuals, 1.5 / 2.0 with one AR(1) matched
+    after the fit, 1.2 / 1.7 with the mixture; on pure AR(1) noise, lag-one 0.5 to 0.95, the
+    mixture's stderr are 0.91 to 1.14 of the true C's, median). (I - H) C (I - H) =
+    C - HC - CH + HCH is summed per lag from J and C J (a recursion per series) by FFT, never
+    as an n x n matrix.
 
     jac (m, k): d residual / d parameter, its first n_data rows the samples at
     (time_index, series_index) (n_data,), further rows (priors) independent and of unit
@@ -259,21 +266,21 @@ def absorbed_noise_covariance(jac: np.ndarray, resid: np.ndarray, time_index: np
     q_prior = bread @ prior.T @ prior @ bread
     target = measured - np.einsum("kab,ab->k", j_pairs, q_prior)
 
-    def best(phi: float) -> tuple[float, np.ndarray, np.ndarray]:
+    phis = _phi_grid()
+    columns, covs = [e_white], [q_white]
+    for phi in phis:
         e_ar, q_ar = expected(_ar1_filter(j_grid, phi), phi ** np.arange(max_lag + 1))
-        c, misfit = nnls(np.column_stack([e_white, e_ar]), target)
-        return misfit, c, q_ar
-
-    fits = [best(phi) for phi in _phi_grid()]
-    i = int(np.argmin([f[0] for f in fits]))
-    phi = float(_phi_grid()[i])
-    _, (c_white, c_ar), q_ar = fits[i]
-    total = c_white + c_ar
+        columns.append(e_ar)
+        covs.append(q_ar)
+    c, _ = nnls(np.column_stack(columns), target)
+    total = float(c.sum())
     if not total > 0:
         return None
-    reach = 0 if c_ar <= 1e-3 * total else int(np.log(1e-3 * total / c_ar) / np.log(phi)) + 1
-    autocov = np.concatenate([[total], c_ar * phi ** np.arange(1, min(reach, n_t // 2) + 1)])
-    return autocov, c_white * q_white + c_ar * q_ar + q_prior
+    lag = np.arange(1, n_t // 2 + 1)
+    tail = (c[1:, None] * phis[:, None] ** lag).sum(axis=0)
+    above = np.flatnonzero(tail > 1e-3 * total)
+    reach = int(above[-1]) + 1 if above.size else 0
+    return np.concatenate([[total], tail[:reach]]), np.einsum("i,iab->ab", c, covs) + q_prior
 
 
 def central_jacobian(residual: Callable, fit, resid: np.ndarray) -> np.ndarray | None:
@@ -352,11 +359,11 @@ def correlated_noise_covariance(
     B = (J^T J)^-1 and C the noise covariance in time within each series: white plus AR(1),
     chosen so that the residuals' autocovariance it predicts after the fit, (I - H) C (I - H),
     matches theirs (`absorbed_noise_covariance`; the fit absorbs the slow part of the noise).
-    On AR(1) noise (rho 0.7 to 0.95) the truss fit's rms z per parameter went from 1.0 to 1.9
+    On AR(1) noise (rho 0.5 to 0.95) the truss fit's rms z per parameter went from 0.9 to 1.9
     with C matched to the residuals themselves to 0.8 to 1.5, a snap's stderr from 0.80 to
-    1.00 of the true C's (median); Newey-West's tapered sum of the scores' autocovariances
-    gave 1.5 to 2.2 (the scores of a least-squares fit sum to zero, which biases long lags
-    towards it). Each
+    1.06 to 1.14 of the true C's (median, lag-one 0.9); Newey-West's tapered sum of the
+    scores' autocovariances gave 1.5 to 2.2 (the scores of a least-squares fit sum to zero,
+    which biases long lags towards it). Each
     stderr is the largest of the estimates (this never makes one smaller), the correlations
     those of the last one used (``extra``'s where it raised a stderr, else the sandwich's).
 
@@ -380,7 +387,7 @@ def correlated_noise_covariance(
         return None
     candidates = [np.asarray(fit.covar)]
     if timed is not None:
-        max_lag = min(_MATCHED_LAGS * timed[0], timed[1].size - 1)
+        max_lag = min(_MATCHED_LAGS * timed[0], (int(np.max(time_index)) + 1) // 4)
         absorbed = absorbed_noise_covariance(jac, resid[:n_data], time_index, series_index,
                                              weights, max_lag)
         if absorbed is not None:
