@@ -99,9 +99,10 @@ def test_weak_correlation_on_a_long_record_is_not_white():
 
 
 
-def _true_stderr(t: np.ndarray, value: dict, rho: float) -> np.ndarray:
-    """The step's stderr under AR(1) noise of unit sd and lag-one ``rho`` (the true C, dense):
-    sqrt diag B J^T C J B at the parameters ``value``."""
+
+def _true_stderr(t: np.ndarray, value: dict, c: np.ndarray) -> np.ndarray:
+    """The step's stderr under noise of covariance ``c`` (n, n): sqrt diag B J^T C J B at the
+    parameters ``value``."""
     jac = []
     for name, v in value.items():
         h = 1e-5 * max(abs(v), 1.0)
@@ -109,8 +110,28 @@ def _true_stderr(t: np.ndarray, value: dict, rho: float) -> np.ndarray:
                     - _step(t, **dict(value, **{name: v - h}))) / (2 * h))
     jac = np.column_stack(jac)
     bread = np.linalg.inv(jac.T @ jac)
-    c = rho ** np.abs(np.subtract.outer(t, t))
     return np.sqrt(np.diag(bread @ jac.T @ c @ jac @ bread))
+
+
+def _absorbed_step(components: tuple[tuple[float, float], ...]) -> tuple[np.ndarray, np.ndarray]:
+    """A snap fitted in 600 samples of a sum of AR(1) noises (lag-one, sd) over 24 seeds:
+    (rms z per parameter, median of its stderr over the true C's)."""
+    t = np.arange(-300.0, 300.0)
+    lag = np.abs(np.subtract.outer(t, t))
+    c = sum(sd**2 * rho**lag for rho, sd in components)
+    z, ratio = [], []
+    for seed in range(24):
+        y = _step(t, **STEP) + sum(ar1(t.shape, rho, sd, seed + 500 * i)
+                                   for i, (rho, sd) in enumerate(components))
+        fit, residual = _fit(t, y, _step, STEP)
+        white = np.array([fit.params[n].stderr for n in STEP])
+        assert correlated_noise_covariance(fit, residual, np.arange(t.size), np.zeros(t.size, int))
+        value = {n: fit.params[n].value for n in STEP}
+        stderr = np.array([fit.params[n].stderr for n in STEP])
+        assert np.all(stderr >= white)
+        z.append((np.array(list(value.values())) - np.array(list(STEP.values()))) / stderr)
+        ratio.append(stderr / _true_stderr(t, value, c))
+    return np.sqrt(np.mean(np.square(z), axis=0)), np.median(ratio, axis=0)
 
 
 def test_the_noise_a_fit_absorbs_is_counted():
@@ -120,18 +141,16 @@ def test_the_noise_a_fit_absorbs_is_counted():
     24 seeds) and rms z 1.38 to 1.57 per parameter; C whose expected residual autocovariance
     (I - H) C (I - H) matches theirs gives 1.06 to 1.14 and rms z 1.03 to 1.33 (the true C:
     t0's 1.25)."""
-    t = np.arange(-300.0, 300.0)
-    z, ratio = [], []
-    for seed in range(24):
-        fit, residual = _fit(t, _step(t, **STEP) + ar1(t.shape, 0.9, 1.0, seed), _step, STEP)
-        white = np.array([fit.params[n].stderr for n in STEP])
-        assert correlated_noise_covariance(fit, residual, np.arange(t.size), np.zeros(t.size, int))
-        value = {n: fit.params[n].value for n in STEP}
-        stderr = np.array([fit.params[n].stderr for n in STEP])
-        assert np.all(stderr >= white)
-        z.append((np.array(list(value.values())) - np.array(list(STEP.values()))) / stderr)
-        ratio.append(stderr / _true_stderr(t, value, 0.9))
-    rms = np.sqrt(np.mean(np.square(z), axis=0))
+    rms, median = _absorbed_step(((0.9, 1.0),))
     assert np.all(rms < 1.45), rms
-    median = np.median(ratio, axis=0)
     assert np.all(median > 0.92) and np.all(median < 1.25), median
+
+
+def test_a_fast_and_a_slow_noise_together():
+    """A codec's fast error and a tracker's slow one: AR(1) noises of lag-one 0.7 (sd 0.8) and
+    0.99 (sd 0.6) under the snap. With C matched to the residuals, t0 / w / jump at rms z
+    1.98 / 1.47 / 2.48 and t0's stderr 0.59 of the true C's (one AR(1) matched after the fit:
+    1.71 / 1.28 / 2.19, 0.68); with white plus a mixture of AR(1)s 1.30 / 1.17 / 1.52, 1.01."""
+    rms, median = _absorbed_step(((0.7, 0.8), (0.99, 0.6)))
+    assert np.all(rms < 1.65), rms
+    assert median[0] > 0.85, median
