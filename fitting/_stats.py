@@ -356,9 +356,10 @@ def correlated_noise_covariance(
     The white-noise covariance (J^T J)^-1 counts every sample as independent. Compression, a
     tracker's slow errors and a misfit make neighbouring frames' residuals alike, so the data
     hold fewer independent samples. The estimator's covariance is then B J^T C J B with
-    B = (J^T J)^-1 and C the noise covariance in time within each series: white plus AR(1),
-    chosen so that the residuals' autocovariance it predicts after the fit, (I - H) C (I - H),
-    matches theirs (`absorbed_noise_covariance`; the fit absorbs the slow part of the noise).
+    B = (J^T J)^-1 and C the noise covariance in time within each series: white plus a
+    mixture of AR(1)s, chosen so that the residuals' autocovariance it predicts after the
+    fit, (I - H) C (I - H), matches theirs (`absorbed_noise_covariance`; the fit absorbs the
+    slow part of the noise).
     On AR(1) noise (rho 0.5 to 0.95) the truss fit's rms z per parameter went from 0.9 to 1.9
     with C matched to the residuals themselves to 0.8 to 1.5, a snap's stderr from 0.80 to
     1.06 to 1.14 of the true C's (median, lag-one 0.9); Newey-West's tapered sum of the
