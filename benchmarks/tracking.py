@@ -481,7 +481,8 @@ def strip_shadow(*, n_frames: int = 18, quick: bool = False) -> pd.DataFrame:
             s = score(df, truth)
             piv = df.pivot(index="frame", columns="cell", values="strain").to_numpy()
             se = df.pivot(index="frame", columns="cell", values="strain_stderr").to_numpy()
-            z = (np.abs(piv - truth) / se)[cover]
+            with np.errstate(invalid="ignore"):  # a lost dot: NaN over NaN
+                z = (np.abs(piv - truth) / se)[cover]
             key = "curved" if curved else "plane"
             row.update({f"{key}_rms": s["rms_strain"], f"{key}_cover95": s["cover95"],
                         f"{key}_beyond_3se": int((z > 3).sum()),
