@@ -1,5 +1,6 @@
 """0D truss: roots, closed-form trajectories and the physical truss, against exact references."""
 
+import inspect
 import math
 import warnings
 from fractions import Fraction
@@ -33,8 +34,13 @@ BETA_NEAR_MAX_6 = 4 / 27 * (1 - 1e-6)
 
 def exact_roots(beta: float) -> list[mpmath.mpf]:
     """Roots of beta U^3 - U + 1 for the float beta, in 60-digit arithmetic."""
+    ascending = [1, -1, 0, mpmath.mpf(beta)]
+    # mpmath 1.4 deprecates the descending order that older versions alone take
+    order = ({"asc": True} if "asc" in inspect.signature(mpmath.polyroots).parameters
+             else None)
     with mpmath.workdps(60):
-        rs = mpmath.polyroots([mpmath.mpf(beta), 0, -1, 1], maxsteps=400, extraprec=400)
+        rs = mpmath.polyroots(ascending if order else ascending[::-1], maxsteps=400,
+                              extraprec=400, **(order or {}))
         return sorted(mpmath.re(r) for r in rs)
 
 
