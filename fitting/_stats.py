@@ -152,7 +152,8 @@ def influence_weights(jac: np.ndarray, share: float = 0.999) -> np.ndarray:
     part of the noise most where its influence peaks (the residuals' correlation there is
     biased low: weighting by the influence itself put a 0D snap's rms z per parameter at
     1.28 to 1.94, against 1.15 to 1.66 unweighted and 1.13 to 1.64 over this set, on AR(1)
-    noise of lag-one correlation 0.9; tests/fitting/test_truss_fit.py)."""
+    noise of lag-one correlation 0.9; tests/fitting/test_truss_fit.py; measured with C
+    matched to the residuals themselves, before `absorbed_noise_covariance`)."""
     try:
         infl = jac @ np.linalg.inv(jac.T @ jac)
     except np.linalg.LinAlgError:

@@ -227,8 +227,9 @@ def test_time_correlated_noise_widens_the_stderr():
     # H.264 keeps a frame's psi error for tens of frames (rendered cells at crf 23: the per-frame
     # error's autocorrelation 0.7 to 0.8 at one frame, 0.3 at 30). AR(1) noise with rho 0.9 at
     # 30 fps, its marginal sd given as sigma: the white-noise stderr is 4 to 7x too small (rms z
-    # 4.5 to 6.8 per parameter, 15 % of |z| < 2 over seeds 0 to 7); with the covariance from the
-    # residuals' autocorrelation rms z 1.2 to 1.5 (the true noise covariance: 1.0 to 1.4)
+    # 4.5 to 6.8 per parameter, 15 % of |z| < 2 over seeds 0 to 7); with the noise covariance
+    # whose residual autocorrelation after the fit matches theirs rms z 0.95 to 1.38 (matched
+    # to the residuals themselves, before session 7: 1.2 to 1.5; the true one: 1.0 to 1.4)
     t_s = np.arange(0.0, 40.0, 1.0 / 30.0)
     sigma = _noise(TRUTH["beta"], TRUTH["B"])
     z = []
