@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from fitting._stats import residual_acf, residual_correlation
+from fitting._stats import residual_correlation
 
 DECIDED_NATS = 10.0
 """Effective evidence (nats) a stretch needs for its sign to count as decided. The effective
@@ -84,12 +84,11 @@ def effective_evidence(frame: ArrayLike, evidence: ArrayLike, shape: ArrayLike |
     if shape is not None:
         basis = np.column_stack([basis, np.asarray(shape, dtype=float).reshape(e.size, -1)])
     fluctuation = e - basis @ np.linalg.lstsq(basis, e, rcond=None)[0]
+    # white (None) unless the lag-one autocorrelation stands out of its own sampling noise
+    # (fitting._stats.white_level: a fixed level would model a short stretch's chance
+    # correlation as persistent)
     found = residual_correlation(fluctuation, frame - frame.min(), np.zeros(e.size, int))
-    # white unless the lag-one autocorrelation stands out of its own sampling noise (Bartlett:
-    # 1/sqrt(n)); residual_correlation's fixed 0.1 is within the noise of a stretch of a few
-    # dozen independent frames, whose chance correlation it would model as persistent
-    white = residual_acf(fluctuation[:, None], 1)[1] < 2.0 / np.sqrt(e.size)
-    if found is None or white:
+    if found is None:
         return total, float(e.size)
     autocov = found[1]
     inflation = max(float(2.0 * autocov.sum() - autocov[0]) / float(autocov[0]), 1.0)
