@@ -1006,11 +1006,12 @@ def _pair_series(ra: pd.DataFrame, rb: pd.DataFrame, frames: NDArray,
         part_a = np.einsum("ti,tij,tj->t", g_a, cov_a, g_a)
         part_b = np.einsum("ti,tij,tj->t", g_b, cov_b, g_b)
         # psi only: the pair's mean normal (the trend search's other channels) keeps the
-        # linearised error, which tells a tile flipped alone from the right one
+        # linearised error, which tells a tile flipped alone from the right one; nothing to
+        # add (or compute) for a tile fitted to its edges in every frame, as on video
         ambiguous = sum(np.where(use, np.einsum("ti,tij,tj->t", g, _ambiguity_spread(
             cand[k][0], cand[1 - k][0], cand[k][1], cand[1 - k][1]), g), 0.0)
             for g, cand, k, use in ((g_a, cand_a, i, corner_fit[0]),
-                                    (g_b, cand_b, j, corner_fit[1])))
+                                    (g_b, cand_b, j, corner_fit[1])) if use.any())
         var_all[:, s] = part_a + part_b + ambiguous
         # the same variance if the two tiles' errors add up in psi rather than in quadrature
         coherent_all[:, s] = (np.sqrt(part_a) + np.sqrt(part_b)) ** 2
