@@ -242,6 +242,9 @@ def track(
     if len(frames) and not np.isfinite(frames.times_s).any():
         raise InputError(f"{path}: frames without a clock (images, or a raw stream such as "
                          f"a Raspberry Pi camera's .h264); set `fps` in {scene.path}")
+    _check_clock(frames, scene, path)
+    if scene.kind == "cell":
+        _check_camera(frames, scene, path)
     log.info("tracking %s (%d frames, %s)", path, len(frames), scene.kind)
     try:
         if scene.kind == "strip":
@@ -275,6 +278,57 @@ def track(
     _remove_derived(out, "track", scene.kind)
     log.info("wrote %s", target)
     return target
+
+
+def _check_clock(frames, scene: Scene, path: Path) -> None:
+    """InputError for a slow-motion clip whose metadata records a capture rate other than the
+    rate of its timestamps (a phone filming at 240 fps and stamping at 30) when the scene does
+    not set ``fps``: every time, tau and speed would be off by their ratio."""
+    capture, stamped = frames.capture_fps, frames.fps
+    if scene.fps is not None or not capture or not stamped or abs(capture / stamped - 1) < 0.02:
+        return
+    raise InputError(f"{path}: filmed at {capture:g} fps but stamped at {stamped:g} fps (a "
+                     f"slow-motion clip): set `fps = {capture:g}` in {scene.path} for the "
+                     f"experiment's own times (or `fps = {stamped:g}` for the playback's)")
+
+
+# a principal point further than this share of the frame from its centre is not a
+# calibration of this frame (calibrated ones lie within a few %)
+_CENTRE_SHARE = 0.15
+
+
+def _check_camera(frames, scene: Scene, path: Path) -> None:
+    """InputError when the scene's camera matrix cannot belong to the clip's frame size: its
+    principal point outside the frame, or at the centre of a frame of another size (a camera
+    calibrated at 1920x1080 filming at 1280x720), which would give wrong angles without a
+    word (the message gives the matrix's scale factor); a warning when it is only far from
+    the frame's centre."""
+    try:
+        height, width = frames.read(0).image.shape[:2]
+    except ValueError:  # an undecodable first frame: the tracker reports that
+        return
+    k = scene.camera.matrix_array
+    cx, cy = float(k[0, 2]), float(k[1, 2])
+    size = f"the clip's frames are {width}x{height}"
+    key = f"camera.matrix in {scene.path}"
+    if not (0.0 <= cx <= width and 0.0 <= cy <= height):
+        raise InputError(f"{path}: {key}: its principal point ({cx:g}, {cy:g}) lies outside "
+                         f"the frame ({size}): a calibration for another resolution?")
+    off_x, off_y = abs(cx - (width - 1) / 2) / width, abs(cy - (height - 1) / 2) / height
+    if max(off_x, off_y) <= _CENTRE_SHARE:
+        return
+    sx, sy = width / (2 * cx + 1), height / (2 * cy + 1)
+    if abs(sx / sy - 1) < 0.05:
+        raise InputError(
+            f"{path}: {key}: its principal point ({cx:g}, {cy:g}) is the centre of a "
+            f"{2 * cx + 1:.0f}x{2 * cy + 1:.0f} frame, but {size}: calibrate at the clip's "
+            f"resolution, or multiply fx, fy, cx + 0.5 and cy + 0.5 by {sx:.4g} if the "
+            f"camera scales its whole sensor to it")
+    # a region of interest read off the calibrated sensor keeps its principal point: a
+    # warning, not an error
+    log.warning("%s: %s: its principal point (%g, %g) is %.0f %% of the frame from its centre "
+                "(%s): a calibration for another resolution or crop?", path, key, cx, cy,
+                100 * max(off_x, off_y), size)
 
 
 # the predefined families, each probed with its largest dictionary (the smaller ones are its

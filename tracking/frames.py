@@ -85,8 +85,11 @@ class FrameSource:
     of the frames that failed to decode in the latest iteration, ``fps`` the nominal rate (the
     caller's, else the container's, else None), ``times_s`` the time of every frame (n,),
     ``keyframes`` (n,) bool: the frame is coded on its own (an intra frame of a video; every
-    image or array frame). A video's other frames are predicted from earlier ones, and lossy
-    codecs leave slow motion behind in them (fitting.compression measures that lag).
+    image or array frame); ``capture_fps`` the rate a phone filmed at where the file's
+    metadata records one (Android's slow motion: filmed at 240 fps, stamped at 30), else
+    None: the times stay the container's. A video's other frames are predicted from earlier
+    ones, and lossy codecs leave slow motion behind in them (fitting.compression measures
+    that lag).
     """
 
     def __init__(self, name: str, n_frames: int, times_s: np.ndarray, fps: float | None,
@@ -97,6 +100,7 @@ class FrameSource:
         self.keyframes = (np.ones(n_frames, dtype=bool) if keyframes is None
                           else np.asarray(keyframes, dtype=bool))
         self.skipped: list[int] = []
+        self.capture_fps: float | None = None  # see the class docstring
         self._n = n_frames
         self._progress = progress
         self._read_ahead = False
@@ -245,8 +249,9 @@ class _VideoFrames(FrameSource):
         self._clockless = unstamped or path.suffix.lower() in _RAW_MJPEG
         if unstamped:
             pts_ms = np.arange(pts_ms.size, dtype=float)
-        elif not self._clockless:
-            pts_ms, keyframes = _shown_packets(path, pts_ms, keyframes)
+        moov = _mp4_moov(path)
+        if not unstamped and not self._clockless:
+            pts_ms, keyframes = _shown_packets(path, pts_ms, keyframes, _hidden_video_s(moov))
         self._pts_ms = pts_ms
         cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
         container_fps = cap.get(cv2.CAP_PROP_FPS) if cap.isOpened() else 0.0
@@ -263,6 +268,7 @@ class _VideoFrames(FrameSource):
         nominal = fps if fps is not None or self._clockless else (
             container_fps if container_fps > 0 else None)
         super().__init__(str(path), n, times, nominal, progress, keyframes)
+        self.capture_fps = _capture_fps(moov)
         # decoding releases the GIL: decode the next frames while the caller works on this one
         self._read_ahead = True
         self._luma: tuple | None = None  # ((gain, offset) of the luma map, or None) once measured
@@ -559,32 +565,37 @@ def _mp4_boxes(buf: bytes, start: int = 0, end: int | None = None) -> Iterator[t
         start += size
 
 
-def _hidden_video_s(path: Path) -> float:
-    """Seconds of an MP4/MOV video track that its edit list keeps off screen (0.0 for other
-    files): a clip cut without re-encoding (``ffmpeg -ss ... -c copy``, a phone's trim) keeps
-    the packets from the keyframe before the cut, and the decoder drops those frames."""
+def _mp4_moov(path: Path) -> bytes | None:
+    """The ``moov`` box of an MP4/MOV file (None for other files or when it cannot be read)."""
     try:
         with open(path, "rb") as fh:
             head = fh.read(12)
             if head[4:8] not in (b"ftyp", b"moov", b"mdat", b"wide", b"free", b"skip", b"pnot"):
-                return 0.0
+                return None
             fh.seek(0)
-            moov = None
-            while moov is None:  # the top-level boxes (moov often after a large mdat)
+            while True:  # the top-level boxes (moov often after a large mdat)
                 top = fh.read(16)
                 if len(top) < 8:
-                    return 0.0
+                    return None
                 size, kind = struct.unpack(">I4s", top[:8])
                 if size == 1:
                     size = struct.unpack(">Q", top[8:16])[0]
                 if size < 8:
-                    return 0.0
+                    return None
                 if kind == b"moov":
                     fh.seek(-len(top), os.SEEK_CUR)
-                    moov = fh.read(size)
-                else:
-                    fh.seek(size - len(top), os.SEEK_CUR)
+                    return fh.read(size)
+                fh.seek(size - len(top), os.SEEK_CUR)
     except OSError:
+        return None
+
+
+def _hidden_video_s(moov: bytes | None) -> float:
+    """Seconds of an MP4/MOV video track (its ``moov`` box; None for other files: 0.0) that
+    its edit list keeps off screen: a clip cut without re-encoding (``ffmpeg -ss ... -c
+    copy``, a phone's trim) keeps the packets from the keyframe before the cut, and the
+    decoder drops those frames."""
+    if moov is None:
         return 0.0
     _, start, end = next(_mp4_boxes(moov), (None, 8, len(moov)))
     movie_scale, hidden = None, 0.0
@@ -594,6 +605,59 @@ def _hidden_video_s(path: Path) -> float:
         elif kind == b"trak" and movie_scale:
             hidden = max(hidden, _track_hidden_s(moov, a, b, movie_scale))
     return hidden
+
+
+# the metadata key of the frame rate a phone filmed at, where it differs from the playback
+# rate of the file's timestamps (Android's slow-motion clips: filmed at 120 or 240 fps, stamped
+# at 30 fps)
+_CAPTURE_FPS_KEYS = (b"com.android.capture.fps",)
+
+
+def _capture_fps(moov: bytes | None) -> float | None:
+    """The capture frame rate that an MP4/MOV's metadata (``moov/meta`` or ``moov/udta/meta``:
+    ``keys`` and ``ilst``, as Android and ``ffmpeg -movflags use_metadata_tags`` write them)
+    records, or None."""
+    if moov is None:
+        return None
+    _, start, end = next(_mp4_boxes(moov), (None, 8, len(moov)))
+    metas = []
+    for kind, a, b in _mp4_boxes(moov, start, end):
+        if kind == b"meta":
+            metas.append((a, b))
+        elif kind == b"udta":
+            metas.extend((c, d) for sub, c, d in _mp4_boxes(moov, a, b) if sub == b"meta")
+    for a, b in metas:
+        if moov[a + 4:a + 8] != b"hdlr":  # an ISO full box: version and flags first
+            a += 4
+        boxes = {kind: (c, d) for kind, c, d in _mp4_boxes(moov, a, b)}
+        if b"keys" not in boxes or b"ilst" not in boxes:
+            continue
+        c, d = boxes[b"keys"]
+        names, at = [], c + 8  # (version, flags, entry count)
+        while at + 8 <= d:
+            size = struct.unpack(">I", moov[at:at + 4])[0]
+            if size < 8:
+                break
+            names.append(moov[at + 8:at + size])
+            at += size
+        c, d = boxes[b"ilst"]
+        for kind, e, f in _mp4_boxes(moov, c, d):
+            index = struct.unpack(">I", kind)[0] - 1
+            if not 0 <= index < len(names) or names[index] not in _CAPTURE_FPS_KEYS:
+                continue
+            for sub, g, h in _mp4_boxes(moov, e, f):
+                if sub != b"data" or h - g < 8:
+                    continue
+                kind_code, value = int.from_bytes(moov[g + 1:g + 4], "big"), moov[g + 8:h]
+                try:
+                    fps = {1: lambda v: float(v.decode("utf-8")),
+                           23: lambda v: struct.unpack(">f", v)[0],
+                           24: lambda v: struct.unpack(">d", v)[0]}[kind_code](value)
+                except (KeyError, ValueError, UnicodeDecodeError, struct.error):
+                    continue
+                if math.isfinite(fps) and fps > 0:
+                    return float(fps)
+    return None
 
 
 def _track_hidden_s(moov: bytes, a: int, b: int, movie_scale: int) -> float:
@@ -625,7 +689,7 @@ def _track_hidden_s(moov: bytes, a: int, b: int, movie_scale: int) -> float:
     return max(0.0, media - shown / movie_scale)
 
 
-def _shown_packets(path: Path, pts_ms: np.ndarray, keyframes: np.ndarray
+def _shown_packets(path: Path, pts_ms: np.ndarray, keyframes: np.ndarray, hidden_s: float
                    ) -> tuple[np.ndarray, np.ndarray]:
     """The packets' stamps and keyframe flags without the frames an edit list hides.
 
@@ -636,7 +700,7 @@ def _shown_packets(path: Path, pts_ms: np.ndarray, keyframes: np.ndarray
     list hides frames, the decoded clip's last stamp (one seek near the end) says how much was
     cut at the start."""
     interval = float(np.median(np.diff(pts_ms))) if pts_ms.size > 1 else 0.0
-    if pts_ms.size < 2 or _hidden_video_s(path) * 1000.0 < interval / 2:
+    if pts_ms.size < 2 or hidden_s * 1000.0 < interval / 2:
         return pts_ms, keyframes
     last = None
     back = interval

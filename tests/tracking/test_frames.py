@@ -461,3 +461,50 @@ def test_phone_rotation_metadata_turns_colour_and_luma_alike(tmp_path):
     err = np.abs(grey[3].image.astype(int) - cv2.cvtColor(colour[3], cv2.COLOR_BGR2GRAY))
     assert err.mean() < 0.3
     assert np.array_equal(planes[3].grey(), grey[3].image)
+
+
+def _box(kind: bytes, payload: bytes) -> bytes:
+    return (8 + len(payload)).to_bytes(4, "big") + kind + payload
+
+
+def test_a_slow_motion_clip_names_its_capture_rate(tmp_path):
+    """A phone's slow-motion clip films at 120 or 240 fps and stamps its frames at 30 (the
+    key Android writes, here through ffmpeg's metadata tags): its times stay the container's
+    (DESIGN section 4), and ``capture_fps`` says at what rate it was filmed (the pipeline asks
+    for the scene's fps). Without the key (or in another container) capture_fps is None."""
+    exe = ffmpeg()
+    raw = b"".join(coded(i).tobytes() for i in range(12))
+    plain = tmp_path / "plain.mp4"
+    subprocess.run([exe, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "bgr24",
+                    "-s", f"{W}x{H}", "-r", "30", "-i", "-", "-c:v", "libx264", "-pix_fmt",
+                    "yuv420p", str(plain)], input=raw, check=True)
+    tagged = tmp_path / "slomo.mp4"
+    subprocess.run([exe, "-y", "-loglevel", "error", "-i", str(plain), "-c", "copy",
+                    "-movflags", "use_metadata_tags", "-metadata",
+                    "com.android.capture.fps=240.000000", str(tagged)], check=True)
+    source = open_frames(tagged)
+    assert source.capture_fps == 240.0 and source.fps == pytest.approx(30.0)
+    np.testing.assert_allclose(source.times_s, np.arange(12) / 30.0, atol=1e-6)
+    assert open_frames(plain).capture_fps is None
+    assert open_frames(np.zeros((2, 8, 8), np.uint8), fps=10.0).capture_fps is None
+
+
+def test_capture_rate_as_android_writes_it():
+    """Android's muxer: ``moov/meta`` (no full-box header) with the rate as a big-endian
+    float32 (data type 23); a key of another name is not the capture rate."""
+    import struct
+
+    from tracking.frames import _capture_fps
+
+    def moov(name: bytes, value: bytes, code: int) -> bytes:
+        keys = _box(b"keys", b"\0\0\0\0" + (2).to_bytes(4, "big")
+                    + _box(b"mdta", b"com.android.version") + _box(b"mdta", name))
+        item = _box((2).to_bytes(4, "big"), _box(b"data", code.to_bytes(4, "big")
+                                                  + b"\0\0\0\0" + value))
+        meta = _box(b"meta", _box(b"hdlr", bytes(24) + b"\0") + keys + _box(b"ilst", item))
+        return _box(b"moov", _box(b"mvhd", bytes(100)) + meta)
+
+    assert _capture_fps(moov(b"com.android.capture.fps", struct.pack(">f", 120.0), 23)) == 120.0
+    assert _capture_fps(moov(b"com.android.capture.fps", b"59.94", 1)) == 59.94
+    assert _capture_fps(moov(b"com.android.other", struct.pack(">f", 120.0), 23)) is None
+    assert _capture_fps(None) is None

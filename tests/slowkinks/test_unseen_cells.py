@@ -1,0 +1,94 @@
+"""Cell clips unlike the ones the package was developed on (helper D's second hunt, session 7):
+lab and phone video through `slowkinks analyze`, weighted towards the ArUco pipeline. Each test
+holds a case that went wrong, rebuilt as small as it can be (most stop before any tracking)."""
+
+from __future__ import annotations
+
+import subprocess
+
+import cv2
+import numpy as np
+import pytest
+
+from slowkinks import pipeline
+from slowkinks.errors import InputError
+from slowkinks.scene import load_scene
+
+CELL_SCENE = """kind = "cell"
+{fps}
+[cell]
+dictionary = "DICT_4X4_50"
+marker_mm = 12.0
+pairs = [[0, 1]]
+[camera]
+matrix = [[{f}, 0.0, {cx}], [0.0, {f}, {cy}], [0.0, 0.0, 1.0]]
+"""
+
+
+def _scene(tmp_path, *, cx: float, cy: float, f: float = 900.0, fps: str = "fps = 10.0"):
+    (tmp_path / "cell.toml").write_text(CELL_SCENE.format(fps=fps, f=f, cx=cx, cy=cy))
+    return load_scene(tmp_path / "cell.toml")
+
+
+@pytest.fixture
+def blank_folder(tmp_path):
+    """Two 320x240 frames (nothing in view: the checks here come before any tracking)."""
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i in range(2):
+        cv2.imwrite(str(folder / f"f{i}.png"), np.full((240, 320, 3), 128, np.uint8))
+    return folder
+
+
+@pytest.mark.parametrize("cx, cy, message", [
+    # calibrated at 640x480, filmed at 320x240: psi came out -4 deg for a true 20 deg (97
+    # sign errors in 143 frames of a 640x960 clip with a 640x480 matrix), and only the sign
+    # warning said anything
+    (319.5, 239.5, "is the centre of a 640x480 frame, but the clip's frames are 320x240: "
+                   "calibrate at the clip's resolution, or multiply fx, fy, cx + 0.5 and "
+                   "cy + 0.5 by 0.5"),
+    (959.5, 539.5, "(959.5, 539.5) lies outside the frame (the clip's frames are 320x240)"),
+])
+def test_a_camera_matrix_for_another_resolution_is_named(tmp_path, blank_folder, cx, cy,
+                                                          message):
+    scene = _scene(tmp_path, cx=cx, cy=cy)
+    with pytest.raises(InputError, match="camera.matrix in") as info:
+        pipeline.track(blank_folder, scene, tmp_path)
+    assert message in str(info.value)
+    assert not (tmp_path / "tracks.csv").exists()
+
+
+def test_a_matching_or_merely_off_centre_matrix_goes_on_to_tracking(tmp_path, blank_folder,
+                                                                    caplog):
+    """A matrix for this frame size passes (the blank frames then have no markers), and so,
+    with a warning, does one whose principal point is only far from the centre (a region of
+    interest read off a calibrated sensor keeps the sensor's principal point)."""
+    pipeline.log.addHandler(caplog.handler)
+    try:
+        for cx, cy in ((159.5, 119.5), (250.0, 119.5)):
+            with pytest.raises(InputError, match="none of the marker ids"):
+                pipeline.track(blank_folder, _scene(tmp_path, cx=cx, cy=cy), tmp_path)
+    finally:
+        pipeline.log.removeHandler(caplog.handler)
+    # (one warning, for the second matrix: the record may come twice, by propagation too)
+    assert len({r.getMessage() for r in caplog.records if "principal point" in r.getMessage()
+                }) == 1
+    assert "(250, 119.5) is 28 % of the frame from its centre" in caplog.text
+
+
+def test_a_slow_motion_clip_asks_for_the_scenes_fps(tmp_path):
+    """An Android slow-motion clip (filmed at 120 fps, stamped at 30): tau and every time came
+    out 4 times too long (a 1.5 s tau fitted as 6.0 s, z 476), with no warning. Now the track
+    stage stops and says which fps to set; with the scene's fps it goes on."""
+    exe = pytest.importorskip("imageio_ffmpeg").get_ffmpeg_exe()
+    raw = np.full((4, 240, 320, 3), 128, np.uint8).tobytes()
+    clip = tmp_path / "slomo.mp4"
+    subprocess.run([exe, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "bgr24",
+                    "-s", "320x240", "-r", "30", "-i", "-", "-c:v", "libx264", "-pix_fmt",
+                    "yuv420p", "-movflags", "use_metadata_tags", "-metadata",
+                    "com.android.capture.fps=120.000000", str(clip)], input=raw, check=True)
+    with pytest.raises(InputError, match="filmed at 120 fps but stamped at 30 fps") as info:
+        pipeline.track(clip, _scene(tmp_path, cx=159.5, cy=119.5, fps=""), tmp_path)
+    assert "set `fps = 120` in" in str(info.value)
+    with pytest.raises(InputError, match="none of the marker ids"):
+        pipeline.track(clip, _scene(tmp_path, cx=159.5, cy=119.5, fps="fps = 120.0"), tmp_path)
