@@ -16,15 +16,23 @@ motion of the dots found in the same frame when the tracker gives it
 velocity for up to ``memory`` frames, then stays put until it is found again.
 A detection is assigned to a lost dot only within a gate of 0.4 times the smallest distance
 between dots, so it can never be taken for a neighbour.
+
+The strain's stated error starts from the dots' centroid errors (the image noise measured
+around each dot) and is scaled up, never down, to what the clip shows: the scatter of each
+cell's d about local trends (``jitter_scale``: fast errors) or, where larger, the scatter of
+the cells' mid-points across the strip's axis, which carry no strain signal
+(``midline_scale``: errors on every time scale, as a codec's are).
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from scipy.signal import savgol_coeffs, savgol_filter
 
 __all__ = ["PairingError", "VELOCITY_GAIN", "DotLinker", "assign_cells", "strip_axis",
-           "cell_strain", "match_nearest", "jitter_scale"]
+           "cell_strain", "match_nearest", "jitter_scale", "midline_scale"]
 
 
 class PairingError(ValueError):
@@ -194,19 +202,103 @@ def jitter_scale(d: np.ndarray, var_d: np.ndarray) -> float:
     return float(max(1.0, *ratios)) if ratios else 1.0
 
 
+def _second_difference_rms(x: np.ndarray, var: np.ndarray) -> float:
+    """RMS of the second differences over time of the columns of x (n_t, k), each over its
+    predicted standard deviation sqrt(6 var) (white noise of variance var); NaN if none."""
+    z = (x[2:] - 2.0 * x[1:-1] + x[:-2]) / np.sqrt(6.0 * var[1:-1])
+    z = z[np.isfinite(z)]
+    return float(np.sqrt(np.mean(z**2))) if z.size else np.nan
+
+
+def midline_scale(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray, d: np.ndarray,
+                  var_d: np.ndarray, *, min_cells: int = 3) -> float:
+    """Ratio (>= 1) of the cells' errors to their predicted ones over the whole clip, from
+    where the cells' mid-points sit across the strip's axis.
+
+    xy, err: (n_t, n_dots, 2) positions and standard errors (px, NaN where lost); pairs:
+    (n_cells, 2); d, var_d: (n_t, n_cells) the pairs' distances and their predicted
+    variances. A cell's two dots move apart or together across the axis as it strains,
+    their mid-point stays on the axis; so the mid-points' positions across the axis, less a
+    line (a quadratic, with five cells or more) through them per frame (the strip's shift
+    and turn, a shaking camera) and a fixed offset per cell (the axis' own curvature, a
+    lens), are the dots' errors alone, with the signal gone, and on every time scale. That
+    is what H.264 needs: its errors are alike over many frames of a group of pictures
+    (lag-one correlation 0.45 at crf 18 to 0.9 at crf 28 on the tests' lab look), so they
+    hide in any local trend of d that ``jitter_scale`` can fit, and its stated errors (the
+    ring's scatter, which the codec smooths) are 3 to 8 times too small over a clip where
+    ``jitter_scale`` finds 2 to 4.5. The mid-point sums the
+    two dots' errors where d takes their difference: errors that the two dots share (the
+    codec moves neighbouring blocks alike) raise the mid-point's and not d's, so the ratio
+    is taken down by the one of d's second differences to the mid-points' (fast errors, where
+    neither holds any signal), never up. 1.0 with fewer than ``min_cells`` cells (a line
+    through two points leaves nothing to measure).
+    """
+    n_t, n_cells = xy.shape[0], len(pairs)
+    if n_cells < min_cells or n_t < 3:
+        return 1.0
+    a, b = xy[:, pairs[:, 0]], xy[:, pairs[:, 1]]
+    mid = 0.5 * (a + b)
+    with np.errstate(invalid="ignore"):
+        m0 = np.nanmean(mid, axis=0)
+    if not np.isfinite(m0).all():
+        return 1.0
+    u = strip_axis(m0)
+    across = np.array([-u[1], u[0]])
+    s = (m0 - m0.mean(0)) @ u
+    s = s / max(float(np.abs(s).max()), 1e-9)
+    p = mid @ across
+    var = 0.25 * (err[:, pairs[:, 0]] ** 2 + err[:, pairs[:, 1]] ** 2) @ across**2
+    ok = np.isfinite(p) & np.isfinite(var) & (var > 0)
+    w = np.where(ok, 1.0 / np.where(ok, var, 1.0), 0.0)
+    p0 = np.where(ok, p, 0.0)
+    # per frame a shift, a turn and (with five cells or more) a bend: a strip drifting
+    # through a lens' distortion bends in the image (barrel k1 -0.2 on the lab look: a line
+    # alone read 1.3 on lossless clips)
+    k = 3 if n_cells >= 5 else 2
+    V = np.vander(s, k, increasing=True)  # (n_cells, k)
+    G = np.einsum("tn,ni,nj->tij", w, V, V) + 1e-12 * np.eye(k)
+    offset = np.zeros(n_cells)
+    # the per-frame lines and the per-cell offsets by alternating least squares (both
+    # weighted; they converge to the joint fit, a few passes suffice for a few 1e-3 of chi2)
+    for _ in range(20):
+        rhs = np.einsum("tn,ni,tn->ti", w, V, p0 - offset)
+        line = np.linalg.solve(G, rhs[..., None])[..., 0] @ V.T
+        offset = (w * (p0 - line)).sum(0) / np.maximum(w.sum(0), 1e-300)
+    frames = np.count_nonzero(ok.sum(1) > k)
+    dof = np.count_nonzero(ok) - k * frames - n_cells + k
+    if dof < 2 * n_cells:
+        return 1.0
+    r = np.where(ok, p0 - line - offset, np.nan)
+    # chi2 per degree of freedom, less twice its own sampling sd: on a clip whose errors are
+    # as predicted it scatters about 1 (0.9 to 1.08 on lossless lab-look clips), and only
+    # what stands beyond that is the codec's
+    chi2 = float(np.nansum(w * np.nan_to_num(r) ** 2)) / dof
+    ratio = math.sqrt(max(chi2 - 2.0 * math.sqrt(2.0 / dof), 1.0))
+    # d's fast errors against the mid-points' (both over their predictions; the fit's
+    # shrinking of the residuals undone): below 1 where the dots' errors are shared
+    q = _second_difference_rms(d, var_d) / (
+        _second_difference_rms(2.0 * r, 4.0 * np.where(ok, var, np.nan))
+        * math.sqrt(np.count_nonzero(ok) / dof))
+    if np.isfinite(q):
+        ratio *= min(q, 1.0)
+    return max(1.0, ratio)
+
+
 def cell_strain(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray, ref: int, *,
                 reference_part: bool = False):
     """Distances, strains and their standard errors per frame and cell.
 
     xy, err: (n_t, n_dots, 2) positions and their standard errors (px, NaN where a dot was
     lost); pairs: (n_cells, 2) dot indices; ref: row of the reference frame.
-    Returns d_px, strain, strain_stderr, each (n_t, n_cells), and the jitter_scale applied to
-    the errors. strain = d / d_ref - 1; its error combines the frame's and the reference
-    frame's centroid errors (exactly 0 in the reference frame, whose strain is 0 by
-    definition). With ``reference_part`` a fifth array (n_t, n_cells) follows: the part of
-    strain_stderr that comes from d_ref alone, (d / d_ref) sd(d_ref) / d_ref. That part is
-    common to every frame of a cell (one offset per cell, fully correlated in time), unlike
-    the rest, which is independent from frame to frame; it is also reported in the reference
+    Returns d_px, strain, strain_stderr, each (n_t, n_cells), and the scale applied to the
+    errors (the larger of jitter_scale and midline_scale). strain = d / d_ref - 1; its error
+    combines the frame's and the reference frame's centroid errors (exactly 0 in the
+    reference frame, whose strain is 0 by definition). With ``reference_part`` a fifth array
+    (n_t, n_cells) follows: the part of strain_stderr that comes from d_ref alone,
+    (d / d_ref) sd(d_ref) / d_ref. That part is common to every frame of a cell (one offset
+    per cell, fully correlated in time), unlike the rest, which the scale treats as
+    independent from frame to frame (through H.264 it is not: midline_scale sizes it by the
+    errors' whole variance, not their fast part); it is also reported in the reference
     frame itself.
     """
     a, b = xy[:, pairs[:, 0]], xy[:, pairs[:, 1]]
@@ -215,7 +307,9 @@ def cell_strain(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray, ref: int, *,
     e = sep / d[..., None]
     # Only the error along the joining line moves d.
     var_d = ((e**2) * (err[:, pairs[:, 0]] ** 2 + err[:, pairs[:, 1]] ** 2)).sum(2)
-    scale = jitter_scale(d, var_d)
+    # the larger: the fast scatter of d itself, or the errors on every time scale that the
+    # mid-points show (a codec's); each never shrinks the prediction
+    scale = max(jitter_scale(d, var_d), midline_scale(xy, err, pairs, d, var_d))
     var_d *= scale**2
     d_ref, var_ref = d[ref], var_d[ref]
     strain = d / d_ref - 1.0
