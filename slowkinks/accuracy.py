@@ -132,8 +132,9 @@ def _series_row(out: Path, truth_tracks: Path, kind: str) -> dict:
     unit = _UNITS[kind]
     measured = pd.read_csv(out / TRACKS)
     truth = pd.read_csv(truth_tracks)
-    both = measured.merge(truth[["frame", label, value]], on=["frame", label],
-                          suffixes=("", "_truth"))
+    measured["frame_truth"] = _truth_frames(measured, truth)
+    both = measured.merge(truth[["frame", label, value]].rename(columns={"frame": "frame_truth"}),
+                          on=["frame_truth", label], suffixes=("", "_truth"))
     if kind == "strip":  # the reference frame's own strain is 0 by definition on both sides
         both = both[both[value + "_truth"].ne(0.0) | both[value].ne(0.0)]
     error = (both[value] - both[value + "_truth"]).to_numpy(float)
@@ -145,6 +146,29 @@ def _series_row(out: Path, truth_tracks: Path, kind: str) -> dict:
                                     != np.sign(both[value + "_truth"].to_numpy(float)))
                              & np.isfinite(both[value].to_numpy(float))))
     return _summary_row(f"{value} (every frame)", unit, error, stderr, signs)
+
+
+def _truth_frames(measured: pd.DataFrame, truth: pd.DataFrame) -> np.ndarray:
+    """The truth's frame of the moment of each row of ``measured`` (tracks.csv): the truth
+    frame within a quarter interval of its ``t_s`` when most rows have one (a rendered clip
+    re-encoded at another frame rate, or interlaced and thinned to every other frame: the
+    frame numbers then name other moments, as the snap times' comparison does not); else its
+    own frame number (a clip whose clock is not the truth's, such as slow motion without the
+    scene's fps, still compares frame by frame)."""
+    frames = measured["frame"].to_numpy(int)
+    if "t_s" not in truth or not np.isfinite(measured["t_s"].to_numpy(float)).all():
+        return frames
+    clock = truth.drop_duplicates("frame").sort_values("frame")
+    t_true, f_true = clock["t_s"].to_numpy(float), clock["frame"].to_numpy(int)
+    if t_true.size < 2 or not np.all(np.diff(t_true) > 0):
+        return frames
+    t = measured["t_s"].to_numpy(float)
+    j = np.clip(np.searchsorted(t_true, t), 1, t_true.size - 1)
+    j = np.where(np.abs(t - t_true[j - 1]) <= np.abs(t - t_true[j]), j - 1, j)
+    near = np.abs(t - t_true[j]) <= np.median(np.diff(t_true)) / 4
+    if near.mean() < 0.5:
+        return frames
+    return np.where(near, f_true[j], -1)
 
 
 def summary(table: pd.DataFrame, truth_json: Path) -> str:

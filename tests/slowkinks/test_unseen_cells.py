@@ -92,3 +92,38 @@ def test_a_slow_motion_clip_asks_for_the_scenes_fps(tmp_path):
     assert "set `fps = 120` in" in str(info.value)
     with pytest.raises(InputError, match="none of the marker ids"):
         pipeline.track(clip, _scene(tmp_path, cx=159.5, cy=119.5, fps="fps = 120.0"), tmp_path)
+
+
+def test_accuracy_compares_psi_at_the_same_moment_when_frame_numbers_differ(tmp_path):
+    """A rendered 10 fps clip re-encoded interlaced (every other frame kept, 5 fps): psi's RMS
+    error came out 13.6 deg with 22 sign errors, against the truth of the frame with the same
+    number (twice as early); the tracked psi was 0.18 deg off. Frames are now matched by time
+    when most of them fall on a truth frame, and by number otherwise (slow motion without the
+    scene's fps)."""
+    import json
+
+    import pandas as pd
+
+    from slowkinks.accuracy import compare
+
+    t_true = np.arange(100) / 10.0
+    psi = 20.0 - 40.0 / (1.0 + np.exp(-(t_true - 6.0)))
+    (tmp_path / "truth.json").write_text(json.dumps(
+        {"kind": "cell", "fps": 10.0, "events": [{"pair": 1, "t_snap_s": 6.0}]}))
+    pd.DataFrame({"frame": np.arange(100), "t_s": t_true, "pair": 1, "psi_deg": psi}).to_csv(
+        tmp_path / "truth_tracks.csv", index=False)
+    (tmp_path / "fit.json").write_text(json.dumps({"kind": "cell", "warnings": []}))
+    pd.DataFrame({"pair": [1], "t_snap_s": [6.0], "t_snap_stderr_s": [0.01]}).to_csv(
+        tmp_path / "events.csv", index=False)
+    error = 0.1 * np.cos(np.arange(50))
+    for times, n_expected in ((t_true[::2], 50), (4 * t_true[::2], 50)):
+        pd.DataFrame({"frame": np.arange(50), "t_s": times, "pair": 1,
+                      "psi_deg": psi[::2] + error, "psi_stderr_deg": 0.1}).to_csv(
+            tmp_path / "tracks.csv", index=False)
+        row = compare(tmp_path, tmp_path / "truth.json").set_index("quantity").loc[
+            "psi_deg (every frame)"]
+        if times[1] == 0.2:  # by time: frame k is the truth's frame 2k
+            assert row["error"] == pytest.approx(np.sqrt(np.mean(error**2)))
+            assert row["sign_errors"] == 0 and row["n"] == n_expected
+        else:  # a clock 4 times slow: by number, frame k against the truth's frame k
+            assert row["error"] > 5.0 and row["n"] == n_expected
