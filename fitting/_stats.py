@@ -58,16 +58,6 @@ def nan_moving_mean(y: np.ndarray, width: int) -> np.ndarray:
     return out
 
 
-def lag1_autocorrelation(r: np.ndarray) -> float:
-    """Lag-one autocorrelation of a residual series (0.0 when it cannot be estimated)."""
-    r = np.asarray(r, dtype=float)
-    r = r - r.mean() if r.size else r
-    denom = float(np.dot(r, r))
-    if r.size < 3 or denom <= 0.0:
-        return 0.0
-    return float(np.dot(r[1:], r[:-1]) / denom)
-
-
 def residual_acf(r: np.ndarray, max_lag: int) -> np.ndarray:
     """Autocorrelation along axis 0 of a residual grid r (n_t, n; 0 where no sample), pooled
     over its columns, for lags 0..max_lag."""
@@ -334,6 +324,42 @@ def correlated_warning(first: int, reach: int, unit: str) -> str:
             f"modelled out to {reach} {unit}, where larger than the white-noise one")
 
 
+class TimeCorrelated(NamedTuple):
+    """What `time_correlated_covariance` found: ``first`` the first lag (samples) at which the
+    residuals' autocorrelation fell to chance, ``autocov`` the noise's modelled autocovariance
+    per lag 0..reach, ``covariance`` (k, k) the parameters' covariance under it (None when
+    J^T J is singular: ``autocov`` is then the residuals' own model, `_acf_model`)."""
+
+    first: int
+    autocov: np.ndarray
+    covariance: np.ndarray | None
+
+
+def time_correlated_covariance(jac: np.ndarray, resid: np.ndarray, time_index: np.ndarray,
+                               series_index: np.ndarray) -> TimeCorrelated | None:
+    """The parameters' covariance (k, k) of a least-squares fit with Jacobian ``jac`` (m, k)
+    and residuals ``resid`` (m,), allowing for noise correlated in time within each series;
+    None when the residuals are white (`residual_correlation`).
+
+    time_index, series_index (n_data,): sample number in time and series number of the first
+    n_data residuals (rows past n_data, priors, count as independent). The residuals count
+    where the parameters are determined (`influence_weights`) and the noise's covariance is
+    the one whose expected residual autocovariance after the fit matches theirs
+    (`absorbed_noise_covariance`), out to `_MATCHED_LAGS` times the first lag at chance (at
+    most a quarter of the record)."""
+    n_data = np.asarray(time_index).size
+    weights = influence_weights(jac)[:n_data]
+    timed = residual_correlation(resid[:n_data], time_index, series_index, weights)
+    if timed is None:
+        return None
+    max_lag = min(_MATCHED_LAGS * timed[0], (int(np.max(time_index)) + 1) // 4)
+    absorbed = absorbed_noise_covariance(jac, resid[:n_data], time_index, series_index,
+                                         weights, max_lag)
+    if absorbed is None:
+        return TimeCorrelated(timed[0], timed[1], None)
+    return TimeCorrelated(timed[0], absorbed[0], absorbed[1])
+
+
 class Widened(NamedTuple):
     """What `correlated_noise_covariance` did: ``first`` the first lag (samples) at which the
     residuals' autocorrelation fell to chance (`white_level`) and ``reach`` the last lag
@@ -383,18 +409,12 @@ def correlated_noise_covariance(
     jac = central_jacobian(residual, fit, resid)
     if jac is None:
         return None
-    weights = influence_weights(jac)[:n_data]
-    timed = residual_correlation(resid[:n_data], time_index, series_index, weights)
+    timed = time_correlated_covariance(jac, resid, time_index, series_index)
     if timed is None and extra is None:
         return None
     candidates = [np.asarray(fit.covar)]
-    if timed is not None:
-        max_lag = min(_MATCHED_LAGS * timed[0], (int(np.max(time_index)) + 1) // 4)
-        absorbed = absorbed_noise_covariance(jac, resid[:n_data], time_index, series_index,
-                                             weights, max_lag)
-        if absorbed is not None:
-            timed = (timed[0], absorbed[0])
-            candidates.append(absorbed[1])
+    if timed is not None and timed.covariance is not None:
+        candidates.append(timed.covariance)
     more = extra(jac, resid) if extra is not None else None
     factor = None
     if more is not None:
@@ -409,4 +429,4 @@ def correlated_noise_covariance(
         return None
     if timed is None:
         return Widened(None, None, factor)
-    return Widened(timed[0], timed[1].size - 1, factor)
+    return Widened(timed.first, timed.autocov.size - 1, factor)

@@ -7,7 +7,14 @@ found with hysteresis on a lightly smoothed copy of the series (so noise cannot 
 crossing), and its time is then estimated from a least-squares polynomial fitted to the raw
 samples over a window chosen from the series' own rise: the samples whose smoothed value lies
 within a fixed fraction of the step on either side of the level. The crossing's standard error
-comes from the fit's covariance (residual-based noise level) divided by the local slope.
+comes from the fit's covariance (residual-based noise level) divided by the local slope, and is
+at least the one that allows for residuals correlated in time (`_stats.time_correlated_covariance`,
+as the chain and truss fits: the noise whose expected residual autocovariance after the fit
+matches theirs). Measured on chain snaps at 10 fps in AR(1) noise of lag-one 0.9 (tests): rms z
+1.79 with the lag-one inflation used before, 1.00 with this; white noise unchanged. A tracker's
+error that is a smooth function of a dot's position (static texture under a slowly moving dot)
+is an offset over the whole window, which no fit of the window can see: it stays out of the
+stderr (benchmarks/RESULTS.md, "fitting": the lab look's snaps).
 """
 
 from __future__ import annotations
@@ -18,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import stats
 
-from ._stats import lag1_autocorrelation, nan_moving_mean, noise_sigma
+from ._stats import nan_moving_mean, noise_sigma, time_correlated_covariance
 
 # Fraction of the full step (plateau to plateau) that the fit window spans on each side of the
 # level, and the fraction of the distance to the nearer plateau it may use at most: hundreds of
@@ -109,14 +116,18 @@ def _degree(n: int) -> int:
 def _local_crossing(
     t: np.ndarray, z: np.ndarray, t_guess: float, sigma: float,
     sample_sigma: np.ndarray | None = None, degree: int | None = None,
+    index: np.ndarray | None = None,
 ) -> tuple[float, float, float, int] | None:
     """Zero of a least-squares polynomial through (t, z): (time, stderr, dz/dt, degree).
 
     sample_sigma: each sample's own noise (n,); the fit is then weighted by it and the stderr
     scaled by the weighted residuals, never below what the stated noise gives. degree: the
     polynomial's (None: `_degree` of the sample count), lowered while no rising root is
-    found."""
+    found. index: each sample's frame number (n,) ints (None: consecutive), so that missing
+    frames keep the lags of the residuals' autocorrelation right: the stderr is at least the
+    one that allows for errors correlated in time (`_stats.time_correlated_covariance`)."""
     n = t.size
+    index = np.arange(n) if index is None else np.asarray(index, dtype=int) - int(index[0])
     degree = _degree(n) if degree is None else min(degree, max(n - 1, 0))
     t_c = 0.5 * (t[0] + t[-1])
     scale = max(0.5 * (t[-1] - t[0]), 1e-12)
@@ -148,10 +159,11 @@ def _local_crossing(
             gram_inv = np.linalg.pinv(design.T @ design)
             jac = x0 ** np.arange(degree + 1)
             var_z = s2 * float(jac @ gram_inv @ jac)
-            rho = lag1_autocorrelation(resid)
-            # Correlated residuals carry less information than white ones (AR(1) inflation).
-            if rho > 0.0:
-                var_z *= (1.0 + rho) / (1.0 - rho)
+            # Tracked errors persist from frame to frame (a codec's GOP, a dot moving over
+            # texture): the window then holds fewer independent samples than frames.
+            timed = time_correlated_covariance(design, resid, index, np.zeros(n, dtype=int))
+            if timed is not None and timed.covariance is not None:
+                var_z = max(var_z, float(jac @ timed.covariance @ jac))
             stderr = math.sqrt(max(var_z, 0.0)) / slope * scale
             return t_c + x0 * scale, stderr, slope / scale, degree
         degree -= 1
@@ -235,7 +247,7 @@ def _oriented_snap(
     frac = a / (a - b) if np.isfinite(b) and b != a else 0.0
     t_guess = t[i0] + float(np.clip(frac, 0.0, 1.0)) * (t[min(nxt, t.size - 1)] - t[i0])
     keep_sigma = None if sample_sigma is None else sample_sigma[keep]
-    local = _local_crossing(t[keep], z[keep], t_guess, sigma, keep_sigma)
+    local = _local_crossing(t[keep], z[keep], t_guess, sigma, keep_sigma, index=keep)
     # without a local fit, even a crossing between two neighbouring samples is timed by them
     gap = _gap_bracket(t, z, t_guess if local is None else local[0], sigma,
                        min_missing=0 if local is None else 1)
@@ -299,10 +311,10 @@ def _gap_snap(t: np.ndarray, z: np.ndarray, gap: tuple[int, int], sigma: float,
     span = int(keep[-1] - keep[0]) + 1
     degree = _degree(span)
     local = _local_crossing(t[keep], z[keep], t_guess if local is None else local[0], sigma,
-                            keep_sigma, degree=degree) if degree >= 2 else local
+                            keep_sigma, degree=degree, index=keep) if degree >= 2 else local
     if local is not None and local[3] >= 2 and b - a <= _GAP_OF_WINDOW * span:
         higher = _local_crossing(t[keep], z[keep], local[0], sigma, keep_sigma,
-                                 degree=local[3] + 1)
+                                 degree=local[3] + 1, index=keep)
         if higher is not None and higher[3] > local[3]:
             fit = (local[0], math.hypot(local[1], local[0] - higher[0]), local[2])
     if fit is not None and offset_sigma > 0.0:

@@ -29,6 +29,10 @@ _spec.loader.exec_module(bench)
 SIGMA = bench.SIGMA
 PITCH_MM = 13.0
 NAMES = ("beta", "L", "tau_s")
+# One start where a test compares the stderr of fits to the same data, not the starts: the
+# start the default grid picks on these strips (the same fit, to the last digit, for about
+# half the work; test_random_truths_converge and the bar case keep the default grid).
+ONE_START = (0.045,)
 
 
 def _truth(**over) -> dict:
@@ -228,8 +232,8 @@ def test_time_correlated_noise_widens_the_stderr():
 def test_given_sigma_too_small_scales_the_stderr_up():
     truth = _truth()
     t, y = bench.synthetic_strip(truth, seed=2, n_cells=8, n_frames=900)
-    honest = fit_chain(t, y, sigma=SIGMA, touched_cell=1)
-    small = fit_chain(t, y, sigma=SIGMA / 2, touched_cell=1)
+    honest = fit_chain(t, y, sigma=SIGMA, touched_cell=1, beta_grid=ONE_START)
+    small = fit_chain(t, y, sigma=SIGMA / 2, touched_cell=1, beta_grid=ONE_START)
     assert honest.stderr_scale is None
     assert small.stderr_scale is not None and abs(small.stderr_scale - 2.0) < 0.1
     assert any("stderr scaled up" in w for w in small.warnings)
@@ -295,8 +299,9 @@ def test_lossy_video_stderr_allow_for_each_cells_codec_error(tmp_path):
     jackknife's stderr); the fit itself is the same."""
     t, y, sigma, key, touched, truth = _lab_h264_strain(tmp_path, crf=23)
     assert key.any() and not key.all()
-    plain = fit_chain(t, y, sigma=sigma, touched_cell=touched, per_cell_errors=False)
-    lossy = fit_chain(t, y, sigma=sigma, touched_cell=touched)
+    plain = fit_chain(t, y, sigma=sigma, touched_cell=touched, per_cell_errors=False,
+                      beta_grid=ONE_START)
+    lossy = fit_chain(t, y, sigma=sigma, touched_cell=touched, beta_grid=ONE_START)
     assert lossy.stderr_per_cell and not plain.stderr_per_cell
     assert any("leaving out one cell" in w for w in lossy.warnings)
     z_plain = (plain.values()["L"]["value"] - 1.0) / plain.values()["L"]["stderr"]
@@ -314,7 +319,7 @@ def _per_cell_z(seeds, *, gain_sd: float, **options) -> np.ndarray:
     z = []
     for seed in seeds:
         t, y = bench.per_cell_strip(truth, seed=seed, gain_sd=gain_sd, n_cells=8, n_frames=900)
-        fit = fit_chain(t, y, sigma=SIGMA, touched_cell=1, **options)
+        fit = fit_chain(t, y, sigma=SIGMA, touched_cell=1, beta_grid=ONE_START, **options)
         assert fit.fitted
         v = fit.values()
         z.append([abs(v[n]["value"] - truth[n]) / v[n]["stderr"] for n in NAMES])
@@ -344,7 +349,7 @@ def test_without_per_cell_errors_the_jackknife_keeps_the_stderr(bar_fits):
     for seed, fit in enumerate(fits[:3]):
         t, y = bench.synthetic_strip(truth, seed=seed)
         plain = fit_chain(t, y, sigma=SIGMA, touched_cell=1, pitch_mm=PITCH_MM,
-                          per_cell_errors=False)
+                          per_cell_errors=False, beta_grid=ONE_START)
         ratios.append([fit.values()[n]["stderr"] / plain.values()[n]["stderr"] for n in NAMES])
     ratios = np.array(ratios)
     assert np.all(ratios >= 1.0 - 1e-9) and np.median(ratios) < 1.1, ratios
@@ -417,7 +422,9 @@ def test_a_still_lead_in_does_not_shrink_the_correlated_stderr():
     still = 0.25 * SIGMA * np.random.default_rng(100).standard_normal((1500, 12))
     y_lead = np.vstack([still, y])
     t_lead = np.arange(y_lead.shape[0]) / 10.0
-    plain = fit_chain(t, y, sigma=SIGMA, touched_cell=1, per_cell_errors=False).values()
-    lead = fit_chain(t_lead, y_lead, sigma=SIGMA, touched_cell=1, per_cell_errors=False).values()
+    plain = fit_chain(t, y, sigma=SIGMA, touched_cell=1, per_cell_errors=False,
+                      beta_grid=ONE_START).values()
+    lead = fit_chain(t_lead, y_lead, sigma=SIGMA, touched_cell=1, per_cell_errors=False,
+                     beta_grid=ONE_START).values()
     for name in (*NAMES, "h"):
         assert abs(lead[name]["stderr"] / plain[name]["stderr"] - 1.0) < 0.05, name

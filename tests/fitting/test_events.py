@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from correlated_noise import ar1
 
 from fitting.events import detect_snap, detect_snaps
 from models.chain import simulate_chain
@@ -61,6 +62,23 @@ def test_stderr_covers_the_truth_at_its_stated_level(noisy_events):
     assert 0.60 <= np.mean(np.abs(pull) < 1.0) <= 0.77
     assert np.mean(np.abs(pull) < 2.0) >= 0.92
     assert 0.8 < np.std(pull) < 1.2
+
+
+def test_stderr_covers_the_truth_in_time_correlated_noise(strip):
+    # Tracked strain errors persist from frame to frame (H.264's GOP, a dot moving over
+    # texture): AR(1) noise of lag-one 0.9 with the same marginal sd. The lag-one inflation
+    # (1 + rho) / (1 - rho) of the window's residuals (the fit absorbs the slow part of the
+    # noise, so they understate it) gave rms z 1.79, 78 % within 2 stderr over 10 seeds; with
+    # the noise matched after the fit (fitting._stats.time_correlated_covariance) 1.00, 92 %.
+    t_s, strain, truth = strip
+    z = []
+    for seed in range(8):
+        found = detect_snaps(t_s, strain + ar1(strain.shape, 0.9, NOISE, seed),
+                             threshold=THRESHOLD, sigma=NOISE)
+        z.extend((e.t_snap - tr) / e.stderr for e, tr in zip(found, truth, strict=True))
+    z = np.array(z)
+    assert 0.8 < np.sqrt(np.mean(z**2)) < 1.25, np.sqrt(np.mean(z**2))
+    assert np.mean(np.abs(z) < 2.0) >= 0.9
 
 
 def test_offset_sigma_covers_the_noise_of_a_single_reference_frame(strip):

@@ -53,14 +53,13 @@ def test_a_long_still_stretch_does_not_dilute_the_correlation():
     without it to 3.6 (3000 still samples; 0.42 of seeds within 2 stderr, its stderr 2.3 times
     too small). Counted where the parameters are determined, the stderr are as without the
     lead-in (rms z 1.56 both: the AR(1) model's own shortfall on 600 samples)."""
-    z, z_plain = [], []
-    for seed in range(24):
-        z.append(_step_z(3000, seed)[0])
-        z_plain.append(_step_z(0, seed)[0])
+    lead = np.array([_step_z(3000, seed) for seed in range(24)])
+    plain = np.array([_step_z(0, seed) for seed in range(24)])
+    z, z_plain = lead[:, 0], plain[:, 0]
     rms, rms_plain = np.sqrt(np.mean(np.square(z))), np.sqrt(np.mean(np.square(z_plain)))
     assert rms < 1.8 and abs(rms / rms_plain - 1.0) < 0.1, (rms, rms_plain)
     assert np.mean(np.abs(z) < 2.0) >= 0.7
-    assert abs(_step_z(3000, 0)[1] / _step_z(0, 0)[1] - 1.0) < 0.02
+    assert abs(lead[0, 1] / plain[0, 1] - 1.0) < 0.02
 
 
 def test_white_residuals_keep_the_white_stderr_at_any_length():
