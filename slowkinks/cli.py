@@ -352,14 +352,15 @@ def main(argv: list[str] | None = None) -> int:
         # a backend warning) before our one-line error; they are read when cv2 first loads.
         os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
         os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
-    errors = _input_errors()
     try:
         return int(args.func(args) or EXIT_OK)
     except KeyboardInterrupt:
         print("slowkinks: interrupted; no partial output was left behind", file=sys.stderr)
         return EXIT_INTERRUPTED
     except Exception as exc:
-        if isinstance(exc, errors):
+        # (the libraries' errors are imported only now: their imports take seconds on a busy
+        # machine, and a Ctrl-C there, before the try, ended in a traceback)
+        if isinstance(exc, _input_errors()):
             message = " ".join(str(exc).split())  # one line, whatever the library wrote
             print(f"slowkinks: error: {message}", file=sys.stderr)
             return EXIT_INPUT

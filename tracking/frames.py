@@ -132,11 +132,14 @@ class FrameSource:
         if self._read_ahead:
             frames = _read_ahead(frames)
         seen = start
-        for frame in _progress(frames, total=stop - start, enabled=self._progress,
-                               desc=Path(self.name).name):
-            self.skipped.extend(range(seen, frame.index))
-            seen = frame.index + 1
-            yield frame
+        try:
+            for frame in _progress(frames, total=stop - start, enabled=self._progress,
+                                   desc=Path(self.name).name):
+                self.skipped.extend(range(seen, frame.index))
+                seen = frame.index + 1
+                yield frame
+        finally:
+            frames.close()  # (as in read)
         self.skipped.extend(range(seen, stop))
 
     def starting_at(self, first: int) -> FrameSource:
@@ -152,8 +155,14 @@ class FrameSource:
         """The one frame ``index``; FrameSourceError when it is out of range or undecodable."""
         if not 0 <= index < self._n:
             raise FrameSourceError(f"{self.name}: frame {index} out of range 0..{self._n - 1}")
-        for frame in self._frames(index, index + 1):
-            return frame
+        # closed here, not when collected: a Ctrl-C landing while the capture is released
+        # would be lost there ("Exception ignored in generator") and the run would go on
+        frames = self._frames(index, index + 1)
+        try:
+            for frame in frames:
+                return frame
+        finally:
+            frames.close()
         raise FrameSourceError(f"{self.name}: frame {index} could not be decoded")
 
     def _frames(self, start: int, stop: int, grey: bool = False, luma: bool = False

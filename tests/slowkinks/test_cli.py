@@ -120,6 +120,24 @@ def test_bugs_and_interrupts(raised, status, scene, tmp_path, monkeypatch, capsy
         assert "interrupted" in err
 
 
+def test_ctrl_c_while_the_libraries_load_is_an_interrupt(scene, tmp_path, monkeypatch,
+                                                        capsys):
+    """The libraries' error types were imported before the command's try: their imports
+    (scipy, pandas) take seconds on a busy machine, and a Ctrl-C in those seconds ended in a
+    traceback and a kill by SIGINT (7 of 7 signals 2 to 6 s into `analyze`). Now nothing is
+    imported outside it; a Ctrl-C inside an import is an interrupt like any other."""
+    def interrupted_import():
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "_input_errors", interrupted_import)
+    monkeypatch.setattr(pipeline, "analyze", lambda *a, **k: {})
+    monkeypatch.setattr(pipeline, "summary", lambda *a, **k: "")
+    assert main(["analyze", "x.mp4", "--scene", str(scene), "--out", str(tmp_path)]) == 0
+    monkeypatch.setattr(pipeline, "analyze", lambda *a, **k: interrupted_import())
+    assert main(["analyze", "x.mp4", "--scene", str(scene), "--out", str(tmp_path)]) == 130
+    assert "interrupted" in capsys.readouterr().err
+
+
 def test_library_input_errors_are_exit_2(scene, tmp_path, monkeypatch, capsys):
     """Each listed library error is bad input: one line, even if the library wrote two."""
     for error in cli._input_errors():

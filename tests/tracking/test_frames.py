@@ -508,3 +508,25 @@ def test_capture_rate_as_android_writes_it():
     assert _capture_fps(moov(b"com.android.capture.fps", b"59.94", 1)) == 59.94
     assert _capture_fps(moov(b"com.android.other", struct.pack(">f", 120.0), 23)) is None
     assert _capture_fps(None) is None
+
+
+def test_ctrl_c_while_a_read_closes_its_capture_is_not_lost(monkeypatch):
+    """``read`` left its frame generator to the garbage collector, which drops what the
+    generator's clean-up raises ("Exception ignored in generator"): a Ctrl-C landing while
+    the capture was released was lost, and `slowkinks analyze` ran on to exit status 0."""
+    source = open_frames(np.zeros((3, 8, 8), np.uint8), fps=10.0)
+    plain = source._frames
+
+    def frames(start, stop, grey=False, luma=False):
+        try:
+            yield from plain(start, stop, grey, luma)
+        finally:
+            raise KeyboardInterrupt  # the signal, as the capture is released
+
+    monkeypatch.setattr(source, "_frames", frames)
+    with pytest.raises(KeyboardInterrupt):
+        source.read(1)
+    frames_of = iter(source)  # an iteration closed by its caller closes its frames too
+    next(frames_of)
+    with pytest.raises(KeyboardInterrupt):
+        frames_of.close()
