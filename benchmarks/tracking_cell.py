@@ -41,6 +41,9 @@ it was not tuned to. ``tables(quick)`` returns:
   other IPPE solution, in units of its stated variance, linearised alone and with the spread
   towards the other solution (``tracking.aruco._ambiguity_spread``), by how far apart the two
   solutions are in units of that stated error.
+- ``cell_order``: psi smoothed by a locally linear (order 2, the default) against a locally
+  quadratic (order 3) trend on the same poses: the corner stress case over seeds and rendered
+  clips lossless and through H.264 over views and seeds (RMS, sign errors, coverage, rms z).
 
 Times are wall-clock on a shared machine: compare ratios within one run.
 """
@@ -603,6 +606,59 @@ def cell_stress(*, quick: bool) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+ORDER_VIEWS = {"face-on, f 6000, 90 px": dict(f=6000.0, px=90, tilt=0.0),
+               "frontal, f 1400, 85 px": dict(f=1400.0, px=85, tilt=0.0),
+               "40 deg, f 1400, 80 px": dict(f=1400.0, px=80, tilt=40.0, azimuth=30.0, blur=1.0)}
+
+
+def cell_order(*, quick: bool) -> pd.DataFrame:
+    """psi smoothed by a locally linear (order 2, the default) and a locally quadratic (order
+    3) trend on the same poses (``pair_psi(..., order=)``): the corner stress case over seeds
+    (:func:`long_lens_corners`) and rendered clips (psi 24 cos through zero, 48 frames,
+    960x540) lossless and through H.264 crf 18 / 23 over views and seeds: per group the mean
+    and max RMS error, sign errors where |psi| > 2 deg, pooled coverage of the 95 % interval
+    and the RMS of error / stated error."""
+    groups: dict[tuple, list] = {}
+    for seed in range(2 if quick else 30):
+        k, (frame, marker, corners), truth, _ = long_lens_corners(seed, 60 if quick else 240)
+        poses = poses_from_corners(frame, marker, corners, marker_mm=MM, camera_matrix=k)
+        groups.setdefault(("corner stress, f 6000, 100 px", "corners"), []).append(
+            (poses, truth))
+    n = 8 if quick else 48
+    psi = 24.0 * np.cos(np.linspace(0, np.pi, n))
+    views = dict(list(ORDER_VIEWS.items())[:1]) if quick else ORDER_VIEWS
+    with tempfile.TemporaryDirectory() as tmp:
+        for view, kw in views.items():
+            for crf in (None,) if quick else (None, 18, 23):
+                for seed in (11,) if quick else (11, 12, 13):
+                    frames, truth, k = cell_clip(psi, size=(960, 540), seed=seed, **kw)
+                    if crf is not None:
+                        path = write_h264(frames, Path(tmp) / "order.mp4", crf=crf)
+                        frames = np.array([f.image for f in open_frames(path)])
+                    poses = track_markers(open_frames(frames), dictionary=DICT, marker_mm=MM,
+                                          camera_matrix=k, ids=[0, 1])
+                    groups.setdefault((view, "lossless" if crf is None else f"crf {crf}"),
+                                      []).append((poses, truth))
+    rows = []
+    for (view, codec), clips in groups.items():
+        for order in (2, 3):
+            rms, z, signs = [], [], []
+            for poses, truth in clips:
+                table = pair_psi(poses, [(0, 1)], order=order)
+                err = table["psi_deg"].to_numpy() - truth.ravel()
+                rms.append(float(np.sqrt(np.mean(err**2))))
+                z.append(err / table["psi_stderr_deg"].to_numpy())
+                signs.append(score(table, truth)["sign_errors"])
+            z = np.concatenate(z)
+            rows.append({"view": view, "codec": codec, "clips": len(clips), "order": order,
+                         "psi_rms_deg_mean": float(np.mean(rms)),
+                         "psi_rms_deg_max": max(rms), "sign_errors": sum(signs),
+                         "clips_with_sign_errors": int(np.count_nonzero(signs)),
+                         "coverage95": float(np.mean(np.abs(z) < 1.96)),
+                         "rms_z": float(np.sqrt(np.mean(z**2)))})
+    return pd.DataFrame(rows)
+
+
 AMBIGUITY_CASES = ((6000.0, 100.0, 0.3, 4.0), (6000.0, 100.0, 0.3, 8.0), (3000.0, 100.0, 0.3, 8.0),
                    (10000.0, 150.0, 0.5, 6.0), (2000.0, 80.0, 0.5, 10.0), (6000.0, 100.0, 0.1, 5.0),
                    (1400.0, 50.0, 0.2, 20.0), (1400.0, 85.0, 0.05, 40.0))
@@ -674,6 +730,7 @@ def tables(quick: bool = False) -> dict[str, pd.DataFrame]:
     out["cell_corners"] = cell_corners(quick=quick)
     out["cell_stress"] = cell_stress(quick=quick)
     out["cell_ambiguity"] = cell_ambiguity(quick=quick)
+    out["cell_order"] = cell_order(quick=quick)
     return out
 
 

@@ -985,7 +985,7 @@ def _hinge_cost(cand_a: list[tuple], cand_b: list[tuple], states: NDArray) -> ND
 
 
 def _pair_series(ra: pd.DataFrame, rb: pd.DataFrame, frames: NDArray,
-                 smooth: bool = True) -> dict[str, NDArray]:
+                 smooth: bool = True, order: int = 2) -> dict[str, NDArray]:
     """psi, its stderr and quality of one pair over the frames where both markers were found
     (rows of the poses table indexed by frame)."""
     cand_a, cand_b = _candidates(ra), _candidates(rb)
@@ -1035,7 +1035,8 @@ def _pair_series(ra: pd.DataFrame, rb: pd.DataFrame, frames: NDArray,
         # which a long lens measures better than psi); then psi smoothed on that path
         state = _trend_states(frames, cand_a, cand_b, states, psi_all, var_all, data)
         own = var_all[rows, state]
-        trend, trend_sd, q = smooth_series(frames, psi_all[rows, state], np.sqrt(own))
+        trend, trend_sd, q = smooth_series(frames, psi_all[rows, state], np.sqrt(own),
+                                           order=order)
         frame_psi, var = psi_all[rows, state], spread(state)
         frame_sd = np.sqrt(var)
         # the smoothing's inputs: each frame's own variance plus the spread of the
@@ -1048,10 +1049,10 @@ def _pair_series(ra: pd.DataFrame, rb: pd.DataFrame, frames: NDArray,
         like = np.exp(-(cost - cost.min(axis=1, keepdims=True)))
         given = like / like.sum(axis=1, keepdims=True)
         psi, sd, _ = smooth_series(frames, frame_psi, np.sqrt(
-            own + np.sum(given * (psi_all - frame_psi[:, None]) ** 2, axis=1)), q=q)
+            own + np.sum(given * (psi_all - frame_psi[:, None]) ** 2, axis=1)), q=q, order=order)
         # where the combination is uncertain, the smoothing that trusts those frames least
         # (the per-frame spread) gives another psi: their difference is part of the error
-        cautious, _, _ = smooth_series(frames, frame_psi, frame_sd, q=q)
+        cautious, _, _ = smooth_series(frames, frame_psi, frame_sd, q=q, order=order)
         sd = np.sqrt(sd**2 + (psi - cautious) ** 2)
         # the trend averages the frames' errors only as far as they are independent from
         # frame to frame; compression leaves errors that move with the picture for many
@@ -1120,14 +1121,15 @@ def _trend_states(frames: NDArray, cand_a: list[tuple], cand_b: list[tuple], sta
     return search([best], paths=True)[0][0]
 
 
-def pair_psi(poses: pd.DataFrame, pairs: Sequence[Sequence[int]], *, smooth: bool = True
-             ) -> pd.DataFrame:
+def pair_psi(poses: pd.DataFrame, pairs: Sequence[Sequence[int]], *, smooth: bool = True,
+             order: int = 2) -> pd.DataFrame:
     """psi per pair per frame (DESIGN section 4) from the table of :func:`track_markers`.
 
     pairs: [(a, b), ...] marker ids; pair numbers are 1-based in this order. Each pair's
     solutions are chosen jointly (reprojection likelihood, continuity of both normals, hinge
     geometry), then, with ``smooth``, again for the whole clip at once against smooth trends
-    of psi and of the pair's mean normal (tracking.pose.trend_path).
+    of psi and of the pair's mean normal (tracking.pose.trend_path); ``order`` is the smoothing
+    trend's (tracking.pose.smooth_series: 2 locally linear, 3 locally quadratic).
     Returns ``frame, t_s, pair, psi_deg, psi_stderr_deg, found, reproj_px, size_px,
     ambiguity, marker_a, marker_b, psi_frame_deg, psi_frame_stderr_deg, mirror_nats``: found
     is True when both markers were found (psi and the rest are NaN otherwise). psi_frame_deg is each
@@ -1163,7 +1165,7 @@ def pair_psi(poses: pd.DataFrame, pairs: Sequence[Sequence[int]], *, smooth: boo
         rb = poses[(poses["marker"] == b) & poses["found"]].set_index("frame")
         both = np.intersect1d(ra.index.to_numpy(), rb.index.to_numpy())
         if len(both):
-            series = _pair_series(ra.loc[both], rb.loc[both], both, smooth)
+            series = _pair_series(ra.loc[both], rb.loc[both], both, smooth, order)
             idx = np.searchsorted(frames, both)
             for name in columns:
                 out.loc[idx, name] = series[name]

@@ -265,7 +265,8 @@ def _rotation_matrices(rvec: NDArray) -> NDArray[np.float64]:
 
 
 def smooth_series(frame: NDArray, y: NDArray, sd: NDArray, *, q: float | None = None,
-                  rounds: int = 3) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
+                  rounds: int = 3, order: int = 2
+                  ) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
     """Posterior mean and standard deviation (T,) of a smooth series from noisy samples.
 
     frame (T,) ascending frame numbers; y (T,) samples with standard errors sd (T,) (NaN or inf
@@ -276,8 +277,11 @@ def smooth_series(frame: NDArray, y: NDArray, sd: NDArray, *, q: float | None = 
     Rauch-Tung-Striebel pass then gives every frame the evidence of its neighbours, so that
     frames the data alone cannot pin down (tiles face-on to a long lens) follow the trend
     through them. Samples more than 3 standard deviations of their residual off the posterior are
-    down-weighted (their variance scaled up to match) and the fit repeated. Returns the mean,
-    the standard deviation and q.
+    down-weighted (their variance scaled up to match) and the fit repeated. ``order`` 3 makes
+    the trend locally quadratic, its acceleration wandering instead (q in y^2 per frame^5, a
+    quintic smoothing spline): a steady curvature then costs nothing, so the stiffness is set
+    by how the curvature changes (measured in benchmarks/tracking_cell.py ``cell_order``).
+    Returns the mean, the standard deviation and q.
     """
     frame = np.asarray(frame, dtype=float)
     y = np.asarray(y, dtype=float)
@@ -288,12 +292,14 @@ def smooth_series(frame: NDArray, y: NDArray, sd: NDArray, *, q: float | None = 
     r = np.where(ok, np.maximum(r, 1e-12), np.inf)
     y = np.where(ok, y, 0.0)
     scale = float(np.median(r[ok]))
-    grid = scale * 2.0 ** np.arange(-40.0, 16.5, 0.5)
+    # a higher order's q is per frame^2 more each order: its grid reaches further down
+    grid = scale * 2.0 ** np.arange(-40.0 - 20.0 * (order - 2), 16.5, 0.5)
     fixed = q
     for _ in range(rounds):
         if fixed is None:
-            q = float(grid[int(np.argmax(_rts(frame, y, r, grid, smooth=False)))])
-        mean, var = _rts(frame, y, r, np.array([q]))
+            q = float(grid[int(np.argmax(_rts(frame, y, r, grid, smooth=False,
+                                                order=order)))])
+        mean, var = _rts(frame, y, r, np.array([q]), order=order)
         # the residual's own variance (r less the posterior's): a lone sample that the
         # posterior follows only because it says so still stands out
         z2 = (y - mean[0]) ** 2 / np.maximum(r - var[0], 1e-3 * r)
@@ -301,7 +307,7 @@ def smooth_series(frame: NDArray, y: NDArray, sd: NDArray, *, q: float | None = 
         if not heavy.any():
             break
         r = np.where(heavy, r * z2 / 9.0, r)
-    mean, var = _rts(frame, y, r, np.array([q]))
+    mean, var = _rts(frame, y, r, np.array([q]), order=order)
     return mean[0], np.sqrt(var[0]), q
 
 
@@ -425,32 +431,47 @@ def _bins(value: NDArray, var: NDArray, merge: float) -> NDArray[np.int64]:
     return np.clip(np.where(np.isfinite(bins), bins, 0.0), -1e9, 1e9).astype(np.int64)
 
 
-def _rts(frame: NDArray, y: NDArray, r: NDArray, q: NDArray, *, smooth: bool = True):
-    """Kalman filter of a local linear trend (level, rate) for each process noise in ``q``
-    (Q,) at once: with ``smooth``, the Rauch-Tung-Striebel smoothed level's mean and variance
-    (Q, T); else the log-likelihood (Q,) of the samples (r = inf: no sample)."""
-    n, nq = len(y), len(q)
-    xs, ps = np.zeros((n, nq, 2)), np.zeros((n, nq, 2, 2))
-    xp_all, pp_all = np.zeros((n, nq, 2)), np.zeros((n, nq, 2, 2))
+def _trend_model(gap: float, order: int) -> tuple[NDArray, NDArray]:
+    """Transition (order, order) and process noise per unit q (order, order) over ``gap``
+    frames of a local polynomial trend whose highest derivative wanders as white noise (order
+    2: level and rate, the local linear trend)."""
+    m = order
+    i, j = np.meshgrid(np.arange(m), np.arange(m), indexing="ij")
+    fact = np.array([math.factorial(n) for n in range(2 * m)], dtype=float)
+    step = np.where(j >= i, float(gap) ** np.maximum(j - i, 0) / fact[np.abs(j - i)], 0.0)
+    power = 2 * m - 1 - i - j
+    noise = float(gap) ** power / (fact[m - 1 - i] * fact[m - 1 - j] * power)
+    return step, noise
+
+
+def _rts(frame: NDArray, y: NDArray, r: NDArray, q: NDArray, *, smooth: bool = True,
+         order: int = 2):
+    """Kalman filter of a local polynomial trend (:func:`_trend_model`; order 2: level and
+    rate) for each process noise in ``q`` (Q,) at once: with ``smooth``, the
+    Rauch-Tung-Striebel smoothed level's mean and variance (Q, T); else the log-likelihood
+    (Q,) of the samples from frame index ``first + order`` on, ``first`` the first sample's
+    (the first ``order`` only set the state; r = inf: no sample)."""
+    n, nq, m = len(y), len(q), order
+    xs, ps = np.zeros((n, nq, m)), np.zeros((n, nq, m, m))
+    xp_all, pp_all = np.zeros((n, nq, m)), np.zeros((n, nq, m, m))
     first = int(np.argmax(np.isfinite(r)))
-    x = np.tile([y[first], 0.0], (nq, 1))
-    p = np.tile(np.diag([1e8 * max(r[first], 1e-12), 1e8 * max(r[first], 1e-12)]), (nq, 1, 1))
+    x = np.zeros((nq, m))
+    x[:, 0] = y[first]
+    p = np.tile(np.eye(m) * 1e8 * max(r[first], 1e-12), (nq, 1, 1))
     loglike = np.zeros(nq)
     qm1 = q[:, None, None]
     gaps = np.diff(frame, prepend=frame[0])
+    models = {g: _trend_model(g, m) for g in np.unique(gaps)}
     for t in range(n):
-        g = gaps[t]
         if t > 0:
-            x = np.stack([x[:, 0] + g * x[:, 1], x[:, 1]], axis=1)
-            p00 = p[:, 0, 0] + 2 * g * p[:, 0, 1] + g * g * p[:, 1, 1]
-            p01 = p[:, 0, 1] + g * p[:, 1, 1]
-            p = np.stack([np.stack([p00, p01], -1), np.stack([p01, p[:, 1, 1]], -1)], 1)
-            p = p + qm1 * np.array([[g**3 / 3.0, g**2 / 2.0], [g**2 / 2.0, g]])
+            step, noise = models[gaps[t]]
+            x = x @ step.T
+            p = step @ p @ step.T + qm1 * noise
         xp_all[t], pp_all[t] = x, p
         if np.isfinite(r[t]):
             s = p[:, 0, 0] + r[t]
             innov = y[t] - x[:, 0]
-            if t > first + 1:  # the first two samples only set the level and the rate
+            if t >= first + m:
                 loglike -= 0.5 * (np.log(s) + innov**2 / s)
             gain = p[:, :, 0] / s[:, None]
             x = x + gain * innov[:, None]
@@ -459,9 +480,8 @@ def _rts(frame: NDArray, y: NDArray, r: NDArray, q: NDArray, *, smooth: bool = T
     if not smooth:
         return loglike
     for t in range(n - 2, -1, -1):
-        g = gaps[t + 1]
-        fm = np.array([[1.0, g], [0.0, 1.0]])
-        c = ps[t] @ fm.T @ np.linalg.inv(pp_all[t + 1])
+        step = models[gaps[t + 1]][0]
+        c = ps[t] @ step.T @ np.linalg.inv(pp_all[t + 1])
         xs[t] = xs[t] + np.einsum("qij,qj->qi", c, xs[t + 1] - xp_all[t + 1])
         ps[t] = ps[t] + c @ (ps[t + 1] - pp_all[t + 1]) @ np.swapaxes(c, 1, 2)
     return xs[:, :, 0].T, ps[:, :, 0, 0].T

@@ -130,6 +130,45 @@ def test_smooth_series_follows_a_trend_through_uninformative_samples():
     assert np.all(post[90:110] < 8.0)
 
 
+def test_quadratic_trend_bridges_a_gap_in_a_parabola_exactly():
+    """Order 3 (a locally quadratic trend): a parabola sampled precisely on both sides of a
+    40-frame gap is carried through the gap within the samples' error, as its steady
+    curvature costs nothing; the locally linear trend (order 2) bends it 0.1 off."""
+    frame = np.arange(100.0)
+    truth = 5.0 + 0.3 * frame - 0.01 * frame**2
+    sd = np.full(100, 0.01)
+    sd[30:70] = np.inf
+    y = np.where(np.isfinite(sd), truth + np.random.default_rng(1).normal(0.0, 0.01, 100),
+                 np.nan)
+    mean, post, _ = smooth_series(frame, y, sd, order=3)
+    assert np.abs(mean - truth)[30:70].max() < 0.01
+    assert np.all(np.abs(mean - truth)[30:70] < 1.96 * post[30:70] + 1e-3)
+    linear, _, _ = smooth_series(frame, y, sd)
+    assert np.abs(linear - truth)[30:70].max() > 0.05
+
+
+def test_quadratic_trend_through_a_vague_crossing():
+    """A cosine measured precisely where it curves and vaguely through its inflection (as psi
+    through a long lens face-on): the locally quadratic trend's error there is under 0.75 of
+    the locally linear one's over six seeds, and its 95 % interval still covers."""
+    frame = np.arange(240)
+    truth = 30.0 * np.cos(np.linspace(0.0, np.pi, 240))
+    sd = np.where(np.abs(truth) > 10.0, 0.5, 6.0)
+    mid = np.abs(truth) < 10.0
+    err = {2: [], 3: []}
+    covered = []
+    for seed in range(6):
+        y = truth + np.random.default_rng(seed).normal(0.0, sd)
+        for order in (2, 3):
+            mean, post, _ = smooth_series(frame, y, sd, order=order)
+            err[order].append((mean - truth)[mid])
+            if order == 3:
+                covered.append(np.abs(mean - truth) < 1.96 * post)
+    rms = {o: np.sqrt(np.mean(np.concatenate(e) ** 2)) for o, e in err.items()}
+    assert rms[3] < 0.75 * rms[2]
+    assert np.mean(covered) >= 0.9
+
+
 def _path_cost(frame, y, r, data, q, path):
     """The cost trend_path gives one fixed path (a one-state chain)."""
     rows = np.arange(len(frame))
