@@ -1143,8 +1143,15 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
     xy, err = np.stack(rows_xy), np.stack(rows_err)
     if not np.isfinite(xy[ref]).all():
         raise DotError(f"frame {reference_frame}: a dot is missing in the reference frame")
+    # A video's keyframes are coded better than the frames between them: their errors are
+    # sized on their own (tracking.link.midline_scale).
+    keyframe = getattr(src, "keyframes", None)
+    if keyframe is not None:
+        keyframe = np.asarray(keyframe, bool)
+        keyframe = (idx_f < len(keyframe)) & keyframe[np.minimum(idx_f, len(keyframe) - 1)]
     d_px, strain, stderr, scale, ref_err = cell_strain(
-        xy, err, np.arange(n_dots).reshape(n_cells, 2), ref, reference_part=True)
+        xy, err, np.arange(n_dots).reshape(n_cells, 2), ref, reference_part=True,
+        keyframe=keyframe)
     n_t = len(idx_f)
     con = np.stack(rows_c).reshape(n_t, n_cells, 2)
     a, b = xy[:, 0::2], xy[:, 1::2]

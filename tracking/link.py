@@ -27,6 +27,7 @@ the cells' mid-points across the strip's axis, which carry no strain signal
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 from scipy.signal import savgol_coeffs, savgol_filter
@@ -211,37 +212,45 @@ def _second_difference_rms(x: np.ndarray, var: np.ndarray) -> float:
 
 
 def midline_scale(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray, d: np.ndarray,
-                  var_d: np.ndarray, *, min_cells: int = 3) -> float:
-    """Ratio (>= 1) of the cells' errors to their predicted ones over the whole clip, from
-    where the cells' mid-points sit across the strip's axis.
+                  var_d: np.ndarray, *, keyframe: np.ndarray | None = None,
+                  min_cells: int = 3) -> tuple[float, float | None]:
+    """Ratios (each >= 1) of the cells' errors to their predicted ones over the whole clip,
+    in its inter frames and in its keyframes, from where the cells' mid-points sit across
+    the strip's axis.
 
     xy, err: (n_t, n_dots, 2) positions and standard errors (px, NaN where lost); pairs:
     (n_cells, 2); d, var_d: (n_t, n_cells) the pairs' distances and their predicted
-    variances. A cell's two dots move apart or together across the axis as it strains,
-    their mid-point stays on the axis; so the mid-points' positions across the axis, less a
-    line (a quadratic, with five cells or more) through them per frame (the strip's shift
-    and turn, a shaking camera) and a fixed offset per cell (the axis' own curvature, a
-    lens), are the dots' errors alone, with the signal gone, and on every time scale. That
-    is what H.264 needs: its errors are alike over many frames of a group of pictures
-    (lag-one correlation 0.45 at crf 18 to 0.9 at crf 28 on the tests' lab look), so they
-    hide in any local trend of d that ``jitter_scale`` can fit, and its stated errors (the
-    ring's scatter, which the codec smooths) are 3 to 8 times too small over a clip where
-    ``jitter_scale`` finds 2 to 4.5. The mid-point sums the
-    two dots' errors where d takes their difference: errors that the two dots share (the
-    codec moves neighbouring blocks alike) raise the mid-point's and not d's, so the ratio
-    is taken down by the one of d's second differences to the mid-points' (fast errors, where
-    neither holds any signal), never up. 1.0 with fewer than ``min_cells`` cells (a line
-    through two points leaves nothing to measure).
+    variances; keyframe: (n_t,) bool, the frames coded on their own (None: all alike).
+    A cell's two dots move apart or together across the axis as it strains, their mid-point
+    stays on the axis; so the mid-points' positions across the axis, less a line (a
+    quadratic, with five cells or more) through them per frame (the strip's shift and turn,
+    a shaking camera) and a fixed offset per cell (the axis' own curvature, a lens), are the
+    dots' errors alone, with the signal gone, and on every time scale. That is what H.264
+    needs: its errors are alike over many frames of a group of pictures (lag-one correlation
+    0.45 at crf 18 to 0.9 at crf 28 on the tests' lab look), so they hide in any local trend
+    of d that ``jitter_scale`` can fit, and its stated errors (the ring's scatter, which the
+    codec smooths) are 3 to 8 times too small over a clip where ``jitter_scale`` finds 2 to
+    4.5. Its keyframes are coded better (on the team's sample clip their mid-points scatter
+    0.6 times as much as the other frames'), and the reference frame is usually one: their
+    ratio is their own where they hold at least ``4 n_cells`` of the fit's degrees of
+    freedom (else None, and the first ratio is the whole clip's, which then overstates the
+    reference frame's error). The
+    mid-point sums the two dots' errors where d takes their difference: errors that the two
+    dots share (the codec moves neighbouring blocks alike) raise the mid-point's and not
+    d's, so both ratios are taken down by the one of d's second differences to the
+    mid-points' (fast errors, where neither holds any signal), never up. (1.0, None) with
+    fewer than ``min_cells`` cells (a line through two points leaves nothing to measure).
     """
     n_t, n_cells = xy.shape[0], len(pairs)
     if n_cells < min_cells or n_t < 3:
-        return 1.0
+        return 1.0, None
     a, b = xy[:, pairs[:, 0]], xy[:, pairs[:, 1]]
     mid = 0.5 * (a + b)
-    with np.errstate(invalid="ignore"):
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
         m0 = np.nanmean(mid, axis=0)
     if not np.isfinite(m0).all():
-        return 1.0
+        return 1.0, None
     u = strip_axis(m0)
     across = np.array([-u[1], u[0]])
     s = (m0 - m0.mean(0)) @ u
@@ -265,33 +274,43 @@ def midline_scale(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray, d: np.ndar
         line = np.linalg.solve(G, rhs[..., None])[..., 0] @ V.T
         offset = (w * (p0 - line)).sum(0) / np.maximum(w.sum(0), 1e-300)
     frames = np.count_nonzero(ok.sum(1) > k)
-    dof = np.count_nonzero(ok) - k * frames - n_cells + k
+    n_ok = np.count_nonzero(ok)
+    dof = n_ok - k * frames - n_cells + k
     if dof < 2 * n_cells:
-        return 1.0
-    r = np.where(ok, p0 - line - offset, np.nan)
-    # chi2 per degree of freedom, less twice its own sampling sd: on a clip whose errors are
-    # as predicted it scatters about 1 (0.9 to 1.08 on lossless lab-look clips), and only
-    # what stands beyond that is the codec's
-    chi2 = float(np.nansum(w * np.nan_to_num(r) ** 2)) / dof
-    ratio = math.sqrt(max(chi2 - 2.0 * math.sqrt(2.0 / dof), 1.0))
+        return 1.0, None
+    r = np.where(ok, p0 - line - offset, 0.0)
+    chi = w * r**2
     # d's fast errors against the mid-points' (both over their predictions; the fit's
     # shrinking of the residuals undone): below 1 where the dots' errors are shared
     q = _second_difference_rms(d, var_d) / (
-        _second_difference_rms(2.0 * r, 4.0 * np.where(ok, var, np.nan))
-        * math.sqrt(np.count_nonzero(ok) / dof))
-    if np.isfinite(q):
-        ratio *= min(q, 1.0)
-    return max(1.0, ratio)
+        _second_difference_rms(2.0 * np.where(ok, r, np.nan), 4.0 * np.where(ok, var, np.nan))
+        * math.sqrt(n_ok / dof))
+    q = min(q, 1.0) if np.isfinite(q) else 1.0
+
+    def ratio(rows: np.ndarray) -> float:
+        # chi2 per degree of freedom (the rows' share of them), less twice its own sampling
+        # sd: on a clip whose errors are as predicted it scatters about 1 (0.9 to 1.08 on
+        # lossless lab-look clips), and only what stands beyond that is the codec's
+        n_dof = dof * np.count_nonzero(ok[rows]) / n_ok
+        chi2 = float(chi[rows].sum()) / n_dof
+        return max(1.0, q * math.sqrt(max(chi2 - 2.0 * math.sqrt(2.0 / n_dof), 1.0)))
+
+    key = np.zeros(n_t, bool) if keyframe is None else np.asarray(keyframe, bool)
+    if key.all() or dof * np.count_nonzero(ok[key]) / n_ok < 4 * n_cells:
+        return ratio(np.ones(n_t, bool)), None
+    return ratio(~key), ratio(key)
 
 
 def cell_strain(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray, ref: int, *,
-                reference_part: bool = False):
+                reference_part: bool = False, keyframe: np.ndarray | None = None):
     """Distances, strains and their standard errors per frame and cell.
 
     xy, err: (n_t, n_dots, 2) positions and their standard errors (px, NaN where a dot was
-    lost); pairs: (n_cells, 2) dot indices; ref: row of the reference frame.
+    lost); pairs: (n_cells, 2) dot indices; ref: row of the reference frame; keyframe:
+    optional (n_t,) bool, the frames a video codes on their own (see midline_scale).
     Returns d_px, strain, strain_stderr, each (n_t, n_cells), and the scale applied to the
-    errors (the larger of jitter_scale and midline_scale). strain = d / d_ref - 1; its error
+    errors (the larger of jitter_scale and midline_scale's; keyframes may take their own,
+    smaller one). strain = d / d_ref - 1; its error
     combines the frame's and the reference frame's centroid errors (exactly 0 in the
     reference frame, whose strain is 0 by definition). With ``reference_part`` a fifth array
     (n_t, n_cells) follows: the part of strain_stderr that comes from d_ref alone,
@@ -308,9 +327,15 @@ def cell_strain(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray, ref: int, *,
     # Only the error along the joining line moves d.
     var_d = ((e**2) * (err[:, pairs[:, 0]] ** 2 + err[:, pairs[:, 1]] ** 2)).sum(2)
     # the larger: the fast scatter of d itself, or the errors on every time scale that the
-    # mid-points show (a codec's); each never shrinks the prediction
-    scale = max(jitter_scale(d, var_d), midline_scale(xy, err, pairs, d, var_d))
-    var_d *= scale**2
+    # mid-points show (a codec's); each never shrinks the prediction. Keyframes, few and
+    # better coded than the frames between them, which jitter_scale's scatter is about, keep
+    # the mid-points' own figure for them.
+    inter, key = midline_scale(xy, err, pairs, d, var_d, keyframe=keyframe)
+    scale = max(jitter_scale(d, var_d), inter)
+    factor = np.full(len(d), scale)
+    if key is not None:
+        factor[np.asarray(keyframe, bool)] = key
+    var_d *= (factor**2)[:, None]
     d_ref, var_ref = d[ref], var_d[ref]
     strain = d / d_ref - 1.0
     var = (var_d + (d / d_ref) ** 2 * var_ref) / d_ref**2

@@ -12,6 +12,7 @@ from tracking.link import (
     cell_strain,
     jitter_scale,
     match_nearest,
+    midline_scale,
     strip_axis,
 )
 
@@ -138,3 +139,95 @@ def test_linker_averages_steps_and_carried_dots_follow_the_strip():
     lk.update(3, np.array([[np.nan, np.nan], [110.0, 0.0]]), np.array([False, True]),
               carried=carried)
     assert np.allclose(lk.last, [[9.0, 9.0], [110.0, 0.0]]) and (lk.seen == 3).all()
+
+
+def _codec_like_strip(seed, *, n_t=240, n_cells=8, sd=0.08, rho=0.9, stated=0.02,
+                      key_every=0, key_sd=None, shared=0.0):
+    """A tilted, drifting strip whose cells snap one after another, with dot errors that
+    are AR(1) in time (lag-one correlation ``rho``, sd ``sd`` px) as a codec's are, and a
+    smaller stated error ``stated`` (the noise the codec leaves in the image). key_every:
+    a keyframe every so many frames, whose errors have sd ``key_sd`` and are fresh.
+    shared: the share of each cell's error common to its two dots."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n_t)[:, None]
+    strain = -0.04 * (1 + np.tanh((t - 40 - 20 * np.arange(n_cells)[None]) / 40.0))
+    strain -= strain[0]
+    drift = np.column_stack([0.2 * np.arange(n_t), 0.05 * np.arange(n_t)])
+    xy, cell_of_pair = strip_truth(n_cells, strain, centre=(300, 200), angle_deg=25,
+                                   pitch=40, width=45, drift=drift)
+    noise = np.zeros((n_t, 2 * n_cells, 2))
+    kick = rng.normal(0, sd * np.sqrt(1 - rho**2), noise.shape)
+    common = rng.normal(0, sd * np.sqrt(1 - rho**2), (n_t, n_cells, 1, 2))
+    kick = np.sqrt(1 - shared) * kick + np.sqrt(shared) * np.repeat(common, 2, 2).reshape(
+        kick.shape)
+    noise[0] = kick[0] / np.sqrt(1 - rho**2)
+    key = np.zeros(n_t, bool)
+    if key_every:
+        key[::key_every] = True
+    for i in range(1, n_t):
+        noise[i] = rho * noise[i - 1] + kick[i]
+    if key_every:  # keyframes coded on their own: a fresh, smaller error
+        noise[key] = rng.normal(0, key_sd, noise[key].shape)
+    meas = xy + noise
+    # the contract's cell order, as track_strip hands the dots over
+    order = np.argsort(cell_of_pair)
+    idx = np.stack([2 * order, 2 * order + 1], 1).ravel()
+    truth = np.linalg.norm(xy[:, 1::2] - xy[:, 0::2], axis=2)[:, order]
+    return meas[:, idx], np.full_like(meas, stated), truth / truth[0] - 1, key
+
+
+def _coverage(strain, se, truth):
+    z = (strain - truth)[1:] / se[1:]
+    return float(np.mean(np.abs(z) <= 1.96))
+
+
+def test_errors_alike_over_many_frames_are_covered():
+    """Dot errors four times the stated ones and alike over about ten frames (a codec's):
+    the scatter of d about local trends sees only part of them (coverage 0.78 to 0.85 with
+    jitter_scale alone over these seeds, its scale 2.3 to 2.7), the cells' mid-points see
+    all of them."""
+    pairs = np.arange(16).reshape(8, 2)
+    covered = []
+    for seed in range(4):
+        xy, err, truth, _ = _codec_like_strip(seed)
+        d, strain, se, scale = cell_strain(xy, err, pairs, 0)
+        assert 3.0 <= scale <= 5.0  # truth: 4
+        covered.append(_coverage(strain, se, truth))
+    assert 0.92 <= np.mean(covered) <= 0.98, covered
+
+
+def test_midline_scale_leaves_honest_errors_alone():
+    """White errors as stated: no scale (the chi2's own sampling noise is not a codec)."""
+    pairs = np.arange(16).reshape(8, 2)
+    for seed in range(3):
+        xy, err, truth, _ = _codec_like_strip(seed, rho=0.0, sd=0.02)
+        d = np.linalg.norm(xy[:, 1::2] - xy[:, 0::2], axis=2)
+        var_d = np.full_like(d, 2 * 0.02**2)
+        assert midline_scale(xy, err, pairs, d, var_d) == (1.0, None)
+        assert 0.93 <= _coverage(*cell_strain(xy, err, pairs, 0)[1:3], truth) <= 0.98
+
+
+def test_errors_the_two_dots_share_do_not_widen_the_strain():
+    """Half of each cell's error common to its two dots: it moves the mid-point, not d, so
+    the fast errors' ratio takes it out (the mid-points alone read 4 sqrt(1.5) = 4.9)."""
+    pairs = np.arange(16).reshape(8, 2)
+    xy, err, truth, _ = _codec_like_strip(1, shared=0.5)
+    d, strain, se, scale = cell_strain(xy, err, pairs, 0)
+    assert 2.4 <= scale <= 3.5  # truth: 4 sqrt(0.5) = 2.8 on d
+    assert 0.92 <= _coverage(strain, se, truth) <= 0.99
+
+
+def test_keyframes_keep_their_own_smaller_errors():
+    """A keyframe every 20 frames with errors a third of the others': its scale is its own,
+    so the reference frame (a keyframe) does not widen every frame's interval by the inter
+    frames' error (pooled, the clip covers 0.97 to 0.98 over seeds 0 to 3)."""
+    pairs = np.arange(16).reshape(8, 2)
+    xy, err, truth, key = _codec_like_strip(2, key_every=20, key_sd=0.027, rho=0.6)
+    d = np.linalg.norm(xy[:, 1::2] - xy[:, 0::2], axis=2)
+    var_d = np.full_like(d, 2 * 0.02**2)
+    inter, at_key = midline_scale(xy, err, pairs, d, var_d, keyframe=key)
+    assert 3.3 <= inter <= 4.7 and 1.0 <= at_key <= 1.8  # truth: 4 and 1.35
+    _, strain, se, _ = cell_strain(xy, err, pairs, 0, keyframe=key)
+    _, _, se_pooled, _ = cell_strain(xy, err, pairs, 0)
+    assert np.nanmedian(se[1:] / se_pooled[1:]) < 0.85
+    assert 0.92 <= _coverage(strain, se, truth) <= 0.98
