@@ -203,10 +203,32 @@ def test_lab_look_h264_colour_60fps(tmp_path):
     df = track_strip(path, n_cells=sc.n_cells)
     assert df["found"].all() and df["decoded"].all()
     # Compression costs precision (sweep in benchmarks/RESULTS.md: 0.0012 at crf 18 and 0.0015
-    # at crf 23 over 90 frames). The tracker's own interval under-covers on H.264 (0.76 here):
-    # errors shared by the frames of a group of pictures do not show as scatter; the pipeline
-    # widens it by the codec lag's part (lag_stderr).
-    _check(df, truth, 0.002, coverage=0.7)
+    # at crf 23 over 90 frames). Its errors are alike over the frames of a group of pictures
+    # and do not show as scatter about a local trend of d (the interval covered 0.73 here
+    # when only that scatter scaled it); the cells' mid-points show them (0.97 now).
+    _check(df, truth, 0.002, coverage=0.9)
+    _check_not_over(df, truth)
+
+
+def _check_not_over(df, truth, most=0.99):
+    s, se = _table(df, "strain"), _table(df, "strain_stderr")
+    err = (s - truth)[1:]
+    ok = np.isfinite(err)
+    inside = np.abs(err[ok]) <= 1.96 * se[1:][ok]
+    assert inside.mean() <= most, inside.mean()
+
+
+def test_lab_look_h264_interval_covers_at_its_level(tmp_path):
+    """libx264 crf 23 on the lab look (480 x 270, 12 px dots, 40 deg): the stated error
+    covered the truth 0.70 of the time when only d's scatter about local trends scaled it;
+    the cells' mid-points across the axis measure the codec's error on every time scale
+    (tracking.link.midline_scale): 0.95."""
+    sc = LabScene(width=480, height=270, dot_px=12.0, seed=3, angle_deg=40.0)
+    frames, truth, _ = lab_clip(sc, _lab_strain(60, sc.n_cells))
+    df = track_strip(encode_h264(frames, tmp_path / "lab.mp4", crf=23), n_cells=sc.n_cells)
+    assert df["found"].all()
+    _check(df, truth, 0.003, coverage=0.92)
+    _check_not_over(df, truth, 0.98)
 
 
 def test_camera_shake_keeps_every_dot_and_its_identity():

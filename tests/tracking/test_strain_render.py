@@ -77,4 +77,10 @@ def test_sample_clip_h264():
     assert np.allclose(m["t_s"], m["t_s_true"], atol=1e-6)
     err = m["strain"] - m["strain_true"]
     assert float(np.sqrt(np.nanmean(err**2))) <= 0.001
+    # the stated error covers the truth at about its level through the codec: 0.86 when only
+    # d's scatter about local trends scaled it, 0.92 with the mid-points' (the rest is the
+    # codec's lag, which the pipeline's track stage takes out)
+    late = (m["frame"] > 0) & np.isfinite(err)
+    inside = np.abs(err[late]) <= 1.96 * m.loc[late, "strain_stderr"]
+    assert 0.9 <= inside.mean() <= 0.98, inside.mean()
     assert m.loc[m.cell == 1, "strain_true"].abs().max() > 0.06  # cell 1 did snap in there
