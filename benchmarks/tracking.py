@@ -32,6 +32,9 @@ tables of ``benchmarks/tracking_cell.py`` when that file is present):
 - ``strip_shadow``: the background under each dot curved where the ring says so, or a
   plane (``tracking.dots.CURVED_BACKGROUND``), under a soft shadow on the lab generator's
   textured and plain plates: strain error, coverage, covered cell-frames over 3 stderr off.
+- ``strip_h264_cover``: the strain's 95 % interval through H.264 with the cells' mid-points'
+  scale (``tracking.link.MIDLINE_SCALE``) and without it, lab generator and renderer, lossless
+  and crf 18 / 23 / 28, several seeds.
 - ``centroid_level``: the centroid's darkness level (``tracking.dots.CENTROID_LEVEL``) against
   the centre error over dot sizes and blur.
 
@@ -491,6 +494,46 @@ def strip_shadow(*, n_frames: int = 18, quick: bool = False) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def strip_h264_cover(*, quick: bool = False, tmp: Path) -> pd.DataFrame:
+    """The strain's 95 % interval through libx264 (lab: preset veryfast, keyframes every 2 s;
+    renderer: ``write_h264``, preset fast, libx264's keyframe spacing; B-frames) against
+    the truth, with the cells' mid-points' scale
+    (``tracking.link.MIDLINE_SCALE``) and without it (d's scatter about local trends alone):
+    the lab generator (640x360, 6 cells, 14 px dots, 60 frames, seeds 2 to 4) and the team's
+    renderer (960x540, 12 cells, 14 px dots, 90 frames, seeds 1 and 2), lossless and at crf
+    18, 23 and 28; the scale applied to the inter frames' errors (``stderr_scale``)."""
+    import tracking.link as link
+
+    LabScene, encode_h264, lab_clip = _lab_generator()
+    crfs = (None, 23) if quick else (None, 18, 23, 28)
+    clips = []
+    for seed in (2,) if quick else (2, 3, 4):
+        sc = LabScene(seed=seed)
+        frames, truth, _ = lab_clip(sc, kink_strain(30 if quick else 60, sc.n_cells))
+        clips += [("lab", seed, crf, frames, truth, sc.n_cells, encode_h264) for crf in crfs]
+    for seed in (1,) if quick else (1, 2):
+        frames, truth, _ = strip_clip(seed, size=(960, 540), n_frames=30 if quick else 90)
+        clips += [("renderer", seed, crf, frames, truth, N_CELLS, write_h264) for crf in crfs]
+    rows = []
+    for k, (look, seed, crf, frames, truth, n, encode) in enumerate(clips):
+        src = frames if crf is None else encode(frames, tmp / f"cover{k}.mp4", crf=crf)
+        row = {"look": look, "seed": seed, "video": "lossless" if crf is None else f"crf {crf}"}
+        saved = link.MIDLINE_SCALE
+        for on in (False, True):
+            link.MIDLINE_SCALE = on
+            try:
+                df = track_strip(src, n_cells=n)
+            finally:
+                link.MIDLINE_SCALE = saved
+            s = score(df, truth)
+            key = "midline" if on else "before"
+            if not on:
+                row["rms_strain"] = s["rms_strain"]
+            row.update({f"{key}_scale": df.attrs["stderr_scale"], f"{key}_cover95": s["cover95"]})
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
 def lab_throughput(tmp: Path, *, repeats: int, n_frames: int = 120, passes: int = 5
                    ) -> list[pd.DataFrame]:
     """strip_throughput on the lab generator's 1080p colour clip (crf 23, preset veryfast:
@@ -548,7 +591,8 @@ def _cell_tables(quick: bool) -> dict[str, pd.DataFrame]:
 
 
 STRIP_TABLES = ("strip_throughput", "strip_knobs", "strip_trackpy", "strip_conditions",
-                "centroid_level", "strip_lab", "strip_occluders", "strip_shadow")
+                "centroid_level", "strip_lab", "strip_occluders", "strip_shadow",
+                "strip_h264_cover")
 
 
 def tables(quick: bool = False, parts: tuple[str, ...] = ("strip", "cell"),
@@ -607,6 +651,8 @@ def strip_tables(quick: bool = False, *, only: tuple[str, ...] = (),
                                                      tmp=tmp)
         if "strip_shadow" in want:
             out["strip_shadow"] = strip_shadow(n_frames=12 if quick else 18, quick=quick)
+        if "strip_h264_cover" in want:
+            out["strip_h264_cover"] = strip_h264_cover(quick=quick, tmp=tmp)
     return out
 
 

@@ -32,8 +32,8 @@ import warnings
 import numpy as np
 from scipy.signal import savgol_coeffs, savgol_filter
 
-__all__ = ["PairingError", "VELOCITY_GAIN", "DotLinker", "assign_cells", "strip_axis",
-           "cell_strain", "match_nearest", "jitter_scale", "midline_scale"]
+__all__ = ["PairingError", "VELOCITY_GAIN", "MIDLINE_SCALE", "DotLinker", "assign_cells",
+           "strip_axis", "cell_strain", "match_nearest", "jitter_scale", "midline_scale"]
 
 
 class PairingError(ValueError):
@@ -41,6 +41,11 @@ class PairingError(ValueError):
 
 
 TIE_DEG = 0.5  # strips within this of 45 degrees count as horizontal
+# The strain's stated error is scaled by the cells' mid-points' scatter across the axis where
+# that exceeds d's own scatter (midline_scale; off: jitter_scale alone, as before it). Through
+# H.264 on the lab look and the team's renderer (benchmarks/tracking.py strip_h264_cover) the
+# 95 % interval covered 0.66 to 0.95 without it, 0.86 to 0.99 with it; lossless clips the same.
+MIDLINE_SCALE = True
 # Weight of each new frame-to-frame step in a dot's velocity (exponential average): 1 would
 # extrapolate the last step alone. On a sample clip shaken by 3 px a frame (AR(1) camera
 # jitter) the last step alone lost every dot within 120 frames and never recovered.
@@ -265,13 +270,13 @@ def midline_scale(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray, d: np.ndar
     # alone read 1.3 on lossless clips)
     k = 3 if n_cells >= 5 else 2
     V = np.vander(s, k, increasing=True)  # (n_cells, k)
-    G = np.einsum("tn,ni,nj->tij", w, V, V) + 1e-12 * np.eye(k)
+    G_inv = np.linalg.inv(np.einsum("tn,ni,nj->tij", w, V, V) + 1e-12 * np.eye(k))
     offset = np.zeros(n_cells)
     # the per-frame lines and the per-cell offsets by alternating least squares (both
     # weighted; they converge to the joint fit, a few passes suffice for a few 1e-3 of chi2)
     for _ in range(20):
         rhs = np.einsum("tn,ni,tn->ti", w, V, p0 - offset)
-        line = np.linalg.solve(G, rhs[..., None])[..., 0] @ V.T
+        line = np.einsum("tij,tj->ti", G_inv, rhs) @ V.T
         offset = (w * (p0 - line)).sum(0) / np.maximum(w.sum(0), 1e-300)
     frames = np.count_nonzero(ok.sum(1) > k)
     n_ok = np.count_nonzero(ok)
@@ -330,7 +335,8 @@ def cell_strain(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray, ref: int, *,
     # mid-points show (a codec's); each never shrinks the prediction. Keyframes, few and
     # better coded than the frames between them, which jitter_scale's scatter is about, keep
     # the mid-points' own figure for them.
-    inter, key = midline_scale(xy, err, pairs, d, var_d, keyframe=keyframe)
+    inter, key = (midline_scale(xy, err, pairs, d, var_d, keyframe=keyframe) if MIDLINE_SCALE
+                  else (1.0, None))
     scale = max(jitter_scale(d, var_d), inter)
     factor = np.full(len(d), scale)
     if key is not None:
