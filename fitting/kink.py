@@ -249,9 +249,16 @@ def fit_kink(
     sigma = sig[used] if known else np.ones(n_used)
     coef, cov, chi2, _, dof = _huber_line(du, tu, sigma, known)
     chi2_red = chi2 / dof if dof > 0 else None
-    inflated = known and dof > 0 and stats.chi2.sf(chi2, dof) < 0.01
+    # The speed's stderr is the larger of the snaps' stderr and their scatter about the line:
+    # the kink is not steady to within a snap's precision (the exact crossings of a 12-cell
+    # chain scatter about their line by a reduced chi-square of 0.85 to 1.08 at the stderr
+    # of 10 fps tracking), so the scatter is physics as well as noise. Scaling only where
+    # the scatter was beyond chance (p < 0.01) left the speed's rms pull at 1.35 over four
+    # rendered 12-cell strips (reduced chi-square 1.4 to 2.0, none beyond chance).
+    inflated = known and dof > 0 and chi2_red > 1.0
     if inflated:
         cov = cov * chi2_red
+    if inflated and stats.chi2.sf(chi2, dof) < 0.01:
         warnings.append(
             f"snap times scatter about the line more than their stderr (reduced chi-square "
             f"{chi2_red:.3g}): uncertainty scaled up accordingly"

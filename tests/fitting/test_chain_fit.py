@@ -174,10 +174,12 @@ def test_no_kink_gives_warnings_not_numbers():
     fit = fit_chain(t, drift, sigma=SIGMA, max_nfev=100)
     assert not fit.fitted and fit.values() == {} and fit.kink_speed_mm_s is None
     assert any("does not describe" in w or "no travelling kink" in w for w in fit.warnings)
-    # snaps in random order: no travelling kink
+    # snaps in random order: no travelling kink. The chain runs into beta's bound and never
+    # converges here: reduced chi-square 385 after 200 evaluations, 379 after the default
+    # limit of 1000 (five times the time), the same verdict
     order = np.random.default_rng(3).permutation(12)
     steps = 0.12 / (1 + np.exp(-(t[:, None] - 20.0 - 9.0 * order[None, :]) / 2.0)) + noise
-    fit = fit_chain(t, steps, sigma=SIGMA)
+    fit = fit_chain(t, steps, sigma=SIGMA, max_nfev=200)
     assert not fit.fitted and fit.values() == {}
     assert any("does not describe" in w or "no travelling kink" in w for w in fit.warnings)
     assert "warnings" in fit.report()
