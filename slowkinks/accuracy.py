@@ -18,9 +18,8 @@ import pandas as pd
 
 from slowkinks.errors import InputError
 from slowkinks.io import atomic_write
-from slowkinks.pipeline import _SERIES, EVENTS, FIT, TRACKS
+from slowkinks.pipeline import _SERIES, ACCURACY, EVENTS, FIT, TRACKS
 
-ACCURACY = "accuracy.csv"
 COLUMNS = ("quantity", "unit", "truth", "value", "stderr", "error", "z", "rms_z", "cover95",
            "sign_errors", "n")
 # the fitted parameters that truth.json holds, per fit.json part

@@ -30,6 +30,7 @@ if TYPE_CHECKING:
 log = logging.getLogger("slowkinks")
 
 TRACKS, EVENTS, FIT = "tracks.csv", "events.csv", "fit.json"
+ACCURACY = "accuracy.csv"  # written by slowkinks.accuracy from the report and a truth.json
 REF_STDERR = "strain_ref_stderr"  # optional tracks.csv column (strip): see Series.ref_stderr
 KEYFRAME = "keyframe"  # optional tracks.csv column: see Series.keyframe
 LAG_STDERR = "lag_stderr"  # optional tracks.csv column: see Series.lag_stderr
@@ -65,10 +66,13 @@ def _write_csv(path: Path, frame: pd.DataFrame) -> None:
         frame.to_csv(fh, index=False, na_rep="", float_format="%.9g")
 
 
-def _remove_derived(out: Path, stage: str, kind: str) -> None:
-    """Remove the outputs computed from the previous version of ``stage``'s file."""
-    derived = {"track": (EVENTS, FIT, *PLOTS[kind]), "events": (FIT, *PLOTS[kind])}[stage]
-    for name in derived:
+def _remove_derived(out: Path, stage: str) -> None:
+    """Remove the outputs computed from the previous version of ``stage``'s file: the later
+    stages' files, the comparison with a truth, and the plots of either kind (a folder
+    re-used for a clip of the other kind kept the first one's plots and accuracy.csv)."""
+    later = {"track": (EVENTS, FIT), "events": (FIT,), "fit": ()}[stage]
+    plots = (name for names in PLOTS.values() for name in names)
+    for name in (*later, ACCURACY, *plots):
         (out / name).unlink(missing_ok=True)
 
 
@@ -275,7 +279,7 @@ def track(
     tracks = tracks[columns + [c for c in tracks.columns if c not in columns]]
     target = out / TRACKS
     _write_csv(target, tracks)
-    _remove_derived(out, "track", scene.kind)
+    _remove_derived(out, "track")
     log.info("wrote %s", target)
     return target
 
@@ -497,7 +501,7 @@ def events(out: str | Path, scene: Scene) -> Path:
     table["message"] = [e.message for e in found]
     target = out / EVENTS
     _write_csv(target, table)
-    _remove_derived(out, "events", scene.kind)
+    _remove_derived(out, "events")
     log.info("wrote %s", target)
     return target
 
@@ -732,6 +736,7 @@ def fit(out: str | Path, scene: Scene, *, progress: bool = False) -> dict:
         models = _fit_strip(series, table, scene, report, progress)
     else:
         models = _fit_cell(series, table, scene, report)
+    _remove_derived(out, "fit")
     _plot(out, scene, series, table, models)
     with atomic_write(out / FIT) as fh:
         json.dump(_json_ready(report), fh, indent=2, allow_nan=False)

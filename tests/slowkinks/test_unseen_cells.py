@@ -127,3 +127,23 @@ def test_accuracy_compares_psi_at_the_same_moment_when_frame_numbers_differ(tmp_
             assert row["sign_errors"] == 0 and row["n"] == n_expected
         else:  # a clock 4 times slow: by number, frame k against the truth's frame k
             assert row["error"] > 5.0 and row["n"] == n_expected
+
+
+def test_a_folder_reused_for_the_other_kind_keeps_nothing_of_the_first(tmp_path):
+    """`analyze` of a strip, then of a cell into the same --out: the strip's kymograph.png,
+    strain.png, snap_times.png and its accuracy.csv (against the strip's truth) stayed beside
+    the cell's report. Each stage now removes every kind's plots and the truth comparison."""
+    import pandas as pd
+
+    for name in ("kymograph.png", "strain.png", "snap_times.png", "accuracy.csv", "fit.json"):
+        (tmp_path / name).write_text("from the strip's run")
+    t = np.arange(60) / 10.0
+    psi = 20.0 - 40.0 / (1.0 + np.exp(-(t - 3.0) / 0.3))
+    pd.DataFrame({"frame": np.arange(60), "t_s": t, "pair": 1, "psi_deg": psi,
+                  "psi_stderr_deg": 0.2}).to_csv(tmp_path / "tracks.csv", index=False)
+    pipeline.events(tmp_path, _scene(tmp_path, cx=159.5, cy=119.5))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cell.toml", "events.csv",
+                                                          "tracks.csv"]
+    (tmp_path / "accuracy.csv").write_text("against an earlier truth")
+    pipeline._remove_derived(tmp_path, "fit")  # a re-fit without --truth
+    assert not (tmp_path / "accuracy.csv").exists()
