@@ -46,6 +46,7 @@ TIE_DEG = 0.5  # strips within this of 45 degrees count as horizontal
 # H.264 on the lab look and the team's renderer (benchmarks/tracking.py strip_h264_cover) the
 # 95 % interval covered 0.66 to 0.95 without it, 0.86 to 0.99 with it; lossless clips the same.
 MIDLINE_SCALE = True
+MIDLINE_CUT = 5.0  # robust sd beyond which a mid-point is an outlier (see midline_scale)
 # Weight of each new frame-to-frame step in a dot's velocity (exponential average): 1 would
 # extrapolate the last step alone. On a sample clip shaken by 3 px a frame (AR(1) camera
 # jitter) the last step alone lost every dot within 120 frames and never recovered.
@@ -270,20 +271,33 @@ def midline_scale(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray, d: np.ndar
     # alone read 1.3 on lossless clips)
     k = 3 if n_cells >= 5 else 2
     V = np.vander(s, k, increasing=True)  # (n_cells, k)
-    G_inv = np.linalg.inv(np.einsum("tn,ni,nj->tij", w, V, V) + 1e-12 * np.eye(k))
-    offset = np.zeros(n_cells)
-    # the per-frame lines and the per-cell offsets by alternating least squares (both
-    # weighted; they converge to the joint fit, a few passes suffice for a few 1e-3 of chi2)
-    for _ in range(20):
-        rhs = np.einsum("tn,ni,tn->ti", w, V, p0 - offset)
-        line = np.einsum("tij,tj->ti", G_inv, rhs) @ V.T
-        offset = (w * (p0 - line)).sum(0) / np.maximum(w.sum(0), 1e-300)
+
+    def residuals(w: np.ndarray) -> np.ndarray:
+        # the per-frame lines and the per-cell offsets by alternating least squares (both
+        # weighted; they converge to the joint fit: 20 passes leave a few 1e-3 of chi2)
+        G_inv = np.linalg.inv(np.einsum("tn,ni,nj->tij", w, V, V) + 1e-12 * np.eye(k))
+        offset = np.zeros(n_cells)
+        for _ in range(20):
+            rhs = np.einsum("tn,ni,tn->ti", w, V, p0 - offset)
+            line = np.einsum("tij,tj->ti", G_inv, rhs) @ V.T
+            offset = (w * (p0 - line)).sum(0) / np.maximum(w.sum(0), 1e-300)
+        return np.where(w > 0, p0 - line - offset, 0.0)
+
+    r = residuals(w)
+    # A dot the tracker took but that is off (a probe's tip at its edge, a speck in a frame)
+    # is no codec: beyond MIDLINE_CUT robust sd of all it is left out and the fit redone
+    # (one dot 0.3 px off in 5 frames of 60 made a lossless clip's scale 2.1, now 1.0).
+    z = np.abs(r) * np.sqrt(w)
+    off = ok & (z > MIDLINE_CUT * 1.4826 * np.median(z[ok]))
+    if off.any():
+        ok &= ~off
+        w = np.where(ok, w, 0.0)
+        r = residuals(w)
     frames = np.count_nonzero(ok.sum(1) > k)
     n_ok = np.count_nonzero(ok)
     dof = n_ok - k * frames - n_cells + k
     if dof < 2 * n_cells:
         return 1.0, None
-    r = np.where(ok, p0 - line - offset, 0.0)
     chi = w * r**2
     # d's fast errors against the mid-points' (both over their predictions; the fit's
     # shrinking of the residuals undone): below 1 where the dots' errors are shared
