@@ -231,3 +231,14 @@ def test_keyframes_keep_their_own_smaller_errors():
     _, _, se_pooled, _ = cell_strain(xy, err, pairs, 0)
     assert np.nanmedian(se[1:] / se_pooled[1:]) < 0.85
     assert 0.92 <= _coverage(strain, se, truth) <= 0.98
+
+
+def test_one_dot_off_for_a_few_frames_is_no_codec():
+    """A dot the tracker took 0.5 px off in 10 frames (something at its edge): an outlier
+    among the mid-points, left out; without the cut the clip's scale read 2.0."""
+    pairs = np.arange(16).reshape(8, 2)
+    xy, err, truth, _ = _codec_like_strip(0, rho=0.0, sd=0.02)
+    xy[100:110, 5] += 0.5
+    d = np.linalg.norm(xy[:, 1::2] - xy[:, 0::2], axis=2)
+    var_d = np.full_like(d, 2 * 0.02**2)
+    assert midline_scale(xy, err, pairs, d, var_d) == (1.0, None)
