@@ -617,7 +617,19 @@ def cell_order(*, quick: bool) -> pd.DataFrame:
     (:func:`long_lens_corners`) and rendered clips (psi 24 cos through zero, 48 frames,
     960x540) lossless and through H.264 crf 18 / 23 over views and seeds: per group the mean
     and max RMS error, sign errors where |psi| > 2 deg, pooled coverage of the 95 % interval
-    and the RMS of error / stated error."""
+    and the RMS of error / stated error.
+
+    Measured (session 8, load 13 to 16, 418 s): order 3 has the lower RMS in every group
+    (stress 0.99 -> 0.69 deg mean, sign errors 9 frames in 5 seeds -> 3 in 2; face-on lossless
+    0.167 -> 0.098; frontal crf 23 0.90 -> 0.77, max 1.09 -> 1.00; 40 deg 8 to 24 % lower),
+    coverage within 0.01 to 0.03 of order 2's. Not the default: through H.264 its stiffer
+    trend leaves a scatter about it that the persistent-error share in ``_pair_series``
+    reads as independent (face-on crf 18 seed 14: per-frame z^2 4.3, scatter about the trend
+    0.92 of the stated variance against 0.62 with order 2, so no persistent share: coverage
+    0.69 -> 0.27). The stress case's sign errors are the estimator's statistical floor at the
+    crossing, not a bias: over seeds 0 to 29 the error there is 1.49 deg RMS (order 3: 1.19)
+    against a stated 1.42 (1.25), mean -0.08; the stated sd predicts 4.8 (3.3) seeds with a
+    crossing error over 2 deg (a sign error beyond |psi| 2 deg), and 5 (2) have sign errors."""
     groups: dict[tuple, list] = {}
     for seed in range(2 if quick else 30):
         k, (frame, marker, corners), truth, _ = long_lens_corners(seed, 60 if quick else 240)
