@@ -114,8 +114,11 @@ def compare(out: str | Path, truth_json: str | Path) -> pd.DataFrame:
     if t_err:
         fps = _number(truth.get("fps"))
         summary = _summary_row("snap times (all)", "s", np.array(t_err), np.array(t_sd))
-        summary["value"] = float(np.nanmean(t_err)) * fps if math.isfinite(fps) else math.nan
-        summary["quantity"] = "snap times (all; value = mean lateness in frames)"
+        if summary["n"]:
+            summary["value"] = float(np.nanmean(t_err)) * fps if math.isfinite(fps) else math.nan
+            summary["quantity"] = "snap times (all; value = mean lateness in frames)"
+        else:  # (a clip whose snap the events missed)
+            summary["quantity"] = f"snap times (all): {len(t_err)} true snap(s), none found"
         rows.append(summary)
     tracks_truth = truth_tracks_path(truth_json)
     if tracks_truth.is_file():
@@ -177,11 +180,16 @@ def summary(table: pd.DataFrame, truth_json: Path) -> str:
         if r.quantity.startswith("t_snap_s"):
             continue
         unit = f" {r.unit}" if r.unit else ""
-        if math.isfinite(r.truth):
+        if math.isfinite(r.truth) and not math.isfinite(r.value):
+            lines.append(f"  {r.quantity}: not measured (truth {r.truth:.5g}; see fit.json's "
+                         "warnings)")
+        elif math.isfinite(r.truth):
             # a truth of zero (the touch at the first frame) has no relative error
             off = (f"{100 * r.error / r.truth:+.2f} %" if r.truth
                    else f"{r.error:+.3g}{unit}")
             lines.append(f"  {r.quantity}: {r.value:.5g} vs {r.truth:.5g} ({off}, z {r.z:+.1f})")
+        elif r.n == 0:
+            lines.append(f"  {r.quantity}")
         else:
             extra = f", {r.sign_errors:.0f} sign errors" if math.isfinite(r.sign_errors) else ""
             lines.append(f"  {r.quantity}: RMS error {r.error:.3g}{unit}, RMS z {r.rms_z:.2f}, "

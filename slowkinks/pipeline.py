@@ -296,17 +296,19 @@ def _check_clock(frames, scene: Scene, path: Path) -> None:
                      f"experiment's own times (or `fps = {stamped:g}` for the playback's)")
 
 
-# a principal point further than this share of the frame from its centre is not a
-# calibration of this frame (calibrated ones lie within a few %)
-_CENTRE_SHARE = 0.15
+# a principal point further than these shares of the frame from its centre is not a
+# calibration of this frame (calibrated ones lie within a few %): a warning beyond the first
+# (a region of interest read off a calibrated sensor keeps the sensor's principal point), an
+# error beyond the second
+_CENTRE_SHARE = (0.10, 0.20)
 
 
 def _check_camera(frames, scene: Scene, path: Path) -> None:
     """InputError when the scene's camera matrix cannot belong to the clip's frame size: its
     principal point outside the frame, or at the centre of a frame of another size (a camera
     calibrated at 1920x1080 filming at 1280x720), which would give wrong angles without a
-    word (the message gives the matrix's scale factor); a warning when it is only far from
-    the frame's centre."""
+    word (the message gives the matrix's scale factor), or very far from the frame's centre
+    (_CENTRE_SHARE); a warning when it is only far from it."""
     try:
         height, width = frames.read(0).image.shape[:2]
     except ValueError:  # an undecodable first frame: the tracker reports that
@@ -319,7 +321,8 @@ def _check_camera(frames, scene: Scene, path: Path) -> None:
         raise InputError(f"{path}: {key}: its principal point ({cx:g}, {cy:g}) lies outside "
                          f"the frame ({size}): a calibration for another resolution?")
     off_x, off_y = abs(cx - (width - 1) / 2) / width, abs(cy - (height - 1) / 2) / height
-    if max(off_x, off_y) <= _CENTRE_SHARE:
+    off = max(off_x, off_y)
+    if off <= _CENTRE_SHARE[0]:
         return
     sx, sy = width / (2 * cx + 1), height / (2 * cy + 1)
     if abs(sx / sy - 1) < 0.05:
@@ -328,11 +331,11 @@ def _check_camera(frames, scene: Scene, path: Path) -> None:
             f"{2 * cx + 1:.0f}x{2 * cy + 1:.0f} frame, but {size}: calibrate at the clip's "
             f"resolution, or multiply fx, fy, cx + 0.5 and cy + 0.5 by {sx:.4g} if the "
             f"camera scales its whole sensor to it")
-    # a region of interest read off the calibrated sensor keeps its principal point: a
-    # warning, not an error
-    log.warning("%s: %s: its principal point (%g, %g) is %.0f %% of the frame from its centre "
-                "(%s): a calibration for another resolution or crop?", path, key, cx, cy,
-                100 * max(off_x, off_y), size)
+    text = (f"its principal point ({cx:g}, {cy:g}) is {100 * off:.0f} % of the frame from its "
+            f"centre ({size}): a calibration for another resolution or aspect?")
+    if off > _CENTRE_SHARE[1]:
+        raise InputError(f"{path}: {key}: {text}")
+    log.warning("%s: %s: %s", path, key, text)
 
 
 # the predefined families, each probed with its largest dictionary (the smaller ones are its

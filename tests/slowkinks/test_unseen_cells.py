@@ -48,6 +48,9 @@ def blank_folder(tmp_path):
                    "calibrate at the clip's resolution, or multiply fx, fy, cx + 0.5 and "
                    "cy + 0.5 by 0.5"),
     (959.5, 539.5, "(959.5, 539.5) lies outside the frame (the clip's frames are 320x240)"),
+    # a double-height frame (fields merged) with the matrix of one field
+    (159.5, 59.5, "(159.5, 59.5) is 25 % of the frame from its centre (the clip's frames are "
+                  "320x240): a calibration for another resolution or aspect?"),
 ])
 def test_a_camera_matrix_for_another_resolution_is_named(tmp_path, blank_folder, cx, cy,
                                                           message):
@@ -65,7 +68,7 @@ def test_a_matching_or_merely_off_centre_matrix_goes_on_to_tracking(tmp_path, bl
     interest read off a calibrated sensor keeps the sensor's principal point)."""
     pipeline.log.addHandler(caplog.handler)
     try:
-        for cx, cy in ((159.5, 119.5), (250.0, 119.5)):
+        for cx, cy in ((159.5, 119.5), (200.0, 119.5)):
             with pytest.raises(InputError, match="none of the marker ids"):
                 pipeline.track(blank_folder, _scene(tmp_path, cx=cx, cy=cy), tmp_path)
     finally:
@@ -73,7 +76,7 @@ def test_a_matching_or_merely_off_centre_matrix_goes_on_to_tracking(tmp_path, bl
     # (one warning, for the second matrix: the record may come twice, by propagation too)
     assert len({r.getMessage() for r in caplog.records if "principal point" in r.getMessage()
                 }) == 1
-    assert "(250, 119.5) is 28 % of the frame from its centre" in caplog.text
+    assert "(200, 119.5) is 13 % of the frame from its centre" in caplog.text
 
 
 def test_a_slow_motion_clip_asks_for_the_scenes_fps(tmp_path):
@@ -147,3 +150,27 @@ def test_a_folder_reused_for_the_other_kind_keeps_nothing_of_the_first(tmp_path)
     (tmp_path / "accuracy.csv").write_text("against an earlier truth")
     pipeline._remove_derived(tmp_path, "fit")  # a re-fit without --truth
     assert not (tmp_path / "accuracy.csv").exists()
+
+
+def test_accuracy_of_a_report_that_missed_the_snap(tmp_path, recwarn):
+    """A clip whose pair never snapped in the events (a wrong camera matrix: psi 13 deg off):
+    the summary said "truss beta: nan vs 0.05 (+nan %, z +nan)" and numpy warned of the mean
+    of an empty slice; now it says what was not measured."""
+    import json
+    from pathlib import Path
+
+    import pandas as pd
+
+    from slowkinks.accuracy import compare, summary
+
+    (tmp_path / "truth.json").write_text(json.dumps(
+        {"kind": "cell", "fps": 10.0, "truss": {"beta": 0.05, "tau_s": 1.5, "delta": 0.01},
+         "events": [{"pair": 1, "t_snap_s": 6.0}]}))
+    (tmp_path / "fit.json").write_text(json.dumps(
+        {"kind": "cell", "warnings": ["truss: not fitted (no pair snapped)"]}))
+    pd.DataFrame({"pair": [1], "t_snap_s": [np.nan], "t_snap_stderr_s": [np.nan]}).to_csv(
+        tmp_path / "events.csv", index=False)
+    text = summary(compare(tmp_path, tmp_path / "truth.json"), Path("truth.json"))
+    assert "truss beta: not measured (truth 0.05; see fit.json's warnings)" in text
+    assert "snap times (all): 1 true snap(s), none found" in text and "nan" not in text
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
