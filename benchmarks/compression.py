@@ -3,6 +3,7 @@ without the lag measured at keyframes (fitting.compression) taken out.
 
     python -m benchmarks.compression            # both tables
     python -m benchmarks.compression --only codec_lag_lab
+    python -m benchmarks.compression --only snap_stderr
     python -m benchmarks.compression --quick    # small strips, a few encodes
 
 Table ``codec_lag``: per encode (libx264 settings, keyframe spacing), the lag the pipeline
@@ -24,10 +25,20 @@ on the truth's velocity at inter frames, an offset per cell), ``lossless_*`` the
 the lossless track (the tracker's part), snap errors against the crossing of the image's truth
 strain; ``delay_*`` the delay per phase after the keyframe as in ``codec_lag``, against the
 lossless track.
+
+Table ``snap_stderr``: how honest the events' ``t_snap_stderr_s`` and the kink speed's stderr
+are, per condition, through the pipeline's track and events stages: the lab look
+(``lab_clip``, 6 cells, chain strains, tau 2 s) lossless (FFV1) at 10, 25 and 30 fps over three
+seeds and H.264 crf 18 and 23 (keyframes every 2 s) at 25 and 30 fps over two; the team
+renderer (``slowkinks.render``, 12 cells, 640 x 360, tau 3 s, 10 fps, FFV1) over ten seeds,
+touched at either end; the shipped sample. Per condition: the snaps' rms z = error / stderr,
+their share within 2 stderr, RMS error and median stderr in frames, and the rms pull of the
+kink speed (``fitting.kink`` on the events, as the fit stage does) against the truth's.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 import tempfile
@@ -46,8 +57,10 @@ from benchmarks._common import write_h264  # noqa: E402
 from benchmarks.tracking import _lab_generator  # noqa: E402
 from fitting.compression import lag_correction, measure_lag  # noqa: E402
 from fitting.events import detect_snaps  # noqa: E402
+from fitting.kink import fit_kink  # noqa: E402
 from slowkinks import pipeline  # noqa: E402
-from slowkinks.render import prepare  # noqa: E402
+from slowkinks.render import prepare, render  # noqa: E402
+from slowkinks.render.truth import kink_truth  # noqa: E402
 from slowkinks.scene import load_scene  # noqa: E402
 
 SAMPLE = Path(__file__).resolve().parent.parent / "data_samples" / "strip12.toml"
@@ -312,10 +325,141 @@ def _lab_row(out: Path, scene, lossless, truth: np.ndarray, t_true: np.ndarray, 
             **strain}
 
 
+# the team renderer's strip for snap_stderr: {seed}, {touched}, {rotation} filled per clip
+TEAM_STRIP = """kind = "strip"
+[strip]
+cells = 12
+pitch_mm = 13.0
+[simulate]
+beta = 0.05
+L = 1.0
+tau_s = 3.0
+h = 3.0
+touched = [{touched}]
+g = 0.0137
+width = 640
+height = 360
+fps = 10.0
+dot_px = 14.0
+rotation_deg = {rotation}
+drift_px = [3.0, -2.0]
+noise = 3.0
+blur = 1.0
+flicker = 0.01
+codec = "ffv1"
+seed = {seed}
+"""
+
+
+def _snap_rows(condition: str, out: Path, scene, truth_t: np.ndarray, truth_speed: float | None,
+               fps: float) -> list[dict]:
+    """Per-snap error (frames), stderr (frames) and the kink's pull of the pipeline's events in
+    ``out``, against the truth's snap times (s) and kink speed (mm/s)."""
+    pipeline.events(out, scene)
+    events = pd.read_csv(out / "events.csv")
+    t, se = events["t_snap_s"].to_numpy(float), events["t_snap_stderr_s"].to_numpy(float)
+    kink = fit_kink(events["x_mm"].to_numpy(float), t, se, cells=events["cell"].to_numpy(int),
+                    n_cells=scene.strip.cells)
+    pull = (np.nan if kink.stderr is None or truth_speed is None
+            else (kink.speed_mm_s - truth_speed) / kink.stderr)
+    return [{"condition": condition, "clip": str(out), "err": (ti - tt) * fps, "se": s * fps,
+             "kink_pull": pull} for ti, s, tt in zip(t, se, truth_t, strict=True)]
+
+
+def _snap_lab_rows(quick: bool, folder: Path) -> list[dict]:
+    """snap_stderr's lab-look rows: lossless and H.264 clips of the tests' generator."""
+    LabScene, encode_h264, lab_clip = _lab_generator()
+    n_cells = 4 if quick else 6
+    scene_path = folder / "scene.toml"
+    scene_path.write_text(f'kind = "strip"\n[strip]\ncells = {n_cells}\npitch_mm = 13.0\n')
+    scene = load_scene(scene_path)
+    rows = []
+    for fps in (10.0,) if quick else (10.0, 25.0, 30.0):
+        for seed in (0,) if quick else (0, 1, 2):
+            size = {"width": 320, "height": 180, "dot_px": 12.0} if quick else {}
+            sc = LabScene(n_cells=n_cells, drift_px=(0.02, 0.01), stretch=0.0,
+                          angle_deg=20.0 + 35.0 * seed, seed=seed, **size)
+            frames, truth, _ = lab_clip(sc, _lab_strains(fps, n_cells, folder, quick))
+            t_true = np.array([e.t_snap for e in detect_snaps(
+                np.arange(len(truth)) / fps, truth, threshold=scene.strip.snap_threshold,
+                sigma=1e-7)])
+            speed = kink_truth(t_true, scene.strip.pitch_mm, (1,))["speed_mm_s"]
+            crfs = (23,) if quick else (18, 23) if fps > 10.0 and seed < 2 else ()
+            for crf in (None, *crfs):
+                if crf is None:
+                    video = folder / "lossless.avi"
+                    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"FFV1"), fps,
+                                             (sc.width, sc.height), sc.colour)
+                    for frame in frames:
+                        writer.write(frame)
+                    writer.release()
+                else:
+                    video = encode_h264(frames, folder / "clip.mp4", fps=fps, crf=crf,
+                                        keyint_s=2.0)
+                out = folder / f"lab{fps:g}_{seed}_{crf}"
+                pipeline.track(video, scene, out)
+                name = f"lab look {fps:g} fps, " + ("FFV1" if crf is None else f"H.264 crf {crf}")
+                rows += _snap_rows(name, out, scene, t_true, speed, fps)
+    return rows
+
+
+def _snap_team_rows(quick: bool, folder: Path) -> list[dict]:
+    """snap_stderr's team-renderer rows (lossless) and the shipped sample's."""
+    rows = []
+    for seed in range(2 if quick else 10):
+        path = folder / f"team{seed}.toml"
+        rotation = 10.0 * seed if seed < 5 else 10.0 * ((seed - 5) % 4) + 5.0
+        path.write_text(TEAM_STRIP.format(seed=seed, touched=12 if seed % 2 else 1,
+                                          rotation=rotation))
+        scene = load_scene(path)
+        result = render(scene, folder / f"render{seed}", progress=False)
+        truth = json.loads(result.truth_json.read_text())
+        out = folder / f"team{seed}"
+        pipeline.track(result.video, scene, out)
+        rows += _snap_rows("team renderer 10 fps, FFV1", out, scene,
+                           np.array([e["t_snap_s"] for e in truth["events"]], dtype=float),
+                           truth["kink"]["speed_mm_s"], result.fps)
+    if not quick:
+        scene = load_scene(pipeline.demo_scene_path())
+        truth = json.loads(Path(pipeline.demo_truth_path()).read_text())
+        pipeline.track(None, scene, folder / "sample")
+        rows += _snap_rows("shipped sample (H.264 crf 23, 10 fps)", folder / "sample", scene,
+                           np.array([e["t_snap_s"] for e in truth["events"]], dtype=float),
+                           truth["kink"]["speed_mm_s"], 10.0)
+    return rows
+
+
+def snap_stderr(quick: bool = False) -> pd.DataFrame:
+    with tempfile.TemporaryDirectory() as tmp:
+        rows = _snap_lab_rows(quick, Path(tmp)) + _snap_team_rows(quick, Path(tmp))
+    snaps = pd.DataFrame(rows)
+    snaps["z"] = snaps["err"] / snaps["se"]
+
+    def summary(g: pd.DataFrame) -> pd.Series:
+        pulls = g.groupby("clip")["kink_pull"].first().dropna()
+        return pd.Series({
+            "clips": g["clip"].nunique(), "snaps": int(g["z"].notna().sum()),
+            "rms_z": float(np.sqrt(np.nanmean(g["z"] ** 2))),
+            "within_2se": float(np.mean(np.abs(g["z"]) < 2.0)),
+            "rms_err_frames": float(np.sqrt(np.nanmean(g["err"] ** 2))),
+            "within_1_frame": float(np.mean(np.abs(g["err"]) < 1.0)),
+            "median_se_frames": float(np.nanmedian(g["se"])),
+            "kink_rms_pull": float(np.sqrt(np.mean(pulls**2))) if pulls.size else np.nan})
+
+    table = snaps.groupby("condition", sort=False).apply(summary, include_groups=False)
+    table = table.reset_index()
+    table.attrs["problem"] = (
+        "snap times through the pipeline's track and events stages: z = error / stated "
+        "stderr, errors in frames; kink pull = (speed - truth) / stderr per clip")
+    return table
+
+
 def tables(quick: bool = False, only: str | None = None) -> dict[str, pd.DataFrame]:
     """The codec-lag tables, full (the shipped sample's scene; lab-look clips at 25 and 30 fps)
-    or quick (small strips); ``only``: one table by name."""
-    makers = {"codec_lag": codec_lag, "codec_lag_lab": codec_lag_lab}
+    or quick (small strips), and the snap stderr's honesty (``snap_stderr``); ``only``: one
+    table by name."""
+    makers = {"codec_lag": codec_lag, "codec_lag_lab": codec_lag_lab,
+              "snap_stderr": snap_stderr}
     return {name: make(quick) for name, make in makers.items() if only in (None, name)}
 
 
@@ -324,7 +468,7 @@ def main(argv: list[str] | None = None) -> int:
     return run_main(argv, name="compression", doc=__doc__, tables=tables,
                     packages=("opencv", "ffmpeg"),
                     configure=lambda parser: parser.add_argument(
-                        "--only", choices=("codec_lag", "codec_lag_lab"),
+                        "--only", choices=("codec_lag", "codec_lag_lab", "snap_stderr"),
                         help="one table"),
                     options=lambda args: {"only": args.only})
 
