@@ -29,9 +29,9 @@ _spec.loader.exec_module(bench)
 SIGMA = bench.SIGMA
 PITCH_MM = 13.0
 NAMES = ("beta", "L", "tau_s")
-# One start where a test compares the stderr of fits to the same data, not the starts: the
-# start the default grid picks on these strips (the same fit, to the last digit, for about
-# half the work; test_random_truths_converge and the bar case keep the default grid).
+# One start where a test is about the stderr, not the starts: the one the default grid picks
+# on these strips (the same fits to the last digit, or to 3 digits of every z, for about half
+# the work); the bar case, the random truths and the hard cases keep the default grid.
 ONE_START = (0.045,)
 
 
@@ -220,7 +220,7 @@ def test_time_correlated_noise_widens_the_stderr():
     for seed in range(4):
         t, y = bench.synthetic_strip(truth, sigma=0.0, n_cells=8, n_frames=900)
         y = y + ar1(y.shape, 0.9, SIGMA, seed)
-        fit = fit_chain(t, y, sigma=SIGMA, touched_cell=1)
+        fit = fit_chain(t, y, sigma=SIGMA, touched_cell=1, beta_grid=ONE_START)
         assert fit.fitted and fit.stderr_lag_frames is not None and fit.stderr_lag_frames > 5
         assert any("correlated in time" in w for w in fit.warnings)
         v = fit.values()
