@@ -20,6 +20,7 @@ from slowkinks import __version__
 from slowkinks.bench import BENCHMARKS
 from slowkinks.bench import WHERE as BENCH_WHERE
 from slowkinks.errors import InputError
+from slowkinks.io import writable_folder
 from slowkinks.scene import CODECS
 
 log = logging.getLogger("slowkinks")
@@ -82,7 +83,8 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
 
     scene = _load_scene(args.scene)
     truth = _truth(args, scene.kind)
-    report = pipeline.analyze(args.video, scene, Path(args.out), progress=_progress(args))
+    report = pipeline.analyze(args.video, scene, writable_folder(args.out),
+                              progress=_progress(args))
     _say(args, pipeline.summary(report, Path(args.out)))
     _against_truth(args, Path(args.out), truth)
     return EXIT_OK
@@ -92,7 +94,8 @@ def _cmd_track(args: argparse.Namespace) -> int:
     from slowkinks import pipeline
 
     scene = _load_scene(args.scene)
-    path = pipeline.track(args.video, scene, Path(args.out), progress=_progress(args))
+    path = pipeline.track(args.video, scene, writable_folder(args.out),
+                          progress=_progress(args))
     _say(args, f"wrote {path}")
     return EXIT_OK
 
@@ -121,8 +124,8 @@ def _cmd_render(args: argparse.Namespace) -> int:
     from slowkinks.render import render
 
     scene = _load_scene(args.scene)
-    result = render(scene, Path(args.out), seed=args.seed, progress=_progress(args),
-                    codec=args.codec)
+    result = render(scene, writable_folder(args.out), seed=args.seed,
+                    progress=_progress(args), codec=args.codec)
     _say(args, f"rendered {result.n_frames} frames at {result.fps:g} fps ({result.codec}): "
                f"{result.video}\ntruth: {result.truth_json}, {result.truth_tracks}")
     for warning in result.warnings:
@@ -135,7 +138,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
     scene_path = pipeline.demo_scene_path()
     scene = _load_scene(str(scene_path))
-    out = Path(args.out)
+    out = writable_folder(args.out)
     truth = pipeline.demo_truth_path()
     report = pipeline.analyze(None, scene, out, progress=_progress(args))
     _say(args, pipeline.summary(report, out))

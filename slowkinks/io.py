@@ -27,7 +27,11 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     suffix = path.suffix if suffix is None else suffix
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{suffix}", dir=path.parent)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{suffix}",
+                                   dir=path.parent)
+    except OSError as exc:  # named by the file asked for, not by the hidden temporary one
+        raise type(exc)(exc.errno, exc.strerror, str(path)) from None
     os.close(fd)
     try:
         yield Path(tmp)
@@ -47,3 +51,23 @@ def atomic_write(path: str | os.PathLike, mode: str = "w", **kwargs) -> Iterator
         yield fh
         fh.flush()
         os.fsync(fh.fileno())
+
+
+def writable_folder(path: str | os.PathLike) -> Path:
+    """``path``, once files can be written into it (or, if it does not exist yet, folders
+    into its nearest existing parent: nothing is created here); else the file-system error
+    naming that folder (read-only, foreign, or a file), raised before any long work whose
+    results could not be saved."""
+    path = Path(path)
+    folder = path.absolute()
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not folder.is_dir():
+        raise NotADirectoryError(20, "Not a directory (on the output path)", str(folder))
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".slowkinks-", dir=folder)
+    except OSError as exc:
+        raise type(exc)(exc.errno, f"{exc.strerror} (on the output path)", str(folder)) from None
+    os.close(fd)
+    os.unlink(probe)
+    return path

@@ -302,3 +302,32 @@ def test_output_folder_that_is_a_file_is_exit_2(tmp_path, monkeypatch, capsys):
     blocked.write_text("")
     assert main(["bench", "--only", "models", "--out", str(blocked / "sub"), "-q"]) == 2
     assert "a_file" in _one_error_line(capsys)
+
+
+def test_a_read_only_output_folder_is_exit_2_before_any_work(scene, tmp_path, monkeypatch,
+                                                              capsys):
+    """A read-only --out (a shared results disk) was found only when the first file was
+    written, after the whole tracking, and the error named a hidden temporary file
+    ('.tracks.k2j4.tmp.csv'). Now the folder is tried first and named. (The tests run as
+    root, for whom no folder is read-only: the denial is the file system's, simulated.)"""
+    import tempfile
+    from pathlib import Path
+
+    from slowkinks import io
+
+    readonly = tmp_path / "results"
+    readonly.mkdir()
+
+    def denied(*args, dir=None, **kwargs):
+        raise PermissionError(13, "Permission denied", str(Path(dir) / ".tracks.k2j4.tmp.csv"))
+
+    monkeypatch.setattr(tempfile, "mkstemp", denied)
+    monkeypatch.setattr(pipeline, "analyze", lambda *a, **k: pytest.fail("work was done"))
+    for out in (readonly, readonly / "clip 1"):
+        assert main(["analyze", "x.mp4", "--scene", str(scene), "--out", str(out)]) == 2
+        line = _one_error_line(capsys)
+        assert line.endswith(f"Permission denied (on the output path): '{readonly}'"), line
+    assert not (readonly / "clip 1").exists()
+    with pytest.raises(PermissionError) as info, io.atomic_write(readonly / "fit.json"):
+        pass
+    assert str(info.value).endswith(f"'{readonly / 'fit.json'}'")
