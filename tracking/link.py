@@ -46,7 +46,7 @@ TIE_DEG = 0.5  # strips within this of 45 degrees count as horizontal
 # H.264 on the lab look and the team's renderer (benchmarks/tracking.py strip_h264_cover) the
 # 95 % interval covered 0.66 to 0.95 without it, 0.86 to 0.99 with it; lossless clips the same.
 MIDLINE_SCALE = True
-MIDLINE_CUT = 5.0  # robust sd beyond which a mid-point is an outlier (see midline_scale)
+MIDLINE_CUT = 6.0  # robust sd beyond which a mid-point is an outlier (see midline_scale)
 # Weight of each new frame-to-frame step in a dot's velocity (exponential average): 1 would
 # extrapolate the last step alone. On a sample clip shaken by 3 px a frame (AR(1) camera
 # jitter) the last step alone lost every dot within 120 frames and never recovered.
@@ -286,7 +286,9 @@ def midline_scale(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray, d: np.ndar
     r = residuals(w)
     # A dot the tracker took but that is off (a probe's tip at its edge, a speck in a frame)
     # is no codec: beyond MIDLINE_CUT robust sd of all it is left out and the fit redone
-    # (one dot 0.3 px off in 5 frames of 60 made a lossless clip's scale 2.1, now 1.0).
+    # (one dot 0.3 px off in 5 frames of 60 made a lossless clip's scale 2.1, now 1.0; a
+    # cut at 5 sd took the codec's own tails too: the lab look's crf 28 covered 0.86, 0.90
+    # at 6 as with no cut).
     z = np.abs(r) * np.sqrt(w)
     off = ok & (z > MIDLINE_CUT * 1.4826 * np.median(z[ok]))
     if off.any():
