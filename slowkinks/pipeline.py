@@ -317,11 +317,11 @@ def _check_camera(frames, scene: Scene, path: Path) -> None:
     cx, cy = float(k[0, 2]), float(k[1, 2])
     size = f"the clip's frames are {width}x{height}"
     key = f"camera.matrix in {scene.path}"
+    _check_turn(frames, scene, path, (width, height), key)
     if not (0.0 <= cx <= width and 0.0 <= cy <= height):
         raise InputError(f"{path}: {key}: its principal point ({cx:g}, {cy:g}) lies outside "
                          f"the frame ({size}): a calibration for another resolution?")
-    off_x, off_y = abs(cx - (width - 1) / 2) / width, abs(cy - (height - 1) / 2) / height
-    off = max(off_x, off_y)
+    off = _off_centre((cx, cy), (width, height))
     if off <= _CENTRE_SHARE[0]:
         return
     sx, sy = width / (2 * cx + 1), height / (2 * cy + 1)
@@ -336,6 +336,45 @@ def _check_camera(frames, scene: Scene, path: Path) -> None:
     if off > _CENTRE_SHARE[1]:
         raise InputError(f"{path}: {key}: {text}")
     log.warning("%s: %s: %s", path, key, text)
+
+
+def _off_centre(point: tuple[float, float], size: tuple[int, int]) -> float:
+    """How far ``point`` (px) lies from the centre of a frame of ``size`` (width, height),
+    as the larger share of the frame's width or height."""
+    return max(abs(c - (n - 1) / 2) / n for c, n in zip(point, size, strict=True))
+
+
+def _check_turn(frames, scene: Scene, path: Path, size: tuple[int, int], key: str) -> None:
+    """InputError when the video is shown turned a quarter (a phone held upright: its frames
+    come turned, as its display matrix asks) and the camera matrix is the stored frames' (a
+    calibration in landscape): the message gives the matrix and distortion of the upright
+    frames (axes swapped, one of them reversed: tangential terms turned with them)."""
+    turn = getattr(frames, "rotation_deg", 0)
+    k = scene.camera.matrix_array
+    (fx, cx), (fy, cy) = k[0, [0, 2]], k[1, [1, 2]]
+    width, height = size
+    if turn not in (90, 270) or not (
+            _off_centre((cx, cy), (height, width)) <= _CENTRE_SHARE[0]
+            < _off_centre((cx, cy), size)):
+        return
+    if turn == 270:  # the stored frame turned counter-clockwise: (u, v) -> (v, W - 1 - u)
+        centre, tangential = (cy, height - 1 - cx), (-1, 1)  # (p1, p2) -> (-p2, p1)
+    else:  # clockwise: (u, v) -> (H - 1 - v, u)
+        centre, tangential = (width - 1 - cy, cx), (1, -1)  # (p1, p2) -> (p2, -p1)
+    matrix = (f"[[{fy:g}, 0.0, {centre[0]:g}], [0.0, {fx:g}, {centre[1]:g}], "
+              "[0.0, 0.0, 1.0]]")
+    dist = list(scene.camera.distortion)
+    hint = ""
+    if any(dist[2:4]):
+        if len(dist) > 8:
+            hint = "; turn the distortion's tangential, prism and tilt terms with it"
+        else:
+            dist[2], dist[3] = tangential[0] * dist[3], tangential[1] * dist[2]
+            hint = f", distortion = [{', '.join(f'{v:g}' for v in dist)}]"
+    raise InputError(
+        f"{path}: the video is shown turned by {turn} deg (a phone held upright) and its "
+        f"frames come turned ({width}x{height}), but {key} is for the stored {height}x{width} "
+        f"frames: give the upright frames' camera, matrix = {matrix}{hint}")
 
 
 # the predefined families, each probed with its largest dictionary (the smaller ones are its

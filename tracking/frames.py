@@ -87,7 +87,10 @@ class FrameSource:
     ``keyframes`` (n,) bool: the frame is coded on its own (an intra frame of a video; every
     image or array frame); ``capture_fps`` the rate a phone filmed at where the file's
     metadata records one (Android's slow motion: filmed at 240 fps, stamped at 30), else
-    None: the times stay the container's. A video's other frames are predicted from earlier
+    None: the times stay the container's; ``rotation_deg`` (0, 90, 180 or 270) the turn a
+    video's display matrix asks for (a phone held upright), which its frames come with
+    already: clockwise, so 270 turns the stored frames a quarter counter-clockwise. A video's
+    other frames are predicted from earlier
     ones, and lossy codecs leave slow motion behind in them (fitting.compression measures
     that lag).
     """
@@ -101,6 +104,7 @@ class FrameSource:
                           else np.asarray(keyframes, dtype=bool))
         self.skipped: list[int] = []
         self.capture_fps: float | None = None  # see the class docstring
+        self.rotation_deg = 0  # see the class docstring
         self._n = n_frames
         self._progress = progress
         self._read_ahead = False
@@ -265,6 +269,7 @@ class _VideoFrames(FrameSource):
         cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
         container_fps = cap.get(cv2.CAP_PROP_FPS) if cap.isOpened() else 0.0
         fourcc = int(cap.get(cv2.CAP_PROP_FOURCC)) if cap.isOpened() else 0
+        rotation = int(cap.get(cv2.CAP_PROP_ORIENTATION_META)) % 360 if cap.isOpened() else 0
         cap.release()
         if fourcc.to_bytes(4, "little").decode("latin-1").lower() in _INTRA_ONLY:
             # these code every frame on its own; their "keyframes" only reset entropy contexts
@@ -278,6 +283,7 @@ class _VideoFrames(FrameSource):
             container_fps if container_fps > 0 else None)
         super().__init__(str(path), n, times, nominal, progress, keyframes)
         self.capture_fps = _capture_fps(moov)
+        self.rotation_deg = rotation if rotation in (90, 180, 270) else 0
         # decoding releases the GIL: decode the next frames while the caller works on this one
         self._read_ahead = True
         self._luma: tuple | None = None  # ((gain, offset) of the luma map, or None) once measured

@@ -174,3 +174,38 @@ def test_accuracy_of_a_report_that_missed_the_snap(tmp_path, recwarn):
     assert "truss beta: not measured (truth 0.05; see fit.json's warnings)" in text
     assert "snap times (all): 1 true snap(s), none found" in text and "nan" not in text
     assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
+
+
+@pytest.mark.parametrize("display, turn, centre, tangential", [
+    (90, 270, (110, 169), (-0.002, 0.001)),  # shown turned counter-clockwise
+    (-90, 90, (129, 150), (0.002, -0.001)),
+])
+def test_a_phone_held_upright_asks_for_the_upright_frames_camera(tmp_path, display, turn,
+                                                                 centre, tangential):
+    """A phone clip filmed upright: its frames come turned as its display matrix asks, and a
+    calibration of the stored (landscape) frames gave psi 3.5 deg RMS off and no snap found,
+    with a warning only. Now the track stage stops and gives the upright frames' camera (the
+    same clip turned with that camera: psi 0.037 deg RMS, as unturned)."""
+    exe = pytest.importorskip("imageio_ffmpeg").get_ffmpeg_exe()
+    stored = tmp_path / "stored.mp4"
+    subprocess.run([exe, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "bgr24",
+                    "-s", "320x240", "-r", "10", "-i", "-", "-c:v", "libx264", "-pix_fmt",
+                    "yuv420p", str(stored)], input=np.full((3, 240, 320, 3), 128, np.uint8)
+                   .tobytes(), check=True)
+    clip = tmp_path / "upright.mp4"
+    subprocess.run([exe, "-y", "-loglevel", "error", "-display_rotation:v:0", str(display),
+                    "-i", str(stored), "-c", "copy", str(clip)], check=True)
+    from tracking.frames import open_frames
+
+    assert open_frames(clip).rotation_deg == turn
+    (tmp_path / "cell.toml").write_text(CELL_SCENE.format(fps="", f=900.0, cx=150.0, cy=110.0)
+                                        + "distortion = [-0.1, 0.01, 0.001, 0.002, 0.0]\n")
+    with pytest.raises(InputError) as info:
+        pipeline.track(clip, load_scene(tmp_path / "cell.toml"), tmp_path)
+    assert (f"shown turned by {turn} deg (a phone held upright) and its frames come turned "
+            "(240x320), but camera.matrix in") in str(info.value)
+    assert (f"matrix = [[900, 0.0, {centre[0]:g}], [0.0, 900, {centre[1]:g}], [0.0, 0.0, 1.0]]"
+            f", distortion = [-0.1, 0.01, {tangential[0]:g}, {tangential[1]:g}, 0]"
+            ) in str(info.value)
+    with pytest.raises(InputError, match="none of the marker ids"):  # the stored frames
+        pipeline.track(stored, load_scene(tmp_path / "cell.toml"), tmp_path)
