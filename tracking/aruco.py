@@ -45,6 +45,7 @@ from numpy.typing import ArrayLike, NDArray
 from tracking.frames import open_frames
 from tracking.pose import (
     line_pose_candidates,
+    persistent_variance,
     pose_candidates,
     psi_deg,
     psi_gradient,
@@ -1048,8 +1049,8 @@ def _pair_series(ra: pd.DataFrame, rb: pd.DataFrame, frames: NDArray,
         cost = data + (psi_all - trend[:, None]) ** 2 / (2.0 * near) + 0.5 * np.log(near)
         like = np.exp(-(cost - cost.min(axis=1, keepdims=True)))
         given = like / like.sum(axis=1, keepdims=True)
-        psi, sd, _ = smooth_series(frames, frame_psi, np.sqrt(
-            own + np.sum(given * (psi_all - frame_psi[:, None]) ** 2, axis=1)), q=q, order=order)
+        sd_in = np.sqrt(own + np.sum(given * (psi_all - frame_psi[:, None]) ** 2, axis=1))
+        psi, sd, _ = smooth_series(frames, frame_psi, sd_in, q=q, order=order)
         # where the combination is uncertain, the smoothing that trusts those frames least
         # (the per-frame spread) gives another psi: their difference is part of the error
         cautious, _, _ = smooth_series(frames, frame_psi, frame_sd, q=q, order=order)
@@ -1071,7 +1072,14 @@ def _pair_series(ra: pd.DataFrame, rb: pd.DataFrame, frames: NDArray,
             # 0.85 to 0.95 of it: tests/tracking/test_aruco.py)
             if ratio + 2.0 * math.sqrt(2.0 / np.count_nonzero(clear)) < 1.0:
                 white = min(ratio / (1.0 - _STATED_SLACK), 1.0)
-        var = sd**2 + (1.0 - white) * coherent_all[rows, state]
+        # and, from the residuals' autocorrelation about the trend, what errors correlated
+        # over frames add to the smoothed psi (this needs no stated variance of the right
+        # size: through H.264 it is a quarter or less of the real one, and a stiff trend's
+        # residuals then look white at that size); each is a floor, so the larger stands
+        persist = persistent_variance(
+            frames, np.where(1.0 - weight[rows, state] < 0.05, frame_psi - psi, np.nan), own,
+            sd_in, q, order=order)
+        var = sd**2 + np.maximum((1.0 - white) * coherent_all[rows, state], persist)
     sse = [np.where(states[state, m] == 0, r["reproj_px"], r["alt_reproj_px"]) ** 2
            for m, r in enumerate((ra, rb))]
     # both tiles flipped is the mirrored combination (index 3 - s in _joint_states(2)): near

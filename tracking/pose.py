@@ -17,10 +17,12 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+from scipy.optimize import nnls
 
 __all__ = [
     "MarkerPose", "square_points", "pose_candidates", "psi_deg",
     "psi_gradient", "viterbi", "line_pose_candidates", "smooth_series", "trend_path",
+    "smoothing_matrix", "persistent_variance",
 ]
 
 
@@ -311,6 +313,102 @@ def smooth_series(frame: NDArray, y: NDArray, sd: NDArray, *, q: float | None = 
     return mean[0], np.sqrt(var[0]), q
 
 
+# lag-one correlations (per frame) of the AR(1) errors that :func:`persistent_variance`
+# looks for in the residuals about a trend (slower ones the trend absorbs almost whole), the
+# z-score (against white residuals) at which one counts, and the longest stretch of frames
+# whose smoothing map is formed at once (its memory and time grow as the square and cube)
+_PERSIST_RHOS = (0.3, 0.5, 0.7, 0.85, 0.93)
+_PERSIST_Z = 2.0
+_PERSIST_WINDOW = 256
+
+
+def smoothing_matrix(frame: NDArray, sd: NDArray, q: float, *, order: int = 2
+                     ) -> NDArray[np.float64]:
+    """The linear map (T, T) of :func:`smooth_series` at process noise ``q`` (its third
+    return): row t holds the weights of the samples (T,) in the smoothed value at frame t.
+    frame (T,) ascending; sd (T,) the samples' standard errors (NaN or inf: no sample)."""
+    frame = np.asarray(frame, dtype=float)
+    r = np.asarray(sd, dtype=float) ** 2
+    r = np.where(np.isfinite(r), np.maximum(r, 1e-12), np.inf)
+    return _rts(frame, np.eye(len(frame)), r, np.array([q]), order=order)[0].T
+
+
+def persistent_variance(frame: NDArray, resid: NDArray, var: NDArray, sd: NDArray, q: float,
+                        *, order: int = 2, max_lag: int = 12) -> NDArray[np.float64]:
+    """Variance (T,) that errors correlated from frame to frame add to a smoothed series
+    beyond what its posterior counts, measured from the residuals' own autocorrelation (so
+    not relying on the stated variances' size).
+
+    frame (T,) ascending frame numbers; resid (T,) the samples less the smoothed series
+    (NaN: leave the frame out of the estimate); var (T,) the samples' stated variances (the
+    errors' shape over the clip, not their size); sd (T,) and q the smoothing's inputs, as
+    given to :func:`smooth_series` with ``order``. The errors are modelled as white plus one
+    AR(1) (lag-one correlation from ``_PERSIST_RHOS``, the best-fitting), both scaled by the
+    stated sd, whose expected residual autocovariance after the smoothing, (I - H) C
+    (I - H)^T with H :func:`smoothing_matrix`, matches the residuals' at lags 0 to
+    ``max_lag`` frames (least squares, weights non-negative): the smoothing absorbs slow
+    errors, so the residuals alone understate them. The AR(1) counts only where its weight
+    stands ``_PERSIST_Z`` standard errors above zero. Returns diag(H C_ar H^T) (zero where
+    the residuals look white). Long series are mapped in stretches of ``_PERSIST_WINDOW``
+    frames (each smoothed on its own, a fair copy of the whole's map away from the
+    stretch's ends), their lag products pooled.
+    """
+    frame = np.asarray(frame, dtype=float)
+    resid, var = np.asarray(resid, dtype=float), np.asarray(var, dtype=float)
+    sd = np.asarray(sd, dtype=float)
+    n_t = len(frame)
+    out = np.zeros(n_t)
+    ok = np.isfinite(resid) & np.isfinite(var) & (var > 0)
+    if np.count_nonzero(ok) < 2 * max_lag or not np.isfinite(q):
+        return out
+    n_win = -(-n_t // _PERSIST_WINDOW)
+    edges = np.linspace(0, n_t, n_win + 1).astype(int)
+    bases, pieces = (0.0, *_PERSIST_RHOS), []
+    target, counts = np.zeros(max_lag + 1), np.zeros(max_lag + 1)
+    design = np.zeros((max_lag + 1, len(bases)))
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        use = ok[lo:hi]
+        if np.count_nonzero(use) < 2:
+            continue
+        h = smoothing_matrix(frame[lo:hi], sd[lo:hi], q, order=order)[:, use]
+        s, f = np.sqrt(var[lo:hi][use]), frame[lo:hi][use]
+        u = resid[lo:hi][use] / s
+        # the standardised residuals are A e / s: A = S^-1 (I - H) S on the samples
+        a = (np.eye(len(s)) - h[use]) * s[None, :] / s[:, None]
+        lag = np.abs(f[:, None] - f[None, :])
+        pairs = [lag == ell for ell in range(max_lag + 1)]
+        counts += [np.count_nonzero(p) for p in pairs]
+        outer = u[:, None] * u[None, :]
+        target += [outer[p].sum() for p in pairs]
+        kernels = [np.where(lag == 0, 1.0, rho**lag) for rho in bases]
+        for k, kernel in enumerate(kernels):
+            g = a @ kernel @ a.T
+            design[:, k] += [g[p].sum() for p in pairs]
+        pieces.append((lo, hi, h * s[None, :], kernels))
+    keep = counts > 0
+    target, design = target[keep] / counts[keep], design[keep] / counts[keep, None]
+    if target[0] <= 0:
+        return out
+    # each lag's mean of products has a variance about c0^2 / its number of pairs (twice
+    # that at lag 0)
+    w = np.sqrt(counts[keep]) / target[0]
+    w[0] /= math.sqrt(2.0)
+    best, weight, pick = math.inf, 0.0, 0
+    for k in range(1, len(bases)):
+        x = design[:, [0, k]] * w[:, None]
+        coef, res = nnls(x, target * w)
+        gram = x.T @ x
+        if coef[1] <= 0 or np.linalg.cond(gram) > 1e12:
+            continue
+        se = math.sqrt(np.linalg.inv(gram)[1, 1])
+        if res < best and coef[1] > _PERSIST_Z * se:
+            best, weight, pick = res, float(coef[1]), k
+    if pick:
+        for lo, hi, hs, kernels in pieces:
+            out[lo:hi] = weight * np.einsum("ti,ij,tj->t", hs, kernels[pick], hs)
+    return out
+
+
 def trend_path(frame: NDArray, y: NDArray, r: NDArray, data: NDArray, q: NDArray, *,
                width: int = 128, merge: float = 2.0, key_channels: Sequence[int] | None = None,
                paths: bool = True) -> tuple[NDArray[np.int64] | None, NDArray[np.float64]]:
@@ -450,12 +548,14 @@ def _rts(frame: NDArray, y: NDArray, r: NDArray, q: NDArray, *, smooth: bool = T
     rate) for each process noise in ``q`` (Q,) at once: with ``smooth``, the
     Rauch-Tung-Striebel smoothed level's mean and variance (Q, T); else the log-likelihood
     (Q,) of the samples from frame index ``first + order`` on, ``first`` the first sample's
-    (the first ``order`` only set the state; r = inf: no sample)."""
+    (the first ``order`` only set the state; r = inf: no sample). With ``smooth``, y may be
+    (T, B) for B series under one process noise (Q = 1): the means are then (B, T)."""
     n, nq, m = len(y), len(q), order
-    xs, ps = np.zeros((n, nq, m)), np.zeros((n, nq, m, m))
-    xp_all, pp_all = np.zeros((n, nq, m)), np.zeros((n, nq, m, m))
+    nb = y.shape[1] if y.ndim == 2 else nq
+    xs, ps = np.zeros((n, nb, m)), np.zeros((n, nq, m, m))
+    xp_all, pp_all = np.zeros((n, nb, m)), np.zeros((n, nq, m, m))
     first = int(np.argmax(np.isfinite(r)))
-    x = np.zeros((nq, m))
+    x = np.zeros((nb, m))
     x[:, 0] = y[first]
     p = np.tile(np.eye(m) * 1e8 * max(r[first], 1e-12), (nq, 1, 1))
     loglike = np.zeros(nq)
@@ -471,7 +571,7 @@ def _rts(frame: NDArray, y: NDArray, r: NDArray, q: NDArray, *, smooth: bool = T
         if np.isfinite(r[t]):
             s = p[:, 0, 0] + r[t]
             innov = y[t] - x[:, 0]
-            if t >= first + m:
+            if not smooth and t >= first + m:
                 loglike -= 0.5 * (np.log(s) + innov**2 / s)
             gain = p[:, :, 0] / s[:, None]
             x = x + gain * innov[:, None]
@@ -482,6 +582,6 @@ def _rts(frame: NDArray, y: NDArray, r: NDArray, q: NDArray, *, smooth: bool = T
     for t in range(n - 2, -1, -1):
         step = models[gaps[t + 1]][0]
         c = ps[t] @ step.T @ np.linalg.inv(pp_all[t + 1])
-        xs[t] = xs[t] + np.einsum("qij,qj->qi", c, xs[t + 1] - xp_all[t + 1])
+        xs[t] = xs[t] + (c @ (xs[t + 1] - xp_all[t + 1])[..., None])[..., 0]
         ps[t] = ps[t] + c @ (ps[t + 1] - pp_all[t + 1]) @ np.swapaxes(c, 1, 2)
     return xs[:, :, 0].T, ps[:, :, 0, 0].T
