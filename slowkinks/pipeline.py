@@ -285,15 +285,23 @@ def track(
 
 
 def _check_clock(frames, scene: Scene, path: Path) -> None:
-    """InputError for a slow-motion clip whose metadata records a capture rate other than the
-    rate of its timestamps (a phone filming at 240 fps and stamping at 30) when the scene does
-    not set ``fps``: every time, tau and speed would be off by their ratio."""
+    """InputError for a slow-motion or time-lapse clip, whose metadata records a capture rate
+    far from the rate of its timestamps (a phone filming at 240 fps and stamping at 30, or
+    filming one frame a second), when the scene does not set ``fps``: every time, tau and
+    speed would be off by their ratio. Phones record the capture rate of plain clips too, and
+    their frame rate drops in dim light: a ratio within _RETIMED is no retiming."""
     capture, stamped = frames.capture_fps, frames.fps
-    if scene.fps is not None or not capture or not stamped or abs(capture / stamped - 1) < 0.02:
+    if scene.fps is not None or not capture or not stamped:
         return
+    if 1 / _RETIMED < capture / stamped < _RETIMED:
+        return
+    kind = "slow-motion" if capture > stamped else "time-lapse"
     raise InputError(f"{path}: filmed at {capture:g} fps but stamped at {stamped:g} fps (a "
-                     f"slow-motion clip): set `fps = {capture:g}` in {scene.path} for the "
+                     f"{kind} clip): set `fps = {capture:g}` in {scene.path} for the "
                      f"experiment's own times (or `fps = {stamped:g}` for the playback's)")
+
+
+_RETIMED = 1.5  # the smallest ratio of capture to playback rate taken as a retimed clip
 
 
 # a principal point further than these shares of the frame from its centre is not a

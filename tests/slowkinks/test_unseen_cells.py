@@ -79,22 +79,32 @@ def test_a_matching_or_merely_off_centre_matrix_goes_on_to_tracking(tmp_path, bl
     assert "(200, 119.5) is 13 % of the frame from its centre" in caplog.text
 
 
-def test_a_slow_motion_clip_asks_for_the_scenes_fps(tmp_path):
+@pytest.mark.parametrize("capture, message", [
+    (120.0, "filmed at 120 fps but stamped at 30 fps (a slow-motion clip): set `fps = 120`"),
+    (0.5, "filmed at 0.5 fps but stamped at 30 fps (a time-lapse clip): set `fps = 0.5`"),
+    (24.0, None),  # a plain clip whose rate dropped in dim light: no retiming
+])
+def test_a_retimed_phone_clip_asks_for_the_scenes_fps(tmp_path, capture, message):
     """An Android slow-motion clip (filmed at 120 fps, stamped at 30): tau and every time came
     out 4 times too long (a 1.5 s tau fitted as 6.0 s, z 476), with no warning. Now the track
     stage stops and says which fps to set; with the scene's fps it goes on."""
     exe = pytest.importorskip("imageio_ffmpeg").get_ffmpeg_exe()
     raw = np.full((4, 240, 320, 3), 128, np.uint8).tobytes()
-    clip = tmp_path / "slomo.mp4"
+    clip = tmp_path / "phone.mp4"
     subprocess.run([exe, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "bgr24",
                     "-s", "320x240", "-r", "30", "-i", "-", "-c:v", "libx264", "-pix_fmt",
                     "yuv420p", "-movflags", "use_metadata_tags", "-metadata",
-                    "com.android.capture.fps=120.000000", str(clip)], input=raw, check=True)
-    with pytest.raises(InputError, match="filmed at 120 fps but stamped at 30 fps") as info:
-        pipeline.track(clip, _scene(tmp_path, cx=159.5, cy=119.5, fps=""), tmp_path)
-    assert "set `fps = 120` in" in str(info.value)
-    with pytest.raises(InputError, match="none of the marker ids"):
-        pipeline.track(clip, _scene(tmp_path, cx=159.5, cy=119.5, fps="fps = 120.0"), tmp_path)
+                    f"com.android.capture.fps={capture:f}", str(clip)], input=raw, check=True)
+    scenes = [_scene(tmp_path, cx=159.5, cy=119.5, fps=f"fps = {capture}")]
+    if message is None:
+        scenes.append(_scene(tmp_path, cx=159.5, cy=119.5, fps=""))
+    else:
+        with pytest.raises(InputError, match="filmed at") as info:
+            pipeline.track(clip, _scene(tmp_path, cx=159.5, cy=119.5, fps=""), tmp_path)
+        assert message in str(info.value)
+    for scene in scenes:  # on to tracking (the blank frames have no markers)
+        with pytest.raises(InputError, match="none of the marker ids"):
+            pipeline.track(clip, scene, tmp_path)
 
 
 def test_accuracy_compares_psi_at_the_same_moment_when_frame_numbers_differ(tmp_path):
