@@ -304,8 +304,8 @@ def smooth_series(frame: NDArray, y: NDArray, sd: NDArray, *, q: float | None = 
         mean, var = _rts(frame, y, r, np.array([q]), order=order)
         # the residual's own variance (r less the posterior's): a lone sample that the
         # posterior follows only because it says so still stands out
-        z2 = (y - mean[0]) ** 2 / np.maximum(r - var[0], 1e-3 * r)
-        heavy = ok & (z2 > 9.0)
+        z2 = np.where(ok, (y - mean[0]) ** 2 / np.maximum(r - var[0], 1e-3 * r), 0.0)
+        heavy = z2 > 9.0
         if not heavy.any():
             break
         r = np.where(heavy, r * z2 / 9.0, r)
@@ -351,7 +351,8 @@ def persistent_variance(frame: NDArray, resid: NDArray, var: NDArray, sd: NDArra
     stands ``_PERSIST_Z`` standard errors above zero. Returns diag(H C_ar H^T) (zero where
     the residuals look white). Long series are mapped in stretches of ``_PERSIST_WINDOW``
     frames (each smoothed on its own, a fair copy of the whole's map away from the
-    stretch's ends), their lag products pooled.
+    stretch's ends), their lag products pooled; samples that :func:`smooth_series`
+    down-weighted as outliers count here at their given sd.
     """
     frame = np.asarray(frame, dtype=float)
     resid, var = np.asarray(resid, dtype=float), np.asarray(var, dtype=float)

@@ -8,10 +8,12 @@ import pytest
 
 from tracking.pose import (
     line_pose_candidates,
+    persistent_variance,
     pose_candidates,
     psi_deg,
     psi_gradient,
     smooth_series,
+    smoothing_matrix,
     square_points,
     trend_path,
     viterbi,
@@ -222,3 +224,54 @@ def test_trend_path_keeps_the_sign_through_a_crossing():
     assert np.all(np.sign(smooth[np.abs(truth) > 2.0]) == np.sign(truth[np.abs(truth) > 2.0]))
     v_path = np.where(frame < n_t // 2, 0, 1)
     assert _path_cost(frame, y, r, data, q, v_path).min() > cost.min() + 10.0
+
+
+def test_smoothing_matrix_is_the_smoothing_map():
+    """Row t of the map, applied to the samples, is the smoothed value at t (with a gap;
+    errors well inside their stated sd, so that no sample is down-weighted as an outlier)."""
+    frame = np.arange(60.0)
+    rng = np.random.default_rng(3)
+    y = np.sin(frame / 9.0) + rng.normal(0.0, 0.02, 60)
+    sd = np.full(60, 0.05)
+    sd[20:26] = np.inf
+    for order in (2, 3):
+        mean, _, q = smooth_series(frame, np.where(np.isfinite(sd), y, np.nan), sd,
+                                   order=order)
+        hat = smoothing_matrix(frame, sd, q, order=order)
+        assert np.allclose(hat @ np.where(np.isfinite(sd), y, 0.0), mean, atol=1e-9)
+        assert np.allclose(hat[:, 20:26], 0.0)
+
+
+def _ar1(rng, n: int, rho: float, sigma: float) -> np.ndarray:
+    e = np.empty(n)
+    e[0] = rng.normal(0.0, sigma)
+    for t in range(1, n):
+        e[t] = rho * e[t - 1] + rng.normal(0.0, sigma * np.sqrt(1.0 - rho**2))
+    return e
+
+
+@pytest.mark.parametrize("order", [2, 3])
+def test_persistent_variance_restores_coverage_of_correlated_errors(order):
+    """Errors correlated over frames (AR(1), lag-one 0.8) stated at a quarter of their
+    variance, as psi through H.264: the smoothed series' posterior alone covers the truth in
+    under 55 % of frames (0.38 to 0.42 measured), with the persistent variance from the
+    residuals' autocorrelation in over 80 % (0.87: the slowest share stays absorbed), pooled
+    over six seeds; white errors stated right get none in most seeds."""
+    frame = np.arange(120.0)
+    truth = 24.0 * np.cos(np.linspace(0.0, np.pi, 120))
+    sd = np.full(120, 0.25)
+    bare, fixed, white_added = [], [], 0
+    for seed in range(6):
+        rng = np.random.default_rng(seed)
+        y = truth + _ar1(rng, 120, 0.8, 0.5)
+        mean, post, q = smooth_series(frame, y, sd, order=order)
+        extra = persistent_variance(frame, y - mean, sd**2, sd, q, order=order)
+        bare.append(np.abs(mean - truth) < 1.96 * post)
+        fixed.append(np.abs(mean - truth) < 1.96 * np.sqrt(post**2 + extra))
+        y = truth + rng.normal(0.0, 0.25, 120)
+        mean, post, q = smooth_series(frame, y, sd, order=order)
+        white_added += bool(np.any(persistent_variance(frame, y - mean, sd**2, sd, q,
+                                                       order=order) > 0))
+    assert np.mean(bare) < 0.55
+    assert np.mean(fixed) > 0.8
+    assert white_added <= 2
