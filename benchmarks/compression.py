@@ -230,6 +230,26 @@ fps = {fps}
     return tracks.pivot(index="frame", columns="cell", values="strain").to_numpy(float)
 
 
+def _lab_clip(lab_clip, sc, fps: float, folder: Path, quick: bool, threshold: float
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A lab-look clip of the chain's strains (``_lab_strains``): (frames, truth strain (n,
+    n_cells) in the contract's cell order, the truth's snap times (s) at ``threshold``)."""
+    frames, truth, _ = lab_clip(sc, _lab_strains(fps, sc.n_cells, folder, quick))
+    t_true = np.array([e.t_snap for e in detect_snaps(
+        np.arange(len(truth)) / fps, truth, threshold=threshold, sigma=1e-7)])
+    return frames, truth, t_true
+
+
+def _write_ffv1(frames: np.ndarray, path: Path, fps: float, sc) -> Path:
+    """The frames as a lossless FFV1 clip of the lab scene ``sc``'s size and colour."""
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"FFV1"), fps,
+                             (sc.width, sc.height), sc.colour)
+    for frame in frames:
+        writer.write(frame)
+    writer.release()
+    return path
+
+
 def _codec_own_lag(h264: np.ndarray, lossless: np.ndarray, truth: np.ndarray,
                    inter: np.ndarray) -> float:
     """Frames by which the H.264 track trails the lossless one: their difference regressed on
@@ -257,16 +277,9 @@ def codec_lag_lab(quick: bool = False) -> pd.DataFrame:
         for clip_name, fps, kw in LAB_CLIPS[:1] if quick else LAB_CLIPS:
             size = {"width": 320, "height": 180, "dot_px": 12.0} if quick else {}
             sc = LabScene(n_cells=n_cells, drift_px=(0.02, 0.01), stretch=0.0, **size, **kw)
-            frames, truth, _ = lab_clip(sc, _lab_strains(fps, n_cells, folder, quick))
-            t_true = np.array([e.t_snap for e in detect_snaps(
-                np.arange(len(truth)) / fps, truth, threshold=scene.strip.snap_threshold,
-                sigma=1e-7)])
-            video = folder / "lossless.avi"
-            writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"FFV1"), fps,
-                                     (sc.width, sc.height), sc.colour)
-            for frame in frames:
-                writer.write(frame)
-            writer.release()
+            frames, truth, t_true = _lab_clip(lab_clip, sc, fps, folder, quick,
+                                              scene.strip.snap_threshold)
+            video = _write_ffv1(frames, folder / "lossless.avi", fps, sc)
             pipeline.track(video, scene, folder / "lossless")
             pipeline.events(folder / "lossless", scene)
             lossless = pipeline.read_tracks(folder / "lossless", scene)
@@ -379,23 +392,14 @@ def _snap_lab_rows(quick: bool, folder: Path) -> list[dict]:
             size = {"width": 320, "height": 180, "dot_px": 12.0} if quick else {}
             sc = LabScene(n_cells=n_cells, drift_px=(0.02, 0.01), stretch=0.0,
                           angle_deg=20.0 + 35.0 * seed, seed=seed, **size)
-            frames, truth, _ = lab_clip(sc, _lab_strains(fps, n_cells, folder, quick))
-            t_true = np.array([e.t_snap for e in detect_snaps(
-                np.arange(len(truth)) / fps, truth, threshold=scene.strip.snap_threshold,
-                sigma=1e-7)])
+            frames, _, t_true = _lab_clip(lab_clip, sc, fps, folder, quick,
+                                          scene.strip.snap_threshold)
             speed = kink_truth(t_true, scene.strip.pitch_mm, (1,))["speed_mm_s"]
             crfs = (23,) if quick else (18, 23) if fps > 10.0 and seed < 2 else ()
             for crf in (None, *crfs):
-                if crf is None:
-                    video = folder / "lossless.avi"
-                    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"FFV1"), fps,
-                                             (sc.width, sc.height), sc.colour)
-                    for frame in frames:
-                        writer.write(frame)
-                    writer.release()
-                else:
-                    video = encode_h264(frames, folder / "clip.mp4", fps=fps, crf=crf,
-                                        keyint_s=2.0)
+                video = (_write_ffv1(frames, folder / "lossless.avi", fps, sc) if crf is None
+                         else encode_h264(frames, folder / "clip.mp4", fps=fps, crf=crf,
+                                          keyint_s=2.0))
                 out = folder / f"lab{fps:g}_{seed}_{crf}"
                 pipeline.track(video, scene, out)
                 name = f"lab look {fps:g} fps, " + ("FFV1" if crf is None else f"H.264 crf {crf}")
