@@ -240,12 +240,12 @@ def midline_scale(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray, d: np.ndar
     0.6 times as much as the other frames'), and the reference frame is usually one: their
     ratio is their own where they hold at least ``4 n_cells`` of the fit's degrees of
     freedom (else None, and the first ratio is the whole clip's, which then overstates the
-    reference frame's error). The
-    mid-point sums the two dots' errors where d takes their difference: errors that the two
-    dots share (the codec moves neighbouring blocks alike) raise the mid-point's and not
-    d's, so both ratios are taken down by the one of d's second differences to the
-    mid-points' (fast errors, where neither holds any signal), never up. (1.0, None) with
-    fewer than ``min_cells`` cells (a line through two points leaves nothing to measure).
+    reference frame's error). The mid-point sums the two dots' errors where d takes their
+    difference: errors that the two dots share (the codec moves neighbouring blocks alike)
+    raise the mid-point's and not d's, so both ratios are taken down by the one of d's
+    second differences to the mid-points' (fast errors, where neither holds any signal),
+    never up. (1.0, None) with fewer than ``min_cells`` cells (a line through two points
+    leaves nothing to measure).
     """
     n_t, n_cells = xy.shape[0], len(pairs)
     if n_cells < min_cells or n_t < 3:
