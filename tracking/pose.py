@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import nnls
+from scipy.signal import lfilter
 
 __all__ = [
     "MarkerPose", "square_points", "pose_candidates", "psi_deg",
@@ -357,35 +358,50 @@ def persistent_variance(frame: NDArray, resid: NDArray, var: NDArray, sd: NDArra
     frame = np.asarray(frame, dtype=float)
     resid, var = np.asarray(resid, dtype=float), np.asarray(var, dtype=float)
     sd = np.asarray(sd, dtype=float)
-    n_t = len(frame)
-    out = np.zeros(n_t)
+    out = np.zeros(len(frame))
     ok = np.isfinite(resid) & np.isfinite(var) & (var > 0)
     if np.count_nonzero(ok) < 2 * max_lag or not np.isfinite(q):
         return out
-    n_win = -(-n_t // _PERSIST_WINDOW)
-    edges = np.linspace(0, n_t, n_win + 1).astype(int)
-    bases, pieces = (0.0, *_PERSIST_RHOS), []
+    # stretches of at most _PERSIST_WINDOW frames, each laid on its full grid of frame
+    # numbers (zero where there is no sample), so that a lag is a shift and each AR(1)
+    # kernel a pair of recursive filters: no dense products, whose cost (and threads)
+    # would dwarf the smoothing's
+    pos = np.rint(frame - frame[0]).astype(np.int64)
+    n_win = -(-(int(pos[-1]) + 1) // _PERSIST_WINDOW)
+    edges = np.searchsorted(pos, np.linspace(0, pos[-1] + 1, n_win + 1))
+    rhos, pieces = (0.0, *_PERSIST_RHOS), []
     target, counts = np.zeros(max_lag + 1), np.zeros(max_lag + 1)
-    design = np.zeros((max_lag + 1, len(bases)))
+    design = np.zeros((max_lag + 1, len(rhos)))
+
+    def lag_sums(x, y):  # sum_i x[i] . y[i + lag] for lag 0..max_lag, rows of (n, ...)
+        return np.array([np.sum(x[: len(x) - ell] * y[ell:]) for ell in range(max_lag + 1)])
+
     for lo, hi in zip(edges[:-1], edges[1:], strict=True):
         use = ok[lo:hi]
         if np.count_nonzero(use) < 2:
             continue
-        h = smoothing_matrix(frame[lo:hi], sd[lo:hi], q, order=order)[:, use]
-        s, f = np.sqrt(var[lo:hi][use]), frame[lo:hi][use]
-        u = resid[lo:hi][use] / s
+        grid = pos[lo:hi] - pos[lo]
+        n = int(grid[-1]) + 1
+        mask = np.zeros(n)
+        mask[grid[use]] = 1.0
+        s = np.ones(n)
+        s[grid[use]] = np.sqrt(var[lo:hi][use])
+        u = np.zeros(n)
+        u[grid[use]] = resid[lo:hi][use] / s[grid[use]]
+        h = np.zeros((hi - lo, n))
+        h[:, grid] = smoothing_matrix(frame[lo:hi], sd[lo:hi], q, order=order)
+        h *= mask[None, :]
         # the standardised residuals are A e / s: A = S^-1 (I - H) S on the samples
-        a = (np.eye(len(s)) - h[use]) * s[None, :] / s[:, None]
-        lag = np.abs(f[:, None] - f[None, :])
-        pairs = [lag == ell for ell in range(max_lag + 1)]
-        counts += [np.count_nonzero(p) for p in pairs]
-        outer = u[:, None] * u[None, :]
-        target += [outer[p].sum() for p in pairs]
-        kernels = [np.where(lag == 0, 1.0, rho**lag) for rho in bases]
-        for k, kernel in enumerate(kernels):
-            g = a @ kernel @ a.T
-            design[:, k] += [g[p].sum() for p in pairs]
-        pieces.append((lo, hi, h * s[None, :], kernels))
+        a = np.zeros((n, n))
+        a[grid] = -h * s[None, :]
+        a[grid, grid] += mask[grid] * s[grid]
+        a *= (mask / s)[:, None]
+        counts += lag_sums(mask, mask)
+        target += lag_sums(u, u)
+        for k, rho in enumerate(rhos):
+            # row i of (K A^T)^T pairs with row i + lag of A: sum_i (A K A^T)[i, i + lag]
+            design[:, k] += lag_sums(a, _ar1_kernel(a.T, rho).T)
+        pieces.append((lo, hi, h * s[None, :]))
     keep = counts > 0
     target, design = target[keep] / counts[keep], design[keep] / counts[keep, None]
     if target[0] <= 0:
@@ -395,7 +411,7 @@ def persistent_variance(frame: NDArray, resid: NDArray, var: NDArray, sd: NDArra
     w = np.sqrt(counts[keep]) / target[0]
     w[0] /= math.sqrt(2.0)
     best, weight, pick = math.inf, 0.0, 0
-    for k in range(1, len(bases)):
+    for k in range(1, len(rhos)):
         x = design[:, [0, k]] * w[:, None]
         coef, res = nnls(x, target * w)
         gram = x.T @ x
@@ -405,9 +421,19 @@ def persistent_variance(frame: NDArray, resid: NDArray, var: NDArray, sd: NDArra
         if res < best and coef[1] > _PERSIST_Z * se:
             best, weight, pick = res, float(coef[1]), k
     if pick:
-        for lo, hi, hs, kernels in pieces:
-            out[lo:hi] = weight * np.einsum("ti,ij,tj->t", hs, kernels[pick], hs)
+        for lo, hi, hs in pieces:
+            out[lo:hi] = weight * np.sum(_ar1_kernel(hs.T, rhos[pick]).T * hs, axis=1)
     return out
+
+
+def _ar1_kernel(x: NDArray, rho: float) -> NDArray[np.float64]:
+    """K x for K[i, j] = rho^|i - j| (i, j frames of a full grid), along axis 0 of x (n, ...):
+    a forward and a backward first-order recursion, less the doubly counted diagonal."""
+    if rho == 0.0:
+        return x
+    forward = lfilter([1.0], [1.0, -rho], x, axis=0)
+    backward = lfilter([1.0], [1.0, -rho], x[::-1], axis=0)[::-1]
+    return forward + backward - x
 
 
 def trend_path(frame: NDArray, y: NDArray, r: NDArray, data: NDArray, q: NDArray, *,
