@@ -39,7 +39,7 @@ from ._stats import (
     nan_moving_mean,
     noise_sigma,
 )
-from .kink import fit_kink
+from .kink import END_CELLS, fit_kink
 from .report import (
     derived_stderr,
     fit_warnings,
@@ -158,6 +158,7 @@ class _Data:
     used: np.ndarray         # bool, the interior cells of the steady speed (DESIGN section 4)
     speed: float | None      # measured kink speed in cells/s
     width: float | None      # measured 20-80 % width of a snap in cells
+    end_cells: int = END_CELLS  # cells left out at each end for speed and width (0: no interior)
     offset_sd: np.ndarray | None = None  # (n_cells,) prior sd of each cell's offset, 0 = none
     per_cell: bool = True    # stderr at least the leave-one-cell-out jackknife's
     t_touch: float | None = None  # the touch time (s from t_s[0]) when given, else fitted
@@ -239,7 +240,7 @@ def fit_chain(
     data.t_touch = None if t_touch_s is None else float(t_touch_s)
     result = ChainFitResult(params=None, touched_cell=data.touched + 1, model_strain=None,
                             sigma=data.sigma, sigma_estimated=sigma is None, warnings=warnings)
-    if data.speed is not None:
+    if data.speed is not None and data.end_cells:
         result.measured_kink_speed_mm_s = pitch_mm * data.speed
     snapped = np.flatnonzero(np.isfinite(data.cross[1]))
     if data.jump == 0.0 or snapped.size == 0:
@@ -252,8 +253,9 @@ def fit_chain(
                         "and tau; chain fit skipped")
         return result
     if data.speed is None or data.width is None:
+        where = "over the interior" if data.end_cells else "(every cell but the touched one)"
         warnings.append(f"cells {cells} snapped, but their snap times do not grow with the "
-                        "distance from the touched cell over the interior: no travelling kink "
+                        f"distance from the touched cell {where}: no travelling kink "
                         "for the chain to explain; chain fit skipped")
         return result
 
@@ -320,13 +322,25 @@ def _last_seen_below_half(t: np.ndarray, frac: np.ndarray) -> float:
     return float(t[below[-1]]) if below.size else -math.inf
 
 
-def _kink_speed_width(cross: np.ndarray, n: int) -> tuple[float | None, float | None, np.ndarray]:
+def _end_cells(n: int, touched: int) -> int:
+    """Cells left out at each end for the speed and width: DESIGN's END_CELLS, or 0 when that
+    leaves fewer than two interior cells besides the touched one (0-based), as on a strip of
+    three to five cells: the mean speed and width over every snapped cell but the touched one
+    (free ends included) then serve the starting values, data and model measured alike."""
+    cells = np.arange(n)
+    interior = (cells >= END_CELLS) & (cells < n - END_CELLS) & (cells != touched)
+    return END_CELLS if np.count_nonzero(interior) >= 2 else 0
+
+
+def _kink_speed_width(cross: np.ndarray, n: int, end_cells: int = END_CELLS
+                      ) -> tuple[float | None, float | None, np.ndarray]:
     """Steady speed (cells per time unit of ``cross``), 20-80 % snap width (cells), cells used.
 
-    The speed is fitting.kink's over the interior cells (DESIGN section 4), the width the median
-    over the same cells of the 20-80 % duration times that speed.
+    The speed is fitting.kink's over the interior cells (DESIGN section 4; ``end_cells`` left
+    out at each end), the width the median over the same cells of the 20-80 % duration times
+    that speed.
     """
-    kink = fit_kink(np.arange(n, dtype=float), cross[1], n_cells=n)
+    kink = fit_kink(np.arange(n, dtype=float), cross[1], n_cells=n, end_cells=end_cells)
     if kink.speed_mm_s is None or not kink.speed_mm_s > 0:
         return None, None, kink.used
     widths = (cross[2] - cross[0])[kink.used]
@@ -382,9 +396,15 @@ def _prepare(t_s, y, sigma, touched_cell, stride, warnings) -> _Data:
                 and half[first] < _last_seen_below_half(t, frac[:, touched]):
             warnings.append(f"touched cell {touched_cell} is not the first to snap "
                             f"(cell {first + 1} is)")
-    speed, width, used = _kink_speed_width(cross, n)
+    end_cells = _end_cells(n, touched)
+    if end_cells == 0:
+        warnings.append(f"a {n}-cell strip touched at cell {touched + 1} has fewer than two "
+                        f"interior cells (the touched cell and {END_CELLS} at each end left out): "
+                        "no steady kink speed; the chain is fitted to every cell's snap, free "
+                        "ends included")
+    speed, width, used = _kink_speed_width(cross, n, end_cells)
     return _Data(t=t, y=y, idx=idx, mask=mask, sigma=sigma, jump=jump, cross=cross,
-                 touched=touched, used=used, speed=speed, width=width)
+                 touched=touched, used=used, speed=speed, width=width, end_cells=end_cells)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -449,7 +469,7 @@ def _start_values(data: _Data, beta: float) -> dict | None:
         cross = _model_crossings(beta, L, h_big, n, data.touched, 3.0 * n / (L * c) + 20.0)
         if cross is None:
             return None
-        speed, width, _ = _kink_speed_width(cross, n)
+        speed, width, _ = _kink_speed_width(cross, n, data.end_cells)
         if speed is None or width is None:
             speed = None
             L *= 1.6  # pinned or too slow within the window: more coupling

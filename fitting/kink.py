@@ -20,7 +20,7 @@ from scipy import stats
 from .report import format_report, quantity
 
 _HUBER_K = 1.345  # 95 % efficiency at Gaussian noise
-_END_CELLS = 2
+END_CELLS = 2  # cells left out at each end of the strip (DESIGN section 4)
 _MIN_SNAPS = 3  # one or two snaps: a pinned strip, no kink
 
 
@@ -151,6 +151,7 @@ def fit_kink(
     *,
     cells: np.ndarray | None = None,
     n_cells: int | None = None,
+    end_cells: int = END_CELLS,
 ) -> KinkResult:
     """Steady kink speed from per-cell snap times.
 
@@ -158,7 +159,10 @@ def fit_kink(
     snapped. t_snap_stderr_s: their stderr (n,), s (optional: without it the scatter of the
     snap times about the line sets the uncertainty). cells: 1-based cell numbers (n,), default
     1..n. n_cells: cells in the strip (default max(cells)); the two lowest and two highest
-    numbers of the strip are its ends. Never raises on data; the reason for a missing speed is
+    numbers of the strip are its ends. end_cells: cells left out at each end (DESIGN's steady
+    speed leaves out END_CELLS; 0 gives the mean speed over every snapped cell but the origin,
+    free ends included, which a chain fit on a strip too short for an interior uses only for
+    its starting values). Never raises on data; the reason for a missing speed is
     in `.warnings`.
     """
     x = np.asarray(x_mm, dtype=float)
@@ -226,12 +230,12 @@ def fit_kink(
                 f"snap times do not increase away from the origin at cells "
                 f"{', '.join(map(str, bad))}: not a single travelling kink there"
             )
-    ends = (cell_no <= _END_CELLS) | (cell_no > n_strip - _END_CELLS)
+    ends = (cell_no <= end_cells) | (cell_no > n_strip - end_cells)
     used[:] = snapped & ~ends & (np.arange(n) != origin)
     n_used = int(np.count_nonzero(used))
     if n_used < 2:
         warnings.append(
-            f"only {n_used} interior cell(s) snapped (origin and the {_END_CELLS} cells at each "
+            f"only {n_used} interior cell(s) snapped (origin and the {end_cells} cells at each "
             "end are left out): no steady speed"
         )
         return result(direction=direction, **common)
