@@ -46,6 +46,11 @@ TIE_DEG = 0.5  # strips within this of 45 degrees count as horizontal
 # H.264 on the lab look and the team's renderer (benchmarks/tracking.py strip_h264_cover) the
 # 95 % interval covered 0.66 to 0.95 without it, 0.86 to 0.99 with it; lossless clips the same.
 MIDLINE_SCALE = True
+# Keyframes take their own scale where they hold this many degrees of freedom per cell of
+# the mid-points' fit (see midline_scale). A clip's first keyframe alone (3 to 9 of them)
+# is too few: on 20 lab-look and renderer H.264 clips its own scale covered 0.79 to 0.96,
+# mean 0.90, against 0.89 to 0.985, mean 0.95, with the clip's.
+KEY_DOF = 4
 MIDLINE_CUT = 6.0  # robust sd beyond which a mid-point is an outlier (see midline_scale)
 # Weight of each new frame-to-frame step in a dot's velocity (exponential average): 1 would
 # extrapolate the last step alone. On a sample clip shaken by 3 px a frame (AR(1) camera
@@ -238,7 +243,7 @@ def midline_scale(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray, d: np.ndar
     codec smooths) are 3 to 8 times too small over a clip where ``jitter_scale`` finds 2 to
     4.5. Its keyframes are coded better (on the team's sample clip their mid-points scatter
     0.6 times as much as the other frames'), and the reference frame is usually one: their
-    ratio is their own where they hold at least ``4 n_cells`` of the fit's degrees of
+    ratio is their own where they hold at least ``KEY_DOF n_cells`` of the fit's degrees of
     freedom (else None, and the first ratio is the whole clip's, which then overstates the
     reference frame's error). The mid-point sums the two dots' errors where d takes their
     difference: errors that the two dots share (the codec moves neighbouring blocks alike)
@@ -317,7 +322,7 @@ def midline_scale(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray, d: np.ndar
         return max(1.0, q * math.sqrt(max(chi2 - 2.0 * math.sqrt(2.0 / n_dof), 1.0)))
 
     key = np.zeros(n_t, bool) if keyframe is None else np.asarray(keyframe, bool)
-    if key.all() or dof * np.count_nonzero(ok[key]) / n_ok < 4 * n_cells:
+    if key.all() or dof * np.count_nonzero(ok[key]) / n_ok < KEY_DOF * n_cells:
         return ratio(np.ones(n_t, bool)), None
     return ratio(~key), ratio(key)
 
