@@ -622,11 +622,18 @@ def cell_order(*, quick: bool) -> pd.DataFrame:
     Measured (session 8, load 13 to 16, 418 s): order 3 has the lower RMS in every group
     (stress 0.99 -> 0.69 deg mean, sign errors 9 frames in 5 seeds -> 3 in 2; face-on lossless
     0.167 -> 0.098; frontal crf 23 0.90 -> 0.77, max 1.09 -> 1.00; 40 deg 8 to 24 % lower),
-    coverage within 0.01 to 0.03 of order 2's. Not the default: through H.264 its stiffer
-    trend leaves a scatter about it that the persistent-error share in ``_pair_series``
-    reads as independent (face-on crf 18 seed 14: per-frame z^2 4.3, scatter about the trend
-    0.92 of the stated variance against 0.62 with order 2, so no persistent share: coverage
-    0.69 -> 0.27). The stress case's sign errors are the estimator's statistical floor at the
+    coverage within 0.01 to 0.03 of order 2's. Through H.264 its stiffer trend leaves a
+    scatter about it that the stated-variance share in ``_pair_series`` reads as independent
+    (face-on crf 18 seed 14: per-frame z^2 4.3, scatter 0.92 of the stated variance against
+    0.62 with order 2: coverage 0.69 -> 0.27); tracking.pose.persistent_variance (from the
+    residuals' autocorrelation) now catches it (0.27 -> 1.00 there; face-on crf 18 over seeds
+    11 to 16 pooled 0.82 -> 0.96, worst clip 0.27 -> 0.88, order 2 0.90 and 0.69), with the
+    same poses replayed. Still not the default: over the clips of this table, cell_coverage
+    and cell_h264, order 3's RMS is higher in one group, frontal 50 px crf 23 (2.01 -> 2.06
+    deg mean, 2.40 -> 2.54 max; the codec's slow error, which either trend follows), and its
+    worst clip is lower in several (face-on lossless seeds 11 to 16: 0.94 -> 0.83; frontal crf
+    18: 0.96 -> 0.88). ``coverage95_min`` is the worst clip's coverage. The stress case's sign
+    errors are the estimator's statistical floor at the
     crossing, not a bias: over seeds 0 to 29 the error there is 1.49 deg RMS (order 3: 1.19)
     against a stated 1.42 (1.25), mean -0.08; the stated sd predicts 4.8 (3.3) seeds with a
     crossing error over 2 deg (a sign error beyond |psi| 2 deg), and 5 (2) have sign errors."""
@@ -654,12 +661,13 @@ def cell_order(*, quick: bool) -> pd.DataFrame:
     rows = []
     for (view, codec), clips in groups.items():
         for order in (2, 3):
-            rms, z, signs = [], [], []
+            rms, z, signs, per_clip = [], [], [], []
             for poses, truth in clips:
                 table = pair_psi(poses, [(0, 1)], order=order)
                 err = table["psi_deg"].to_numpy() - truth.ravel()
                 rms.append(float(np.sqrt(np.mean(err**2))))
                 z.append(err / table["psi_stderr_deg"].to_numpy())
+                per_clip.append(float(np.mean(np.abs(z[-1]) < 1.96)))
                 signs.append(score(table, truth)["sign_errors"])
             z = np.concatenate(z)
             rows.append({"view": view, "codec": codec, "clips": len(clips), "order": order,
@@ -667,6 +675,7 @@ def cell_order(*, quick: bool) -> pd.DataFrame:
                          "psi_rms_deg_max": max(rms), "sign_errors": sum(signs),
                          "clips_with_sign_errors": int(np.count_nonzero(signs)),
                          "coverage95": float(np.mean(np.abs(z) < 1.96)),
+                         "coverage95_min": min(per_clip),
                          "rms_z": float(np.sqrt(np.mean(z**2)))})
     return pd.DataFrame(rows)
 

@@ -1145,9 +1145,12 @@ def pair_psi(poses: pd.DataFrame, pairs: Sequence[Sequence[int]], *, smooth: boo
     noise through the poses, plus the spread of the other solution combinations where a
     frame alone cannot rule them out; psi_deg and psi_stderr_deg are the same after
     smoothing (tracking.pose.smooth_series: the posterior of a local linear trend through the
-    per-frame values, plus the share of each frame's own variance that its scatter about the
-    trend shows not to be independent from frame to frame, as compression leaves it, summed
-    over the two tiles coherently (the same picture errors hit both); their errors are
+    per-frame values, plus what errors persisting from frame to frame, as compression leaves
+    them, add: the larger of the share of each frame's own variance that its scatter about
+    the trend shows not to be independent, summed over the two tiles coherently (the same
+    picture errors hit both), and what the residuals' autocorrelation about the trend shows
+    (tracking.pose.persistent_variance, which needs no stated variance of the right size);
+    their errors are
     correlated from frame to frame, most where a frame alone says little), or
     equal to the per-frame ones without ``smooth``. ambiguity is
     the probability of the other combinations from the frame's own data, reproj_px the
