@@ -48,8 +48,10 @@ def camera(f: float, size=SIZE, centre=None) -> np.ndarray:
 
 def package_clip(psi: np.ndarray, *, f: float, px: float, tilt: float, azimuth: float = 20.0,
                  blur: float = 0.8, noise: float = 3.0, seed: int = 0, hide=None,
-                 n_pairs: int = 1, size=SIZE):
-    """Frames of the package renderer: pairs folding through ``psi`` (n_frames, n_pairs)."""
+                 n_pairs: int = 1, size=SIZE, stride: int = 1000):
+    """Frames of the package renderer: pairs folding through ``psi`` (n_frames, n_pairs);
+    frame i's noise is seeded ``seed * stride + i`` (10 000: benchmarks.tracking_cell's
+    clips)."""
     k = camera(f, size)
     tiles = [marker_tile(cv2.aruco.DICT_4X4_50, i, MM) for i in range(2 * n_pairs)]
     rot, t = camera_pose(distance_mm=f * MM / px, tilt_deg=tilt, azimuth_deg=azimuth)
@@ -60,7 +62,7 @@ def package_clip(psi: np.ndarray, *, f: float, px: float, tilt: float, azimuth: 
         shown = [(tile, pose) for m, (tile, pose) in enumerate(zip(tiles, poses, strict=True))
                  if not (hide is not None and hide(i, m))]
         frames.append(draw_cell_frame(k, shown, size=size, background=background, blur=blur,
-                                      noise=noise, seed=seed * 1000 + i))
+                                      noise=noise, seed=seed * stride + i))
         truth.append([pair_psi_deg(poses[2 * q], poses[2 * q + 1]) for q in range(n_pairs)])
     return np.array(frames), np.array(truth), k
 
@@ -345,6 +347,26 @@ def test_long_lens_h264_uncertainty_coverage(h264_results):
         coverage = np.mean(np.abs(values) < 1.96)
         assert 0.90 <= coverage <= 0.995, f"{name}: 95 % interval covers {coverage:.3f} of " \
             f"{len(values)} frames"
+
+
+def test_quadratic_trend_through_h264_states_its_persistent_error(tmp_path):
+    """benchmarks.tracking_cell's face-on crf 18 clip of seed 14 (f 6000 px, 90 px, 960x540,
+    48 frames): the frames' psi errors are 4.3 times their stated variance and persist over
+    frames, and the locally quadratic trend's residuals scatter at 0.92 of that variance, so
+    the stated-variance share adds nothing and its 95 % interval covered 0.27 of the frames.
+    The residuals' autocorrelation shows the persistent error: it covers at least 0.9 (1.00
+    measured), with order 3's lower RMS (0.45 against 0.55 deg) kept."""
+    psi = 24.0 * np.cos(np.linspace(0.0, np.pi, 48))
+    frames, truth, k = package_clip(psi, f=6000.0, px=90, tilt=0.0, seed=14,
+                                    size=(960, 540), stride=10_000)
+    video = h264_frames(frames, tmp_path / "c18.mp4", 18)
+    poses = track_markers(open_frames(video, fps=30.0), dictionary=DICT, marker_mm=MM,
+                          camera_matrix=k, ids=[0, 1])
+    quadratic, linear = (pair_psi(poses, [(0, 1)], order=order) for order in (3, 2))
+    err, z = errors(quadratic, truth)
+    assert np.mean(np.abs(z) < 1.96) >= 0.9
+    assert rms(err) < 0.9 * rms(errors(linear, truth)[0])
+    assert sign_errors(quadratic, truth) == 0
 
 
 def test_marker_missing_for_several_frames():
