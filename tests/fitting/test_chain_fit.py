@@ -430,3 +430,27 @@ def test_a_still_lead_in_does_not_shrink_the_correlated_stderr():
                      beta_grid=ONE_START).values()
     for name in (*NAMES, "h"):
         assert abs(lead[name]["stderr"] / plain[name]["stderr"] - 1.0) < 0.05, name
+
+
+@pytest.mark.parametrize(("n_cells", "seed"), [(3, 0), (3, 1), (5, 2)])
+def test_a_strip_without_interior_cells_is_fitted(n_cells, seed):
+    # 3 to 5 cells touched at an end have fewer than two interior cells (DESIGN section 4):
+    # no steady kink speed, but the finite chain still explains every cell's snap (helper D's
+    # 3-cell clip was skipped); the render's settings: 20 fps, 7.5 s, the tracked noise
+    truth = dict(beta=0.05, L=1.0, tau_s=1.0, h=3.0, g=0.0137)
+    t = np.arange(151) / 20.0
+    sigma = 7e-4
+    y = chain_strain(t, **truth, n_cells=n_cells, touched_cell=1)
+    y = y + sigma * np.random.default_rng(seed).standard_normal(y.shape)
+    fit = fit_chain(t, y, sigma=sigma, touched_cell=1, pitch_mm=PITCH_MM)
+    assert fit.fitted, fit.warnings
+    v = fit.values()
+    for name in NAMES:
+        err = v[name]["value"] - truth[name]
+        # beta, set only by the creep and the free ends here, may miss 5 % (the 5-cell seed by
+        # 6.8 %) where its stderr says it is that loose (14 %); L and tau never
+        assert abs(err / truth[name]) < 0.05 or (name == "beta" and v[name]["stderr"] > 0.05 *
+                                                 truth[name]), (name, v[name])
+        assert abs(err) < 2.5 * v[name]["stderr"], (name, v[name])
+    assert fit.kink_speed_mm_s is None and fit.measured_kink_speed_mm_s is None
+    assert any("fewer than two interior cells" in w for w in fit.warnings)
