@@ -4,9 +4,10 @@ The steady speed of one kink is the slope of |x_mm - x_origin| against snap time
 interior cells: the touched (first-snapping) cell creeps for a long time before it snaps and the
 kink speeds up by 20 to 150 % near a free end, so the origin and the two cells at each end of
 the strip are left out. The noise is in the snap times, not in the positions, so the fit is of
-time against distance, t = t0 + d / v (robust Huber regression, weighted by the snap-time
-stderr when given), and v is its inverse slope; the 95 % interval is the inverted interval of
-the slope, which keeps the asymmetry of 1/slope.
+time against distance, t = t0 + d / v (least squares weighted by the snap-time stderr when
+given, robust only against a wild snap time: Huber's bend at 5 robust sigma), and v is its
+inverse slope; the 95 % interval is the inverted interval of the slope, which keeps the
+asymmetry of 1/slope.
 """
 
 from __future__ import annotations
@@ -19,7 +20,13 @@ from scipy import stats
 
 from .report import format_report, quantity
 
-_HUBER_K = 1.345  # 95 % efficiency at Gaussian noise
+# Huber's bend in robust sigma (the MAD of the residuals, never below the stated stderr): only a
+# wild snap time is downweighted. The exact snap times are off a line where the launch or a free
+# end reaches past the cells left out (a 40-cell strip at L = 2: cell 3 late by 7 stderr, cells
+# 37, 38 early by 3), and the usual 1.345 downweighted those, which moved the fit's estimand off
+# DESIGN's slope by an amount that grows as the noise falls: z = -5.5 against the least-squares
+# slope of the exact times on helper D's 4K clip (-3.6 mean over noise seeds; -0.1 at 5).
+_HUBER_K = 5.0
 END_CELLS = 2  # cells left out at each end of the strip (DESIGN section 4)
 _MIN_SNAPS = 3  # one or two snaps: a pinned strip, no kink
 
@@ -104,11 +111,11 @@ def _huber_line(
     h = np.ones_like(d)
     for _ in range(50):
         r = (t - X @ coef) / sigma
+        mad = 1.4826 * np.median(np.abs(r - np.median(r)))
+        scale = mad if mad > 0 else max(float(np.sqrt(np.mean(r**2))), 1e-300)
         if known_sigma:
-            scale = 1.0
-        else:
-            mad = 1.4826 * np.median(np.abs(r - np.median(r)))
-            scale = mad if mad > 0 else max(float(np.sqrt(np.mean(r**2))), 1e-300)
+            # never below the stated noise; above it where the snaps scatter beyond it
+            scale = max(scale, 1.0)
         u = np.abs(r) / scale
         h = np.where(u <= _HUBER_K, 1.0, _HUBER_K / np.maximum(u, 1e-300))
         W = w0 * h

@@ -199,3 +199,33 @@ def test_a_strip_hidden_in_the_first_frames_is_tracked_from_the_reference(tmp_pa
     assert wide.index.tolist() == list(range(5, 12))
     expect = (1 + truth[5:]) / (1 + truth[5]) - 1
     assert np.sqrt(np.mean((wide.to_numpy() - expect) ** 2)) < 0.001
+
+
+def test_the_kink_speed_estimates_designs_slope_on_a_long_strip():
+    """Helper D's 40-cell 4K strip (beta 0.05, L = 2, tau 0.25 s, 10 fps): the speed came out
+    0.4 % low at z = -5.5, its snaps right to their stderr. The exact snap times are off a line
+    over the interior (the launch reaches cell 10, the free end cell 36), and the fit's Huber
+    weights (bend at 1.345 stderr) downweighted those cells: its estimand moved off DESIGN's
+    slope (the truth's least squares), by more the smaller the noise. Over noise seeds at that
+    clip's snap-time stderr (9 ms) and a third of it, the pull is centred and not too small."""
+    from fitting.kink import fit_kink
+    from models.chain import simulate_chain
+    from models.truss import roots
+    from slowkinks.render.truth import kink_truth
+
+    n, tau, pitch = 40, 0.25, 13.0
+    u_down, _, u_up = roots(0.05)
+    sol = simulate_chain(0.05, 2.0, n, [0.0, 200.0], h=6.0, touched=(1,),
+                         level=0.5 * (u_up + u_down))
+    t_exact = sol.crossing_times * tau
+    truth = kink_truth(t_exact, pitch, (1,))["speed_mm_s"]
+    x = np.arange(n) * pitch
+    rng = np.random.default_rng(40)
+    for se in (0.009, 0.003):
+        z = []
+        for _ in range(20):
+            fit = fit_kink(x, t_exact + rng.normal(0.0, se, n), np.full(n, se), n_cells=n)
+            z.append((fit.speed_mm_s - truth) / fit.stderr)
+        z = np.asarray(z)
+        # rms below 1: the stderr count the exact times' own scatter about the line (Birge)
+        assert abs(z.mean()) < 0.5 and 0.1 < np.sqrt(np.mean(z**2)) < 1.5, (se, z)
