@@ -337,11 +337,14 @@ def _kink_speed_width(cross: np.ndarray, n: int, end_cells: int = END_CELLS
     """Steady speed (cells per time unit of ``cross``), 20-80 % snap width (cells), cells used.
 
     The speed is fitting.kink's over the interior cells (DESIGN section 4; ``end_cells`` left
-    out at each end), the width the median over the same cells of the 20-80 % duration times
-    that speed.
+    out at each end), None unless significantly positive; the width the median over the same
+    cells of the 20-80 % duration times that speed.
     """
     kink = fit_kink(np.arange(n, dtype=float), cross[1], n_cells=n, end_cells=end_cells)
-    if kink.speed_mm_s is None or not kink.speed_mm_s > 0:
+    # no kink either where the snap times' growth with distance is within their scatter (the
+    # 95 % interval of the speed reaches infinity): cells drifting together, not a front
+    if kink.speed_mm_s is None or not kink.speed_mm_s > 0 \
+            or (kink.ci95 is not None and not math.isfinite(kink.ci95[1])):
         return None, None, kink.used
     widths = (cross[2] - cross[0])[kink.used]
     widths = widths[np.isfinite(widths)]

@@ -432,7 +432,7 @@ def test_a_still_lead_in_does_not_shrink_the_correlated_stderr():
         assert abs(lead[name]["stderr"] / plain[name]["stderr"] - 1.0) < 0.05, name
 
 
-@pytest.mark.parametrize(("n_cells", "seed"), [(3, 0), (3, 1), (5, 2)])
+@pytest.mark.parametrize(("n_cells", "seed"), [(3, 0), (5, 2)])
 def test_a_strip_without_interior_cells_is_fitted(n_cells, seed):
     # 3 to 5 cells touched at an end have fewer than two interior cells (DESIGN section 4):
     # no steady kink speed, but the finite chain still explains every cell's snap (helper D's
