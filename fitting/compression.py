@@ -47,8 +47,8 @@ from scipy.ndimage import correlate1d
 from ._stats import noise_sigma
 from .events import SnapEvent, detect_snaps
 
-__all__ = ["KeyframeJumps", "CompressionLag", "keyframe_jumps", "measure_lag", "local_velocity",
-           "lag_correction", "compensated_snaps"]
+__all__ = ["KeyframeJumps", "CompressionLag", "PRIOR_LAG_FRAMES", "keyframe_jumps", "measure_lag",
+           "local_velocity", "lag_correction", "compensated_snaps"]
 
 # Frames on each side of a keyframe that its quadratic uses (4.5 s at 10 fps, 1.5 s at 30 fps:
 # 30 frames gave 1.2 and 3.3 frames on the 10 fps sample where the truth is 1.3 and 2.8).
@@ -69,6 +69,14 @@ _MIN_KEYFRAMES = 16
 # frames about 2.8), the snap's speed and its place between keyframes. Knowing each snap's own
 # delay, its time is right to 0.3 to 0.6 frames (within its detection stderr).
 _DELAY_SCATTER = 0.4
+# Where the lag cannot be measured (fewer than _MIN_JUMP_KEYFRAMES keyframes past the first),
+# it is taken as 0 +- this many frames, so that 2 stderr span the lags measured on encodes of
+# known truth: 0.8 to 4.5 frames on the 10 fps sample's seven libx264 encodes (crf 18 to 28,
+# benchmarks/RESULTS.md "codec lag (compression)"), -0.55 to +1.17 on twelve encodes of the 30
+# fps lab-look strips (this module's text), 0.8, 1.2 and 1.9 frames on a 20 fps 6-cell strip
+# through libx264 crf 20, crf 23 and libx265 at their default keyframe spacing (tracked strain
+# minus the lossless master's, regressed on its velocity; snaps there late by 0.4 to 0.8).
+PRIOR_LAG_FRAMES = 2.5
 
 
 class KeyframeJumps(NamedTuple):
@@ -162,16 +170,14 @@ def measure_lag(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
     if n_key == key.size:
         return CompressionLag(0.0, 0.0, 0.0, 0, 1.0, False, "every frame is a keyframe")
     gop = float(np.median(np.diff(np.flatnonzero(key)))) if n_key > 1 else float(key.size)
-    unmeasured = ("inter-coded video with {} keyframes: its compression lag cannot be measured "
-                  "and snap times may be late by a few frames")
+    unmeasured = ("inter-coded video with {} keyframes: its compression lag cannot be measured; "
+                  f"assumed 0 +- {PRIOR_LAG_FRAMES:g} frames (lags of 0 to 5 frames measured on "
+                  "other encodes) in the snap times' and the strain's stderr, with the codec's "
+                  "drift measured at the keyframes past the first")
     if n_key < 2:
         return CompressionLag(math.nan, math.nan, math.nan, 0, gop, False,
                               unmeasured.format(n_key))
-    noise = np.broadcast_to(np.asarray(np.nan if sigma is None else sigma, dtype=float),
-                            (Y.shape[1],)).copy()
-    unknown = ~np.isfinite(noise)
-    noise[unknown] = [noise_sigma(Y[:, j]) for j in np.flatnonzero(unknown)]
-    jumps = keyframe_jumps(t, Y, key, sigma=noise, window=window)
+    jumps = keyframe_jumps(t, Y, key, sigma=_noise(Y, sigma), window=window)
     moving = np.abs(jumps.velocity) > _MOVING_SIGMAS * jumps.velocity_stderr
     used = np.unique(jumps.frame[moving]).size
     if np.count_nonzero(moving) < _MIN_JUMPS or used < _MIN_JUMP_KEYFRAMES:
@@ -205,6 +211,16 @@ def measure_lag(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
     return CompressionLag(lag, stderr, spread, n, gop, only, message)
 
 
+def _noise(Y: np.ndarray, sigma: float | np.ndarray | None) -> np.ndarray:
+    """Noise of each column of Y (k,): ``sigma`` where given and finite, else estimated from
+    the column's second differences."""
+    noise = np.broadcast_to(np.asarray(np.nan if sigma is None else sigma, dtype=float),
+                            (Y.shape[1],)).copy()
+    unknown = ~np.isfinite(noise)
+    noise[unknown] = [noise_sigma(Y[:, j]) for j in np.flatnonzero(unknown)]
+    return noise
+
+
 def _clustered_sd(frame: np.ndarray, scores: np.ndarray, information: float) -> float:
     """Standard error of a regression's slope from its per-jump ``scores`` (weight x regressor x
     residual), robust to jumps at one keyframe (``frame``) sharing that keyframe's coding."""
@@ -235,14 +251,22 @@ def local_velocity(t_s: np.ndarray, Y: np.ndarray, width: int = 31) -> np.ndarra
     return np.nan_to_num(per_frame / frame_s, nan=0.0, posinf=0.0, neginf=0.0)
 
 
-def lag_correction(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, lag: CompressionLag
+def lag_correction(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, lag: CompressionLag,
+                   *, sigma: float | np.ndarray | None = None
                    ) -> tuple[np.ndarray, np.ndarray]:
     """What undoes the codec's lag in each sample of Y (n, k), and its uncertainty.
 
     Returns ``correction`` (n, k): the lag times the series' local velocity at the inter-coded
     frames, to be added to Y (a series that trails the scene by ``lag_s`` is brought back to
     it), and ``stderr`` (n, k): the lag's stderr and spread times |velocity|, in Y's units. Both
-    are 0 at keyframes and where the lag is 0 or was not measured. Where the lag never settles
+    are 0 at keyframes and where the lag is 0. Where it was not measured on inter-coded video,
+    the correction is 0 and ``stderr`` at the inter-coded frames is PRIOR_LAG_FRAMES times
+    |velocity| and, in quadrature, the RMS of all series' jumps at the keyframes past the
+    first (``sigma``: their noise, as in measure_lag): the codec's error built up by a
+    keyframe, which is mostly not a delay. On a 20 fps 6-cell strip through libx264 crf 20,
+    23 and libx265 (one keyframe past the first, frame 250) the strain's error grows from 0
+    at each keyframe to +0.001 to +0.003 and drops back at the next, and lag x velocity is
+    only 17 to 23 % of its mean square. Where the lag never settles
     between keyframes (``lag.keyframes_only``) the correction is 0 and ``stderr`` holds the
     whole lag.
 
@@ -251,10 +275,16 @@ def lag_correction(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, lag: Co
     the samples (0.82 before). After the correction the keyframe jumps measure a lag of 0.00
     +- 0.26 frames."""
     Y = np.asarray(Y, dtype=float)
-    if not lag.measured or lag.gop_frames == 1.0:
+    if lag.gop_frames == 1.0 or (lag.measured and lag.lag_s == 0.0):
         return np.zeros_like(Y), np.zeros_like(Y)
-    inter = ~np.asarray(keyframe, dtype=bool)
+    key = np.asarray(keyframe, dtype=bool)
+    inter = ~key
     v = local_velocity(t_s, Y) * inter[:, None]
+    if not lag.measured:
+        frame_s = float(np.nanmedian(np.diff(np.asarray(t_s, dtype=float))))
+        jumps = keyframe_jumps(t_s, Y, key, sigma=_noise(Y, sigma))
+        drift = math.sqrt(float(np.mean(jumps.jump**2))) if jumps.jump.size else 0.0
+        return np.zeros_like(Y), np.hypot(PRIOR_LAG_FRAMES * frame_s * v, drift * inter[:, None])
     if lag.keyframes_only:
         # the lag is still building up at most frames: no one value undoes it, so the samples
         # stay as they are, with the whole lag in their stderr (snaps come from the keyframes)
@@ -289,8 +319,14 @@ def compensated_snaps(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray | Non
         return [replace(ev, index=int(rows[ev.index]) if ev.index is not None else None,
                         message=_joined(ev.message, note)) for ev in found], lag
     found = detect_snaps(t, Y, sigma=sigma, reference_index=reference_index, **detect)
-    if not lag.measured or lag.gop_frames == 1.0:
+    if lag.gop_frames == 1.0:
         return found, lag
+    if not lag.measured:
+        prior_s = PRIOR_LAG_FRAMES * float(np.nanmedian(np.diff(t)))
+        note = f"stderr widened by {PRIOR_LAG_FRAMES:g} frames for the unmeasured codec lag"
+        return [replace(ev, stderr=math.hypot(ev.stderr, prior_s),
+                        message=_joined(ev.message, note)) if ev.snapped else ev
+                for ev in found], lag
     note = f"moved back by the {lag.message}"
     return [replace(ev, t_snap=ev.t_snap - lag.lag_s,
                     stderr=math.sqrt(ev.stderr**2 + lag.stderr_s**2 + lag.spread_s**2),

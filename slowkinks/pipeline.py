@@ -497,7 +497,7 @@ def _undo_codec_lag(tracks: pd.DataFrame, keyframes: np.ndarray, kind: str) -> p
                          (ref,))
     lag = measure_lag(t_s, wide.to_numpy(float), key, sigma=sigma)
     log.info("%s", lag.message)
-    parts = lag_correction(t_s, wide.to_numpy(float), key, lag)
+    parts = lag_correction(t_s, wide.to_numpy(float), key, lag, sigma=sigma)
     for name, part in zip((LAG_CORRECTION, LAG_STDERR), parts, strict=True):
         long = pd.DataFrame(part, index=wide.index, columns=wide.columns).stack()
         tracks = tracks.join(long.rename(name), on=["frame", label])

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from fitting.compression import (
+    PRIOR_LAG_FRAMES,
     CompressionLag,
     compensated_snaps,
     keyframe_jumps,
@@ -192,6 +193,49 @@ def test_one_keyframe_cannot_measure_and_says_so():
     assert all(e.snapped for e in events)  # timed as they are, not dropped
 
 
+def _short_clip(seed: int, drift: float) -> tuple[np.ndarray, ...]:
+    """A 268-frame clip at libx264's default spacing (keyframes at 0 and 250: too few to
+    measure the lag) of ten logistic snaps 2 s apart, 3 frames late after the settling of
+    ``codec_delay``, plus an error growing by ``drift`` per frame since the last keyframe (the
+    codec's drift: on a 20 fps 6-cell strip through libx264 crf 23 and libx265 it grows to
+    +0.001 to +0.003 by frame 250 and drops back to 0 at the keyframe). Returns times, the
+    truth, the decoded series and the keyframe flags."""
+    n = 268
+    t = np.arange(n) / FPS
+    key = np.isin(np.arange(n), [0, 250])
+    phase = np.arange(n) - np.where(np.arange(n) >= 250, 250, 0)
+    t_snap = np.linspace(5.0, 23.0, 10)
+
+    def strain(at: np.ndarray) -> np.ndarray:
+        return -2 * THRESHOLD / (1.0 + np.exp(-(at[:, None] - t_snap[None, :]) / 1.5))
+
+    y = strain(t - codec_delay(phase, 3.0) / FPS) + drift * phase[:, None]
+    y = y + np.random.default_rng(seed).normal(0.0, SIGMA, y.shape)
+    return t, strain(t), y, key
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_unmeasured_lag_is_in_the_stated_errors(seed):
+    """Too few keyframes to measure the lag: the snaps (3 frames late) stay where they are but
+    their stderr covers the lag, and the strain's stated error covers the lag x velocity and
+    the codec's drift measured at the one keyframe past the first. Before the prior (seeds 0 to
+    2) the snaps were 55 to 108 stderr late and the strain interval covered 0.20 to 0.21 of the
+    samples; now 1.3 to 1.7 stderr and 1.00."""
+    t, truth, y, key = _short_clip(seed, 1e-5)
+    lag = measure_lag(t, y, key, sigma=SIGMA)
+    assert not lag.measured and f"0 +- {PRIOR_LAG_FRAMES:g} frames" in lag.message
+    events, _ = compensated_snaps(t, y, key, threshold=THRESHOLD, sigma=SIGMA)
+    t_true = [detect_snaps(t, truth[:, [j]], threshold=THRESHOLD, sigma=SIGMA)[0].t_snap
+              for j in range(truth.shape[1])]
+    z = np.array([(e.t_snap - tt) / e.stderr for e, tt in zip(events, t_true, strict=True)
+                  if e.snapped])
+    assert z.size >= 8 and np.all(np.abs(z) < 2.5) and np.mean(np.abs(z) < 2) >= 0.9
+    assert np.all(z > 0)  # still late: nothing was taken out
+    _, stderr = lag_correction(t, y, key, lag, sigma=SIGMA)
+    inside = np.abs(y - truth) < 1.96 * np.hypot(SIGMA, stderr)
+    assert inside.mean() >= 0.9
+
+
 def test_jumps_at_fewer_than_three_keyframes_cannot_measure():
     """Two keyframes past the first (a 60 s clip at libx264's default spacing): the jumps at
     one keyframe share its coding, so however many series move there, too few to measure."""
@@ -236,7 +280,13 @@ def test_lag_correction_is_the_lag_times_the_velocity_at_inter_frames():
     np.testing.assert_allclose(correction[~key, 0], 0.3 * 0.004, rtol=1e-9)
     np.testing.assert_allclose(stderr[~key, 0], 0.05 * 0.004, rtol=1e-9)
     unmeasured = CompressionLag(np.nan, np.nan, np.nan, 0, 250.0, False, "")
-    assert not np.any(lag_correction(t, y, key, unmeasured))
+    correction, stderr = lag_correction(t, y, key, unmeasured, sigma=SIGMA)
+    assert not correction.any() and np.all(stderr[key] == 0.0)
+    # the prior on the lag times the velocity, and the RMS of the jumps at the keyframes
+    jumps = keyframe_jumps(t, y, key, sigma=SIGMA)
+    drift = np.sqrt(np.mean(jumps.jump**2))
+    np.testing.assert_allclose(stderr[~key, 0], np.hypot(PRIOR_LAG_FRAMES * 0.004 / FPS, drift),
+                               rtol=1e-9)
     unsettled = CompressionLag(0.3, 0.04, 0.0, 30, 10.0, True, "")
     correction, stderr = lag_correction(t, y, key, unsettled)
     assert not correction.any()
