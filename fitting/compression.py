@@ -170,10 +170,11 @@ def measure_lag(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
     if n_key == key.size:
         return CompressionLag(0.0, 0.0, 0.0, 0, 1.0, False, "every frame is a keyframe")
     gop = float(np.median(np.diff(np.flatnonzero(key)))) if n_key > 1 else float(key.size)
+    drift = ("with the codec's drift measured at the keyframes past the first" if n_key > 1
+             else "and no keyframe past the first to measure the codec's drift")
     unmeasured = ("inter-coded video with {} keyframes: its compression lag cannot be measured; "
                   f"assumed 0 +- {PRIOR_LAG_FRAMES:g} frames (lags of 0 to 5 frames measured on "
-                  "other encodes) in the snap times' and the strain's stderr, with the codec's "
-                  "drift measured at the keyframes past the first")
+                  f"other encodes) in the snap times' and the strain's stderr, {drift}")
     if n_key < 2:
         return CompressionLag(math.nan, math.nan, math.nan, 0, gop, False,
                               unmeasured.format(n_key))
