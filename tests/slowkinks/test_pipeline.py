@@ -8,6 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from fitting.compression import PRIOR_LAG_FRAMES
 from models.truss import snap_trajectory
 from slowkinks import pipeline
 from slowkinks.errors import InputError
@@ -229,6 +230,35 @@ def test_fit_warns_when_the_codec_lag_cannot_be_measured(tmp_path):
     warnings = report["warnings"]
     assert len(warnings) == 1 and warnings[0].startswith("codec:") and "codec" not in report
     assert "cannot be measured" in warnings[0]
+    assert f"assumed 0 +- {PRIOR_LAG_FRAMES:g} frames" in warnings[0]
+
+
+def test_an_unmeasured_codec_lag_widens_the_snaps_and_the_strain(tmp_path):
+    """One keyframe (a clip shorter than libx264's default spacing): the snaps, 3 frames late,
+    come within 2 of their stderr (1.2 to 1.3; before: 28 to 34 stderr late), and the track
+    stage puts the prior lag x velocity into the moving samples' stderr; an all-intra clip
+    keeps both."""
+    scene, t_snap = _lagged_strip(tmp_path, 10_000)
+    pipeline.events(tmp_path, scene)
+    events = pd.read_csv(tmp_path / "events.csv")
+    z = (events["t_snap_s"].to_numpy() - t_snap) / events["t_snap_stderr_s"].to_numpy()
+    assert np.all((z > 0) & (z < 2)) and events["message"].str.contains("unmeasured").all()
+    tracks = pd.read_csv(tmp_path / "tracks.csv")
+    done = pipeline._undo_codec_lag(tracks.drop(columns="keyframe"),
+                                    tracks.groupby("frame")["keyframe"].first().to_numpy(bool),
+                                    "strip")
+    assert not done["lag_correction"].any() and (done["lag_stderr"][done["frame"] == 0] == 0).all()
+    moving = done["t_s"].sub(t_snap[done["cell"] - 1]).abs() < 2.0
+    # 2.5 frames (0.25 s) x 0.004 per s = 0.001 at the snaps
+    assert done.loc[moving, "lag_stderr"].between(8e-4, 1.1e-3).all()
+    assert (done.loc[moving, "strain_stderr"] > 8e-4).all()
+    intra = pipeline._undo_codec_lag(tracks.drop(columns="keyframe"),
+                                     np.ones(tracks["frame"].max() + 1, bool), "strip")
+    assert "lag_stderr" not in intra and np.all(intra["strain_stderr"] == 3e-4)
+    scene, _ = _lagged_strip(tmp_path, 1)
+    pipeline.events(tmp_path, scene)
+    assert not pd.read_csv(tmp_path / "events.csv")["message"].str.contains(
+        "unmeasured").any()
 
 
 def test_cell_events_and_fit_use_psi_per_frame(cell_run, tmp_path):
