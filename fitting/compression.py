@@ -260,23 +260,22 @@ def lag_correction(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, lag: Co
     Returns ``correction`` (n, k): the lag times the series' local velocity at the inter-coded
     frames, to be added to Y (a series that trails the scene by ``lag_s`` is brought back to
     it), and ``stderr`` (n, k): the lag's stderr and spread times |velocity|, in Y's units. Both
-    are 0 at keyframes and where the lag is 0. Where it was not measured on inter-coded video,
-    the correction is 0 and ``stderr`` at the inter-coded frames is PRIOR_LAG_FRAMES times
-    |velocity| and, in quadrature, the RMS of all series' jumps at the keyframes past the
-    first (``sigma``: their noise, as in measure_lag): the codec's error built up by a
-    keyframe, which is mostly not a delay. On a 20 fps 6-cell strip through libx264 crf 20,
-    23 and libx265 (one keyframe past the first, frame 250) the strain's error grows from 0
-    at each keyframe to +0.001 to +0.003 and drops back at the next, and lag x velocity is
-    only 17 to 23 % of its mean square. Where the lag never settles
-    between keyframes (``lag.keyframes_only``) the correction is 0 and ``stderr`` holds the
-    whole lag.
+    are 0 at keyframes and on intra-only video. Where the lag was not measured on inter-coded
+    video, the correction is 0 and ``stderr`` at the inter-coded frames is PRIOR_LAG_FRAMES
+    frames times |velocity| and, in quadrature, the RMS of all series' jumps at the keyframes
+    past the first (``sigma``: their noise, as in measure_lag): the codec's error built up by
+    a keyframe, which is mostly not a delay. On a 20 fps 6-cell strip through libx264 crf 20,
+    23 and libx265 (one keyframe past the first, frame 250) the strain's error grows from 0 at
+    each keyframe to +0.001 to +0.003 and drops back at the next, and lag x velocity is only
+    24 % of its mean square. Where the lag never settles between keyframes
+    (``lag.keyframes_only``) the correction is 0 and ``stderr`` holds the whole lag.
 
     Measured on the shipped sample's scene re-encoded at crf 23: strain RMS error 0.00065
     before, 0.00048 after; the 95 % interval with the stderr added covers the truth at 0.94 of
     the samples (0.82 before). After the correction the keyframe jumps measure a lag of 0.00
     +- 0.26 frames."""
     Y = np.asarray(Y, dtype=float)
-    if lag.gop_frames == 1.0 or (lag.measured and lag.lag_s == 0.0):
+    if lag.gop_frames == 1.0:
         return np.zeros_like(Y), np.zeros_like(Y)
     key = np.asarray(keyframe, dtype=bool)
     inter = ~key
