@@ -47,8 +47,9 @@ from scipy.ndimage import correlate1d
 from ._stats import noise_sigma
 from .events import SnapEvent, detect_snaps
 
-__all__ = ["KeyframeJumps", "CompressionLag", "PRIOR_LAG_FRAMES", "keyframe_jumps", "measure_lag",
-           "local_velocity", "lag_correction", "compensated_snaps"]
+__all__ = ["KeyframeJumps", "CompressionLag", "PRIOR_LAG_FRAMES", "UNMEASURED_LAG_NOTE",
+           "keyframe_jumps", "measure_lag", "local_velocity", "lag_correction",
+           "compensated_snaps"]
 
 # Frames on each side of a keyframe that its quadratic uses (4.5 s at 10 fps, 1.5 s at 30 fps:
 # 30 frames gave 1.2 and 3.3 frames on the 10 fps sample where the truth is 1.3 and 2.8).
@@ -77,6 +78,8 @@ _DELAY_SCATTER = 0.4
 # through libx264 crf 20, crf 23 and libx265 at their default keyframe spacing (tracked strain
 # minus the lossless master's, regressed on its velocity; snaps there late by 0.4 to 0.8).
 PRIOR_LAG_FRAMES = 2.5
+# The words compensated_snaps adds to a snap's message when its stderr carries that prior.
+UNMEASURED_LAG_NOTE = "unmeasured codec lag"
 
 
 class KeyframeJumps(NamedTuple):
@@ -323,7 +326,7 @@ def compensated_snaps(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray | Non
         return found, lag
     if not lag.measured:
         prior_s = PRIOR_LAG_FRAMES * float(np.nanmedian(np.diff(t)))
-        note = f"stderr widened by {PRIOR_LAG_FRAMES:g} frames for the unmeasured codec lag"
+        note = f"stderr widened by {PRIOR_LAG_FRAMES:g} frames for the {UNMEASURED_LAG_NOTE}"
         return [replace(ev, stderr=math.hypot(ev.stderr, prior_s),
                         message=_joined(ev.message, note)) if ev.snapped else ev
                 for ev in found], lag

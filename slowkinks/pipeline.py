@@ -682,6 +682,7 @@ def _unseen_neighbours(series: Series, table: pd.DataFrame, origin: int | None,
 def _fit_strip(series: Series, table: pd.DataFrame, scene: Scene, report: dict,
                progress: bool) -> _Models:
     from fitting.chain_fit import fit_chain
+    from fitting.compression import PRIOR_LAG_FRAMES, UNMEASURED_LAG_NOTE
     from fitting.kink import fit_kink
     from slowkinks.plots import KinkLine
 
@@ -691,14 +692,24 @@ def _fit_strip(series: Series, table: pd.DataFrame, scene: Scene, report: dict,
     x_mm = table["x_mm"].to_numpy(float)
     t_snap = table["t_snap_s"].to_numpy(float)
     cells = table["cell"].to_numpy(int)
-    kink = fit_kink(x_mm, t_snap, table["t_snap_stderr_s"].to_numpy(float), cells=cells,
+    # the prior on an unmeasured codec lag (fitting.compression.compensated_snaps) is one shift
+    # of every snap: it moves the onset, not the speed (counted per snap, it raised the speed's
+    # stderr from 0.081 to 0.61 mm/s on a 20 fps 6-cell strip through libx264 crf 20)
+    prior = np.where(table["message"].fillna("").str.contains(UNMEASURED_LAG_NOTE, regex=False),
+                     PRIOR_LAG_FRAMES * float(np.median(np.diff(series.t_s))), 0.0)
+    stderr = table["t_snap_stderr_s"].to_numpy(float)
+    kink = fit_kink(x_mm, t_snap, np.sqrt(np.maximum(stderr**2 - prior**2, 0.0)), cells=cells,
                     n_cells=scene.strip.cells)
     warnings.extend(f"kink: {w}" for w in kink.warnings)
     warnings.extend(_unseen_neighbours(series, table, kink.origin_cell, kink.onset_s))
     if kink.speed_mm_s is None:
         warnings.append("kink: not fitted (no steady speed)")
     else:
-        part = _checked(kink.values(), "kink", warnings)
+        values = kink.values()
+        onset = values["onset_s"]
+        if np.any(prior > 0) and onset.get("stderr") is not None:
+            values["onset_s"] = {**onset, "stderr": math.hypot(onset["stderr"], np.max(prior))}
+        part = _checked(values, "kink", warnings)
         used = np.asarray(kink.used, bool)
         part["cells_used"] = cells[used].tolist()
         if kink.ci95 is not None:
