@@ -261,6 +261,31 @@ def test_an_unmeasured_codec_lag_widens_the_snaps_and_the_strain(tmp_path):
         "unmeasured").any()
 
 
+def test_an_unmeasured_codec_lag_moves_the_kinks_onset_not_its_speed(tmp_path, monkeypatch):
+    """The prior on the lag is one shift of every snap: the kink's speed comes out as from the
+    snaps' own stderr, its onset's stderr carries the prior (the chain fit is tested
+    elsewhere: here it is left out)."""
+    import types
+
+    import fitting.chain_fit
+    from fitting.kink import fit_kink
+
+    monkeypatch.setattr(fitting.chain_fit, "fit_chain",
+                        lambda *a, **k: types.SimpleNamespace(warnings=[], values=dict))
+    scene, _ = _lagged_strip(tmp_path, 10_000)
+    pipeline.events(tmp_path, scene)
+    table = pipeline.read_events(tmp_path, scene)
+    report: dict = {"warnings": []}
+    pipeline._fit_strip(pipeline.read_tracks(tmp_path, scene), table, scene, report, False)
+    prior = PRIOR_LAG_FRAMES / 10.0
+    own = np.sqrt(table["t_snap_stderr_s"].to_numpy() ** 2 - prior**2)
+    plain = fit_kink(table["x_mm"].to_numpy(), table["t_snap_s"].to_numpy(), own,
+                     cells=table["cell"].to_numpy(), n_cells=6)
+    assert report["kink"]["speed_mm_s"]["stderr"] == pytest.approx(plain.stderr, rel=1e-9)
+    assert report["kink"]["onset_s"]["stderr"] == pytest.approx(
+        np.hypot(plain.onset_stderr_s, prior), rel=1e-9)
+
+
 def test_cell_events_and_fit_use_psi_per_frame(cell_run, tmp_path):
     """With the tracker's per-frame psi in tracks.csv, the snap and the truss fit come from it
     (independent errors, each frame's own stderr), not from the smoothed psi_deg."""
