@@ -56,7 +56,8 @@ from tracking.pose import (
 
 __all__ = ["MarkerError", "REFINEMENTS", "Detection", "Found", "FaceEdges", "MarkerDetector",
            "edge_corners", "marker_bits", "get_dictionary", "track_markers",
-           "poses_from_corners", "pair_psi"]
+           "poses_from_corners", "pair_psi", "LensBow", "lens_bow", "LENS_K1_MIN", "LENS_Z",
+           "SHAPE_SD_PX", "BOW_FLOOR_PX"]
 
 REFINEMENTS = ("edges", "subpix", "contour", "apriltag", "none")
 _OPENCV_REFINE = {"edges": cv2.aruco.CORNER_REFINE_NONE, "none": cv2.aruco.CORNER_REFINE_NONE,
@@ -412,6 +413,99 @@ def _face_edges(grey: NDArray, origin: tuple[int, int], raw: NDArray, fit: _Edge
     return out
 
 
+_BOW_COLUMNS = ("bow_gg", "bow_gh", "bow_hh", "bow_gr", "bow_hr", "bow_s2", "bow_m")
+
+
+def _edge_bow(points: NDArray, weight: NDArray, camera_matrix: NDArray) -> NDArray[np.float64]:
+    """The evidence of the outer sides of markers for uncorrected radial distortion: points
+    (n, 4, P, 2) undistorted px along each side with weights (n, 4, P). Returns (7, n): per
+    marker the normal equations of the sides' line residuals r (px) on the bow g that a unit
+    k1 gives and on a shape bow h (``gg, gh, hh, gr, hr``), the residuals' variance s2 (px^2)
+    after the marker's own fit of both, and the points m (the rows of ``_BOW_COLUMNS``; NaN
+    where a marker cannot be measured).
+
+    In normalised coordinates a residual k1 moves a point q to q (1 + k1 |q|^2), which bows a
+    straight side of signed distance d from the principal point off its line by k1 d |q|^2 to
+    first order; the line's own offset and angle absorb the parts of that constant or linear
+    along the side, which are taken out of g and r alike. Perspective keeps straight sides
+    straight. h is a bow of every side alike towards or away from the marker's centre (blur
+    and compression round a square's corners): opposite sides of a marker off the principal
+    point bow the same way under a lens and opposite ways under h.
+    """
+    k = np.asarray(camera_matrix, dtype=np.float64)
+    focal = 0.5 * (k[0, 0] + k[1, 1])
+    q = (points - k[[0, 1], 2]) / np.array([k[0, 0], k[1, 1]])
+    centre, direction = _fit_lines(q, weight)
+    rel = q - centre[..., None, :]
+    normal = np.stack([-direction[..., 1], direction[..., 0]], axis=-1)
+    along = np.sum(rel * direction[..., None, :], axis=-1)
+    resid = focal * np.sum(rel * normal[..., None, :], axis=-1)
+    lens = focal * np.sum(centre * normal, axis=-1)[..., None] * np.sum(q**2, axis=-1)
+    outward = np.sign(np.sum((centre - centre.mean(axis=1, keepdims=True)) * normal, axis=-1))
+    span = np.maximum(np.ptp(along, axis=-1, keepdims=True), 1e-12)
+    shape = outward[..., None] * (along / span) ** 2
+    wsum = np.maximum(weight.sum(axis=-1, keepdims=True), 1e-12)
+    s = along - np.sum(weight * along, axis=-1, keepdims=True) / wsum
+    s2sum = np.maximum(np.sum(weight * s**2, axis=-1, keepdims=True), 1e-30)
+
+    def detrended(y):  # y less its weighted straight line along each side
+        y = y - np.sum(weight * y, axis=-1, keepdims=True) / wsum
+        return y - np.sum(weight * y * s, axis=-1, keepdims=True) / s2sum * s
+
+    x = np.stack([detrended(lens), detrended(shape)], axis=-1)  # (n, 4, P, 2)
+    r = detrended(resid)
+    xtx = np.einsum("nspi,nsp,nspj->nij", x, weight, x)
+    xtr = np.einsum("nspi,nsp,nsp->ni", x, weight, r)
+    m = weight.sum(axis=(1, 2))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        det = xtx[:, 0, 0] * xtx[:, 1, 1] - xtx[:, 0, 1] ** 2
+        k1 = (xtx[:, 1, 1] * xtr[:, 0] - xtx[:, 0, 1] * xtr[:, 1]) / det
+        b = (xtx[:, 0, 0] * xtr[:, 1] - xtx[:, 0, 1] * xtr[:, 0]) / det
+        fitted = k1[:, None, None] * x[..., 0] + b[:, None, None] * x[..., 1]
+        dof = m - 3.0 * weight.shape[1] - 2.0
+        s2 = np.sum(weight * (r - fitted) ** 2, axis=(1, 2)) / dof
+    out = np.stack([xtx[:, 0, 0], xtx[:, 0, 1], xtx[:, 1, 1], xtr[:, 0], xtr[:, 1], s2, m])
+    bad = ~(np.all(np.isfinite(out), axis=0) & (s2 > 0) & (dof > 0))
+    return np.where(bad, np.nan, out)
+
+
+class _SideBows:
+    """:func:`_edge_bow` over many markers' outer sides at once (per frame its dozens of
+    small array operations would cost more than the rest of a frame's pose work): ``add``
+    keeps one marker's FaceEdges sides and returns their index, ``result()`` the (7, n)
+    evidence of all, computed a block at a time."""
+
+    _BLOCK = 1024
+
+    def __init__(self, camera_matrix: NDArray):
+        self.k = camera_matrix
+        self._points: list[NDArray] = []
+        self._weights: list[NDArray] = []
+        self._done: list[NDArray] = []
+        self.n = 0
+
+    def add(self, edges: FaceEdges) -> int:
+        n_side = 4 * _N_ALONG  # the outer sides lead each marker's face edges
+        self._points.append(edges.points[:n_side])
+        self._weights.append(edges.weight[:n_side])
+        if len(self._points) >= self._BLOCK:
+            self._flush()
+        self.n += 1
+        return self.n - 1
+
+    def _flush(self) -> None:
+        if self._points:
+            self._done.append(_edge_bow(
+                np.array(self._points).reshape(-1, 4, _N_ALONG, 2),
+                np.array(self._weights).reshape(-1, 4, _N_ALONG), self.k))
+            self._points, self._weights = [], []
+
+    def result(self) -> NDArray[np.float64]:
+        self._flush()
+        return (np.concatenate(self._done, axis=1) if self._done
+                else np.zeros((len(_BOW_COLUMNS), 0)))
+
+
 # ----------------------------------------------------------------------------------------------
 # detection with a predicted region of interest
 
@@ -701,7 +795,9 @@ def track_markers(frames, *, dictionary, marker_mm: float, camera_matrix: ArrayL
     estimated from the pose residuals), the covariances of the normal ``ncov_*`` and of the
     centre ``ccov_*`` (mm^2), and the same for the other IPPE solution as ``alt_*``;
     ``edge_fit`` True where the pose was fitted to the face's edges (its ``chi2`` is then the
-    corners', not the fit's own). The solution given first is the one chosen by the marker's own
+    corners', not the fit's own); ``bow_*`` (edge refinement only, else NaN) how the outer
+    sides bow, the evidence :func:`lens_bow` pools for a lens distortion missing from
+    ``distortion``. The solution given first is the one chosen by the marker's own
     Viterbi path (error and continuity); pair_psi chooses again per pair. Frames that failed to
     decode get rows with found False, and so does a marker whose pose misses its own corners by
     a chi-square over ``_GROSS_CHI2`` under both solutions (an occluder moving a corner). Raises
@@ -714,7 +810,9 @@ def track_markers(frames, *, dictionary, marker_mm: float, camera_matrix: ArrayL
                               downscale=downscale, camera_matrix=camera_matrix,
                               distortion=distortion)
     k = detector.camera_matrix
-    records: list[tuple] = []  # (frame, marker, raw corners, pose candidates, edge fit)
+    records: list[tuple] = []  # (frame, marker, raw corners, pose candidates, edge fit,
+    # the _BOW_COLUMNS)
+    sides = _SideBows(k)
     frame_times: dict[int, float] = {}
     for frame in frames:
         frame_times[frame.index] = frame.t_s
@@ -728,10 +826,14 @@ def track_markers(frames, *, dictionary, marker_mm: float, camera_matrix: ArrayL
             covs = [None] * len(found.ids) if found.cov is None else found.cov
             candidates = [pose_candidates(c, k, marker_mm, corner_cov=cov)
                           for c, cov in zip(found.corners, covs, strict=True)]
-        for marker, raw, cands in zip(found.ids, found.raw, candidates, strict=True):
+        for j, (marker, raw, cands) in enumerate(zip(found.ids, found.raw, candidates,
+                                                     strict=True)):
             if cands[0].tvec[2] <= 0:
                 continue
-            records.append((frame.index, marker, raw, cands, edge_fit))
+            side = -1
+            if found.edges is not None:
+                side = sides.add(found.edges[j])
+            records.append((frame.index, marker, raw, cands, edge_fit, side))
     skipped = list(getattr(frames, "skipped", []))
     times = getattr(frames, "times_s", None)
     for i in skipped:
@@ -739,6 +841,9 @@ def track_markers(frames, *, dictionary, marker_mm: float, camera_matrix: ArrayL
     if not records:
         raise MarkerError(f"none of the marker ids {ids} was found in any of "
                           f"{len(frame_times)} frames of {getattr(frames, 'name', 'the frames')}")
+    bows = sides.result()
+    records = [(*rec[:5], bows[:, rec[5]] if rec[5] >= 0 else (math.nan,) * len(_BOW_COLUMNS))
+               for rec in records]
     return _poses_table(records, frame_times, ids)
 
 
@@ -761,7 +866,7 @@ def poses_from_corners(frame: ArrayLike, marker: ArrayLike, corners: ArrayLike, 
     for f, m, c, cov in zip(frame, marker, corners, covs, strict=True):
         cands = pose_candidates(c, k, marker_mm, corner_cov=cov)
         if cands[0].tvec[2] > 0:
-            records.append((int(f), int(m), c, cands, False))
+            records.append((int(f), int(m), c, cands, False, (math.nan,) * len(_BOW_COLUMNS)))
     if not records:
         raise MarkerError("no marker pose could be solved from the corners given")
     frame_times = {int(f): float(t) for f, t in zip(frame, times, strict=True)}
@@ -777,7 +882,7 @@ def _poses_table(records, frame_times: dict[int, float], ids: list[int]) -> pd.D
     sol = np.full((n_rec, 2, 8), np.nan)  # centre (3), normal (3), sse, chi2
     cov = np.full((n_rec, 2, 3, 3), np.nan)
     ccov = np.full((n_rec, 2, 3, 3), np.nan)
-    for j, (_, _, _, cands, _) in enumerate(records):
+    for j, (_, _, _, cands, _, _) in enumerate(records):
         for s, c in enumerate(cands[:2]):
             sol[j, s] = [*c.tvec, *c.normal, c.sse_px2, c.chi2]
             cov[j, s], ccov[j, s] = c.normal_cov, c.centre_cov
@@ -827,6 +932,8 @@ def _poses_table(records, frame_times: dict[int, float], ids: list[int]) -> pd.D
     for c in range(4):
         data[f"u{c}"], data[f"v{c}"] = corners[:, 2 * c], corners[:, 2 * c + 1]
     data["sigma_px"] = np.sqrt(sigma2)
+    bow = np.array([rec[5] for rec in records], float).reshape(n_rec, len(_BOW_COLUMNS))
+    data.update(zip(_BOW_COLUMNS, bow.T, strict=True))
     for name, cname, (a, b) in zip(_COV_COLUMNS, _CCOV_COLUMNS, _COV_INDEX, strict=True):
         data[name], data[cname] = cov_best[:, a, b], ccov_best[:, a, b]
     for name, col in zip(("cx", "cy", "cz", "nx", "ny", "nz"), range(6), strict=True):
@@ -1127,6 +1234,79 @@ def _trend_states(frames: NDArray, cand_a: list[tuple], cand_b: list[tuple], sta
     if cost.min() < best_cost:
         best = near[int(np.argmin(cost))]
     return search([best], paths=True)[0][0]
+
+
+# A lens warning needs a residual k1 this far from zero and this many standard errors. The
+# error allows for edge-location biases that persist through a clip: a bow of every side
+# alike towards or away from its marker's centre (blur and compression round a square's
+# corners: SHAPE_SD_PX its standard deviation, px of the shape regressor, fitted on clips of
+# both renderers with the right distortion given) and any other bow up to BOW_FLOOR_PX.
+LENS_K1_MIN = 0.1
+LENS_Z = 4.0
+SHAPE_SD_PX = 0.04
+BOW_FLOOR_PX = 0.003
+_LENS_BLOCK_FRAMES = 10  # frames per cluster of the pooled k1's error (codec errors persist)
+
+
+@dataclass
+class LensBow:
+    """The clip's uncorrected radial distortion from the poses table's ``bow_*`` columns:
+    ``k1`` (NaN where no edge fit measured it), ``stderr`` (the scatter between blocks of
+    frames of each marker, and the persistent biases of LENS_Z's comment), ``lever_px`` the
+    RMS bow px per unit k1 of the markers' edge points (large for big markers far off the
+    principal point), ``shape_px`` the shape bow fitted alongside k1 (a check, not used),
+    ``n`` the marker frames pooled; ``warning`` a sentence naming the likely cause when |k1|
+    exceeds both LENS_K1_MIN and LENS_Z stderr, else None."""
+
+    k1: float
+    stderr: float
+    lever_px: float
+    shape_px: float
+    n: int
+    warning: str | None
+
+
+def lens_bow(poses: pd.DataFrame, *, k1_min: float = LENS_K1_MIN, z: float = LENS_Z,
+             shape_sd_px: float = SHAPE_SD_PX, floor_px: float = BOW_FLOOR_PX) -> LensBow:
+    """Whether the markers' straight edges bow as an uncorrected lens would (the camera's
+    distortion missing or wrong in the scene), from the ``bow_*`` columns of
+    :func:`track_markers`: the k1 of the residual distortion (normalised coordinates, first
+    order: about the lens's own k1 when the distortion is left out) that explains the sides'
+    bows, each marker frame weighted by its residuals' variance, with a cluster-robust
+    standard error over blocks of frames of each marker widened by what a shape bow of
+    ``shape_sd_px`` and a bow of ``floor_px`` would move it."""
+    nothing = LensBow(math.nan, math.nan, math.nan, math.nan, 0, None)
+    if any(name not in poses for name in _BOW_COLUMNS):
+        return nothing
+    ok = poses["found"].to_numpy(bool) & np.all(
+        np.isfinite(poses[list(_BOW_COLUMNS)].to_numpy(float)), axis=1)
+    rows = poses[ok]
+    gg, gh, hh, gr, hr, s2, m = rows[list(_BOW_COLUMNS)].to_numpy(float).T
+    info = float(np.sum(gg / s2))
+    if len(rows) < 2 or not info > 0:
+        return nothing
+    k1 = float(np.sum(gr / s2)) / info
+    cluster = rows["marker"].to_numpy(np.int64) * (1 << 32) + \
+        rows["frame"].to_numpy(np.int64) // _LENS_BLOCK_FRAMES
+    _, inverse = np.unique(cluster, return_inverse=True)
+    score = np.bincount(inverse, weights=(gr - k1 * gg) / s2)
+    n_c = len(score)
+    robust = float(np.sum(score**2)) / info**2 * n_c / max(n_c - 1, 1)
+    lever = math.sqrt(gg.sum() / m.sum())
+    # never below what the points' own scatter says; a shape bow b moves k1 by b gh / gg
+    stderr = math.sqrt(max(robust, 1.0 / info) + (shape_sd_px * gh.sum() / gg.sum()) ** 2
+                       + (floor_px / lever) ** 2)
+    joint = np.array([[np.sum(gg / s2), np.sum(gh / s2)], [np.sum(gh / s2), np.sum(hh / s2)]])
+    shape = math.nan
+    if np.linalg.cond(joint) < 1e12:
+        shape = float(np.linalg.solve(joint, [np.sum(gr / s2), np.sum(hr / s2)])[1])
+    warning = None
+    if abs(k1) > k1_min and abs(k1) > z * stderr:
+        warning = (f"the markers' straight edges bow as an uncorrected lens with k1 about "
+                   f"{k1:+.2f} +- {stderr:.2f} would (psi and snap times are biased by it): "
+                   f"give the camera's distortion under [camera] distortion "
+                   f"(slowkinks calibrate)")
+    return LensBow(k1, stderr, lever, shape, len(rows), warning)
 
 
 def pair_psi(poses: pd.DataFrame, pairs: Sequence[Sequence[int]], *, smooth: bool = True,

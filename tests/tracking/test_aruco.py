@@ -29,6 +29,7 @@ from tracking.aruco import (
     MarkerDetector,
     MarkerError,
     _ambiguity_spread,
+    lens_bow,
     pair_psi,
     poses_from_corners,
     track_markers,
@@ -48,13 +49,17 @@ def camera(f: float, size=SIZE, centre=None) -> np.ndarray:
 
 def package_clip(psi: np.ndarray, *, f: float, px: float, tilt: float, azimuth: float = 20.0,
                  blur: float = 0.8, noise: float = 3.0, seed: int = 0, hide=None,
-                 n_pairs: int = 1, size=SIZE, stride: int = 1000):
+                 n_pairs: int = 1, size=SIZE, stride: int = 1000, distortion=None,
+                 shift_px=(0.0, 0.0)):
     """Frames of the package renderer: pairs folding through ``psi`` (n_frames, n_pairs);
     frame i's noise is seeded ``seed * stride + i`` (10 000: benchmarks.tracking_cell's
-    clips)."""
+    clips); the lens's ``distortion`` (OpenCV order); the assembly moved ``shift_px`` off the
+    optical axis."""
     k = camera(f, size)
     tiles = [marker_tile(cv2.aruco.DICT_4X4_50, i, MM) for i in range(2 * n_pairs)]
-    rot, t = camera_pose(distance_mm=f * MM / px, tilt_deg=tilt, azimuth_deg=azimuth)
+    distance = f * MM / px
+    rot, t = camera_pose(distance_mm=distance, tilt_deg=tilt, azimuth_deg=azimuth)
+    t = np.asarray(t, float) + np.array([*shift_px, 0.0]) * distance / f
     background = cell_background(size, seed=seed)
     frames, truth = [], []
     for i, p in enumerate(np.asarray(psi).reshape(len(psi), -1)):
@@ -62,7 +67,8 @@ def package_clip(psi: np.ndarray, *, f: float, px: float, tilt: float, azimuth: 
         shown = [(tile, pose) for m, (tile, pose) in enumerate(zip(tiles, poses, strict=True))
                  if not (hide is not None and hide(i, m))]
         frames.append(draw_cell_frame(k, shown, size=size, background=background, blur=blur,
-                                      noise=noise, seed=seed * stride + i))
+                                      noise=noise, seed=seed * stride + i,
+                                      distortion=distortion))
         truth.append([pair_psi_deg(poses[2 * q], poses[2 * q + 1]) for q in range(n_pairs)])
     return np.array(frames), np.array(truth), k
 
@@ -606,3 +612,35 @@ def test_sign_evidence_says_when_the_clip_cannot_tell_the_mirror():
     assert np.nanmin(oblique["mirror_nats"]) > 0.0
     decided = verdict(oblique)
     assert decided.decided and decided.effective_nats > 100.0
+
+
+LENS_CASES = {
+    # name: (clip maker, kwargs, lens k1); markers off the principal point, where a lens bows
+    # opposite sides of a marker the same way
+    "package 90px crf 23": (package_clip, dict(f=600.0, px=90, tilt=25.0, shift_px=(130.0, 85.0),
+                                               seed=7), -0.3, 23),
+    "own 80px lossless": (own_clip, dict(f=600.0, px=80, view=(20.0, 15.0, 10.0), blur=0.7,
+                                         noise=2.0, seed=8, shift_mm=(17.0, 10.0)), -0.2, 0),
+}
+
+
+@pytest.mark.parametrize("name", list(LENS_CASES))
+def test_lens_bow_names_a_missing_distortion_and_stays_quiet_with_it(tmp_path, name):
+    """The markers' edges bow as the lens does when the scene leaves its distortion out
+    (a warning with k1 near the lens's), and not when it is given."""
+    make, kwargs, k1, crf = LENS_CASES[name]
+    dist = np.array([k1, 0.0, 0.0, 0.0, 0.0])
+    frames, _, k = make(np.linspace(20.0, -20.0, 20), distortion=dist, **kwargs)
+    source = encode_h264(frames, tmp_path / "lens.mp4", crf) if crf else frames
+    results = {}
+    for given in (True, False):
+        src = open_frames(source, fps=10.0) if isinstance(source, np.ndarray) else source
+        poses = track_markers(src, dictionary=DICT, marker_mm=MM, camera_matrix=k,
+                              distortion=dist if given else None, ids=[0, 1])
+        results[given] = lens_bow(poses)
+    right, missing = results[True], results[False]
+    assert right.warning is None, right
+    assert abs(right.k1) < 3.0 * right.stderr + 0.05, right
+    assert missing.warning is not None and "k1 about" in missing.warning, missing
+    # first order in k1: it may overstate the lens's by up to about 20 % this far off-axis
+    assert abs(missing.k1 - k1) < 3.0 * missing.stderr + 0.2 * abs(k1), missing
