@@ -56,8 +56,8 @@ from tracking.pose import (
 
 __all__ = ["MarkerError", "REFINEMENTS", "Detection", "Found", "FaceEdges", "MarkerDetector",
            "edge_corners", "marker_bits", "get_dictionary", "track_markers",
-           "poses_from_corners", "pair_psi", "LensBow", "lens_bow", "LENS_K1_MIN", "LENS_Z",
-           "SHAPE_SD_PX", "BOW_FLOOR_PX"]
+           "poses_from_corners", "pair_psi", "LensBow", "lens_bow", "lens_warning",
+           "LENS_K1_MIN", "LENS_Z", "SHAPE_SD_PX", "BOW_FLOOR_PX"]
 
 REFINEMENTS = ("edges", "subpix", "contour", "apriltag", "none")
 _OPENCV_REFINE = {"edges": cv2.aruco.CORNER_REFINE_NONE, "none": cv2.aruco.CORNER_REFINE_NONE,
@@ -1300,13 +1300,19 @@ def lens_bow(poses: pd.DataFrame, *, k1_min: float = LENS_K1_MIN, z: float = LEN
     shape = math.nan
     if np.linalg.cond(joint) < 1e12:
         shape = float(np.linalg.solve(joint, [np.sum(gr / s2), np.sum(hr / s2)])[1])
-    warning = None
-    if abs(k1) > k1_min and abs(k1) > z * stderr:
-        warning = (f"the markers' straight edges bow as an uncorrected lens with k1 about "
-                   f"{k1:+.2f} +- {stderr:.2f} would (psi and snap times are biased by it): "
-                   f"give the camera's distortion under [camera] distortion "
-                   f"(slowkinks calibrate)")
-    return LensBow(k1, stderr, lever, shape, len(rows), warning)
+    return LensBow(k1, stderr, lever, shape, len(rows),
+                   lens_warning(k1, stderr, k1_min=k1_min, z=z))
+
+
+def lens_warning(k1: float, stderr: float, *, k1_min: float = LENS_K1_MIN,
+                 z: float = LENS_Z) -> str | None:
+    """The sentence of :func:`lens_bow` for a clip's residual ``k1`` and its ``stderr``
+    (as a later stage reads them back), None when |k1| is within k1_min or z stderr."""
+    if not (abs(k1) > k1_min and abs(k1) > z * stderr):
+        return None
+    return (f"the markers' straight edges bow as an uncorrected lens with k1 about "
+            f"{k1:+.2f} +- {stderr:.2f} would (psi and snap times are biased by it): give the "
+            f"camera's distortion under [camera] distortion (slowkinks calibrate)")
 
 
 def pair_psi(poses: pd.DataFrame, pairs: Sequence[Sequence[int]], *, smooth: bool = True,

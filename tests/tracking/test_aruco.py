@@ -30,6 +30,7 @@ from tracking.aruco import (
     MarkerError,
     _ambiguity_spread,
     lens_bow,
+    lens_warning,
     pair_psi,
     poses_from_corners,
     track_markers,
@@ -642,5 +643,6 @@ def test_lens_bow_names_a_missing_distortion_and_stays_quiet_with_it(tmp_path, n
     assert right.warning is None, right
     assert abs(right.k1) < 3.0 * right.stderr + 0.05, right
     assert missing.warning is not None and "k1 about" in missing.warning, missing
+    assert lens_warning(missing.k1, missing.stderr) == missing.warning  # as a later stage reads
     # first order in k1: it may overstate the lens's by up to about 20 % this far off-axis
     assert abs(missing.k1 - k1) < 3.0 * missing.stderr + 0.2 * abs(k1), missing
