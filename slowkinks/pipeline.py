@@ -236,7 +236,7 @@ def track(
     Strip: ``frame,t_s,cell,strain`` (+ the tracker's extra columns); cell:
     ``frame,t_s,pair,psi_deg`` (+ extras). Raises the trackers' input errors with the video named.
     """
-    from tracking.aruco import MarkerError, pair_psi, track_markers
+    from tracking.aruco import MarkerError, lens_bow, pair_psi, track_markers
     from tracking.dots import DotError
     from tracking.frames import open_frames
 
@@ -264,6 +264,10 @@ def track(
                 ids=ids,
             )
             tracks = pair_psi(poses, scene.cell.pairs)
+            lens = lens_bow(poses)
+            tracks["lens_k1"], tracks["lens_k1_stderr"] = lens.k1, lens.stderr
+            if lens.warning:
+                log.warning("%s: camera: %s (scene %s)", path, lens.warning, scene.path)
     except (DotError, MarkerError) as exc:
         message = str(exc)
         if str(path) not in message and path.name not in message:
@@ -793,6 +797,7 @@ def fit(out: str | Path, scene: Scene, *, progress: bool = False) -> dict:
     _codec_report(series, report, scene.kind)
     if scene.kind == "cell":
         report["warnings"].extend(_sign_warnings(series))
+        report["warnings"].extend(_lens_warnings(out))
     if scene.kind == "strip":
         models = _fit_strip(series, table, scene, report, progress)
     else:
@@ -825,6 +830,20 @@ def _sign_warnings(series: Series) -> list[str]:
                                        series.mirror_nats[:, j]), int(pair))
              for j, pair in enumerate(series.labels)]
     return [t for t in texts if t]
+
+
+def _lens_warnings(out: Path) -> list[str]:
+    """fit.json's ``camera: ...`` when the track stage found the markers' straight edges bowed
+    as by a lens the scene's distortion leaves uncorrected (tracking.aruco.lens_bow); none for
+    a tracks.csv written before ``lens_k1``."""
+    from tracking.aruco import lens_warning
+
+    cols = ("lens_k1", "lens_k1_stderr")
+    tracks = pd.read_csv(out / TRACKS, usecols=lambda c: c in cols, nrows=1)
+    if tracks.shape[1] < 2 or tracks.empty:
+        return []
+    text = lens_warning(float(tracks["lens_k1"].iloc[0]), float(tracks["lens_k1_stderr"].iloc[0]))
+    return [f"camera: {text}"] if text else []
 
 
 def _codec_report(series: Series, report: dict, kind: str) -> None:

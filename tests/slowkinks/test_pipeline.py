@@ -318,6 +318,24 @@ def test_fit_says_where_the_video_does_not_decide_psis_sign(cell_run, tmp_path):
     assert len(signs) == 1 and "pair 1" in signs[0], signs
 
 
+def test_fit_names_a_lens_distortion_the_scene_leaves_out(cell_run, tmp_path):
+    """tracks.csv's lens_k1 (tracking.aruco.lens_bow, from the track stage) reaches fit.json as
+    `camera: ...` where the markers' edges bow beyond chance (k1 -0.33 +- 0.07, helper A3's
+    reading of a k1 -0.35 lens left out of the scene), not where the bow is within it or the
+    column is absent (an older tracks.csv)."""
+    scene, out, report, _, _ = cell_run
+    assert not any(w.startswith("camera") for w in report["warnings"])
+    tracks = pd.read_csv(out / "tracks.csv")
+    for k1, stderr, named in ((-0.33, 0.07, True), (0.04, 0.07, False), (np.nan, np.nan, False)):
+        tracks["lens_k1"], tracks["lens_k1_stderr"] = k1, stderr
+        tracks.to_csv(tmp_path / "tracks.csv", index=False)
+        pipeline.events(tmp_path, scene)
+        lens = [w for w in pipeline.fit(tmp_path, scene)["warnings"] if w.startswith("camera")]
+        assert len(lens) == int(named), (k1, lens)
+        if named:
+            assert "-0.33" in lens[0] and "distortion" in lens[0]
+
+
 def test_strip_touched_after_the_clip_started(tmp_path):
     """A clip started 8 s before the touch (most are): the chain fit finds the touch time on
     the clip's clock and the parameters as without the lead-in (``slowkinks render``'s
