@@ -327,7 +327,7 @@ def compensated_snaps(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray | Non
     if not lag.measured:
         prior_s = PRIOR_LAG_FRAMES * float(np.nanmedian(np.diff(t)))
         note = f"stderr widened by {PRIOR_LAG_FRAMES:g} frames for the {UNMEASURED_LAG_NOTE}"
-        return [replace(ev, stderr=math.hypot(ev.stderr, prior_s),
+        return [replace(ev, stderr=math.hypot(ev.stderr, prior_s), shared_stderr=prior_s,
                         message=_joined(ev.message, note)) if ev.snapped else ev
                 for ev in found], lag
     note = f"moved back by the {lag.message}"

@@ -53,7 +53,9 @@ class SnapEvent:
     when it cannot be estimated); `index` is the position in the input arrays of the sample
     nearest the snap; `slope` is dy/dt at the crossing in series units per second; `window` is
     the time span (s) of the local fit, `n_fit` its sample count and `degree` its polynomial
-    degree; `sign` is +1 when the series rises through the level, -1 when it falls.
+    degree; `sign` is +1 when the series rises through the level, -1 when it falls;
+    `shared_stderr` (s) is the part of `stderr` common to every snap of the clip (one shift of
+    them all, such as an unmeasured codec lag's prior): it moves a kink's onset, not its speed.
     """
 
     t_snap: float
@@ -66,6 +68,7 @@ class SnapEvent:
     n_fit: int = 0
     degree: int = 0
     sign: int = 0
+    shared_stderr: float = 0.0
 
 
 def _not_snapped(message: str) -> SnapEvent:

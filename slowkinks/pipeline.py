@@ -30,6 +30,7 @@ if TYPE_CHECKING:
 log = logging.getLogger("slowkinks")
 
 TRACKS, EVENTS, FIT = "tracks.csv", "events.csv", "fit.json"
+SHARED_STDERR = "t_snap_shared_stderr_s"  # events.csv: see fitting.events.SnapEvent
 ACCURACY = "accuracy.csv"  # written by slowkinks.accuracy from the report and a truth.json
 REF_STDERR = "strain_ref_stderr"  # optional tracks.csv column (strip): see Series.ref_stderr
 KEYFRAME = "keyframe"  # optional tracks.csv column: see Series.keyframe
@@ -552,6 +553,7 @@ def events(out: str | Path, scene: Scene) -> Path:
         table["x_mm"] = (series.labels - 1) * scene.strip.pitch_mm
     table["t_snap_s"] = [e.t_snap if e.snapped else np.nan for e in found]
     table["t_snap_stderr_s"] = [e.stderr if e.snapped else np.nan for e in found]
+    table[SHARED_STDERR] = [e.shared_stderr if e.snapped else np.nan for e in found]
     table["message"] = [e.message for e in found]
     target = out / EVENTS
     _write_csv(target, table)
@@ -686,7 +688,6 @@ def _unseen_neighbours(series: Series, table: pd.DataFrame, origin: int | None,
 def _fit_strip(series: Series, table: pd.DataFrame, scene: Scene, report: dict,
                progress: bool) -> _Models:
     from fitting.chain_fit import fit_chain
-    from fitting.compression import PRIOR_LAG_FRAMES, UNMEASURED_LAG_NOTE
     from fitting.kink import fit_kink
     from slowkinks.plots import KinkLine
 
@@ -696,11 +697,12 @@ def _fit_strip(series: Series, table: pd.DataFrame, scene: Scene, report: dict,
     x_mm = table["x_mm"].to_numpy(float)
     t_snap = table["t_snap_s"].to_numpy(float)
     cells = table["cell"].to_numpy(int)
-    # the prior on an unmeasured codec lag (fitting.compression.compensated_snaps) is one shift
-    # of every snap: it moves the onset, not the speed (counted per snap, it raised the speed's
-    # stderr from 0.081 to 0.61 mm/s on a 20 fps 6-cell strip through libx264 crf 20)
-    prior = np.where(table["message"].fillna("").str.contains(UNMEASURED_LAG_NOTE, regex=False),
-                     PRIOR_LAG_FRAMES * float(np.median(np.diff(series.t_s))), 0.0)
+    # the part of the snaps' stderr shared by all (an unmeasured codec lag's prior,
+    # fitting.compression.compensated_snaps) is one shift of every snap: it moves the onset,
+    # not the speed (counted per snap, it raised the speed's stderr from 0.081 to 0.61 mm/s on
+    # a 20 fps 6-cell strip through libx264 crf 20)
+    prior = (np.nan_to_num(table[SHARED_STDERR].to_numpy(float)) if SHARED_STDERR in table
+             else np.zeros(len(table)))
     stderr = table["t_snap_stderr_s"].to_numpy(float)
     kink = fit_kink(x_mm, t_snap, np.sqrt(np.maximum(stderr**2 - prior**2, 0.0)), cells=cells,
                     n_cells=scene.strip.cells)

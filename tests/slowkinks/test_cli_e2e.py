@@ -159,6 +159,10 @@ def test_cell_outputs_and_values(cell):
     assert {"tracks.csv", "events.csv", "fit.json", "psi.png"} <= set(_files(cell))
     tracks = pd.read_csv(cell / "tracks.csv")
     assert list(tracks.columns[:4]) == ["frame", "t_s", "pair", "psi_deg"]
+    # the track stage's lens check ran (tracking.aruco.lens_bow) and, the sample's camera being
+    # its renderer's, found no distortion left out
+    k1, k1_se = tracks[["lens_k1", "lens_k1_stderr"]].iloc[0]
+    assert abs(k1) < 3 * k1_se + 0.05, (k1, k1_se)
     events = pd.read_csv(cell / "events.csv")
     assert list(events.columns[:3]) == ["pair", "t_snap_s", "t_snap_stderr_s"]
     fit = json.loads((cell / "fit.json").read_text())
@@ -169,6 +173,7 @@ def test_cell_outputs_and_values(cell):
     truth = truth_of(CELL_SCENE)
     assert _rel(truss["tau_s"]["value"], truth["truss"]["tau_s"]) < 0.05
     assert "kink" not in fit and "chain" not in fit
+    assert not any(w.startswith("camera") for w in fit["warnings"]), fit["warnings"]
 
 
 # --- bad input: exit 2, one line naming the culprit, nothing written ----------------------------
