@@ -1045,7 +1045,11 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
     Returns one row per frame and cell: frame, t_s, cell (1-based), strain, strain_stderr,
     strain_ref_stderr (the part of strain_stderr from the reference frame's distance: common
     to all frames of a cell, so an offset of the whole series, not frame-to-frame noise),
-    d_px (image px), found (both dots located), full_search (a full-frame search was needed),
+    strain_gain_stderr (the relative standard error of every cell's strain scale, the same
+    for the clip's cells: ``tracking.link.gain_error``; a strain s is off by about this times
+    |s| for the whole clip, so a snap at the threshold thr by this times thr; NaN where the
+    clip cannot show it, fewer than three cells), d_px (image px),
+    found (both dots located), full_search (a full-frame search was needed),
     contrast (the fainter dot's darkness relative to the first frame), noise (grey levels),
     xa, ya, xb, yb (px), decoded (False for a frame of the source that failed to decode: its
     rows are there, every measurement empty). Where a dot is lost, strain, strain_stderr,
@@ -1054,7 +1058,7 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
     missing in the reference frame.
     """
     from tracking.frames import Frame, FrameSource, open_frames
-    from tracking.link import DotLinker, PairingError, assign_cells, cell_strain
+    from tracking.link import DotLinker, PairingError, assign_cells, cell_strain, gain_error
 
     _check_method(method)
     if isinstance(frames, FrameSource) or not (
@@ -1149,9 +1153,10 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
     if keyframe is not None:
         keyframe = np.asarray(keyframe, bool)
         keyframe = (idx_f < len(keyframe)) & keyframe[np.minimum(idx_f, len(keyframe) - 1)]
-    d_px, strain, stderr, scale, ref_err = cell_strain(
-        xy, err, np.arange(n_dots).reshape(n_cells, 2), ref, reference_part=True,
-        keyframe=keyframe)
+    dots = np.arange(n_dots).reshape(n_cells, 2)  # the rows of xy are in cell order
+    d_px, strain, stderr, scale, ref_err = cell_strain(xy, err, dots, ref,
+                                                       reference_part=True, keyframe=keyframe)
+    gain = gain_error(xy, err, dots, d_px, ref)
     n_t = len(idx_f)
     con = np.stack(rows_c).reshape(n_t, n_cells, 2)
     a, b = xy[:, 0::2], xy[:, 1::2]
@@ -1160,7 +1165,8 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
         "t_s": np.repeat(np.asarray(t_f, float), n_cells),
         "cell": np.tile(np.arange(1, n_cells + 1), n_t),
         "strain": strain.ravel(), "strain_stderr": stderr.ravel(),
-        "strain_ref_stderr": ref_err.ravel(), "d_px": d_px.ravel(),
+        "strain_ref_stderr": ref_err.ravel(), "strain_gain_stderr": gain,
+        "d_px": d_px.ravel(),
         "found": np.isfinite(d_px).ravel(),
         "full_search": np.repeat(np.asarray(rows_full), n_cells),
         "decoded": np.repeat(decoded, n_cells),
@@ -1169,7 +1175,7 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
         "xa": a[..., 0].ravel(), "ya": a[..., 1].ravel(),
         "xb": b[..., 0].ravel(), "yb": b[..., 1].ravel(),
     })
-    out.attrs.update(diameter_px=d * k, stderr_scale=scale, method=method)
+    out.attrs.update(diameter_px=d * k, stderr_scale=scale, gain_stderr=gain, method=method)
     return out
 
 

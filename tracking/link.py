@@ -33,7 +33,8 @@ import numpy as np
 from scipy.signal import savgol_coeffs, savgol_filter
 
 __all__ = ["PairingError", "VELOCITY_GAIN", "MIDLINE_SCALE", "DotLinker", "assign_cells",
-           "strip_axis", "cell_strain", "match_nearest", "jitter_scale", "midline_scale"]
+           "strip_axis", "cell_strain", "match_nearest", "jitter_scale", "midline_scale",
+           "gain_error"]
 
 
 class PairingError(ValueError):
@@ -222,6 +223,55 @@ def _second_difference_rms(x: np.ndarray, var: np.ndarray) -> float:
     return float(np.sqrt(np.mean(z**2))) if z.size else np.nan
 
 
+def _across(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray):
+    """The cells' mid-points across the strip's axis, for the fits that use them: positions
+    p (n_t, n_cells) px, their variances var from the dots' errors ``err``, which are usable
+    (ok, bool), and the design V (n_cells, k) of the per-frame curve through them (a line; a
+    quadratic with five cells or more). None when a cell is never seen."""
+    n_cells = len(pairs)
+    a, b = xy[:, pairs[:, 0]], xy[:, pairs[:, 1]]
+    mid = 0.5 * (a + b)
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        m0 = np.nanmean(mid, axis=0)
+    if not np.isfinite(m0).all():
+        return None
+    u = strip_axis(m0)
+    across = np.array([-u[1], u[0]])
+    s = (m0 - m0.mean(0)) @ u
+    s = s / max(float(np.abs(s).max()), 1e-9)
+    p = mid @ across
+    var = 0.25 * (err[:, pairs[:, 0]] ** 2 + err[:, pairs[:, 1]] ** 2) @ across**2
+    ok = np.isfinite(p) & np.isfinite(var) & (var > 0)
+    # per frame a shift, a turn and (with five cells or more) a bend: a strip drifting
+    # through a lens' distortion bends in the image (barrel k1 -0.2 on the lab look: a line
+    # alone read 1.3 on lossless clips)
+    k = 3 if n_cells >= 5 else 2
+    return p, var, ok, np.vander(s, k, increasing=True)
+
+
+def _midline_residuals(p0: np.ndarray, w: np.ndarray, V: np.ndarray) -> np.ndarray:
+    """Residuals (n_t, n_cells) of the mid-points ``p0`` (0 where the weight ``w`` is 0) about
+    a curve per frame (design V (n_cells, k)) and a fixed offset per cell."""
+    # the per-frame curves and the per-cell offsets by alternating least squares (both
+    # weighted; they converge to the joint fit: 20 passes leave a few 1e-3 of chi2)
+    k = V.shape[1]
+    G_inv = np.linalg.inv(np.einsum("tn,ni,nj->tij", w, V, V) + 1e-12 * np.eye(k))
+    offset = np.zeros(p0.shape[1])
+    for _ in range(20):
+        rhs = np.einsum("tn,ni,tn->ti", w, V, p0 - offset)
+        line = np.einsum("tij,tj->ti", G_inv, rhs) @ V.T
+        offset = (w * (p0 - line)).sum(0) / np.maximum(w.sum(0), 1e-300)
+    return np.where(w > 0, p0 - line - offset, 0.0)
+
+
+def _outliers(r: np.ndarray, w: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """The mid-points (n_t, n_cells) bool whose residuals ``r`` lie beyond MIDLINE_CUT robust
+    sd of all the usable ones (``ok``), each in units of its own error (weights ``w``)."""
+    z = np.abs(r) * np.sqrt(w)
+    return ok & (z > MIDLINE_CUT * 1.4826 * np.median(z[ok]))
+
+
 def midline_scale(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray, d: np.ndarray,
                   var_d: np.ndarray, *, keyframe: np.ndarray | None = None,
                   min_cells: int = 3) -> tuple[float, float | None]:
@@ -255,51 +305,25 @@ def midline_scale(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray, d: np.ndar
     n_t, n_cells = xy.shape[0], len(pairs)
     if n_cells < min_cells or n_t < 3:
         return 1.0, None
-    a, b = xy[:, pairs[:, 0]], xy[:, pairs[:, 1]]
-    mid = 0.5 * (a + b)
-    with np.errstate(invalid="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        m0 = np.nanmean(mid, axis=0)
-    if not np.isfinite(m0).all():
+    geo = _across(xy, err, pairs)
+    if geo is None:
         return 1.0, None
-    u = strip_axis(m0)
-    across = np.array([-u[1], u[0]])
-    s = (m0 - m0.mean(0)) @ u
-    s = s / max(float(np.abs(s).max()), 1e-9)
-    p = mid @ across
-    var = 0.25 * (err[:, pairs[:, 0]] ** 2 + err[:, pairs[:, 1]] ** 2) @ across**2
-    ok = np.isfinite(p) & np.isfinite(var) & (var > 0)
+    p, var, ok, V = geo
+    k = V.shape[1]
     w = np.where(ok, 1.0 / np.where(ok, var, 1.0), 0.0)
     p0 = np.where(ok, p, 0.0)
-    # per frame a shift, a turn and (with five cells or more) a bend: a strip drifting
-    # through a lens' distortion bends in the image (barrel k1 -0.2 on the lab look: a line
-    # alone read 1.3 on lossless clips)
-    k = 3 if n_cells >= 5 else 2
-    V = np.vander(s, k, increasing=True)  # (n_cells, k)
 
-    def residuals(w: np.ndarray) -> np.ndarray:
-        # the per-frame lines and the per-cell offsets by alternating least squares (both
-        # weighted; they converge to the joint fit: 20 passes leave a few 1e-3 of chi2)
-        G_inv = np.linalg.inv(np.einsum("tn,ni,nj->tij", w, V, V) + 1e-12 * np.eye(k))
-        offset = np.zeros(n_cells)
-        for _ in range(20):
-            rhs = np.einsum("tn,ni,tn->ti", w, V, p0 - offset)
-            line = np.einsum("tij,tj->ti", G_inv, rhs) @ V.T
-            offset = (w * (p0 - line)).sum(0) / np.maximum(w.sum(0), 1e-300)
-        return np.where(w > 0, p0 - line - offset, 0.0)
-
-    r = residuals(w)
+    r = _midline_residuals(p0, w, V)
     # A dot the tracker took but that is off (a probe's tip at its edge, a speck in a frame)
     # is no codec: beyond MIDLINE_CUT robust sd of all it is left out and the fit redone
     # (one dot 0.3 px off in 5 frames of 60 made a lossless clip's scale 2.1, now 1.0; a
     # cut at 5 sd took the codec's own tails too: the lab look's crf 28 covered 0.86, 0.90
     # at 6 as with no cut).
-    z = np.abs(r) * np.sqrt(w)
-    off = ok & (z > MIDLINE_CUT * 1.4826 * np.median(z[ok]))
+    off = _outliers(r, w, ok)
     if off.any():
         ok &= ~off
         w = np.where(ok, w, 0.0)
-        r = residuals(w)
+        r = _midline_residuals(p0, w, V)
     frames = np.count_nonzero(ok.sum(1) > k)
     n_ok = np.count_nonzero(ok)
     dof = n_ok - k * frames - n_cells + k
@@ -325,6 +349,83 @@ def midline_scale(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray, d: np.ndar
     if key.all() or dof * np.count_nonzero(ok[key]) / n_ok < KEY_DOF * n_cells:
         return ratio(np.ones(n_t, bool)), None
     return ratio(~key), ratio(key)
+
+
+def gain_error(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray, d: np.ndarray, ref: int,
+               *, min_cells: int = 3, block: int = 32) -> float:
+    """Relative standard error (dimensionless) of each cell's strain scale: the spread of
+    the cells' strain gains (strain read / strain true - 1) that the clip's mid-points show.
+
+    xy, err: (n_t, n_dots, 2) positions and standard errors (px, NaN where lost); pairs:
+    (n_cells, 2); d: (n_t, n_cells) the pairs' distances (px); ref: the reference row.
+    A pattern that stays put while a dot moves over it (texture on the plate, the light's
+    fine structure, a sensor's fixed pattern, a backing through a translucent sheet) pulls
+    each centre by an amount that changes as the dot moves; over the dot's travel in a clip
+    (a pixel or two) that change is close to linear in the travel, so each dot reads its
+    motion along the pair's line a fraction g off, and d's change a fraction (g_a + g_b) / 2:
+    a strain scaled by 1 + kappa for the whole clip, a fixed share of the strain that no
+    frame-to-frame scatter and no local fit shows (the lab look's 4 % plate texture: kappa
+    0.7 % RMS over 18 cells, snaps at the 0.06 threshold up to 3 frames off at 30 fps,
+    each the same seconds at 10, 25 and 30 fps). The cell's mid-point across the strip's
+    axis moves by (g_b - g_a) / 4 of d's change instead: for dots that sit on independent
+    patches the same spread, half as large. So the mid-points, less a curve through them
+    per frame and a fixed offset per cell (as in ``midline_scale``), are fitted with a
+    slope per cell on the cell's own d - d_ref (jointly, exactly); the spread tau of those
+    slopes beyond their own errors (cluster-robust over blocks of ``block`` frames: a codec's
+    errors are alike over a group of pictures; the slopes pooled with weights from their
+    white-noise errors, so that noisy error estimates do not bias the pool) gives kappa's
+    standard error, 2 tau. 0.0 where the slopes spread no more than their errors, NaN with
+    fewer than ``min_cells`` cells or too little travel to measure it. A cell whose
+    mid-point truly moves across the axis as it strains reads as a gain error too (the
+    stated error then grows, it does not shrink).
+    """
+    n_t, n_cells = xy.shape[0], len(pairs)
+    if n_cells < min_cells or n_t < 8:
+        return np.nan
+    geo = _across(xy, err, pairs)
+    if geo is None:
+        return np.nan
+    p, var, ok, V = geo
+    x = d - d[ref]
+    ok &= np.isfinite(x)
+    w = np.where(ok, 1.0 / np.where(ok, var, 1.0), 0.0)
+    p0 = np.where(ok, p, 0.0)
+    r = _midline_residuals(p0, w, V)
+    off = _outliers(r, w, ok)
+    if off.any():
+        ok &= ~off
+        w = np.where(ok, w, 0.0)
+        r = _midline_residuals(p0, w, V)
+    # each cell's residuals against its own travel (d - d_ref, about its weighted mean)
+    sw = np.maximum(w.sum(0), 1e-300)
+    xc = np.where(ok, x - (w * np.nan_to_num(x)).sum(0) / sw, 0.0)
+    sxx = (w * xc**2).sum(0)
+    moved = sxx > 0
+    sxx = np.where(moved, sxx, 1.0)
+    beta = (w * xc * r).sum(0) / sxx
+    # the slope's error, cluster-robust over blocks of frames (a codec's errors are alike
+    # over a group of pictures), and the white one it would have (the pooling's weights)
+    e = r - beta * xc
+    score = w * xc * e
+    blocks = np.add.reduceat(score, np.arange(0, n_t, block), axis=0)
+    n_b = len(blocks)
+    v = (blocks**2).sum(0) / sxx**2 * n_b / max(n_b - 1, 1)
+    v_white = 1.0 / sxx
+    # What of a slope pattern beta_true the per-frame curves and offsets leave in beta: with
+    # H the curves' hat matrix (the clip's mean weights), cell j keeps
+    # beta_j - sum_i H_ji c_ij beta_i, c_ij = sum_t w_jt xc_it xc_jt / sxx_j; for slopes
+    # independent from cell to cell of variance tau^2, E beta_j^2 = f_j tau^2 + v_j.
+    wm = w.mean(0)
+    H = V @ np.linalg.pinv((V * wm[:, None]).T @ V) @ (V * wm[:, None]).T
+    c = np.einsum("tj,ti,tj->ji", w, xc, xc) / sxx[:, None]
+    keep = np.eye(n_cells) - H * c
+    f = (keep**2).sum(1)
+    use = moved & np.isfinite(beta) & np.isfinite(v) & (f > 0)
+    if np.count_nonzero(use) < min_cells:
+        return np.nan
+    a = 1.0 / v_white[use]  # weights the sandwich's own noise does not enter
+    tau2 = float(np.sum(a * (beta[use] ** 2 - v[use])) / np.sum(a * f[use]))
+    return 2.0 * math.sqrt(max(tau2, 0.0))
 
 
 def cell_strain(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray, ref: int, *,

@@ -10,6 +10,7 @@ from tracking.link import (
     PairingError,
     assign_cells,
     cell_strain,
+    gain_error,
     jitter_scale,
     match_nearest,
     midline_scale,
@@ -242,3 +243,48 @@ def test_one_dot_off_for_a_few_frames_is_no_codec():
     d = np.linalg.norm(xy[:, 1::2] - xy[:, 0::2], axis=2)
     var_d = np.full_like(d, 2 * 0.02**2)
     assert midline_scale(xy, err, pairs, d, var_d) == (1.0, None)
+
+
+def _with_gains(xy, sd_gain, rng):
+    """Each dot of the strip ``xy`` (n_t, 2 n_cells, 2) reads its motion along its pair's
+    line, relative to the pair's mid-point, a random fraction (sd ``sd_gain``) off, as over
+    a static texture; and the cells' true strain gains (g_a + g_b) / 2."""
+    a, b = xy[:, 0::2], xy[:, 1::2]
+    mid = 0.5 * (a + b)
+    e = (b - a) / np.linalg.norm(b - a, axis=2, keepdims=True)
+    g = rng.normal(0, sd_gain, (2, a.shape[1]))
+    out = xy.copy()
+    for k, dot in enumerate((a, b)):
+        travel = ((dot - mid) - (dot[0] - mid[0]))
+        along = (travel * e).sum(2, keepdims=True)
+        out[:, k::2] += g[k][None, :, None] * along * e
+    return out, g.mean(0)
+
+
+def test_gain_error_measures_the_spread_of_the_cells_strain_scales():
+    """Dots that read their travel 1 % off each (a static texture under them): the cells'
+    strains are scaled by 1 + kappa, kappa 0.7 % RMS, which no scatter shows; the mid-points
+    across the axis move by (g_b - g_a) / 4 of d's change, and give kappa's spread. No gains
+    give none, errors alike over a few frames (a codec's) little."""
+    pairs = np.arange(16).reshape(8, 2)
+    rng = np.random.default_rng(5)
+    stated, true, codec = [], [], []
+    for seed in range(4):
+        xy, err, truth, _ = _codec_like_strip(seed, rho=0.0, sd=0.02)
+        biased, kappa = _with_gains(xy, 0.01, rng)
+        d = np.linalg.norm(biased[:, 1::2] - biased[:, 0::2], axis=2)
+        stated.append(gain_error(biased, err, pairs, d, 0))
+        true.append(np.sqrt(np.mean(kappa**2)))
+        # without gains: the white errors' slopes, or a codec's alike over tens of frames
+        d0 = np.linalg.norm(xy[:, 1::2] - xy[:, 0::2], axis=2)
+        assert gain_error(xy, err, pairs, d0, 0) <= 0.001
+        xc, ec, _, _ = _codec_like_strip(seed, rho=0.6, sd=0.04)
+        dc = np.linalg.norm(xc[:, 1::2] - xc[:, 0::2], axis=2)
+        codec.append(gain_error(xc, ec, pairs, dc, 0))
+    # the pooled spread's own sampling noise, clipped at 0, leaves a floor (0 to 0.3 %; a
+    # codec's errors at lag-one 0.9 and 0.06 px read 0.6 to 1.2 %: over-stated, not under)
+    assert np.mean(codec) <= 0.002, codec
+    # the pooled statement against the truth's spread (each clip's has 8 cells' sampling)
+    ratio = np.sqrt(np.mean(np.square(stated)) / np.mean(np.square(true)))
+    assert 0.7 <= ratio <= 1.4, (stated, true)
+    assert np.isnan(gain_error(xy[:, :4], err[:, :4], pairs[:2], d0[:, :2], 0))

@@ -310,3 +310,20 @@ def test_a_soft_shadow_on_a_plain_plate_is_followed():
     assert np.isfinite(s).all() and cover.sum() >= 40
     assert int((np.abs(s - truth)[cover] > 3 * se[cover]).sum()) <= 2
     _check(df, truth, 0.00066, coverage=0.8)
+
+
+def test_static_texture_strain_gain_is_stated():
+    """A 4 % surface texture that the dots move over scales each cell's strain by 1 + kappa
+    for the whole clip (kappa 1.8 % RMS here), an error no frame's scatter shows (before:
+    no statement of it); the tracker states its spread per clip in strain_gain_stderr, and
+    next to nothing on a plain plate."""
+    frames, truth = clip(0, texture=0.04, n_t=60)
+    df = track_strip(frames, n_cells=N)
+    s = _table(df, "strain")
+    kappa = [np.polyfit(truth[:, j], s[:, j] - truth[:, j], 1)[0] for j in range(N)]
+    true = float(np.sqrt(np.mean(np.square(kappa))))
+    stated = float(df["strain_gain_stderr"].iloc[0])
+    assert (df["strain_gain_stderr"] == stated).all() and stated == df.attrs["gain_stderr"]
+    assert 0.5 * true <= stated <= 2.0 * true, (stated, true)
+    plain, _ = clip(0, n_t=60)
+    assert track_strip(plain, n_cells=N).attrs["gain_stderr"] <= 0.15 * stated
