@@ -13,8 +13,10 @@ as the chain and truss fits: the noise whose expected residual autocovariance af
 matches theirs). Measured on chain snaps at 10 fps in AR(1) noise of lag-one 0.9 (tests): rms z
 1.79 with the lag-one inflation used before, 1.00 with this; white noise unchanged. A tracker's
 error that is a smooth function of a dot's position (static texture under a slowly moving dot)
-is an offset over the whole window, which no fit of the window can see: it stays out of the
-stderr (benchmarks/RESULTS.md, "fitting": the lab look's snaps).
+is an offset over the whole window, which no fit of the window can see: over a dot's travel
+it is a scale error of the series (the strain read 1 + kappa times the true one, the tracker's
+``strain_gain_stderr``), which `detect_snap(gain_sigma=)` counts as an offset of
+gain_sigma x |level| at the crossing.
 """
 
 from __future__ import annotations
@@ -350,6 +352,7 @@ def detect_snap(
     reference_index: int = 0,
     sigma: float | np.ndarray | None = None,
     offset_sigma: float = 0.0,
+    gain_sigma: float = 0.0,
 ) -> SnapEvent:
     """Snap time of one series.
 
@@ -366,6 +369,11 @@ def detect_snap(
       as offset_sigma / |slope|. A strain measured against a single reference frame carries
       that frame's noise in every sample (about the per-frame strain noise): pass it here to
       have t_snap_stderr_s cover the crossing of the true strain (default 0: an exact zero).
+    gain_sigma: relative uncertainty of the series' scale, common to all samples (a strain
+      read 1 + kappa times the true one over the whole clip, kappa of this sd: a static
+      texture under the tracked dots, ``tracking.dots.track_strip``'s strain_gain_stderr):
+      the crossing of the level (the threshold) is then off by gain_sigma x |level| in the
+      series' units, an offset added to offset_sigma in quadrature (nothing for psi's 0).
     Never raises on data: a series that never snaps (or has too few samples) gives
     `snapped=False` with the reason in `.message`.
     """
@@ -402,6 +410,10 @@ def detect_snap(
     if not np.isfinite(noise) or noise <= 0.0:
         noise = 1e-12 * max(float(np.nanmax(np.abs(yy))), 1.0)
 
+    if gain_sigma > 0:
+        # a scale error moves the series at its crossing by gain x level: an offset there
+        crossed = float(level) if level is not None else float(threshold)
+        offset_sigma = math.hypot(offset_sigma, gain_sigma * crossed)
     if level is not None:
         z = yy - float(level)
         head = z[good][:_SMOOTH_WIDTH]
@@ -441,9 +453,11 @@ def detect_snaps(
     reference_index: int = 0,
     sigma: float | np.ndarray | None = None,
     offset_sigma: float | np.ndarray = 0.0,
+    gain_sigma: float | np.ndarray = 0.0,
 ) -> list[SnapEvent]:
     """`detect_snap` for each column of Y (n_t, n_series); sigma scalar, one per column or one
-    per sample (n_t, n_series); offset_sigma scalar or one per column."""
+    per sample (n_t, n_series); offset_sigma and gain_sigma scalar or one per column (NaN:
+    0)."""
     Y = np.asarray(Y, dtype=float)
     if Y.ndim != 2:
         raise ValueError(f"Y must be (n_t, n_series), got shape {Y.shape}")
@@ -458,6 +472,7 @@ def detect_snaps(
         )
         sigmas = [float(v) if np.isfinite(v) else None for v in levels]
     offsets = np.broadcast_to(np.asarray(offset_sigma, dtype=float), (Y.shape[1],))
+    gains = np.broadcast_to(np.asarray(gain_sigma, dtype=float), (Y.shape[1],))
     return [
         detect_snap(
             t,
@@ -467,6 +482,7 @@ def detect_snaps(
             reference_index=reference_index,
             sigma=sigmas[j],
             offset_sigma=float(offsets[j]) if np.isfinite(offsets[j]) else 0.0,
+            gain_sigma=float(gains[j]) if np.isfinite(gains[j]) else 0.0,
         )
         for j in range(Y.shape[1])
     ]

@@ -97,6 +97,30 @@ def test_offset_sigma_covers_the_noise_of_a_single_reference_frame(strip):
     assert np.mean(pulls_without < 2.0) < 0.5  # the white-noise stderr alone is far too small
 
 
+def test_gain_sigma_covers_a_scale_error_of_each_series(strip):
+    # A static texture under a tracker's moving dots scales each cell's strain by 1 + kappa
+    # for the whole clip: at the threshold an offset kappa x threshold, the same in every
+    # frame near the crossing, which no fit of the window sees.
+    t_s, strain, truth = strip
+    rng = np.random.default_rng(7)
+    pulls, pulls_without = [], []
+    for _ in range(8):
+        kappa = rng.normal(0.0, 0.03, N_CELLS)
+        y = strain * (1.0 + kappa) + rng.normal(0.0, NOISE, strain.shape)
+        for gain, out in ((0.03, pulls), (0.0, pulls_without)):
+            found = detect_snaps(t_s, y, threshold=THRESHOLD, gain_sigma=gain)
+            out.append([(f.t_snap - tr) / f.stderr for f, tr in zip(found, truth, strict=True)])
+    pulls, pulls_without = np.abs(pulls), np.abs(pulls_without)
+    assert np.mean(pulls < 2.0) >= 0.9 and 0.8 <= np.sqrt(np.mean(pulls**2)) <= 1.25
+    assert np.mean(pulls_without < 2.0) < 0.5
+    # a scale error leaves a crossing of 0 (psi's) where it is
+    y = strain[:, 0] + 0.03
+    plain = detect_snap(t_s, y, level=0.03 - JUMP / 2)
+    assert detect_snap(t_s, y, level=0.0, gain_sigma=0.5).stderr == detect_snap(
+        t_s, y, level=0.0).stderr
+    assert detect_snap(t_s, y, level=0.03 - JUMP / 2, gain_sigma=0.01).stderr > plain.stderr
+
+
 def test_noise_free_crossing_is_exact(strip):
     t_s, strain, truth = strip
     found = detect_snaps(t_s, strain, threshold=THRESHOLD, sigma=NOISE)
