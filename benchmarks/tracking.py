@@ -35,6 +35,9 @@ tables of ``benchmarks/tracking_cell.py`` when that file is present):
 - ``strip_h264_cover``: the strain's 95 % interval through H.264 with the cells' mid-points'
   scale (``tracking.link.MIDLINE_SCALE``) and without it, lab generator and renderer, lossless
   and crf 18 / 23 / 28, several seeds.
+- ``strip_gain``: the strain scale's stated error (``strain_gain_stderr``) against the cells'
+  true gains on the lab generator's slow snaps with its 4 % plate texture and without, raw
+  and through H.264, and the snaps' stderr without and with it (``detect_snap(gain_sigma=)``).
 - ``centroid_level``: the centroid's darkness level (``tracking.dots.CENTROID_LEVEL``) against
   the centre error over dot sizes and blur.
 
@@ -534,6 +537,106 @@ def strip_h264_cover(*, quick: bool = False, tmp: Path) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def _slow_snaps(n_t: int, n_cells: int, fps: float, amplitude: float = -0.08,
+                rate: float = 0.00035) -> tuple[np.ndarray, float, float]:
+    """(n_t, n_cells) tanh snaps one cell after another, their strain moving ``rate`` a frame
+    at 30 fps through the middle (the same seconds at any fps), and the first cell's onset
+    and the snaps' width (frames)."""
+    width = 0.5 * abs(amplitude) * 0.75 / (rate * 30.0 / fps)
+    onset = 1.5 * width + np.arange(n_cells)[None] * (0.35 * width)
+    s = 0.5 * amplitude * (1 + np.tanh((np.arange(n_t)[:, None] - onset) / width))
+    return s - s[0], float(onset[0, -1]), width
+
+
+def _gain_clip(seed: int, fps: float, texture: float, cache: Path | None):
+    """The lab look's slow snaps (640x360, 6 cells, 14 px dots, drifting 0.1 px a frame at 30
+    fps, stretching 0.05 % per 100 frames) at ``fps``: frames, truth strain, both cached as
+    npz in ``cache`` when given."""
+    key = f"s{seed}_f{fps}_d14_t{texture:g}"
+    path = None if cache is None else cache / f"{key}.npz"
+    if path is not None and path.exists():
+        z = np.load(path)
+        return z["frames"], z["truth"]
+    LabScene, _, lab_clip = _lab_generator()
+    _, last, width = _slow_snaps(1, 6, fps)
+    strain, _, _ = _slow_snaps(int(last + 1.6 * width), 6, fps)
+    sc = LabScene(dot_px=14.0, texture=texture, n_cells=6, seed=seed, stretch=0.0005,
+                  drift_px=(0.1 * 30 / fps, 0.1 / 3 * 30 / fps))
+    frames, truth, _ = lab_clip(sc, strain)
+    if path is not None:
+        np.savez_compressed(path, frames=frames, truth=truth, fps=fps, strain=strain)
+    return frames, truth
+
+
+def _crossings(truth: np.ndarray, threshold: float) -> np.ndarray:
+    """Frame (fractional) where each column of ``truth`` first reaches |threshold|."""
+    out = []
+    for col in np.abs(truth).T:
+        i = int(np.flatnonzero(col >= threshold)[0])
+        out.append(i - 1 + (threshold - col[i - 1]) / (col[i] - col[i - 1]))
+    return np.array(out)
+
+
+def strip_gain(*, quick: bool = False, tmp: Path, cache: Path | None = None,
+               threshold: float = 0.06) -> pd.DataFrame:
+    """The strain scale's stated error (``strain_gain_stderr``, ``tracking.link.gain_error``)
+    against the cells' true gains (each cell's strain error regressed on its true strain,
+    RMS over cells), and the snaps timed as the pipeline's events stage times them
+    (``fitting.compression.compensated_snaps``: the reference frame's offset, the codec's lag
+    on H.264) without the gain (``*_before``) and with it as ``gain_sigma`` (``*_after``):
+    rms of the snaps' errors over their stderr and the share within 2 stderr; snaps within a
+    frame of the truth. The lab look's slow snaps (``_gain_clip``) with its 4 % plate
+    texture (seeds 0, 1, 3 at 10, 25 and 30 fps; libx264 crf 18 and 23, keyframes every 2 s,
+    on seeds 0 and 1 at 25 fps) and on a plain plate (seed 0, 10 and 30 fps). ``cache``: a
+    folder for the rendered clips (1 to 3 minutes each)."""
+    from fitting.compression import compensated_snaps
+
+    _, encode_h264, _ = _lab_generator()
+    if quick:
+        plan = [(0.04, 10.0, 0, (None, 23)), (0.0, 10.0, 0, (None,))]
+    else:
+        plan = [(0.04, fps, seed, (None, 18, 23) if fps == 25.0 and seed < 2 else (None,))
+                for seed in (0, 1, 3) for fps in (10.0, 25.0, 30.0)]
+        plan += [(0.0, fps, 0, (None,)) for fps in (10.0, 30.0)]
+    rows = []
+    for texture, fps, seed, videos in plan:
+        frames, truth = _gain_clip(seed, fps, texture, cache)
+        for crf in videos:
+            src, keyframe = frames, None
+            if crf is not None:
+                src = encode_h264(frames, tmp / f"gain{seed}_{fps:g}_{crf}.mp4", fps=fps,
+                                  crf=crf)
+                keyframe = open_frames(src).keyframes
+            df = track_strip(src, n_cells=truth.shape[1], fps=fps)
+            piv = {c: df.pivot(index="frame", columns="cell", values=c).to_numpy(float)
+                   for c in ("strain", "strain_stderr", "strain_ref_stderr", "t_s")}
+            s = piv["strain"]
+            kappa = [np.polyfit(truth[1:, j], s[1:, j] - truth[1:, j], 1)[0]
+                     for j in range(s.shape[1])]
+            row = {"plate": f"texture {texture:g}" if texture else "plain", "fps": fps,
+                   "seed": seed, "video": "lossless" if crf is None else f"crf {crf}",
+                   "gain_stated": df.attrs["gain_stderr"],
+                   "gain_true": float(np.sqrt(np.mean(np.square(kappa))))}
+            row.update(score(df, truth))
+            with np.errstate(invalid="ignore"), warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                sigma = np.sqrt(np.nanmedian(piv["strain_stderr"] ** 2
+                                             - piv["strain_ref_stderr"] ** 2, axis=0))
+                offset = np.nanmedian(piv["strain_ref_stderr"], axis=0)
+            truth_t = _crossings(truth, threshold) / fps
+            for key, gain in (("before", 0.0), ("after", np.nan_to_num(row["gain_stated"]))):
+                found, _ = compensated_snaps(piv["t_s"][:, 0], s, keyframe, threshold=threshold,
+                                             reference_index=0, sigma=sigma,
+                                             offset_sigma=offset, gain_sigma=gain)
+                t = np.array([e.t_snap for e in found])
+                z = (t - truth_t) / np.array([e.stderr for e in found])
+                row.update({f"rmsz_{key}": float(np.sqrt(np.mean(z**2))),
+                            f"within2_{key}": float(np.mean(np.abs(z) <= 2))})
+            row["within_frame"] = int(np.sum(np.abs(t - truth_t) * fps <= 1))
+            rows.append(row)
+    return pd.DataFrame(rows)
+
+
 def lab_throughput(tmp: Path, *, repeats: int, n_frames: int = 120, passes: int = 5
                    ) -> list[pd.DataFrame]:
     """strip_throughput on the lab generator's 1080p colour clip (crf 23, preset veryfast:
@@ -592,7 +695,7 @@ def _cell_tables(quick: bool) -> dict[str, pd.DataFrame]:
 
 STRIP_TABLES = ("strip_throughput", "strip_knobs", "strip_trackpy", "strip_conditions",
                 "centroid_level", "strip_lab", "strip_occluders", "strip_shadow",
-                "strip_h264_cover")
+                "strip_h264_cover", "strip_gain")
 
 
 def tables(quick: bool = False, parts: tuple[str, ...] = ("strip", "cell"),
@@ -653,6 +756,8 @@ def strip_tables(quick: bool = False, *, only: tuple[str, ...] = (),
             out["strip_shadow"] = strip_shadow(n_frames=12 if quick else 18, quick=quick)
         if "strip_h264_cover" in want:
             out["strip_h264_cover"] = strip_h264_cover(quick=quick, tmp=tmp)
+        if "strip_gain" in want:
+            out["strip_gain"] = strip_gain(quick=quick, tmp=tmp)
     return out
 
 
