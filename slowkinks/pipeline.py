@@ -38,6 +38,7 @@ LAG_STDERR = "lag_stderr"  # optional tracks.csv column: see Series.lag_stderr
 LAG_CORRECTION = "lag_correction"  # optional tracks.csv column: see _undo_codec_lag
 # optional cell columns: psi per frame before the tracker's smoothing along the clip
 PSI_FRAME, PSI_FRAME_STDERR = "psi_frame_deg", "psi_frame_stderr_deg"
+FRAME_WIDTH, FRAME_HEIGHT = "frame_width_px", "frame_height_px"  # cell: see _camera_warnings
 MIRROR_NATS = "mirror_nats"  # optional cell column: see Series.mirror_nats
 PLOTS = {
     "strip": ("kymograph.png", "strain.png", "snap_times.png"),
@@ -248,8 +249,7 @@ def track(
         raise InputError(f"{path}: frames without a clock (images, or a raw stream such as "
                          f"a Raspberry Pi camera's .h264); set `fps` in {scene.path}")
     _check_clock(frames, scene, path)
-    if scene.kind == "cell":
-        _check_camera(frames, scene, path)
+    size = _check_camera(frames, scene, path) if scene.kind == "cell" else None
     log.info("tracking %s (%d frames, %s)", path, len(frames), scene.kind)
     try:
         if scene.kind == "strip":
@@ -267,6 +267,8 @@ def track(
             tracks = pair_psi(poses, scene.cell.pairs)
             lens = lens_bow(poses)
             tracks["lens_k1"], tracks["lens_k1_stderr"] = lens.k1, lens.stderr
+            if size is not None:
+                tracks[FRAME_WIDTH], tracks[FRAME_HEIGHT] = size
             if lens.warning:
                 log.warning("%s: camera: %s (scene %s)", path, lens.warning, scene.path)
     except (DotError, MarkerError) as exc:
@@ -309,46 +311,69 @@ def _check_clock(frames, scene: Scene, path: Path) -> None:
 _RETIMED = 1.5  # the smallest ratio of capture to playback rate taken as a retimed clip
 
 
-# a principal point further than these shares of the frame from its centre is not a
-# calibration of this frame (calibrated ones lie within a few %): a warning beyond the first
-# (a region of interest read off a calibrated sensor keeps the sensor's principal point), an
-# error beyond the second
-_CENTRE_SHARE = (0.10, 0.20)
+# a principal point further than this share of the frame from its centre is not a calibration
+# of the clip's own frames: right for a region of interest read off a calibrated sensor (its
+# matrix's point moved by the region's offset), wrong for a calibration of another resolution
+# or camera; a warning, since only the user knows which
+_CENTRE_SHARE = 0.10
+# a principal point this close (as a ratio) to the centre of a frame of the clip's aspect but
+# another size is a calibration at that size (calibrated points lie within a few % of centre)
+_ASPECT_MATCH = 0.05
+_ROI_HINT = ("; if the clip is a region of interest of the calibrated sensor, give the "
+             "sensor's own matrix and the region's top-left pixel as camera.roi_offset = "
+             "[x0, y0]")
 
 
-def _check_camera(frames, scene: Scene, path: Path) -> None:
-    """InputError when the scene's camera matrix cannot belong to the clip's frame size: its
-    principal point outside the frame, or at the centre of a frame of another size (a camera
-    calibrated at 1920x1080 filming at 1280x720), which would give wrong angles without a
-    word (the message gives the matrix's scale factor), or very far from the frame's centre
-    (_CENTRE_SHARE); a warning when it is only far from it."""
+def _check_camera(frames, scene: Scene, path: Path) -> tuple[int, int] | None:
+    """InputError when the scene's camera matrix cannot belong to the clip's frames (the
+    video shown turned, or :func:`_principal_point` fatal); the warning of an off-centre
+    principal point into the log. Returns the frames' (width, height), None when the first
+    frame does not decode (the tracker reports that)."""
     try:
         height, width = frames.read(0).image.shape[:2]
-    except ValueError:  # an undecodable first frame: the tracker reports that
-        return
-    k = scene.camera.matrix_array
-    cx, cy = float(k[0, 2]), float(k[1, 2])
-    size = f"the clip's frames are {width}x{height}"
+    except ValueError:
+        return None
+    if scene.camera.roi_offset is not None:  # the user says where the frames lie on the sensor
+        return width, height
     key = f"camera.matrix in {scene.path}"
     _check_turn(frames, scene, path, (width, height), key)
+    verdict = _principal_point(scene.camera.matrix_array, (width, height))
+    if verdict is not None:
+        text, fatal = verdict
+        if fatal:
+            raise InputError(f"{path}: {key}: {text}{_ROI_HINT}")
+        log.warning("%s: %s: %s", path, key, text)
+    return width, height
+
+
+def _principal_point(k: np.ndarray, size: tuple[int, int]) -> tuple[str, bool] | None:
+    """What the camera matrix ``k`` (3, 3)'s principal point says against frames of ``size``
+    (width, height px): None when within _CENTRE_SHARE of their centre, else (sentence,
+    fatal). Fatal: outside the frame, or at the centre of a frame of the same aspect and
+    another size (a camera calibrated at 1920x1080 filming at 1280x720: angles wrong without
+    a word; the sentence gives the scale factor). Otherwise far from the centre only, which a
+    region of interest of a calibrated sensor is: a warning (helper D, session 9: cropped from
+    a 1280x960 cell clip, a region's own point 12 to 27 % off gave psi 0.010 deg RMS, the
+    frame's centre in its place 0.8 to 1.5 deg)."""
+    width, height = size
+    cx, cy = float(k[0, 2]), float(k[1, 2])
+    frame = f"the clip's frames are {width}x{height}"
     if not (0.0 <= cx <= width and 0.0 <= cy <= height):
-        raise InputError(f"{path}: {key}: its principal point ({cx:g}, {cy:g}) lies outside "
-                         f"the frame ({size}): a calibration for another resolution?")
-    off = _off_centre((cx, cy), (width, height))
-    if off <= _CENTRE_SHARE[0]:
-        return
+        return (f"its principal point ({cx:g}, {cy:g}) lies outside the frame ({frame}): a "
+                f"calibration for another resolution?", True)
+    off = _off_centre((cx, cy), size)
+    if off <= _CENTRE_SHARE:
+        return None
     sx, sy = width / (2 * cx + 1), height / (2 * cy + 1)
-    if abs(sx / sy - 1) < 0.05:
-        raise InputError(
-            f"{path}: {key}: its principal point ({cx:g}, {cy:g}) is the centre of a "
-            f"{2 * cx + 1:.0f}x{2 * cy + 1:.0f} frame, but {size}: calibrate at the clip's "
-            f"resolution, or multiply fx, fy, cx + 0.5 and cy + 0.5 by {sx:.4g} if the "
-            f"camera scales its whole sensor to it")
-    text = (f"its principal point ({cx:g}, {cy:g}) is {100 * off:.0f} % of the frame from its "
-            f"centre ({size}): a calibration for another resolution or aspect?")
-    if off > _CENTRE_SHARE[1]:
-        raise InputError(f"{path}: {key}: {text}")
-    log.warning("%s: %s: %s", path, key, text)
+    if abs(sx / sy - 1) < _ASPECT_MATCH:
+        return (f"its principal point ({cx:g}, {cy:g}) is the centre of a "
+                f"{2 * cx + 1:.0f}x{2 * cy + 1:.0f} frame, but {frame}: calibrate at the "
+                f"clip's resolution, or multiply fx, fy, cx + 0.5 and cy + 0.5 by {sx:.4g} if "
+                f"the camera scales its whole sensor to it", True)
+    return (f"its principal point ({cx:g}, {cy:g}) is {100 * off:.0f} % of the frame from its "
+            f"centre ({frame}): right for a region of interest of a calibrated sensor, but a "
+            f"calibration for another resolution or aspect would put psi off by a degree or "
+            f"more (set camera.roi_offset to say it is a region)", False)
 
 
 def _off_centre(point: tuple[float, float], size: tuple[int, int]) -> float:
@@ -367,7 +392,7 @@ def _check_turn(frames, scene: Scene, path: Path, size: tuple[int, int], key: st
     (fx, cx), (fy, cy) = k[0, [0, 2]], k[1, [1, 2]]
     width, height = size
     if turn not in (90, 270) or not (
-            _off_centre((cx, cy), (height, width)) <= _CENTRE_SHARE[0]
+            _off_centre((cx, cy), (height, width)) <= _CENTRE_SHARE
             < _off_centre((cx, cy), size)):
         return
     if turn == 270:  # the stored frame turned counter-clockwise: (u, v) -> (v, W - 1 - u)
@@ -799,7 +824,7 @@ def fit(out: str | Path, scene: Scene, *, progress: bool = False) -> dict:
     _codec_report(series, report, scene.kind)
     if scene.kind == "cell":
         report["warnings"].extend(_sign_warnings(series))
-        report["warnings"].extend(_lens_warnings(out))
+        report["warnings"].extend(_camera_warnings(out, scene))
     if scene.kind == "strip":
         models = _fit_strip(series, table, scene, report, progress)
     else:
@@ -834,18 +859,26 @@ def _sign_warnings(series: Series) -> list[str]:
     return [t for t in texts if t]
 
 
-def _lens_warnings(out: Path) -> list[str]:
-    """fit.json's ``camera: ...`` when the track stage found the markers' straight edges bowed
-    as by a lens the scene's distortion leaves uncorrected (tracking.aruco.lens_bow); none for
-    a tracks.csv written before ``lens_k1``."""
+def _camera_warnings(out: Path, scene: Scene) -> list[str]:
+    """fit.json's ``camera: ...``: the principal point far from the frames' centre (of the
+    frame size the track stage recorded, see :func:`_principal_point`), and the markers'
+    straight edges bowed as by a lens the scene's distortion leaves uncorrected
+    (tracking.aruco.lens_bow); none of either for a tracks.csv written before its columns."""
     from tracking.aruco import lens_warning
 
-    cols = ("lens_k1", "lens_k1_stderr")
+    cols = ("lens_k1", "lens_k1_stderr", FRAME_WIDTH, FRAME_HEIGHT)
     tracks = pd.read_csv(out / TRACKS, usecols=lambda c: c in cols, nrows=1)
-    if tracks.shape[1] < 2 or tracks.empty:
-        return []
-    text = lens_warning(float(tracks["lens_k1"].iloc[0]), float(tracks["lens_k1_stderr"].iloc[0]))
-    return [f"camera: {text}"] if text else []
+    texts = []
+    if {FRAME_WIDTH, FRAME_HEIGHT} <= set(tracks.columns) and not tracks.empty and (
+            scene.camera.roi_offset is None):
+        size = int(tracks[FRAME_WIDTH].iloc[0]), int(tracks[FRAME_HEIGHT].iloc[0])
+        verdict = _principal_point(scene.camera.matrix_array, size)
+        if verdict is not None and not verdict[1]:
+            texts.append(verdict[0])
+    if {"lens_k1", "lens_k1_stderr"} <= set(tracks.columns) and not tracks.empty:
+        texts.append(lens_warning(float(tracks["lens_k1"].iloc[0]),
+                                  float(tracks["lens_k1_stderr"].iloc[0])))
+    return [f"camera: {t}" for t in texts if t]
 
 
 def _codec_report(series: Series, report: dict, kind: str) -> None:

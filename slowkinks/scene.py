@@ -29,6 +29,11 @@ Top level
 ``matrix``          3x3 camera matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], fx, fy > 0; required.
 ``distortion``      OpenCV distortion coefficients k1 k2 p1 p2 [k3 [k4 k5 k6 [s1..s4 [tx ty]]]]
                     (4, 5, 8, 12 or 14 numbers); default five zeros.
+``roi_offset``      [x0, y0]: the clip is a region of interest of the calibrated sensor, its
+                    top-left pixel at (x0, y0) of the sensor's frame (a machine-vision camera's
+                    OffsetX, OffsetY), integers >= 0; ``matrix`` and ``distortion`` are then
+                    the whole sensor's calibration, and the principal point is not checked
+                    against the clip's frame. Default: the calibration is of the clip's frames.
 
 ``[simulate]`` (optional; every key has a physical default, so an empty or missing section
 renders a sensible clip)
@@ -144,13 +149,18 @@ class CameraSpec:
 
     matrix: tuple[tuple[float, float, float], ...]
     distortion: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    roi_offset: tuple[int, int] | None = None
 
     @property
     def matrix_array(self):
-        """The camera matrix as a (3, 3) float64 array."""
+        """The camera matrix of the clip's frames as a (3, 3) float64 array: ``matrix`` with
+        its principal point moved by ``roi_offset`` when the clip is a region of interest."""
         import numpy as np
 
-        return np.array(self.matrix, dtype=float)
+        k = np.array(self.matrix, dtype=float)
+        if self.roi_offset is not None:
+            k[:2, 2] -= self.roi_offset
+        return k
 
     @property
     def distortion_array(self):
@@ -423,8 +433,15 @@ def _read_camera(t: _Table) -> CameraSpec:
     if matrix[1][0] != 0 or matrix[2] != (0.0, 0.0, 1.0):
         t.fail("matrix", "must have the form [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
     distortion = t.array("distortion", [0.0] * 5)
+    roi = t.array("roi_offset", None)
+    if roi is not None:
+        if len(roi) != 2 or any(isinstance(v, bool) or not isinstance(v, int) or v < 0
+                                for v in roi):
+            t.fail("roi_offset", f"must be two integers >= 0 (px), got {roi!r}")
+        roi = (int(roi[0]), int(roi[1]))
     camera = CameraSpec(matrix=matrix,
-                        distortion=_number_list(t, "distortion", distortion, (4, 5, 8, 12, 14)))
+                        distortion=_number_list(t, "distortion", distortion, (4, 5, 8, 12, 14)),
+                        roi_offset=roi)
     t.finish()
     return camera
 

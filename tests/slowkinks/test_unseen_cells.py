@@ -48,9 +48,6 @@ def blank_folder(tmp_path):
                    "calibrate at the clip's resolution, or multiply fx, fy, cx + 0.5 and "
                    "cy + 0.5 by 0.5"),
     (959.5, 539.5, "(959.5, 539.5) lies outside the frame (the clip's frames are 320x240)"),
-    # a double-height frame (fields merged) with the matrix of one field
-    (159.5, 59.5, "(159.5, 59.5) is 25 % of the frame from its centre (the clip's frames are "
-                  "320x240): a calibration for another resolution or aspect?"),
 ])
 def test_a_camera_matrix_for_another_resolution_is_named(tmp_path, blank_folder, cx, cy,
                                                           message):
@@ -65,18 +62,21 @@ def test_a_matching_or_merely_off_centre_matrix_goes_on_to_tracking(tmp_path, bl
                                                                     caplog):
     """A matrix for this frame size passes (the blank frames then have no markers), and so,
     with a warning, does one whose principal point is only far from the centre (a region of
-    interest read off a calibrated sensor keeps the sensor's principal point)."""
+    interest read off a calibrated sensor keeps the sensor's principal point), however far
+    (session 9: it stopped beyond 20 %; a double-height frame with the matrix of one field,
+    (159.5, 59.5), is one such)."""
     pipeline.log.addHandler(caplog.handler)
     try:
-        for cx, cy in ((159.5, 119.5), (200.0, 119.5)):
+        for cx, cy in ((159.5, 119.5), (200.0, 119.5), (159.5, 59.5)):
             with pytest.raises(InputError, match="none of the marker ids"):
                 pipeline.track(blank_folder, _scene(tmp_path, cx=cx, cy=cy), tmp_path)
     finally:
         pipeline.log.removeHandler(caplog.handler)
-    # (one warning, for the second matrix: the record may come twice, by propagation too)
+    # (one warning for each far matrix: the record may come twice, by propagation too)
     assert len({r.getMessage() for r in caplog.records if "principal point" in r.getMessage()
-                }) == 1
+                }) == 2
     assert "(200, 119.5) is 13 % of the frame from its centre" in caplog.text
+    assert "(159.5, 59.5) is 25 % of the frame from its centre" in caplog.text
 
 
 @pytest.mark.parametrize("capture, message", [
