@@ -151,7 +151,7 @@ class _Data:
     y: np.ndarray            # (n_t, n_cells) strain with NaN
     idx: np.ndarray          # frames used in the fit (subsampled)
     mask: np.ndarray         # (len(idx), n_cells) finite samples among them
-    sigma: float
+    sigma: float             # the strain noise (the median of a per-sample one)
     jump: float              # strain of the down plateau (sign included)
     cross: np.ndarray        # (len(_LEVELS), n_cells) crossing times in s, NaN if never
     touched: int             # 0-based
@@ -163,13 +163,18 @@ class _Data:
     per_cell: bool = True    # stderr at least the leave-one-cell-out jackknife's
     t_touch: float | None = None  # the touch time (s from t_s[0]) when given, else fitted
     solutions: dict = field(default_factory=dict)  # (beta, L, h, rtol, atol) -> dense solution
+    noise: np.ndarray | None = None  # (len(idx), n_cells) per-sample noise, None: ``sigma``
+
+    def scaled(self, r: np.ndarray) -> np.ndarray:
+        """Residuals (len(idx), n_cells) in units of each sample's noise."""
+        return r / (self.sigma if self.noise is None else self.noise)
 
 
 def fit_chain(
     t_s: np.ndarray,
     strain: np.ndarray,
     *,
-    sigma: float | None = None,
+    sigma: float | np.ndarray | None = None,
     touched_cell: int | None = None,
     pitch_mm: float = 1.0,
     stride: int = 1,
@@ -191,8 +196,11 @@ def fit_chain(
     parameters, since a clip seldom starts at the touch (fitted with the touch at ``t_s[0]``, a
     still lead-in of 2 s put h 6 % low at 3.4 stderr, one of 10 s beta 26 % and tau 11 % high;
     with it fitted they come out as without a lead-in).  ``sigma`` is the strain noise per
-    sample (estimated from the frame-to-frame scatter when None, and said so in
-    ``warnings``).  ``touched_cell`` is 1-based (default: the
+    sample: a scalar, or an array broadcast to ``strain``'s shape where the samples' errors
+    differ (an unmeasured codec lag's part grows with the strain's velocity: each residual is
+    then divided by its own sample's; NaN or non-positive entries take the median of the
+    others); estimated from the frame-to-frame scatter when None, and said so in
+    ``warnings``.  ``touched_cell`` is 1-based (default: the
     first cell to snap).  ``pitch_mm`` converts cells to mm for the kink speeds.  ``stride``
     fits every stride-th frame only; ``rtol`` and ``atol`` are the ODE tolerances (rtol is
     capped at 1e-8).  ``beta_grid``: the beta values at which starting values are built; the
@@ -355,6 +363,13 @@ def _kink_speed_width(cross: np.ndarray, n: int, end_cells: int = END_CELLS
 def _prepare(t_s, y, sigma, touched_cell, stride, warnings) -> _Data:
     t = t_s - t_s[0]
     n_t, n = y.shape
+    noise = None
+    if sigma is not None and np.ndim(sigma) > 0:
+        noise = np.broadcast_to(np.asarray(sigma, dtype=float), y.shape).copy()
+        good = np.isfinite(noise) & (noise > 0)
+        # the features read off the data (the jump, the smoothing) take one level: the median
+        sigma = float(np.median(noise[good])) if good.any() else math.nan
+        noise = np.where(good, noise, sigma) if good.any() else None
     if sigma is None:
         # one pooled series, NaN between cells so no second difference straddles two cells
         sigma = noise_sigma(np.vstack([y, np.full((1, n), np.nan)]).T.ravel())
@@ -407,7 +422,8 @@ def _prepare(t_s, y, sigma, touched_cell, stride, warnings) -> _Data:
                         "ends included")
     speed, width, used = _kink_speed_width(cross, n, end_cells)
     return _Data(t=t, y=y, idx=idx, mask=mask, sigma=sigma, jump=jump, cross=cross,
-                 touched=touched, used=used, speed=speed, width=width, end_cells=end_cells)
+                 touched=touched, used=used, speed=speed, width=width, end_cells=end_cells,
+                 noise=None if noise is None else noise[idx])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -605,10 +621,10 @@ def _residual(params, data: _Data, rtol, atol):
     u = _dense_u(data, v["beta"], v["L"], v["h"], t_bar, rtol, atol)
     off, prior = _offsets(v, data)
     if u is None:  # solver failure: a large but finite residual steers the fit away
-        r = (-y / data.sigma)[data.mask]
+        r = data.scaled(-y)[data.mask]
     else:
         model = _g(v) * (u - roots(v["beta"])[2]) + off
-        r = ((model - y) / data.sigma)[data.mask]
+        r = data.scaled(model - y)[data.mask]
     return r if prior is None else np.concatenate([r, prior])
 
 
@@ -761,7 +777,7 @@ def _fit_line(data: _Data):
     y = data.y[data.idx]
 
     def resid(params):
-        return ((_line_model(params, data, t) - y) / data.sigma)[data.mask]
+        return data.scaled(_line_model(params, data, t) - y)[data.mask]
 
     return lmfit.minimize(resid, p, method="leastsq"), resid
 

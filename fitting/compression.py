@@ -47,9 +47,9 @@ from scipy.ndimage import correlate1d
 from ._stats import noise_sigma
 from .events import SnapEvent, detect_snaps
 
-__all__ = ["KeyframeJumps", "CompressionLag", "PRIOR_LAG_FRAMES", "UNMEASURED_LAG_NOTE",
-           "keyframe_jumps", "measure_lag", "local_velocity", "lag_correction",
-           "compensated_snaps"]
+__all__ = ["KeyframeJumps", "CodecDrift", "CompressionLag", "PRIOR_LAG_FRAMES",
+           "UNMEASURED_LAG_NOTE", "keyframe_jumps", "keyframe_drift", "measure_lag",
+           "local_velocity", "lag_correction", "compensated_snaps"]
 
 # Frames on each side of a keyframe that its quadratic uses (4.5 s at 10 fps, 1.5 s at 30 fps:
 # 30 frames gave 1.2 and 3.3 frames on the 10 fps sample where the truth is 1.3 and 2.8).
@@ -78,6 +78,20 @@ _DELAY_SCATTER = 0.4
 # through libx264 crf 20, crf 23 and libx265 at their default keyframe spacing (tracked strain
 # minus the lossless master's, regressed on its velocity; snaps there late by 0.4 to 0.8).
 PRIOR_LAG_FRAMES = 2.5
+# The codec's drift: the level the inter-coded frames reach above the keyframes' is read from a
+# line through this many inter-coded frames before each keyframe past the first (after the
+# keyframe before it), extrapolated to it, less the keyframe's sample; at least this many
+# samples in that line, and this many jumps in all.
+_DRIFT_WINDOW = 10
+_MIN_DRIFT_SAMPLES = 4
+_MIN_DRIFT_JUMPS = 3
+# The drift's rise after a keyframe (see ``rise``), measured on the team renderer's 6-cell strip
+# (the share of the level at the interval's end reached p frames after its keyframe, pooled
+# over cells): libx264 crf 23, keyframes 250 apart: 0.03, 0.23, 0.46, 0.64, 0.80 at p = 1, 4,
+# 12, 40, 100 (this shape: 0.05, 0.15, 0.31, 0.56, 0.77); crf 20 alike; keyframes every 30:
+# 0.09, 0.70, 0.73 at 1, 4, 12 (0.09, 0.30, 0.60); libx265 and zerolatency rise further through
+# the interval (1.1 to 2.5 by its end).
+_DRIFT_RISE_FRAMES = 5.0
 # The words compensated_snaps adds to a snap's message when its stderr carries that prior.
 UNMEASURED_LAG_NOTE = "unmeasured codec lag"
 
@@ -96,6 +110,50 @@ class KeyframeJumps(NamedTuple):
     velocity_stderr: np.ndarray
 
 
+def rise(phase: np.ndarray, length: np.ndarray | float) -> np.ndarray:
+    """The share of a keyframe interval's drift reached ``phase`` frames after its keyframe,
+    in an interval of ``length`` frames: log(1 + phase / a) / log(1 + length / a), a =
+    _DRIFT_RISE_FRAMES (0 at the keyframe, 1 at the next)."""
+    a = _DRIFT_RISE_FRAMES
+    return np.clip(np.log1p(np.asarray(phase, float) / a)
+                   / np.log1p(np.maximum(np.asarray(length, float), 1.0) / a), 0.0, 1.0)
+
+
+@dataclass(frozen=True)
+class CodecDrift:
+    """How far the inter-coded frames of a lossy video sit from its keyframes, alike in every
+    series, per keyframe interval: ``keyframe`` (m,) the keyframes' frame indices, ``offset``
+    (m,) the level (series units) of the inter-coded frames after each one up to the next,
+    ``stderr`` (m,) its uncertainty, ``measured`` (m,) whether the interval's own end point
+    (the jumps at the keyframe after it) measured it, and ``n_jumps`` the jumps used."""
+
+    keyframe: np.ndarray
+    offset: np.ndarray
+    stderr: np.ndarray
+    measured: np.ndarray
+    n_jumps: int
+
+    def per_frame(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """The drift and its stderr at each of ``n`` frames (n,), 0 at the keyframes: each
+        interval's level reached along ``rise`` from its keyframe to the next, with half the
+        level's part not yet reached in the stderr (the rise's shape is not measured)."""
+        frames = np.arange(n)
+        which = np.searchsorted(self.keyframe, frames, side="right") - 1
+        inter = (which >= 0) & ~np.isin(frames, self.keyframe)
+        idx = np.clip(which, 0, None)
+        ends = np.r_[self.keyframe[1:], self.keyframe[-1]
+                     + (np.median(np.diff(self.keyframe)) if self.keyframe.size > 1 else n)]
+        start = self.keyframe[idx]
+        r = rise(frames - start, ends[idx] - start)
+        level = self.offset[idx]
+        sd = np.hypot(self.stderr[idx] * r, 0.5 * np.abs(level) * (1.0 - r))
+        return np.where(inter, level * r, 0.0), np.where(inter, sd, 0.0)
+
+    def removed(self, Y: np.ndarray) -> np.ndarray:
+        """Y (n, k) with the offset taken out of the inter-coded frames."""
+        return Y - self.per_frame(Y.shape[0])[0][:, None]
+
+
 @dataclass(frozen=True)
 class CompressionLag:
     """Delay of the inter-coded frames behind the scene.
@@ -105,7 +163,8 @@ class CompressionLag:
     changes from snap to snap; at least 40 % of the delay and a frame), ``n_jumps`` the jumps of
     moving series that measured it, ``gop_frames`` the median spacing of keyframes (1 for
     intra-only video), ``keyframes_only`` True when snaps should be timed from the keyframes
-    alone, and ``message`` one line for the report.
+    alone, ``message`` one line for the report, and ``drift`` the codec's drift (None where
+    no keyframe past the first measures it), which the lag was measured without.
     """
 
     lag_s: float
@@ -115,6 +174,7 @@ class CompressionLag:
     gop_frames: float
     keyframes_only: bool
     message: str
+    drift: CodecDrift | None = None
 
     @property
     def measured(self) -> bool:
@@ -160,12 +220,90 @@ def keyframe_jumps(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
     return KeyframeJumps(cols[0].astype(int), cols[1].astype(int), *cols[2:])
 
 
+def keyframe_drift(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
+                   sigma: float | np.ndarray) -> CodecDrift | None:
+    """The codec's drift (see CodecDrift), from the jumps of the series at every keyframe past
+    the first: a line through the ``_DRIFT_WINDOW`` inter-coded frames before it (after the
+    keyframe ahead of them), extrapolated to it, less its sample. Each interval's level is the
+    median of the jumps at its end (series clearly moving there left out: their lag x velocity
+    jumps too), shrunk towards 0 by its own noise (by 1 - stderr^2 / median^2, never below 0:
+    a level within its noise is mostly noise); an interval without a measured end (the last
+    one) takes the mean of the measured levels, with a stderr of their scatter (the level
+    itself while fewer than three measure it). None where no keyframe past the first has
+    ``_MIN_DRIFT_JUMPS`` jumps.
+
+    What it models, measured (the encode's strain minus the render's truth or a lossless track
+    of the same frames): on a 20 fps 6-cell strip of the team renderer through libx264 crf 20
+    and 23, zerolatency, libx265 (keyframes 250 frames apart) and crf 23 with keyframes every
+    30 frames, every cell's inter-coded frames drift to a level of +0.0009 to +0.002 (mean over
+    cells and frames; within 4 to 60 frames of a keyframe) and fall back to it at the next,
+    where the lossless track errs by 0.00024 RMS; lag x velocity is 24 to 54 % of the error's
+    mean square, and the tracker's stated error (from the cells' mid-points, which a level
+    common to every cell's two dots does not move) misses the level. On the tests'
+    independent lab look (30 and 25 fps, 6 cells) the cells' errors before a keyframe are as
+    large (0.001 to 0.004) but of either sign, with no common level: the shrinkage keeps
+    those clips as they were. The shape of the rise after the keyframe barely matters on the
+    team strip (a step from the frame after it, ramps over 5 to 40 frames and exponential
+    rises give RMS errors within 4 % of each other), so the level is a step.
+
+    t_s (n,) seconds, Y (n, k), keyframe (n,) bool, sigma: noise of each series (scalar or (k,)).
+    """
+    t = np.asarray(t_s, dtype=float)
+    Y = np.asarray(Y, dtype=float)
+    key = np.flatnonzero(np.asarray(keyframe, dtype=bool))
+    sig = np.broadcast_to(np.asarray(sigma, dtype=float), (Y.shape[1],))
+    lag_s = PRIOR_LAG_FRAMES * float(np.nanmedian(np.diff(t)))
+    level = np.full(key.size, np.nan)
+    level_sd = np.full(key.size, np.nan)
+    used = 0
+    for i in range(1, key.size):
+        k = key[i]
+        span = np.arange(max(key[i - 1] + 1, k - _DRIFT_WINDOW), k)
+        if span.size < _MIN_DRIFT_SAMPLES or not np.isfinite(t[k]):
+            continue
+        dt = t[span] - t[k]
+        jumps, noise = [], []
+        for j in np.flatnonzero(np.isfinite(Y[k]) & np.isfinite(sig) & (sig > 0)):
+            good = np.isfinite(Y[span, j]) & np.isfinite(dt)
+            if np.count_nonzero(good) < _MIN_DRIFT_SAMPLES:
+                continue
+            design = np.vander(dt[good], 2, increasing=True)
+            coef = np.linalg.lstsq(design, Y[span, j][good], rcond=None)[0]
+            var = sig[j] ** 2 * (1.0 + np.linalg.inv(design.T @ design)[0, 0])
+            if abs(coef[1]) * lag_s < _MOVING_SIGMAS * math.sqrt(var):
+                jumps.append(coef[0] - Y[k, j])
+                noise.append(var)
+        if len(jumps) < _MIN_DRIFT_JUMPS:
+            continue
+        jumps = np.array(jumps)
+        median = float(np.median(jumps))
+        # the median's stderr from the jumps' own spread (the cells' errors there), at least
+        # their noise's
+        sd = max(1.4826 * float(np.median(np.abs(jumps - median))), math.sqrt(np.mean(noise)))
+        level[i - 1], level_sd[i - 1] = median, 1.2533 * sd / math.sqrt(jumps.size)
+        used += jumps.size
+    measured = np.isfinite(level)
+    if not measured.any():
+        return None
+    mean = float(np.mean(level[measured]))
+    spread = (float(np.std(level[measured], ddof=1)) if np.count_nonzero(measured) >= 3
+              else abs(mean))
+    mean_sd = math.hypot(math.sqrt(float(np.sum(level_sd[measured] ** 2))) / measured.sum(),
+                         spread)
+    level[~measured], level_sd[~measured] = mean, mean_sd
+    shrink = np.clip(1.0 - level_sd**2 / np.maximum(level**2, 1e-300), 0.0, 1.0)
+    return CodecDrift(key, level * shrink, level_sd, measured, used)
+
+
 def measure_lag(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
                 sigma: float | np.ndarray | None = None, window: int = _WINDOW
                 ) -> CompressionLag:
     """The delay (s) of the non-key frames of ``Y`` (n, k) behind the scene, from the jumps of
     the moving series at the keyframes (see the module's text). sigma: noise of each series
-    (scalar or (k,); None or NaN: estimated from the series' second differences)."""
+    (scalar or (k,); None or NaN: estimated from the series' second differences). The codec's
+    drift (keyframe_drift) is taken out of the inter-coded frames first: a level they share
+    moves every jump alike, and the regression on the velocities (of one sign in a strip's
+    snaps) read it as a lag."""
     t = np.asarray(t_s, dtype=float)
     Y = np.asarray(Y, dtype=float)
     key = np.asarray(keyframe, dtype=bool)
@@ -173,20 +311,24 @@ def measure_lag(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
     if n_key == key.size:
         return CompressionLag(0.0, 0.0, 0.0, 0, 1.0, False, "every frame is a keyframe")
     gop = float(np.median(np.diff(np.flatnonzero(key)))) if n_key > 1 else float(key.size)
-    drift = ("with the codec's drift measured at the keyframes past the first" if n_key > 1
-             else "and no keyframe past the first to measure the codec's drift")
+    drift_note = ("with the codec's drift measured at the keyframes past the first" if n_key > 1
+                  else "and no keyframe past the first to measure the codec's drift")
     unmeasured = ("inter-coded video with {} keyframes: its compression lag cannot be measured; "
                   f"assumed 0 +- {PRIOR_LAG_FRAMES:g} frames (lags of 0 to 5 frames measured on "
-                  f"other encodes) in the snap times' and the strain's stderr, {drift}")
+                  f"other encodes) in the snap times' and the strain's stderr, {drift_note}")
     if n_key < 2:
         return CompressionLag(math.nan, math.nan, math.nan, 0, gop, False,
                               unmeasured.format(n_key))
-    jumps = keyframe_jumps(t, Y, key, sigma=_noise(Y, sigma), window=window)
+    noise = _noise(Y, sigma)
+    drift = keyframe_drift(t, Y, key, sigma=noise)
+    if drift is not None:
+        Y = drift.removed(Y)
+    jumps = keyframe_jumps(t, Y, key, sigma=noise, window=window)
     moving = np.abs(jumps.velocity) > _MOVING_SIGMAS * jumps.velocity_stderr
     used = np.unique(jumps.frame[moving]).size
     if np.count_nonzero(moving) < _MIN_JUMPS or used < _MIN_JUMP_KEYFRAMES:
         return CompressionLag(math.nan, math.nan, math.nan, int(np.count_nonzero(moving)), gop,
-                              False, unmeasured.format(n_key))
+                              False, unmeasured.format(n_key), drift)
     jump, var, v = jumps.jump[moving], jumps.jump_var[moving], jumps.velocity[moving]
     w = 1.0 / var
     info = float(np.sum(w * v * v))
@@ -212,7 +354,7 @@ def measure_lag(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
                 and n_key >= _MIN_KEYFRAMES)
     message = (f"compression lag {lag:.3g} +- {stderr:.2g} s ({lag / frame_s:.2g} frames) "
                f"from {n} keyframe jumps, keyframes every {gop:.0f} frames")
-    return CompressionLag(lag, stderr, spread, n, gop, only, message)
+    return CompressionLag(lag, stderr, spread, n, gop, only, message, drift)
 
 
 def _noise(Y: np.ndarray, sigma: float | np.ndarray | None) -> np.ndarray:
@@ -258,41 +400,49 @@ def local_velocity(t_s: np.ndarray, Y: np.ndarray, width: int = 31) -> np.ndarra
 def lag_correction(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, lag: CompressionLag,
                    *, sigma: float | np.ndarray | None = None
                    ) -> tuple[np.ndarray, np.ndarray]:
-    """What undoes the codec's lag in each sample of Y (n, k), and its uncertainty.
+    """What undoes the codec's lag and drift in each sample of Y (n, k), and its uncertainty.
 
-    Returns ``correction`` (n, k): the lag times the series' local velocity at the inter-coded
-    frames, to be added to Y (a series that trails the scene by ``lag_s`` is brought back to
-    it), and ``stderr`` (n, k): the lag's stderr and spread times |velocity|, in Y's units. Both
-    are 0 at keyframes and on intra-only video. Where the lag was not measured on inter-coded
-    video, the correction is 0 and ``stderr`` at the inter-coded frames is PRIOR_LAG_FRAMES
-    frames times |velocity| and, in quadrature, the RMS of all series' jumps at the keyframes
-    past the first (``sigma``: their noise, as in measure_lag): the codec's error built up by
-    a keyframe, which is mostly not a delay. On a 20 fps 6-cell strip through libx264 crf 20,
-    23 and libx265 (one keyframe past the first, frame 250) the strain's error grows from 0 at
-    each keyframe to +0.001 to +0.003 and drops back at the next, and lag x velocity is only
-    24 % of its mean square. Where the lag never settles between keyframes
-    (``lag.keyframes_only``) the correction is 0 and ``stderr`` holds the whole lag.
+    Returns ``correction`` (n, k), to be added to Y: at the inter-coded frames, minus the
+    codec's drift (``lag.drift``: the level they share above the keyframes, CodecDrift.per_frame)
+    and the lag times the series' local velocity (a series that trails the scene by ``lag_s``
+    is brought back to it); and ``stderr`` (n, k): the drift's, and the lag's stderr and spread
+    times |velocity|, in Y's units. Both are 0 at keyframes and on intra-only video. Where the
+    lag was not measured on inter-coded video, its part of the correction is 0 and of
+    ``stderr`` PRIOR_LAG_FRAMES frames times |velocity| and, in quadrature, the RMS of all
+    series' jumps at the keyframes past the first once the drift is out (``sigma``: their
+    noise, as in measure_lag): the codec's error there that is neither a delay nor common to
+    the series (on the team renderer's 6-cell strip through libx265 the drift's stderr alone
+    covered 0.85 of the samples, with it 0.97). Where the lag never settles between keyframes
+    (``lag.keyframes_only``) its part of the correction is 0 and ``stderr`` holds the whole lag.
 
-    Measured on the shipped sample's scene re-encoded at crf 23: strain RMS error 0.00065
-    before, 0.00048 after; the 95 % interval with the stderr added covers the truth at 0.94 of
-    the samples (0.82 before). After the correction the keyframe jumps measure a lag of 0.00
-    +- 0.26 frames."""
+    Measured on the shipped sample's scene re-encoded at crf 23 (before the drift): strain
+    RMS error 0.00065 before, 0.00048 after; the 95 % interval with the stderr added covers
+    the truth at 0.94 of the samples (0.82 before). After the correction the keyframe jumps
+    measure a lag of 0.00 +- 0.26 frames."""
     Y = np.asarray(Y, dtype=float)
     if lag.gop_frames == 1.0:
         return np.zeros_like(Y), np.zeros_like(Y)
     key = np.asarray(keyframe, dtype=bool)
-    inter = ~key
-    v = local_velocity(t_s, Y) * inter[:, None]
+    inter = ~key[:, None]
+    drift = drift_sd = np.zeros(Y.shape[0])
+    if lag.drift is not None:
+        drift, drift_sd = lag.drift.per_frame(Y.shape[0])
+        Y = Y - drift[:, None]
+    v = local_velocity(t_s, Y) * inter
     if not lag.measured:
         frame_s = float(np.nanmedian(np.diff(np.asarray(t_s, dtype=float))))
         jumps = keyframe_jumps(t_s, Y, key, sigma=_noise(Y, sigma))
-        drift = math.sqrt(float(np.mean(jumps.jump**2))) if jumps.jump.size else 0.0
-        return np.zeros_like(Y), np.hypot(PRIOR_LAG_FRAMES * frame_s * v, drift * inter[:, None])
-    if lag.keyframes_only:
+        rms = math.sqrt(float(np.mean(jumps.jump**2))) if jumps.jump.size else 0.0
+        lagged = np.zeros_like(Y)
+        lag_sd = np.hypot(PRIOR_LAG_FRAMES * frame_s * v, rms * inter)
+    elif lag.keyframes_only:
         # the lag is still building up at most frames: no one value undoes it, so the samples
         # stay as they are, with the whole lag in their stderr (snaps come from the keyframes)
-        return np.zeros_like(Y), math.hypot(lag.lag_s, lag.stderr_s, lag.spread_s) * np.abs(v)
-    return lag.lag_s * v, math.hypot(lag.stderr_s, lag.spread_s) * np.abs(v)
+        lagged, lag_sd = np.zeros_like(Y), math.hypot(lag.lag_s, lag.stderr_s, lag.spread_s) \
+            * np.abs(v)
+    else:
+        lagged, lag_sd = lag.lag_s * v, math.hypot(lag.stderr_s, lag.spread_s) * np.abs(v)
+    return lagged - drift[:, None], np.hypot(lag_sd, drift_sd[:, None])
 
 
 def compensated_snaps(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray | None, *,
@@ -313,6 +463,8 @@ def compensated_snaps(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray | Non
         return detect_snaps(t, Y, sigma=sigma, reference_index=reference_index, **detect), None
     key = np.asarray(keyframe, dtype=bool)
     lag = measure_lag(t, Y, key, sigma=sigma)
+    if lag.drift is not None:
+        Y = lag.drift.removed(Y)
     if lag.keyframes_only:
         rows = np.flatnonzero(key)
         found = detect_snaps(t[rows], Y[rows], sigma=sigma,

@@ -454,3 +454,27 @@ def test_a_strip_without_interior_cells_is_fitted(n_cells, seed):
         assert abs(err) < 2.5 * v[name]["stderr"], (name, v[name])
     assert fit.kink_speed_mm_s is None and fit.measured_kink_speed_mm_s is None
     assert any("fewer than two interior cells" in w for w in fit.warnings)
+
+
+def test_per_sample_sigma_weights_each_residual():
+    """sigma as an array: the same everywhere it is the scalar's fit to the last digit; where
+    a stretch of frames is far noisier (a third of the record at 8 sigma, as an unmeasured
+    codec lag x velocity makes the moving samples), weighting by it keeps chi-square at 1 and
+    the fit within its stderr, where the scalar's chi-square says the noise was too small."""
+    truth = _truth()
+    t, y = bench.synthetic_strip(truth, seed=3, n_cells=6, n_frames=300)
+    one = fit_chain(t, y, sigma=SIGMA, touched_cell=1, beta_grid=ONE_START)
+    same = fit_chain(t, y, sigma=np.full(y.shape, SIGMA), touched_cell=1, beta_grid=ONE_START)
+    assert same.values() == one.values() and np.array_equal(same.model_strain, one.model_strain)
+
+    t, y = bench.synthetic_strip(truth, seed=4, n_cells=8, n_frames=900)
+    sigma = np.full(y.shape, SIGMA)
+    sigma[300:600] = 8 * SIGMA
+    y = y + np.sqrt(sigma**2 - SIGMA**2) * np.random.default_rng(5).standard_normal(y.shape)
+    plain = fit_chain(t, y, sigma=SIGMA, touched_cell=1, beta_grid=ONE_START)
+    weighted = fit_chain(t, y, sigma=sigma, touched_cell=1, beta_grid=ONE_START)
+    assert plain.redchi > 10 and plain.stderr_scale is not None
+    assert abs(weighted.redchi - 1) < 0.1 and weighted.stderr_scale is None
+    for name in NAMES:
+        v = weighted.values()[name]
+        assert abs(v["value"] - truth[name]) < 2.5 * v["stderr"], (name, v, truth[name])

@@ -236,6 +236,38 @@ def test_unmeasured_lag_is_in_the_stated_errors(seed):
     assert inside.mean() >= 0.9
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_drift_common_to_every_series_is_taken_out(seed):
+    """The codec's drift as on the team renderer's strips: every series' inter-coded frames
+    rise to a common level (0.0015, five times the noise, within about 20 frames of each
+    keyframe) and fall back at the next; each series also wanders on its own (sd 0.0005, per
+    keyframe interval). Taken out (the level from the jumps at frame 250), the drift's RMS
+    error left is under half of it (the series' own parts, a third of it, stay; so does the
+    lag of 3 frames, unmeasured), the interval still
+    covering the truth; where the series' own parts have no common level (the tests' lab
+    look), nothing is taken out. Before the drift (session 8), nothing was."""
+    t, truth, y, key = _short_clip(seed, 0.0)
+    phase = np.arange(t.size) - np.where(np.arange(t.size) >= 250, 250, 0)
+    rng = np.random.default_rng(10 + seed)
+    own = 5e-4 * rng.standard_normal((2, y.shape[1]))[(np.arange(t.size) >= 250).astype(int)]
+    rise = (1.0 - np.exp(-phase / 8.0))[:, None]
+    for common, check in ((1.5e-3, "taken out"), (0.0, "kept")):
+        drift = (common + own) * rise
+        decoded = y + drift
+        lag = measure_lag(t, decoded, key, sigma=SIGMA)
+        correction, stderr = lag_correction(t, decoded, key, lag, sigma=SIGMA)
+        before = np.sqrt(np.mean(drift**2))
+        after = np.sqrt(np.mean((drift + correction) ** 2))
+        inside = np.abs(decoded + correction - truth) < 1.96 * np.hypot(SIGMA, stderr)
+        assert inside.mean() >= 0.93, (check, inside.mean())
+        if check == "taken out":
+            assert lag.drift is not None and lag.drift.measured[0]
+            assert abs(lag.drift.offset[0] - common) < 2.5 * lag.drift.stderr[0]
+            assert after < 0.5 * before, (before, after)
+        else:
+            assert np.abs(correction).max() < SIGMA and after <= 1.02 * before
+
+
 def test_jumps_at_fewer_than_three_keyframes_cannot_measure():
     """Two keyframes past the first (a 60 s clip at libx264's default spacing): the jumps at
     one keyframe share its coding, so however many series move there, too few to measure."""
