@@ -50,6 +50,7 @@ from tracking.pose import (
     psi_deg,
     psi_gradient,
     smooth_series,
+    trend_breaks,
     trend_path,
     viterbi,
 )
@@ -1093,7 +1094,7 @@ def _hinge_cost(cand_a: list[tuple], cand_b: list[tuple], states: NDArray) -> ND
 
 
 def _pair_series(ra: pd.DataFrame, rb: pd.DataFrame, frames: NDArray,
-                 smooth: bool = True, order: int = 2) -> dict[str, NDArray]:
+                 smooth: bool = True, order: int = 3) -> dict[str, NDArray]:
     """psi, its stderr and quality of one pair over the frames where both markers were found
     (rows of the poses table indexed by frame)."""
     cand_a, cand_b = _candidates(ra), _candidates(rb)
@@ -1143,8 +1144,17 @@ def _pair_series(ra: pd.DataFrame, rb: pd.DataFrame, frames: NDArray,
         # which a long lens measures better than psi); then psi smoothed on that path
         state = _trend_states(frames, cand_a, cand_b, states, psi_all, var_all, data)
         own = var_all[rows, state]
+        # a locally quadratic trend's curvature cannot be told from a fast change (a snap)
+        # in fewer than 2 * order + 2 samples (tracking.pose.trend_breaks): a short clip
+        # keeps the local linear one
+        if order > 2 and len(frames) < 2 * order + 2:
+            order = 2
+        # a snap restarts the quadratic trend, so that neither side's bends into it (the
+        # linear one bends little: it stays as it was)
+        breaks = (trend_breaks(frames, psi_all[rows, state], np.sqrt(own), order=order)
+                  if order > 2 else None)
         trend, trend_sd, q = smooth_series(frames, psi_all[rows, state], np.sqrt(own),
-                                           order=order)
+                                           order=order, breaks=breaks)
         frame_psi, var = psi_all[rows, state], spread(state)
         frame_sd = np.sqrt(var)
         # the smoothing's inputs: each frame's own variance plus the spread of the
@@ -1157,10 +1167,11 @@ def _pair_series(ra: pd.DataFrame, rb: pd.DataFrame, frames: NDArray,
         like = np.exp(-(cost - cost.min(axis=1, keepdims=True)))
         given = like / like.sum(axis=1, keepdims=True)
         sd_in = np.sqrt(own + np.sum(given * (psi_all - frame_psi[:, None]) ** 2, axis=1))
-        psi, sd, _ = smooth_series(frames, frame_psi, sd_in, q=q, order=order)
+        psi, sd, _ = smooth_series(frames, frame_psi, sd_in, q=q, order=order, breaks=breaks)
         # where the combination is uncertain, the smoothing that trusts those frames least
         # (the per-frame spread) gives another psi: their difference is part of the error
-        cautious, _, _ = smooth_series(frames, frame_psi, frame_sd, q=q, order=order)
+        cautious, _, _ = smooth_series(frames, frame_psi, frame_sd, q=q, order=order,
+                                       breaks=breaks)
         sd = np.sqrt(sd**2 + (psi - cautious) ** 2)
         # the trend averages the frames' errors only as far as they are independent from
         # frame to frame; compression leaves errors that move with the picture for many
@@ -1185,7 +1196,7 @@ def _pair_series(ra: pd.DataFrame, rb: pd.DataFrame, frames: NDArray,
         # residuals then look white at that size); each is a floor, so the larger stands
         persist = persistent_variance(
             frames, np.where(1.0 - weight[rows, state] < 0.05, frame_psi - psi, np.nan), own,
-            sd_in, q, order=order)
+            sd_in, q, order=order, breaks=breaks)
         var = sd**2 + np.maximum((1.0 - white) * coherent_all[rows, state], persist)
     sse = [np.where(states[state, m] == 0, r["reproj_px"], r["alt_reproj_px"]) ** 2
            for m, r in enumerate((ra, rb))]
@@ -1316,21 +1327,24 @@ def lens_warning(k1: float, stderr: float, *, k1_min: float = LENS_K1_MIN,
 
 
 def pair_psi(poses: pd.DataFrame, pairs: Sequence[Sequence[int]], *, smooth: bool = True,
-             order: int = 2) -> pd.DataFrame:
+             order: int = 3) -> pd.DataFrame:
     """psi per pair per frame (DESIGN section 4) from the table of :func:`track_markers`.
 
     pairs: [(a, b), ...] marker ids; pair numbers are 1-based in this order. Each pair's
     solutions are chosen jointly (reprojection likelihood, continuity of both normals, hinge
     geometry), then, with ``smooth``, again for the whole clip at once against smooth trends
     of psi and of the pair's mean normal (tracking.pose.trend_path); ``order`` is the smoothing
-    trend's (tracking.pose.smooth_series: 2 locally linear, 3 locally quadratic).
+    trend's (tracking.pose.smooth_series: 3, the default, locally quadratic and restarted at
+    each fast change that tracking.pose.trend_breaks finds, so that a snap is neither bent
+    nor smoothed away; 2 locally linear, without restarts; a pair seen in fewer than 8
+    frames gets 2).
     Returns ``frame, t_s, pair, psi_deg, psi_stderr_deg, found, reproj_px, size_px,
     ambiguity, marker_a, marker_b, psi_frame_deg, psi_frame_stderr_deg, mirror_nats``: found
     is True when both markers were found (psi and the rest are NaN otherwise). psi_frame_deg is each
     frame's own psi and psi_frame_stderr_deg its standard error, propagated from the corner
     noise through the poses, plus the spread of the other solution combinations where a
     frame alone cannot rule them out; psi_deg and psi_stderr_deg are the same after
-    smoothing (tracking.pose.smooth_series: the posterior of a local linear trend through the
+    smoothing (tracking.pose.smooth_series: the posterior of the trend through the
     per-frame values, plus what errors persisting from frame to frame, as compression leaves
     them, add: the larger of the share of each frame's own variance that its scatter about
     the trend shows not to be independent, summed over the two tiles coherently (the same

@@ -23,7 +23,7 @@ from scipy.signal import lfilter
 __all__ = [
     "MarkerPose", "square_points", "pose_candidates", "psi_deg",
     "psi_gradient", "viterbi", "line_pose_candidates", "smooth_series", "trend_path",
-    "smoothing_matrix", "persistent_variance",
+    "smoothing_matrix", "persistent_variance", "trend_breaks",
 ]
 
 
@@ -268,7 +268,7 @@ def _rotation_matrices(rvec: NDArray) -> NDArray[np.float64]:
 
 
 def smooth_series(frame: NDArray, y: NDArray, sd: NDArray, *, q: float | None = None,
-                  rounds: int = 3, order: int = 2
+                  rounds: int = 3, order: int = 2, breaks: NDArray | None = None
                   ) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
     """Posterior mean and standard deviation (T,) of a smooth series from noisy samples.
 
@@ -284,6 +284,8 @@ def smooth_series(frame: NDArray, y: NDArray, sd: NDArray, *, q: float | None = 
     the trend locally quadratic, its acceleration wandering instead (q in y^2 per frame^5, a
     quintic smoothing spline): a steady curvature then costs nothing, so the stiffness is set
     by how the curvature changes (measured in benchmarks/tracking_cell.py ``cell_order``).
+    ``breaks`` (T,) bool (:func:`trend_breaks`): the trend restarts before those samples (a
+    lone sample between two restarts keeps its own value and sd).
     Returns the mean, the standard deviation and q.
     """
     frame = np.asarray(frame, dtype=float)
@@ -301,8 +303,8 @@ def smooth_series(frame: NDArray, y: NDArray, sd: NDArray, *, q: float | None = 
     for _ in range(rounds):
         if fixed is None:
             q = float(grid[int(np.argmax(_rts(frame, y, r, grid, smooth=False,
-                                                order=order)))])
-        mean, var = _rts(frame, y, r, np.array([q]), order=order)
+                                                order=order, breaks=breaks)))])
+        mean, var = _rts(frame, y, r, np.array([q]), order=order, breaks=breaks)
         # the residual's own variance (r less the posterior's): a lone sample that the
         # posterior follows only because it says so still stands out
         z2 = np.where(ok, (y - mean[0]) ** 2 / np.maximum(r - var[0], 1e-3 * r), 0.0)
@@ -310,8 +312,115 @@ def smooth_series(frame: NDArray, y: NDArray, sd: NDArray, *, q: float | None = 
         if not heavy.any():
             break
         r = np.where(heavy, r * z2 / 9.0, r)
-    mean, var = _rts(frame, y, r, np.array([q]), order=order)
+    mean, var = _rts(frame, y, r, np.array([q]), order=order, breaks=breaks)
     return mean[0], np.sqrt(var[0]), q
+
+
+# a fast change (a snap) takes at most _SNAP_FRAMES frames between the trends either side of
+# it, and restarts the trend where that raises the likelihood of the samples the restart
+# leaves to predict by _SNAP_NATS (measured in benchmarks/tracking_cell.py ``cell_order``:
+# snaps of 1 to 6 frames gain 14 to 48 nats, smooth sweeps at most SMOOTH nats)
+_SNAP_FRAMES = 6
+_SNAP_NATS = 10.0
+_SNAP_CANDIDATES = 2  # frames (the largest state-shift statistics) a snap is looked for at
+
+
+def _shift_statistic(frame: NDArray, y: NDArray, r: NDArray, q: float, order: int,
+                     breaks: NDArray) -> NDArray[np.float64]:
+    """The score test (T,) of a free shift of the trend's state just before each sample
+    (chi-square with ``order`` degrees of freedom where there is none): r' N^-1 r from the
+    disturbance smoother's backward recursion (de Jong's), the trend as in :func:`_rts`."""
+    n, m = len(y), order
+    gaps = np.diff(frame, prepend=frame[0])
+    models = {g: _trend_model(g, m) for g in np.unique(gaps)}
+    ok = np.isfinite(r)
+    first = int(np.argmax(ok))
+    diffuse = np.eye(m) * 1e8 * max(r[first], 1e-12)
+    a, p = np.zeros(m), diffuse.copy()
+    a[0] = y[first]
+    innov, f_inv, gain, ell = np.zeros(n), np.zeros(n), np.zeros((n, m)), np.zeros((n, m, m))
+    for t in range(n):
+        if t > 0:
+            step, noise = models[gaps[t]]
+            a, p = step @ a, step @ p @ step.T + q * noise
+            if breaks[t]:
+                p = p + diffuse
+        ahead = models[gaps[t + 1]][0] if t + 1 < n else np.eye(m)
+        ell[t] = ahead
+        if ok[t]:
+            innov[t], f_inv[t] = y[t] - a[0], 1.0 / (p[0, 0] + r[t])
+            k = p[:, 0] * f_inv[t]
+            gain[t] = ahead @ k
+            ell[t][:, 0] -= gain[t]
+            a, p = a + k * innov[t], p - np.outer(k, p[0])
+    score, info = np.zeros(m), np.zeros((m, m))
+    out = np.zeros(n)
+    ridge = 1e-12 * np.eye(m)
+    for t in range(n - 1, -1, -1):
+        score, info = ell[t].T @ score, ell[t].T @ info @ ell[t]
+        score[0] += innov[t] * f_inv[t]
+        info[0, 0] += f_inv[t]
+        out[t] = score @ np.linalg.solve(info + ridge * max(np.trace(info), 1e-300), score)
+    return out
+
+
+def trend_breaks(frame: NDArray, y: NDArray, sd: NDArray, *, order: int = 3,
+                 max_frames: int = _SNAP_FRAMES, nats: float = _SNAP_NATS
+                 ) -> NDArray[np.bool_]:
+    """Where a smooth trend through noisy samples should restart (T,) bool: before the
+    frames of each fast change (a snap) and after it, so that the smoothing neither bends
+    the trends either side into it nor smooths the change itself away.
+
+    frame (T,) ascending frame numbers, y (T,) samples, sd (T,) their standard errors (NaN or
+    inf: no sample), order the trend's (:func:`smooth_series`). A snap over frames
+    ``t1 .. t2 - 1`` (at most ``max_frames``, none for a jump between two samples) is tried
+    at the frames where a free shift of the trend's state stands out most
+    (:func:`_shift_statistic`): the trend restarts before each of them and before t2, which
+    must raise the likelihood of the samples both models predict (all but the snap's and the
+    first ``order`` after it), each at its own best process noise, by ``nats``. Repeated
+    while one is found.
+    """
+    frame = np.asarray(frame, dtype=float)
+    y = np.asarray(y, dtype=float)
+    r = np.asarray(sd, dtype=float) ** 2
+    ok = np.isfinite(y) & np.isfinite(r)
+    n = len(y)
+    breaks = np.zeros(n, dtype=bool)
+    if np.count_nonzero(ok) < 2 * order + 2:
+        return breaks
+    r = np.where(ok, np.maximum(r, 1e-12), np.inf)
+    y = np.where(ok, y, 0.0)
+    # the grid of smooth_series at 1 octave (the restarts' gains are broad in q)
+    grid = float(np.median(r[ok])) * 2.0 ** np.arange(-40.0 - 20.0 * (order - 2), 16.5, 2.0)
+    index = np.arange(n)
+    while True:
+        terms = _rts(frame, y, r, grid, smooth=False, order=order, breaks=breaks, terms=True)
+        total = terms.sum(axis=1)
+        before = np.cumsum(terms, axis=1) - terms  # each q's terms of the samples before t
+        shift = _shift_statistic(frame, y, r, float(grid[int(np.argmax(total))]), order,
+                                 breaks)
+        shift[breaks | ~ok] = 0.0
+        best, pick = -np.inf, None
+        for t in np.argsort(shift)[::-1][:_SNAP_CANDIDATES]:
+            for t2 in range(int(t), min(int(t) + max_frames, n - 1) + 1):
+                if breaks[t2]:
+                    break
+                # the trend from t2 on, restarted (the frames before it stay as they are)
+                after = _rts(frame[t2:], y[t2:], r[t2:], grid, smooth=False, order=order,
+                             breaks=breaks[t2:], terms=True).sum(axis=1)
+                for t1 in range(max(t2 - max_frames, 1), int(t) + 1):
+                    if np.any(breaks[t1:t2]):
+                        continue
+                    left = (index >= t1) & (index < t2 + order)
+                    gain = (np.max(before[:, t1] + after)
+                            - np.max(total - terms[:, left].sum(axis=1)))
+                    # each frame left to the snap is a sample the trends lose: a nat each
+                    # (so that a codec's bump beside a snap is not taken into it)
+                    if gain > nats and gain - (t2 - t1) > best:
+                        best, pick = gain - (t2 - t1), (t1, t2)
+        if pick is None:
+            return breaks
+        breaks[list(pick)] = True
 
 
 # lag-one correlations (per frame) of the AR(1) errors that :func:`persistent_variance`
@@ -323,22 +432,24 @@ _PERSIST_Z = 2.0
 _PERSIST_WINDOW = 256
 
 
-def smoothing_matrix(frame: NDArray, sd: NDArray, q: float, *, order: int = 2
-                     ) -> NDArray[np.float64]:
+def smoothing_matrix(frame: NDArray, sd: NDArray, q: float, *, order: int = 2,
+                     breaks: NDArray | None = None) -> NDArray[np.float64]:
     """The linear map (T, T) of :func:`smooth_series` at process noise ``q`` (its third
     return): row t holds the weights of the samples (T,) in the smoothed value at frame t.
-    frame (T,) ascending; sd (T,) the samples' standard errors (NaN or inf: no sample)."""
+    frame (T,) ascending; sd (T,) the samples' standard errors (NaN or inf: no sample);
+    breaks as given to :func:`smooth_series`."""
     frame = np.asarray(frame, dtype=float)
     r = np.asarray(sd, dtype=float) ** 2
     r = np.where(np.isfinite(r), np.maximum(r, 1e-12), np.inf)
-    return _rts(frame, np.eye(len(frame)), r, np.array([q]), order=order)[0].T
+    return _rts(frame, np.eye(len(frame)), r, np.array([q]), order=order, breaks=breaks)[0].T
 
 
 def persistent_variance(frame: NDArray, resid: NDArray, var: NDArray, sd: NDArray, q: float,
-                        *, order: int = 2, max_lag: int = 12) -> NDArray[np.float64]:
+                        *, order: int = 2, max_lag: int = 12, breaks: NDArray | None = None
+                        ) -> NDArray[np.float64]:
     """Variance (T,) that errors correlated from frame to frame add to a smoothed series
     beyond what its posterior counts, measured from the residuals' own autocorrelation (so
-    not relying on the stated variances' size).
+    not relying on the stated variances' size); ``breaks`` as given to :func:`smooth_series`.
 
     frame (T,) ascending frame numbers; resid (T,) the samples less the smoothed series
     (NaN: leave the frame out of the estimate); var (T,) the samples' stated variances (the
@@ -389,7 +500,8 @@ def persistent_variance(frame: NDArray, resid: NDArray, var: NDArray, sd: NDArra
         u = np.zeros(n)
         u[grid[use]] = resid[lo:hi][use] / s[grid[use]]
         h = np.zeros((hi - lo, n))
-        h[:, grid] = smoothing_matrix(frame[lo:hi], sd[lo:hi], q, order=order)
+        h[:, grid] = smoothing_matrix(frame[lo:hi], sd[lo:hi], q, order=order,
+                                      breaks=None if breaks is None else breaks[lo:hi])
         h *= mask[None, :]
         # the standardised residuals are A e / s: A = S^-1 (I - H) S on the samples
         a = np.zeros((n, n))
@@ -570,13 +682,15 @@ def _trend_model(gap: float, order: int) -> tuple[NDArray, NDArray]:
 
 
 def _rts(frame: NDArray, y: NDArray, r: NDArray, q: NDArray, *, smooth: bool = True,
-         order: int = 2):
+         order: int = 2, breaks: NDArray | None = None, terms: bool = False):
     """Kalman filter of a local polynomial trend (:func:`_trend_model`; order 2: level and
     rate) for each process noise in ``q`` (Q,) at once: with ``smooth``, the
     Rauch-Tung-Striebel smoothed level's mean and variance (Q, T); else the log-likelihood
-    (Q,) of the samples from frame index ``first + order`` on, ``first`` the first sample's
-    (the first ``order`` only set the state; r = inf: no sample). With ``smooth``, y may be
-    (T, B) for B series under one process noise (Q = 1): the means are then (B, T)."""
+    (Q,) of the samples from frame index ``start + order`` on, ``start`` the first sample's or
+    the last break's (the first ``order`` only set the state; r = inf: no sample), or with
+    ``terms`` each sample's share of it (Q, T). ``breaks`` (T,) bool: the trend restarts,
+    diffuse, before those samples (:func:`trend_breaks`). With ``smooth``, y may be (T, B) for
+    B series under one process noise (Q = 1): the means are then (B, T)."""
     n, nq, m = len(y), len(q), order
     nb = y.shape[1] if y.ndim == 2 else nq
     xs, ps = np.zeros((n, nb, m)), np.zeros((n, nq, m, m))
@@ -584,8 +698,13 @@ def _rts(frame: NDArray, y: NDArray, r: NDArray, q: NDArray, *, smooth: bool = T
     first = int(np.argmax(np.isfinite(r)))
     x = np.zeros((nb, m))
     x[:, 0] = y[first]
-    p = np.tile(np.eye(m) * 1e8 * max(r[first], 1e-12), (nq, 1, 1))
-    loglike = np.zeros(nq)
+    diffuse = np.eye(m) * 1e8 * max(r[first], 1e-12)
+    p = np.tile(diffuse, (nq, 1, 1))
+    restart = np.zeros(n, dtype=bool) if breaks is None else np.asarray(breaks, dtype=bool)
+    # frame index of each sample's stretch's start: the samples up to ``m`` past it only set
+    # the state
+    start = np.maximum.accumulate(np.where(restart | (np.arange(n) == first), np.arange(n), 0))
+    loglike = np.zeros((nq, n))
     qm1 = q[:, None, None]
     gaps = np.diff(frame, prepend=frame[0])
     models = {g: _trend_model(g, m) for g in np.unique(gaps)}
@@ -594,18 +713,20 @@ def _rts(frame: NDArray, y: NDArray, r: NDArray, q: NDArray, *, smooth: bool = T
             step, noise = models[gaps[t]]
             x = x @ step.T
             p = step @ p @ step.T + qm1 * noise
+            if restart[t]:
+                p = p + diffuse
         xp_all[t], pp_all[t] = x, p
         if np.isfinite(r[t]):
             s = p[:, 0, 0] + r[t]
             innov = y[t] - x[:, 0]
-            if not smooth and t >= first + m:
-                loglike -= 0.5 * (np.log(s) + innov**2 / s)
+            if not smooth and t >= first and t >= start[t] + m:
+                loglike[:, t] = -0.5 * (np.log(s) + innov**2 / s)
             gain = p[:, :, 0] / s[:, None]
             x = x + gain * innov[:, None]
             p = p - gain[:, :, None] * p[:, None, 0, :]
         xs[t], ps[t] = x, p
     if not smooth:
-        return loglike
+        return loglike if terms else loglike.sum(axis=1)
     for t in range(n - 2, -1, -1):
         step = models[gaps[t + 1]][0]
         c = ps[t] @ step.T @ np.linalg.inv(pp_all[t + 1])

@@ -15,6 +15,7 @@ from tracking.pose import (
     smooth_series,
     smoothing_matrix,
     square_points,
+    trend_breaks,
     trend_path,
     viterbi,
 )
@@ -169,6 +170,59 @@ def test_quadratic_trend_through_a_vague_crossing():
     rms = {o: np.sqrt(np.mean(np.concatenate(e) ** 2)) for o, e in err.items()}
     assert rms[3] < 0.75 * rms[2]
     assert np.mean(covered) >= 0.9
+
+
+def _snap(n: int, at: int, frames: int) -> np.ndarray:
+    """A slow curved drift from +15 that snaps to -15 over ``frames`` frames after frame
+    ``at`` (0: a jump between two samples), the intermediate frames on a straight line."""
+    t = np.arange(n, dtype=float)
+    drift = 0.002 * (t - n / 2) ** 2
+    out = np.where(t <= at, 15.0, -15.0) + drift
+    ramp = (t > at) & (t <= at + frames)
+    out[ramp] = 15.0 - 30.0 * (t[ramp] - at) / (frames + 1) + drift[ramp]
+    return out
+
+
+@pytest.mark.parametrize("frames", [0, 1, 3, 6])
+def test_trend_breaks_find_a_snap_and_the_quadratic_trend_no_longer_bends_into_it(frames):
+    """A snap over 0 to 6 frames in a curved drift (samples of 0.1 sd, two seeds; one with
+    sd ten times larger in a stretch): the restarts are found just before the snap's first
+    frame and its last frame's successor; with them the locally quadratic trend stays within
+    3 sd of the truth next to the snap and its RMS error is under half that of either trend
+    without them (both bend into the snap and, to follow it, smooth the whole clip less)."""
+    n, at = 60, 30
+    truth = _snap(n, at, frames)
+    frame = np.arange(n)
+    for seed in (0, 1):
+        sd = np.full(n, 0.1)
+        if seed:
+            sd[5:20] = 1.0
+        y = truth + np.random.default_rng(seed).normal(0.0, sd)
+        breaks = trend_breaks(frame, y, sd, order=3)
+        assert set(np.flatnonzero(breaks)) == {at + 1, at + frames + 1}
+        mean, _, _ = smooth_series(frame, y, sd, order=3, breaks=breaks)
+        assert np.abs(mean - truth)[at - 4:at + frames + 6].max() < 0.3
+        rms = {o: np.sqrt(np.mean((smooth_series(frame, y, sd, order=o)[0] - truth) ** 2))
+               for o in (2, 3)}
+        assert np.sqrt(np.mean((mean - truth) ** 2)) < 0.5 * min(rms.values())
+
+
+def test_trend_breaks_none_in_smooth_sweeps():
+    """No restart in smooth series however they are measured: a cosine through a vague
+    crossing (sd 0.5, 6 through the middle), the same with errors correlated over frames
+    (AR(1), lag-one 0.8, as compression leaves them, at twice their stated sd), and a 4-frame
+    clip (too short to tell a snap from a curvature)."""
+    frame = np.arange(240)
+    truth = 30.0 * np.cos(np.linspace(0.0, np.pi, 240))
+    sd = np.where(np.abs(truth) > 10.0, 0.5, 6.0)
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        y = truth + rng.normal(0.0, sd)
+        assert not trend_breaks(frame, y, sd, order=3).any()
+        slow = _ar1(rng, 240, 0.8, 1.0) * 2.0 * sd
+        assert not trend_breaks(frame, truth + slow, sd, order=3).any()
+    assert not trend_breaks(np.arange(4), np.array([20.0, 20.0, -20.0, -20.0]),
+                            np.full(4, 0.1), order=3).any()
 
 
 def _path_cost(frame, y, r, data, q, path):
