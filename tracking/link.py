@@ -21,7 +21,9 @@ The strain's stated error starts from the dots' centroid errors (the image noise
 around each dot) and is scaled up, never down, to what the clip shows: the scatter of each
 cell's d about local trends (``jitter_scale``: fast errors) or, where larger, the scatter of
 the cells' mid-points across the strip's axis, which carry no strain signal
-(``midline_scale``: errors on every time scale, as a codec's are).
+(``midline_scale``: errors on every time scale, as a codec's are). Apart from it, the
+mid-points' drift with each cell's own strain gives the spread of the cells' strain scales
+(``gain_error``: a static pattern under the moving dots, one error for a whole clip).
 """
 
 from __future__ import annotations
@@ -223,33 +225,6 @@ def _second_difference_rms(x: np.ndarray, var: np.ndarray) -> float:
     return float(np.sqrt(np.mean(z**2))) if z.size else np.nan
 
 
-def _across(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray):
-    """The cells' mid-points across the strip's axis, for the fits that use them: positions
-    p (n_t, n_cells) px, their variances var from the dots' errors ``err``, which are usable
-    (ok, bool), and the design V (n_cells, k) of the per-frame curve through them (a line; a
-    quadratic with five cells or more). None when a cell is never seen."""
-    n_cells = len(pairs)
-    a, b = xy[:, pairs[:, 0]], xy[:, pairs[:, 1]]
-    mid = 0.5 * (a + b)
-    with np.errstate(invalid="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        m0 = np.nanmean(mid, axis=0)
-    if not np.isfinite(m0).all():
-        return None
-    u = strip_axis(m0)
-    across = np.array([-u[1], u[0]])
-    s = (m0 - m0.mean(0)) @ u
-    s = s / max(float(np.abs(s).max()), 1e-9)
-    p = mid @ across
-    var = 0.25 * (err[:, pairs[:, 0]] ** 2 + err[:, pairs[:, 1]] ** 2) @ across**2
-    ok = np.isfinite(p) & np.isfinite(var) & (var > 0)
-    # per frame a shift, a turn and (with five cells or more) a bend: a strip drifting
-    # through a lens' distortion bends in the image (barrel k1 -0.2 on the lab look: a line
-    # alone read 1.3 on lossless clips)
-    k = 3 if n_cells >= 5 else 2
-    return p, var, ok, np.vander(s, k, increasing=True)
-
-
 def _midline_residuals(p0: np.ndarray, w: np.ndarray, V: np.ndarray) -> np.ndarray:
     """Residuals (n_t, n_cells) of the mid-points ``p0`` (0 where the weight ``w`` is 0) about
     a curve per frame (design V (n_cells, k)) and a fixed offset per cell."""
@@ -265,11 +240,51 @@ def _midline_residuals(p0: np.ndarray, w: np.ndarray, V: np.ndarray) -> np.ndarr
     return np.where(w > 0, p0 - line - offset, 0.0)
 
 
-def _outliers(r: np.ndarray, w: np.ndarray, ok: np.ndarray) -> np.ndarray:
-    """The mid-points (n_t, n_cells) bool whose residuals ``r`` lie beyond MIDLINE_CUT robust
-    sd of all the usable ones (``ok``), each in units of its own error (weights ``w``)."""
+def _midline_fit(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray,
+                 usable: np.ndarray | None = None):
+    """The cells' mid-points across the strip's axis fitted by a curve per frame and a fixed
+    offset per cell (see midline_scale): residuals r (n_t, n_cells) px (0 where unused), their
+    weights w (1 / var, 0 where unused), which mid-points were used (ok, bool: both dots
+    found, ``usable`` where given, not an outlier), the curve's design V (n_cells, k: a line;
+    a quadratic with five cells or more) and the variances var from the dots' errors
+    ``err``. None when a cell is never seen."""
+    n_cells = len(pairs)
+    a, b = xy[:, pairs[:, 0]], xy[:, pairs[:, 1]]
+    mid = 0.5 * (a + b)
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        m0 = np.nanmean(mid, axis=0)
+    if not np.isfinite(m0).all():
+        return None
+    u = strip_axis(m0)
+    across = np.array([-u[1], u[0]])
+    s = (m0 - m0.mean(0)) @ u
+    s = s / max(float(np.abs(s).max()), 1e-9)
+    p = mid @ across
+    var = 0.25 * (err[:, pairs[:, 0]] ** 2 + err[:, pairs[:, 1]] ** 2) @ across**2
+    ok = np.isfinite(p) & np.isfinite(var) & (var > 0)
+    if usable is not None:
+        ok &= usable
+    w = np.where(ok, 1.0 / np.where(ok, var, 1.0), 0.0)
+    p0 = np.where(ok, p, 0.0)
+    # per frame a shift, a turn and (with five cells or more) a bend: a strip drifting
+    # through a lens' distortion bends in the image (barrel k1 -0.2 on the lab look: a line
+    # alone read 1.3 on lossless clips)
+    k = 3 if n_cells >= 5 else 2
+    V = np.vander(s, k, increasing=True)  # (n_cells, k)
+    r = _midline_residuals(p0, w, V)
+    # A dot the tracker took but that is off (a probe's tip at its edge, a speck in a frame)
+    # is no codec: beyond MIDLINE_CUT robust sd of all it is left out and the fit redone
+    # (one dot 0.3 px off in 5 frames of 60 made a lossless clip's scale 2.1, now 1.0; a
+    # cut at 5 sd took the codec's own tails too: the lab look's crf 28 covered 0.86, 0.90
+    # at 6 as with no cut).
     z = np.abs(r) * np.sqrt(w)
-    return ok & (z > MIDLINE_CUT * 1.4826 * np.median(z[ok]))
+    off = ok & (z > MIDLINE_CUT * 1.4826 * np.median(z[ok]))
+    if off.any():
+        ok &= ~off
+        w = np.where(ok, w, 0.0)
+        r = _midline_residuals(p0, w, V)
+    return r, w, ok, V, var
 
 
 def midline_scale(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray, d: np.ndarray,
@@ -305,25 +320,11 @@ def midline_scale(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray, d: np.ndar
     n_t, n_cells = xy.shape[0], len(pairs)
     if n_cells < min_cells or n_t < 3:
         return 1.0, None
-    geo = _across(xy, err, pairs)
-    if geo is None:
+    fit = _midline_fit(xy, err, pairs)
+    if fit is None:
         return 1.0, None
-    p, var, ok, V = geo
+    r, w, ok, V, var = fit
     k = V.shape[1]
-    w = np.where(ok, 1.0 / np.where(ok, var, 1.0), 0.0)
-    p0 = np.where(ok, p, 0.0)
-
-    r = _midline_residuals(p0, w, V)
-    # A dot the tracker took but that is off (a probe's tip at its edge, a speck in a frame)
-    # is no codec: beyond MIDLINE_CUT robust sd of all it is left out and the fit redone
-    # (one dot 0.3 px off in 5 frames of 60 made a lossless clip's scale 2.1, now 1.0; a
-    # cut at 5 sd took the codec's own tails too: the lab look's crf 28 covered 0.86, 0.90
-    # at 6 as with no cut).
-    off = _outliers(r, w, ok)
-    if off.any():
-        ok &= ~off
-        w = np.where(ok, w, 0.0)
-        r = _midline_residuals(p0, w, V)
     frames = np.count_nonzero(ok.sum(1) > k)
     n_ok = np.count_nonzero(ok)
     dof = n_ok - k * frames - n_cells + k
@@ -368,34 +369,29 @@ def gain_error(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray, d: np.ndarray
     0.7 % RMS over 18 cells, snaps at the 0.06 threshold up to 3 frames off at 30 fps,
     each the same seconds at 10, 25 and 30 fps). The cell's mid-point across the strip's
     axis moves by (g_b - g_a) / 4 of d's change instead: for dots that sit on independent
-    patches the same spread, half as large. So the mid-points, less a curve through them
-    per frame and a fixed offset per cell (as in ``midline_scale``), are fitted with a
-    slope per cell on the cell's own d - d_ref (jointly, exactly); the spread tau of those
-    slopes beyond their own errors (cluster-robust over blocks of ``block`` frames: a codec's
-    errors are alike over a group of pictures; the slopes pooled with weights from their
-    white-noise errors, so that noisy error estimates do not bias the pool) gives kappa's
-    standard error, 2 tau. 0.0 where the slopes spread no more than their errors, NaN with
-    fewer than ``min_cells`` cells or too little travel to measure it. A cell whose
-    mid-point truly moves across the axis as it strains reads as a gain error too (the
-    stated error then grows, it does not shrink).
+    patches the same spread, half as large (the tracker's strains against the truth there:
+    2 tau 0.65 % against kappa 0.72 % RMS; without the texture 0.0 against 0.03 %). So the
+    mid-points' residuals about a curve per frame and a fixed offset per cell (the fit of
+    ``midline_scale``) are regressed, cell by cell, on the cell's own d - d_ref; the spread
+    tau of those slopes beyond their own errors (cluster-robust over blocks of ``block``
+    frames: a codec's errors are alike over a group of pictures), pooled over the cells with
+    weights from their white-noise errors (noisy error estimates then do not bias the pool)
+    and undone for what the per-frame curves take of a pattern of independent slopes, gives
+    kappa's standard error, 2 tau. 0.0 where the slopes spread no more than their errors
+    (the pool's own noise, clipped at 0, leaves 0 to 0.3 % on codec-like errors of 0.04 px;
+    errors of 0.06 px at lag-one 0.9 read 0.6 to 1.2 %), NaN with fewer than ``min_cells``
+    cells or too little travel to measure it. A cell whose mid-point truly moves across the
+    axis as it strains reads as a gain error too (the stated error then grows, it does not
+    shrink).
     """
     n_t, n_cells = xy.shape[0], len(pairs)
     if n_cells < min_cells or n_t < 8:
         return np.nan
-    geo = _across(xy, err, pairs)
-    if geo is None:
-        return np.nan
-    p, var, ok, V = geo
     x = d - d[ref]
-    ok &= np.isfinite(x)
-    w = np.where(ok, 1.0 / np.where(ok, var, 1.0), 0.0)
-    p0 = np.where(ok, p, 0.0)
-    r = _midline_residuals(p0, w, V)
-    off = _outliers(r, w, ok)
-    if off.any():
-        ok &= ~off
-        w = np.where(ok, w, 0.0)
-        r = _midline_residuals(p0, w, V)
+    fit = _midline_fit(xy, err, pairs, usable=np.isfinite(x))
+    if fit is None:
+        return np.nan
+    r, w, ok, V, _ = fit
     # each cell's residuals against its own travel (d - d_ref, about its weighted mean)
     sw = np.maximum(w.sum(0), 1e-300)
     xc = np.where(ok, x - (w * np.nan_to_num(x)).sum(0) / sw, 0.0)
