@@ -318,8 +318,9 @@ def smooth_series(frame: NDArray, y: NDArray, sd: NDArray, *, q: float | None = 
 
 # a fast change (a snap) takes at most _SNAP_FRAMES frames between the trends either side of
 # it, and restarts the trend where that raises the likelihood of the samples the restart
-# leaves to predict by _SNAP_NATS (measured in benchmarks/tracking_cell.py ``cell_order``:
-# snaps of 1 to 6 frames gain 14 to 48 nats, smooth sweeps at most SMOOTH nats)
+# leaves to predict by _SNAP_NATS (measured on the clips of benchmarks/tracking_cell.py
+# ``cell_order`` and ``cell_snaps``: 123 smooth sweeps gain at most 1.8 nats, snaps of 1 to 6
+# frames 14 to 48 where the pair's solution path is right)
 _SNAP_FRAMES = 6
 _SNAP_NATS = 10.0
 _SNAP_CANDIDATES = 2  # frames (the largest state-shift statistics) a snap is looked for at

@@ -376,6 +376,33 @@ def test_quadratic_trend_through_h264_states_its_persistent_error(tmp_path):
     assert sign_errors(quadratic, truth) == 0
 
 
+def snap_sweep(frames: int, n: int = 36, at: int = 16) -> np.ndarray:
+    """psi drifting slowly from +15.6, snapping to -16 over ``frames`` frames after frame
+    ``at`` (on a straight line), drifting on."""
+    t = np.arange(n, dtype=float)
+    out = np.where(t < at, 18.0 - 0.15 * t, -16.0 - 0.15 * (t - at - frames))
+    ramp = (t >= at) & (t < at + frames)
+    out[ramp] = 15.6 - 31.6 * (t[ramp] - at + 1) / (frames + 1)
+    return out
+
+
+@pytest.mark.parametrize(("frames", "seed"), [(2, 5), (6, 9)])
+def test_a_fast_snap_is_neither_bent_nor_smoothed_away_through_h264(tmp_path, frames, seed):
+    """The tests' renderer (f 1400 px, 80 px, a view tilted 20 deg), a snap over 2 or 6
+    frames, libx264 crf 23: psi (the default, a locally quadratic trend restarted at the
+    snap) is within 0.4 deg of the truth in the 16 frames about the snap (measured 0.16),
+    where the locally linear trend that was the default bent it by 0.97 to 1.37 deg."""
+    frames_, truth, k = own_clip(snap_sweep(frames), f=1400.0, px=80, view=(-20.0, 15.0, 0.0),
+                                 blur=0.5, noise=1.0, seed=seed)
+    video = h264_frames(frames_, tmp_path / "snap.mp4", 23)
+    poses = track_markers(open_frames(video, fps=30.0), dictionary=DICT, marker_mm=MM,
+                          camera_matrix=k, ids=[0, 1])
+    table = pair_psi(poses, [(0, 1)])
+    assert np.abs(errors(table, truth)[0][12:28]).max() < 0.4
+    assert sign_errors(table, truth) == 0
+    assert np.abs(errors(pair_psi(poses, [(0, 1)], order=2), truth)[0][12:28]).max() > 0.8
+
+
 def test_marker_missing_for_several_frames():
     psi = np.column_stack([np.linspace(20, -20, 24), np.linspace(-15, 15, 24)])
     frames, truth, k = package_clip(psi, f=1400.0, px=70, tilt=30.0, n_pairs=2, seed=7,
