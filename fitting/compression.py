@@ -205,19 +205,29 @@ def keyframe_jumps(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
         # codec's wander tilts it without biasing the jump (see the module's text)
         span = np.r_[k - half:k, k + 1:k + half + 1]
         span = span[inter[span]]
-        dt = t[span] - t[k]
-        for j in np.flatnonzero(np.isfinite(Y[k]) & np.isfinite(sig) & (sig > 0)):
-            good = np.isfinite(Y[span, j]) & np.isfinite(dt)
-            if np.count_nonzero(good) < _MIN_SAMPLES:
-                continue
-            # a quadratic follows a snap's curvature (a centred line misses it)
-            design = np.vander(dt[good], 3, increasing=True)
-            coef = np.linalg.lstsq(design, Y[span, j][good], rcond=None)[0]
-            cov = np.linalg.inv(design.T @ design) * sig[j] ** 2
+        # a quadratic follows a snap's curvature (a centred line misses it)
+        for j, coef, inv in _fits_at(t, Y, k, span, sig, 2, _MIN_SAMPLES):
+            cov = inv * sig[j] ** 2
             rows.append((k, j, Y[k, j] - coef[0], sig[j] ** 2 + cov[0, 0], coef[1],
                          math.sqrt(cov[1, 1])))
     cols = np.array(rows, dtype=float).reshape(-1, 6).T
     return KeyframeJumps(cols[0].astype(int), cols[1].astype(int), *cols[2:])
+
+
+def _fits_at(t: np.ndarray, Y: np.ndarray, k: int, span: np.ndarray, sig: np.ndarray,
+             degree: int, min_samples: int):
+    """Per series j with a finite sample at frame ``k`` and a positive noise ``sig[j]``: the
+    polynomial of ``degree`` in time from frame k through its finite samples among the frames
+    ``span`` (at least ``min_samples``), as (j, coefficients in increasing order, inverse of the
+    design's normal matrix)."""
+    dt = t[span] - t[k]
+    for j in np.flatnonzero(np.isfinite(Y[k]) & np.isfinite(sig) & (sig > 0)):
+        good = np.isfinite(Y[span, j]) & np.isfinite(dt)
+        if np.count_nonzero(good) < min_samples:
+            continue
+        design = np.vander(dt[good], degree + 1, increasing=True)
+        coef = np.linalg.lstsq(design, Y[span, j][good], rcond=None)[0]
+        yield j, coef, np.linalg.inv(design.T @ design)
 
 
 def keyframe_drift(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
@@ -261,15 +271,9 @@ def keyframe_drift(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
         span = np.arange(max(key[i - 1] + 1, k - _DRIFT_WINDOW), k)
         if span.size < _MIN_DRIFT_SAMPLES or not np.isfinite(t[k]):
             continue
-        dt = t[span] - t[k]
         jumps, noise = [], []
-        for j in np.flatnonzero(np.isfinite(Y[k]) & np.isfinite(sig) & (sig > 0)):
-            good = np.isfinite(Y[span, j]) & np.isfinite(dt)
-            if np.count_nonzero(good) < _MIN_DRIFT_SAMPLES:
-                continue
-            design = np.vander(dt[good], 2, increasing=True)
-            coef = np.linalg.lstsq(design, Y[span, j][good], rcond=None)[0]
-            var = sig[j] ** 2 * (1.0 + np.linalg.inv(design.T @ design)[0, 0])
+        for j, coef, inv in _fits_at(t, Y, k, span, sig, 1, _MIN_DRIFT_SAMPLES):
+            var = sig[j] ** 2 * (1.0 + inv[0, 0])
             if abs(coef[1]) * lag_s < _MOVING_SIGMAS * math.sqrt(var):
                 jumps.append(coef[0] - Y[k, j])
                 noise.append(var)
