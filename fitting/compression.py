@@ -315,16 +315,17 @@ def measure_lag(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
     if n_key == key.size:
         return CompressionLag(0.0, 0.0, 0.0, 0, 1.0, False, "every frame is a keyframe")
     gop = float(np.median(np.diff(np.flatnonzero(key)))) if n_key > 1 else float(key.size)
-    drift_note = ("with the codec's drift measured at the keyframes past the first" if n_key > 1
-                  else "and no keyframe past the first to measure the codec's drift")
+    drift = None
+    if n_key > 1:
+        noise = _noise(Y, sigma)
+        drift = keyframe_drift(t, Y, key, sigma=noise)
     unmeasured = ("inter-coded video with {} keyframes: its compression lag cannot be measured; "
                   f"assumed 0 +- {PRIOR_LAG_FRAMES:g} frames (lags of 0 to 5 frames measured on "
-                  f"other encodes) in the snap times' and the strain's stderr, {drift_note}")
+                  f"other encodes) in the snap times' and the strain's stderr, "
+                  + _drift_note(drift, n_key))
     if n_key < 2:
         return CompressionLag(math.nan, math.nan, math.nan, 0, gop, False,
                               unmeasured.format(n_key))
-    noise = _noise(Y, sigma)
-    drift = keyframe_drift(t, Y, key, sigma=noise)
     if drift is not None:
         Y = drift.removed(Y)
     jumps = keyframe_jumps(t, Y, key, sigma=noise, window=window)
@@ -359,6 +360,17 @@ def measure_lag(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
     message = (f"compression lag {lag:.3g} +- {stderr:.2g} s ({lag / frame_s:.2g} frames) "
                f"from {n} keyframe jumps, keyframes every {gop:.0f} frames")
     return CompressionLag(lag, stderr, spread, n, gop, only, message, drift)
+
+
+def _drift_note(drift: CodecDrift | None, n_key: int) -> str:
+    """The unmeasured-lag message's words on the codec's drift."""
+    if n_key < 2:
+        return "and no keyframe past the first to measure the codec's drift"
+    if drift is None:
+        return "with the codec's error at the keyframes past the first"
+    level = float(np.mean(drift.offset))
+    return ("with the codec's drift measured at the keyframes past the first"
+            + (f" (a level of {level:.2g} shared by the series, taken out)" if level else ""))
 
 
 def _noise(Y: np.ndarray, sigma: float | np.ndarray | None) -> np.ndarray:
