@@ -368,7 +368,7 @@ def _drift_note(drift: CodecDrift | None, n_key: int) -> str:
         return "and no keyframe past the first to measure the codec's drift"
     if drift is None:
         return "with the codec's error at the keyframes past the first"
-    level = float(np.mean(drift.offset))
+    level = float(np.mean(drift.offset[drift.measured]))
     return ("with the codec's drift measured at the keyframes past the first"
             + (f" (a level of {level:.2g} shared by the series, taken out)" if level else ""))
 
