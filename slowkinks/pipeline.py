@@ -465,7 +465,9 @@ def _smallest(name: str, top_id: int) -> str:
 def _track_strip(frames, scene: Scene, path: Path) -> pd.DataFrame:
     """``track_strip`` over the clip; when its first frame does not show the strip (a hand
     over it while the rig is set up) and the scene's reference frame is later, over the clip
-    from the reference frame on, with a warning naming the frames left out."""
+    from the reference frame on, with a warning naming the frames left out. When the
+    reference frame does not show it either, the DotError names the first frame after it
+    that does (:func:`_first_clear_frame`)."""
     from tracking.dots import DotError, track_strip
 
     ref = scene.strip.reference_frame
@@ -474,14 +476,46 @@ def _track_strip(frames, scene: Scene, path: Path) -> pd.DataFrame:
         return track_strip(source, n_cells=scene.strip.cells, reference_frame=ref)
 
     try:
-        return run(frames)
+        try:
+            return run(frames)
+        except DotError as exc:
+            if ref == 0:
+                raise
+            tracks = run(frames.starting_at(ref))  # its own DotError if the reference fails too
+            log.warning("%s: frames 0..%d left out (%s); tracked from the reference frame %d",
+                        path, ref - 1, exc, ref)
+            return tracks
     except DotError as exc:
-        if ref == 0:
+        clear = _first_clear_frame(frames, ref + 1, 2 * scene.strip.cells)
+        if clear is None:
             raise
-        tracks = run(frames.starting_at(ref))  # its own DotError if the reference fails too
-        log.warning("%s: frames 0..%d left out (%s); tracked from the reference frame %d",
-                    path, ref - 1, exc, ref)
-        return tracks
+        raise DotError(f"{exc}; frame {clear} is the first after it to show all "
+                       f"{2 * scene.strip.cells} dots (a dark camera start-up or a hand in "
+                       f"the opening frames?): set strip.reference_frame = {clear} or later, "
+                       f"before anything moves") from exc
+
+
+_PROBE_FRAMES = 300  # frames after a failed reference searched for one that shows the strip
+_BRIGHT = 0.8  # a frame this bright against the brightest of those is past a camera's start-up
+
+
+def _first_clear_frame(frames, start: int, n_dots: int) -> int | None:
+    """The first frame from ``start`` (within _PROBE_FRAMES) that is lit (its mean grey at
+    least _BRIGHT of the brightest's: a frame of a camera's start-up can show the dots at a
+    grey level or two, and a strain measured from it is noise) and whose dots the locator
+    finds, exactly ``n_dots`` of them; None when there is none."""
+    from tracking.dots import locate_dots
+
+    stop = start + _PROBE_FRAMES
+    seen = [(f.index, f.image.mean()) for f in frames.iter_range(start, stop, grey=True)]
+    if not seen:
+        return None
+    index, means = np.array(seen).T
+    first = int(index[np.argmax(means >= _BRIGHT * means.max())])
+    for frame in frames.iter_range(first, stop, grey=True):
+        if len(locate_dots(frame.image, n_expected=n_dots)) == n_dots:
+            return frame.index
+    return None
 
 
 def _psi_per_frame(series: Series) -> tuple[np.ndarray, np.ndarray | None]:

@@ -108,3 +108,30 @@ def test_roi_offset_moves_the_principal_point_only(tmp_path):
                                                          roi="roi_offset = [100, 60]"))
     k = load_scene(tmp_path / "cell.toml").camera.matrix_array
     assert np.array_equal(k, [[900.0, 0.0, 219.5], [0.0, 900.0, 179.5], [0.0, 0.0, 1.0]])
+
+
+def test_a_clip_starting_dark_names_the_first_lit_frame(tmp_path):
+    """A camera's start-up: the first frames black, then ramping up. With the default
+    reference frame 0 the track stage stopped with "frame 0: found 0 dots, expected 20" and
+    no word of what to do (helper D's 10-cell clip, 6 dark frames: with reference_frame = 8
+    strain 0.00026 RMS, kink +0.09 %). It now names the first lit frame that shows the strip
+    (not the dim ones that already show its dots at a grey level or two)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tracking"))
+    from test_dots_synth import LabScene, lab_clip
+
+    look = LabScene(width=320, height=180, n_cells=3, dot_px=12.0, angle_deg=10.0,
+                    drift_px=(0.0, 0.0), stretch=0.0, seed=4)
+    frames, _, _ = lab_clip(look, np.zeros((10, 3)))
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i, image in enumerate(frames):
+        light = (0.0, 0.03, 0.3)[i] if i < 3 else 1.0
+        cv2.imwrite(str(folder / f"img_{i:03d}.png"), (image * light).astype(np.uint8))
+    (tmp_path / "strip.toml").write_text(
+        'kind = "strip"\nfps = 10.0\n[strip]\ncells = 3\npitch_mm = 13.0\n')
+    with pytest.raises(InputError, match="frame 0: found") as info:
+        pipeline.track(folder, load_scene(tmp_path / "strip.toml"), tmp_path)
+    assert ("frame 3 is the first after it to show all 6 dots (a dark camera start-up or a "
+            "hand in the opening frames?): set strip.reference_frame = 3 or later") in str(
+        info.value)
+    assert not (tmp_path / "tracks.csv").exists()
