@@ -41,9 +41,12 @@ it was not tuned to. ``tables(quick)`` returns:
   other IPPE solution, in units of its stated variance, linearised alone and with the spread
   towards the other solution (``tracking.aruco._ambiguity_spread``), by how far apart the two
   solutions are in units of that stated error.
-- ``cell_order``: psi smoothed by a locally linear (order 2, the default) against a locally
-  quadratic (order 3) trend on the same poses: the corner stress case over seeds and rendered
-  clips lossless and through H.264 over views and seeds (RMS, sign errors, coverage, rms z).
+- ``cell_order``: psi smoothed by a locally linear (order 2) against a locally quadratic
+  (order 3, the default, restarted at fast changes) trend on the same poses: the corner
+  stress case over seeds and rendered clips lossless and through H.264 over views and seeds
+  (RMS, sign errors, coverage, rms z).
+- ``cell_snaps``: the same two trends at fast snaps (psi drifting, then through zero in 1 to
+  6 frames) over views and crf: RMS over the clip and the largest error about the snap.
 
 Times are wall-clock on a shared machine: compare ratios within one run.
 """
@@ -680,6 +683,59 @@ def cell_order(*, quick: bool) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def snap_sweep(frames: int, n: int = 36, at: int = 16) -> np.ndarray:
+    """psi drifting slowly from +18, snapping to -16 over ``frames`` frames after frame
+    ``at - 1`` (on a straight line; 0: a jump between two frames), drifting on."""
+    t = np.arange(n, dtype=float)
+    out = np.where(t < at, 18.0 - 0.15 * t, -16.0 - 0.15 * (t - at - frames))
+    ramp = (t >= at) & (t < at + frames)
+    out[ramp] = 15.6 - 31.6 * (t[ramp] - at + 1) / (frames + 1)
+    return out
+
+
+SNAP_VIEWS = {"25 deg, f 1400, 80 px": dict(f=1400.0, px=80, tilt=25.0),
+              "face-on, f 6000, 90 px": dict(f=6000.0, px=90, tilt=0.0)}
+
+
+def cell_snaps(*, quick: bool) -> pd.DataFrame:
+    """psi through a fast snap (:func:`snap_sweep`, 36 frames at 480x360, the snap over 1 to 6
+    frames) smoothed by the locally linear trend (order 2) and the default (order 3, restarted
+    at the snaps tracking.pose.trend_breaks finds), lossless and crf 23 over views and seeds:
+    per row the mean RMS error, the largest error in the 16 frames about the snap, sign
+    errors and coverage of the 95 % interval."""
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for view, kw in (list(SNAP_VIEWS.items())[:1] if quick else SNAP_VIEWS.items()):
+            for crf in (None,) if quick else (None, 23):
+                for width in (2,) if quick else (1, 2, 4, 6):
+                    clips = []
+                    for seed in (11,) if quick else (11, 12):
+                        frames, truth, k = cell_clip(snap_sweep(width), size=(480, 360),
+                                                     seed=seed, **kw)
+                        if crf is not None:
+                            path = write_h264(frames, Path(tmp) / "snap.mp4", crf=crf)
+                            frames = np.array([f.image for f in open_frames(path)])
+                        clips.append((track_markers(open_frames(frames), dictionary=DICT,
+                                                    marker_mm=MM, camera_matrix=k,
+                                                    ids=[0, 1]), truth.ravel()))
+                    for order in (2, 3):
+                        rms, near, signs, inside = [], [], 0, []
+                        for poses, truth in clips:
+                            table = pair_psi(poses, [(0, 1)], order=order)
+                            err = table["psi_deg"].to_numpy() - truth
+                            rms.append(float(np.sqrt(np.mean(err**2))))
+                            near.append(float(np.abs(err[12:28]).max()))
+                            signs += score(table, truth)["sign_errors"]
+                            inside.append(np.abs(err / table["psi_stderr_deg"]) < 1.96)
+                        rows.append({"view": view,
+                                     "codec": "lossless" if crf is None else f"crf {crf}",
+                                     "snap_frames": width, "clips": len(clips), "order": order,
+                                     "psi_rms_deg_mean": float(np.mean(rms)),
+                                     "near_snap_max_deg": max(near), "sign_errors": signs,
+                                     "coverage95": float(np.mean(np.concatenate(inside)))})
+    return pd.DataFrame(rows)
+
+
 AMBIGUITY_CASES = ((6000.0, 100.0, 0.3, 4.0), (6000.0, 100.0, 0.3, 8.0), (3000.0, 100.0, 0.3, 8.0),
                    (10000.0, 150.0, 0.5, 6.0), (2000.0, 80.0, 0.5, 10.0), (6000.0, 100.0, 0.1, 5.0),
                    (1400.0, 50.0, 0.2, 20.0), (1400.0, 85.0, 0.05, 40.0))
@@ -752,6 +808,7 @@ def tables(quick: bool = False) -> dict[str, pd.DataFrame]:
     out["cell_stress"] = cell_stress(quick=quick)
     out["cell_ambiguity"] = cell_ambiguity(quick=quick)
     out["cell_order"] = cell_order(quick=quick)
+    out["cell_snaps"] = cell_snaps(quick=quick)
     return out
 
 

@@ -1153,51 +1153,19 @@ def _pair_series(ra: pd.DataFrame, rb: pd.DataFrame, frames: NDArray,
         # linear one bends little: it stays as it was)
         breaks = (trend_breaks(frames, psi_all[rows, state], np.sqrt(own), order=order)
                   if order > 2 else None)
-        trend, trend_sd, q = smooth_series(frames, psi_all[rows, state], np.sqrt(own),
-                                           order=order, breaks=breaks)
-        frame_psi, var = psi_all[rows, state], spread(state)
-        frame_sd = np.sqrt(var)
-        # the smoothing's inputs: each frame's own variance plus the spread of the
-        # combinations still likely given the trend as well as the frame (the per-frame
-        # spread counts the mirrored pair, which the clip has ruled out, so it would swamp
-        # every frame of a long lens; the path's own variance joins the trend's, which the
-        # path's choice of values near it makes overconfident)
-        near = var_all + trend_sd[:, None] ** 2 + own[:, None]
-        cost = data + (psi_all - trend[:, None]) ** 2 / (2.0 * near) + 0.5 * np.log(near)
-        like = np.exp(-(cost - cost.min(axis=1, keepdims=True)))
-        given = like / like.sum(axis=1, keepdims=True)
-        sd_in = np.sqrt(own + np.sum(given * (psi_all - frame_psi[:, None]) ** 2, axis=1))
-        psi, sd, _ = smooth_series(frames, frame_psi, sd_in, q=q, order=order, breaks=breaks)
-        # where the combination is uncertain, the smoothing that trusts those frames least
-        # (the per-frame spread) gives another psi: their difference is part of the error
-        cautious, _, _ = smooth_series(frames, frame_psi, frame_sd, q=q, order=order,
-                                       breaks=breaks)
-        sd = np.sqrt(sd**2 + (psi - cautious) ** 2)
-        # the trend averages the frames' errors only as far as they are independent from
-        # frame to frame; compression leaves errors that move with the picture for many
-        # frames. The scatter of the frames about the trend shows the independent share of
-        # their stated variance (where the combination is clear); the rest stays in full,
-        # and as the two tiles' coherent sum: the same picture errors hit both tiles alike
-        # (through H.264 both tiles' foreshortening comes out short together, so their
-        # errors in psi share a sign)
-        clear = (1.0 - weight[rows, state] < 0.05) & (own > sd**2)
-        white = 1.0
-        if np.count_nonzero(clear) >= 5:
-            ratio = float(np.mean((frame_psi - psi)[clear] ** 2 / (own - sd**2)[clear]))
-            # a chi-square mean: independent errors unless clearly below 1 (2 sigma), and
-            # then the independent share is what the scatter shows, less what the stated
-            # variance's own calibration allows (independent errors of known size scatter
-            # 0.85 to 0.95 of it: tests/tracking/test_aruco.py)
-            if ratio + 2.0 * math.sqrt(2.0 / np.count_nonzero(clear)) < 1.0:
-                white = min(ratio / (1.0 - _STATED_SLACK), 1.0)
-        # and, from the residuals' autocorrelation about the trend, what errors correlated
-        # over frames add to the smoothed psi (this needs no stated variance of the right
-        # size: through H.264 it is a quarter or less of the real one, and a stiff trend's
-        # residuals then look white at that size); each is a floor, so the larger stands
-        persist = persistent_variance(
-            frames, np.where(1.0 - weight[rows, state] < 0.05, frame_psi - psi, np.nan), own,
-            sd_in, q, order=order, breaks=breaks)
-        var = sd**2 + np.maximum((1.0 - white) * coherent_all[rows, state], persist)
+        frame_psi, frame_sd = psi_all[rows, state], np.sqrt(spread(state))
+        psi, var = _smoothed(frames, state, psi_all, var_all, coherent_all, data, weight,
+                             frame_sd, order, breaks)
+        # a stretch between restarts with no more samples than the trend's order (a snap's
+        # frames) is the samples themselves: the linear trend through the whole clip joins
+        # them to their neighbours instead
+        if breaks is not None:
+            stretch = np.cumsum(breaks)
+            short = np.bincount(stretch)[stretch] <= order
+            if short.any():
+                linear, linear_var = _smoothed(frames, state, psi_all, var_all, coherent_all,
+                                               data, weight, frame_sd, 2, None)
+                psi, var = np.where(short, linear, psi), np.where(short, linear_var, var)
     sse = [np.where(states[state, m] == 0, r["reproj_px"], r["alt_reproj_px"]) ** 2
            for m, r in enumerate((ra, rb))]
     # both tiles flipped is the mirrored combination (index 3 - s in _joint_states(2)): near
@@ -1209,6 +1177,59 @@ def _pair_series(ra: pd.DataFrame, rb: pd.DataFrame, frames: NDArray,
             "size_px": np.minimum(ra["size_px"].to_numpy(), rb["size_px"].to_numpy()),
             "ambiguity": 1.0 - weight[rows, state],
             "mirror_nats": np.where(np.isfinite(mirror), mirror, np.nan)}
+
+
+def _smoothed(frames: NDArray, state: NDArray, psi_all: NDArray, var_all: NDArray,
+              coherent_all: NDArray, data: NDArray, weight: NDArray, frame_sd: NDArray,
+              order: int, breaks: NDArray | None) -> tuple[NDArray, NDArray]:
+    """psi (T,) smoothed on the chosen combinations ``state`` (T,) and its variance (T,), by
+    the trend of ``order`` restarted at ``breaks`` (:func:`_pair_series`'s arrays)."""
+    rows = np.arange(len(frames))
+    own = var_all[rows, state]
+    frame_psi = psi_all[rows, state]
+    trend, trend_sd, q = smooth_series(frames, frame_psi, np.sqrt(own), order=order,
+                                       breaks=breaks)
+    # the smoothing's inputs: each frame's own variance plus the spread of the
+    # combinations still likely given the trend as well as the frame (the per-frame
+    # spread counts the mirrored pair, which the clip has ruled out, so it would swamp
+    # every frame of a long lens; the path's own variance joins the trend's, which the
+    # path's choice of values near it makes overconfident)
+    near = var_all + trend_sd[:, None] ** 2 + own[:, None]
+    cost = data + (psi_all - trend[:, None]) ** 2 / (2.0 * near) + 0.5 * np.log(near)
+    like = np.exp(-(cost - cost.min(axis=1, keepdims=True)))
+    given = like / like.sum(axis=1, keepdims=True)
+    sd_in = np.sqrt(own + np.sum(given * (psi_all - frame_psi[:, None]) ** 2, axis=1))
+    psi, sd, _ = smooth_series(frames, frame_psi, sd_in, q=q, order=order, breaks=breaks)
+    # where the combination is uncertain, the smoothing that trusts those frames least
+    # (the per-frame spread) gives another psi: their difference is part of the error
+    cautious, _, _ = smooth_series(frames, frame_psi, frame_sd, q=q, order=order,
+                                   breaks=breaks)
+    sd = np.sqrt(sd**2 + (psi - cautious) ** 2)
+    # the trend averages the frames' errors only as far as they are independent from
+    # frame to frame; compression leaves errors that move with the picture for many
+    # frames. The scatter of the frames about the trend shows the independent share of
+    # their stated variance (where the combination is clear); the rest stays in full,
+    # and as the two tiles' coherent sum: the same picture errors hit both tiles alike
+    # (through H.264 both tiles' foreshortening comes out short together, so their
+    # errors in psi share a sign)
+    clear = (1.0 - weight[rows, state] < 0.05) & (own > sd**2)
+    white = 1.0
+    if np.count_nonzero(clear) >= 5:
+        ratio = float(np.mean((frame_psi - psi)[clear] ** 2 / (own - sd**2)[clear]))
+        # a chi-square mean: independent errors unless clearly below 1 (2 sigma), and
+        # then the independent share is what the scatter shows, less what the stated
+        # variance's own calibration allows (independent errors of known size scatter
+        # 0.85 to 0.95 of it: tests/tracking/test_aruco.py)
+        if ratio + 2.0 * math.sqrt(2.0 / np.count_nonzero(clear)) < 1.0:
+            white = min(ratio / (1.0 - _STATED_SLACK), 1.0)
+    # and, from the residuals' autocorrelation about the trend, what errors correlated
+    # over frames add to the smoothed psi (this needs no stated variance of the right
+    # size: through H.264 it is a quarter or less of the real one, and a stiff trend's
+    # residuals then look white at that size); each is a floor, so the larger stands
+    persist = persistent_variance(
+        frames, np.where(1.0 - weight[rows, state] < 0.05, frame_psi - psi, np.nan), own,
+        sd_in, q, order=order, breaks=breaks)
+    return psi, sd**2 + np.maximum((1.0 - white) * coherent_all[rows, state], persist)
 
 
 def _trend_states(frames: NDArray, cand_a: list[tuple], cand_b: list[tuple], states: NDArray,

@@ -354,15 +354,16 @@ def _shift_statistic(frame: NDArray, y: NDArray, r: NDArray, q: float, order: in
             gain[t] = ahead @ k
             ell[t][:, 0] -= gain[t]
             a, p = a + k * innov[t], p - np.outer(k, p[0])
+    scores, infos = np.zeros((n, m)), np.zeros((n, m, m))
     score, info = np.zeros(m), np.zeros((m, m))
-    out = np.zeros(n)
-    ridge = 1e-12 * np.eye(m)
     for t in range(n - 1, -1, -1):
         score, info = ell[t].T @ score, ell[t].T @ info @ ell[t]
         score[0] += innov[t] * f_inv[t]
         info[0, 0] += f_inv[t]
-        out[t] = score @ np.linalg.solve(info + ridge * max(np.trace(info), 1e-300), score)
-    return out
+        scores[t], infos[t] = score, info
+    ridge = 1e-12 * np.maximum(np.trace(infos, axis1=1, axis2=2), 1e-300)
+    solved = np.linalg.solve(infos + ridge[:, None, None] * np.eye(m), scores[..., None])
+    return np.einsum("ti,ti->t", scores, solved[..., 0])
 
 
 def trend_breaks(frame: NDArray, y: NDArray, sd: NDArray, *, order: int = 3,
@@ -391,8 +392,10 @@ def trend_breaks(frame: NDArray, y: NDArray, sd: NDArray, *, order: int = 3,
         return breaks
     r = np.where(ok, np.maximum(r, 1e-12), np.inf)
     y = np.where(ok, y, 0.0)
-    # the grid of smooth_series at 1 octave (the restarts' gains are broad in q)
+    # smooth_series's grid at 2 octaves, and at 4 for the restarted trends (their
+    # likelihoods are broad in q, and coarser steps only understate their gains)
     grid = float(np.median(r[ok])) * 2.0 ** np.arange(-40.0 - 20.0 * (order - 2), 16.5, 2.0)
+    coarse = grid[::2]
     index = np.arange(n)
     while True:
         terms = _rts(frame, y, r, grid, smooth=False, order=order, breaks=breaks, terms=True)
@@ -401,24 +404,33 @@ def trend_breaks(frame: NDArray, y: NDArray, sd: NDArray, *, order: int = 3,
         shift = _shift_statistic(frame, y, r, float(grid[int(np.argmax(total))]), order,
                                  breaks)
         shift[breaks | ~ok] = 0.0
-        best, pick = -np.inf, None
+        # the restarts tried: before t2, t2 up to max_frames past each candidate frame
+        tries = []
         for t in np.argsort(shift)[::-1][:_SNAP_CANDIDATES]:
             for t2 in range(int(t), min(int(t) + max_frames, n - 1) + 1):
                 if breaks[t2]:
                     break
-                # the trend from t2 on, restarted (the frames before it stay as they are)
-                after = _rts(frame[t2:], y[t2:], r[t2:], grid, smooth=False, order=order,
-                             breaks=breaks[t2:], terms=True).sum(axis=1)
-                for t1 in range(max(t2 - max_frames, 1), int(t) + 1):
-                    if np.any(breaks[t1:t2]):
-                        continue
-                    left = (index >= t1) & (index < t2 + order)
-                    gain = (np.max(before[:, t1] + after)
-                            - np.max(total - terms[:, left].sum(axis=1)))
-                    # each frame left to the snap is a sample the trends lose: a nat each
-                    # (so that a codec's bump beside a snap is not taken into it)
-                    if gain > nats and gain - (t2 - t1) > best:
-                        best, pick = gain - (t2 - t1), (t1, t2)
+                tries.append((int(t), t2))
+        ends = sorted({t2 for _, t2 in tries})
+        # each restart's trend from t2 on at every q, in one pass (the frames before it are
+        # as they were)
+        rows = np.repeat(np.tile(breaks, (len(ends), 1)), len(coarse), axis=0)
+        rows[np.arange(len(rows)), np.repeat(ends, len(coarse))] = True
+        tried = _rts(frame, y, r, np.tile(coarse, len(ends)), smooth=False, order=order,
+                     breaks=rows, terms=True).reshape(len(ends), len(coarse), n)
+        best, pick = -np.inf, None
+        for t, t2 in tries:
+            after = tried[ends.index(t2), :, t2:].sum(axis=1)
+            for t1 in range(max(t2 - max_frames, 1), t + 1):
+                if np.any(breaks[t1:t2]):
+                    continue
+                left = (index >= t1) & (index < t2 + order)
+                gain = (np.max(before[::2, t1] + after)
+                        - np.max(total - terms[:, left].sum(axis=1)))
+                # each frame left to the snap is a sample the trends lose: a nat each (so
+                # that a codec's bump beside a snap is not taken into it)
+                if gain > nats and gain - (t2 - t1) > best:
+                    best, pick = gain - (t2 - t1), (t1, t2)
         if pick is None:
             return breaks
         breaks[list(pick)] = True
@@ -689,8 +701,9 @@ def _rts(frame: NDArray, y: NDArray, r: NDArray, q: NDArray, *, smooth: bool = T
     Rauch-Tung-Striebel smoothed level's mean and variance (Q, T); else the log-likelihood
     (Q,) of the samples from frame index ``start + order`` on, ``start`` the first sample's or
     the last break's (the first ``order`` only set the state; r = inf: no sample), or with
-    ``terms`` each sample's share of it (Q, T). ``breaks`` (T,) bool: the trend restarts,
-    diffuse, before those samples (:func:`trend_breaks`). With ``smooth``, y may be (T, B) for
+    ``terms`` each sample's share of it (Q, T). ``breaks`` (T,) or, for the likelihood, (Q, T)
+    bool: the trend restarts, diffuse, before those samples (:func:`trend_breaks`); (Q, T)
+    rows are hypotheses of their own (q repeated). With ``smooth``, y may be (T, B) for
     B series under one process noise (Q = 1): the means are then (B, T)."""
     n, nq, m = len(y), len(q), order
     nb = y.shape[1] if y.ndim == 2 else nq
@@ -701,10 +714,13 @@ def _rts(frame: NDArray, y: NDArray, r: NDArray, q: NDArray, *, smooth: bool = T
     x[:, 0] = y[first]
     diffuse = np.eye(m) * 1e8 * max(r[first], 1e-12)
     p = np.tile(diffuse, (nq, 1, 1))
-    restart = np.zeros(n, dtype=bool) if breaks is None else np.asarray(breaks, dtype=bool)
-    # frame index of each sample's stretch's start: the samples up to ``m`` past it only set
-    # the state
-    start = np.maximum.accumulate(np.where(restart | (np.arange(n) == first), np.arange(n), 0))
+    restart = np.broadcast_to(np.zeros(n, dtype=bool) if breaks is None else
+                              np.asarray(breaks, dtype=bool), (nq, n))
+    # frame index of each sample's stretch's start (per row): the samples up to ``m`` past
+    # it only set the state
+    start = np.maximum.accumulate(np.where(restart | (np.arange(n) == first), np.arange(n), 0),
+                                  axis=1)
+    anew = restart.any(axis=0)
     loglike = np.zeros((nq, n))
     qm1 = q[:, None, None]
     gaps = np.diff(frame, prepend=frame[0])
@@ -714,14 +730,15 @@ def _rts(frame: NDArray, y: NDArray, r: NDArray, q: NDArray, *, smooth: bool = T
             step, noise = models[gaps[t]]
             x = x @ step.T
             p = step @ p @ step.T + qm1 * noise
-            if restart[t]:
-                p = p + diffuse
+            if anew[t]:
+                p = p + restart[:, t, None, None] * diffuse
         xp_all[t], pp_all[t] = x, p
         if np.isfinite(r[t]):
             s = p[:, 0, 0] + r[t]
             innov = y[t] - x[:, 0]
-            if not smooth and t >= first and t >= start[t] + m:
-                loglike[:, t] = -0.5 * (np.log(s) + innov**2 / s)
+            if not smooth and t >= first:
+                loglike[:, t] = np.where(t >= start[:, t] + m,
+                                         -0.5 * (np.log(s) + innov**2 / s), 0.0)
             gain = p[:, :, 0] / s[:, None]
             x = x + gain * innov[:, None]
             p = p - gain[:, :, None] * p[:, None, 0, :]
