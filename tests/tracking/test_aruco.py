@@ -224,7 +224,8 @@ def long_lens_face_on(seed: int, n: int = 240, *, renderer: str = "own"):
             np.array(oracle), np.array(naive), float(np.mean(lower_wrong)))
 
 
-@pytest.mark.parametrize(("renderer", "seeds"), [("own", (0, 1, 9)), ("package", (0, 4, 24))])
+@pytest.mark.parametrize(("renderer", "seeds"), [("own", (0, 1, 9)),
+                                                 ("package", (0, 4, 17, 24))])
 def test_long_lens_ambiguity_against_the_oracle_and_the_peer(renderer, seeds):
     """0.3 px of corner noise on a 100 px marker at f = 6000 px leaves each frame's psi several
     degrees uncertain near the snap even for an oracle that always picks the right IPPE
@@ -232,7 +233,9 @@ def test_long_lens_ambiguity_against_the_oracle_and_the_peer(renderer, seeds):
     against smooth trends of psi and of the pair's mean normal: no sign error in any seed, a
     lower RMS than the oracle's and under 2 degrees in each (the naive first-solution peer: 17
     to 18 degrees). Seeds own 9, package 4 and 24 had 2, 9 and 11 sign errors while each
-    frame's psi variance left out the spread towards each tile's other solution."""
+    frame's psi variance left out the spread towards each tile's other solution; package 17
+    had 1 with the locally linear trend (the locally quadratic one, now the default: none,
+    RMS 1.09 -> 0.92 deg)."""
     for seed in seeds:
         k, frame, marker, corners, truth, oracle, naive, lower_wrong = long_lens_face_on(
             seed, renderer=renderer)
