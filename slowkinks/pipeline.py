@@ -488,11 +488,40 @@ def _track_strip(frames, scene: Scene, path: Path) -> pd.DataFrame:
     except DotError as exc:
         clear = _first_clear_frame(frames, ref + 1, 2 * scene.strip.cells)
         if clear is None:
-            raise
+            edge = _edge_hint(frames, ref, 2 * scene.strip.cells)
+            if not edge:
+                raise
+            raise DotError(f"{exc}{edge}") from exc
         raise DotError(f"{exc}; frame {clear} is the first after it to show all "
                        f"{2 * scene.strip.cells} dots (a dark camera start-up or a hand in "
                        f"the opening frames?): set strip.reference_frame = {clear} or later, "
                        f"before anything moves") from exc
+
+
+def _edge_hint(frames, ref: int, n_dots: int) -> str:
+    """``; ... edge ...`` when fewer than ``n_dots`` dots are found in frame ``ref``, whole
+    cells of them (an even number: a lone dot missing is a dot the locator did not see), and
+    the row of those found ends within a cell's pitch of the image's edge (a strip partly out
+    of the frame), else empty."""
+    from tracking.dots import locate_dots
+
+    try:
+        image = frames.read(ref).image
+    except ValueError:
+        return ""
+    dots = locate_dots(image, n_expected=n_dots)
+    if not 4 <= len(dots) < n_dots or len(dots) % 2:
+        return ""
+    height, width = image.shape[:2]
+    xy = dots[["x", "y"]].to_numpy()
+    axis = int(np.ptp(xy[:, 1]) > np.ptp(xy[:, 0]))  # along the strip: x, or y if upright
+    pitch = np.ptp(xy[:, axis]) / (len(dots) / 2 - 1)
+    lo, hi = xy[:, axis].min(), (width, height)[axis] - 1 - xy[:, axis].max()
+    if min(lo, hi) > 1.2 * pitch:
+        return ""
+    side = (("left", "right"), ("top", "bottom"))[axis][int(hi < lo)]
+    return (f"; the {len(dots)} dots found reach to within a cell of the image's {side} edge: "
+            f"is the strip partly out of the frame? (every cell's two dots must be in view)")
 
 
 _PROBE_FRAMES = 300  # frames after a failed reference searched for one that shows the strip

@@ -38,7 +38,8 @@ def sensor_frames():
     rng = np.random.default_rng(9)
     pose = {"offset_mm": 9.6, "view_deg": (20.0, 10.0, 5.0), "distance_mm": 250.0,
             "shift_mm": (-30.0, -20.0)}
-    return [draw_tiles((640, 480), SENSOR, hinge_pair(psi, **pose), 12.0, noise=2.0, rng=rng)
+    return [draw_tiles((640, 480), SENSOR, hinge_pair(psi, **pose), 12.0, noise=2.0, rng=rng,
+                       supersample=2)
             for psi in (20.0, 18.0, 15.0)]
 
 
@@ -135,3 +136,26 @@ def test_a_clip_starting_dark_names_the_first_lit_frame(tmp_path):
             "hand in the opening frames?): set strip.reference_frame = 3 or later") in str(
         info.value)
     assert not (tmp_path / "tracks.csv").exists()
+
+
+def test_a_strip_partly_out_of_the_frame_is_named(tmp_path):
+    """The strip's first cell out of the frame: "frame 0: found 18 dots, expected 20" (helper
+    D's 10-cell clip) and nothing of why; the message now asks whether the strip is partly
+    out of the frame, naming the edge."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tracking"))
+    from test_dots_synth import LabScene, lab_clip
+
+    look = LabScene(width=320, height=180, n_cells=4, dot_px=12.0, angle_deg=5.0,
+                    drift_px=(0.0, 0.0), stretch=0.0, seed=5)
+    frames, _, centres = lab_clip(look, np.zeros((3, 4)))
+    cut = int(centres[0, 0, :, 0].max() + 12)  # cell 1's dots and a margin left out
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i, image in enumerate(frames):
+        cv2.imwrite(str(folder / f"img_{i:03d}.png"), image[:, cut:])
+    (tmp_path / "strip.toml").write_text(
+        'kind = "strip"\nfps = 10.0\n[strip]\ncells = 4\npitch_mm = 13.0\n')
+    with pytest.raises(InputError, match="frame 0: found 6 dots, expected 8") as info:
+        pipeline.track(folder, load_scene(tmp_path / "strip.toml"), tmp_path)
+    assert ("the 6 dots found reach to within a cell of the image's left edge: is the strip "
+            "partly out of the frame?") in str(info.value)
