@@ -85,7 +85,7 @@ PRIOR_LAG_FRAMES = 2.5
 _DRIFT_WINDOW = 10
 _MIN_DRIFT_SAMPLES = 4
 _MIN_DRIFT_JUMPS = 3
-# The drift's rise after a keyframe (see ``rise``), measured on the team renderer's 6-cell strip
+# The drift's rise after a keyframe (see ``_rise``), measured on the team renderer's 6-cell strip
 # (the share of the level at the interval's end reached p frames after its keyframe, pooled
 # over cells): libx264 crf 23, keyframes 250 apart: 0.03, 0.23, 0.46, 0.64, 0.80 at p = 1, 4,
 # 12, 40, 100 (this shape: 0.05, 0.15, 0.31, 0.56, 0.77); crf 20 alike; keyframes every 30:
@@ -110,7 +110,7 @@ class KeyframeJumps(NamedTuple):
     velocity_stderr: np.ndarray
 
 
-def rise(phase: np.ndarray, length: np.ndarray | float) -> np.ndarray:
+def _rise(phase: np.ndarray, length: np.ndarray | float) -> np.ndarray:
     """The share of a keyframe interval's drift reached ``phase`` frames after its keyframe,
     in an interval of ``length`` frames: log(1 + phase / a) / log(1 + length / a), a =
     _DRIFT_RISE_FRAMES (0 at the keyframe, 1 at the next)."""
@@ -135,7 +135,7 @@ class CodecDrift:
 
     def per_frame(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """The drift and its stderr at each of ``n`` frames (n,), 0 at the keyframes: each
-        interval's level reached along ``rise`` from its keyframe to the next, with half the
+        interval's level reached along ``_rise`` from its keyframe to the next, with half the
         level's part not yet reached in the stderr (the rise's shape is not measured)."""
         frames = np.arange(n)
         which = np.searchsorted(self.keyframe, frames, side="right") - 1
@@ -144,7 +144,7 @@ class CodecDrift:
         ends = np.r_[self.keyframe[1:], self.keyframe[-1]
                      + (np.median(np.diff(self.keyframe)) if self.keyframe.size > 1 else n)]
         start = self.keyframe[idx]
-        r = rise(frames - start, ends[idx] - start)
+        r = _rise(frames - start, ends[idx] - start)
         level = self.offset[idx]
         sd = np.hypot(self.stderr[idx] * r, 0.5 * np.abs(level) * (1.0 - r))
         return np.where(inter, level * r, 0.0), np.where(inter, sd, 0.0)
@@ -244,17 +244,22 @@ def keyframe_drift(t_s: np.ndarray, Y: np.ndarray, keyframe: np.ndarray, *,
 
     What it models, measured (the encode's strain minus the render's truth or a lossless track
     of the same frames): on a 20 fps 6-cell strip of the team renderer through libx264 crf 20
-    and 23, zerolatency, libx265 (keyframes 250 frames apart) and crf 23 with keyframes every
-    30 frames, every cell's inter-coded frames drift to a level of +0.0009 to +0.002 (mean over
-    cells and frames; within 4 to 60 frames of a keyframe) and fall back to it at the next,
-    where the lossless track errs by 0.00024 RMS; lag x velocity is 24 to 54 % of the error's
+    to 28, zerolatency, veryfast, libx265 (keyframes 250 frames apart) and crf 23 with
+    keyframes every 30 and 60 frames, every cell's inter-coded frames drift to a level of
+    +0.0006 to +0.0021 (mean over cells and frames; within 4 to 60 frames of a keyframe) and
+    fall back to 0 at the next, where the lossless track errs by 0.00024 RMS; lag x velocity
+    is 24 to 54 % of the error's
     mean square, and the tracker's stated error (from the cells' mid-points, which a level
     common to every cell's two dots does not move) misses the level. On the tests'
     independent lab look (30 and 25 fps, 6 cells) the cells' errors before a keyframe are as
     large (0.001 to 0.004) but of either sign, with no common level: the shrinkage keeps
-    those clips as they were. The shape of the rise after the keyframe barely matters on the
-    team strip (a step from the frame after it, ramps over 5 to 40 frames and exponential
-    rises give RMS errors within 4 % of each other), so the level is a step.
+    those clips as they were (strain RMS within 4 %). The level rises slowly through a long
+    interval (libx264 crf 23, keyframes 250 apart: 0.002 at its end, 0.0013 its mean), so it is
+    taken out along ``_rise``, not as a step (which put the strain's RMS error at 0.00125
+    where this gives 0.00106), the part not yet reached half in the stderr. Through the pipeline
+    (benchmarks/compression.py ``codec_drift``, eight encodes of that strip) the strain's RMS
+    error fell by 10 to 36 %, the snaps' mean lateness from -1.05..+1.89 frames to -0.53..+0.78
+    and the chain fit's tau error from -10.6..-1.8 % to -3.8..+5.5 %.
 
     t_s (n,) seconds, Y (n, k), keyframe (n,) bool, sigma: noise of each series (scalar or (k,)).
     """
