@@ -4,6 +4,7 @@ without the lag measured at keyframes (fitting.compression) taken out.
     python -m benchmarks.compression            # both tables
     python -m benchmarks.compression --only codec_lag_lab
     python -m benchmarks.compression --only snap_stderr
+    python -m benchmarks.compression --only codec_drift
     python -m benchmarks.compression --quick    # small strips, a few encodes
 
 Table ``codec_lag``: per encode (libx264 settings, keyframe spacing), the lag the pipeline
@@ -25,6 +26,17 @@ on the truth's velocity at inter frames, an offset per cell), ``lossless_*`` the
 the lossless track (the tracker's part), snap errors against the crossing of the image's truth
 strain; ``delay_*`` the delay per phase after the keyframe as in ``codec_lag``, against the
 lossless track.
+
+Table ``codec_drift``: the codec's drift (``fitting.compression.keyframe_drift``: a level the
+inter-coded frames of every cell share above the keyframes) on the team renderer's 6-cell strip
+(helper D's, 20 fps, 268 frames: libx264/x265 at their default keyframe spacing put keyframes
+at 0 and 250 only, too few to measure the lag) through libx264 and libx265 encodes, through the
+pipeline's track, events and fit stages: ``drift`` the level the pipeline measured (mean over
+the measured keyframe intervals, after its shrinkage) and ``codec_drift`` the codec's own (the
+tracked strain minus the truth at inter frames, less that at keyframes); strain RMS and 95 %
+coverage of the tracker's own values and stderr (``plain_*``) and after the pipeline
+(``comp_*``); the snaps' mean lateness (frames), rms z and share within 2 stderr; the chain
+fit's tau, L and beta errors (%) and tau's z.
 
 Table ``snap_stderr``: how honest the events' ``t_snap_stderr_s`` and the kink speed's stderr
 are, per condition, through the pipeline's track and events stages: the lab look
@@ -55,7 +67,7 @@ if __package__ in (None, ""):  # run as a script: make the checkout importable
 from benchmarks._common import main as run_main  # noqa: E402
 from benchmarks._common import write_h264  # noqa: E402
 from benchmarks.tracking import _lab_generator  # noqa: E402
-from fitting.compression import lag_correction, measure_lag  # noqa: E402
+from fitting.compression import CompressionLag, lag_correction, measure_lag  # noqa: E402
 from fitting.events import detect_snaps  # noqa: E402
 from fitting.kink import fit_kink  # noqa: E402
 from slowkinks import pipeline  # noqa: E402
@@ -85,6 +97,35 @@ LAB_CLIPS = (
 LAB_ENCODES = ((18, "1 s"), (18, "250"), (23, "1 s"), (23, "2 s"), (23, "250"), (28, "1 s"),
                (28, "250"))
 QUICK_LAB_ENCODES = ((23, "1 s"),)
+# codec_drift: helper D's 6-cell strip of the team renderer and its encodes (crf, ffmpeg options)
+DRIFT_STRIP = """kind = "strip"
+[strip]
+cells = 6
+pitch_mm = 13.0
+[simulate]
+beta = 0.05
+L = 1.0
+tau_s = 1.0
+h = 3.0
+width = 640
+height = 360
+fps = 20.0
+codec = "ffv1"
+rotation_deg = 30.0
+seed = 2
+"""
+X265 = ["-c:v", "libx265", "-x265-params", "log-level=error"]
+DRIFT_ENCODES = {
+    "libx264 crf 20": (20, []),
+    "libx264 crf 23": (23, []),
+    "libx264 crf 28": (28, []),
+    "libx264 crf 23, zerolatency": (23, ["-tune", "zerolatency"]),
+    "libx264 crf 23, preset veryfast": (23, ["-preset", "veryfast"]),
+    "libx264 crf 23, keyframes every 30": (23, ["-g", "30"]),
+    "libx264 crf 23, keyframes every 60": (23, ["-g", "60"]),
+    "libx265 crf 28": (28, X265),
+}
+QUICK_DRIFT_ENCODES = ("libx264 crf 23", "libx264 crf 23, keyframes every 30")
 
 
 def _scene(quick: bool, folder: Path):
@@ -190,7 +231,8 @@ def codec_lag(quick: bool = False) -> pd.DataFrame:
             rows.append({
                 "encode": name, "keyframes_every": lag.gop_frames,
                 "lag_frames": lag.lag_s * clip.fps, "lag_stderr_frames": lag.stderr_s * clip.fps,
-                "keyframes_only": lag.keyframes_only,
+                "keyframes_only": lag.keyframes_only, "drift": _drift(lag),
+                "codec_drift": _codec_own_drift(raw, truth, key),
                 **{f"plain_{k}": v for k, v in p.items()}, **{f"comp_{k}": v for k, v in c.items()},
                 "strain_rms_plain": sp["rms"], "strain_rms_comp": sc["rms"],
                 "strain_cover95_plain": sp["cover95"], "strain_cover95_comp": sc["cover95"],
@@ -334,8 +376,83 @@ def _lab_row(out: Path, scene, lossless, truth: np.ndarray, t_true: np.ndarray, 
             "codec_lag_frames": _codec_own_lag(raw, lossless.values, truth, ~series.keyframe),
             **_delay_profile(raw, lossless.values, truth, series.keyframe),
             "lag_frames": lag.lag_s * fps, "lag_stderr_frames": lag.stderr_s * fps,
+            "drift": _drift(lag), "codec_drift": _codec_own_drift(raw, lossless.values,
+                                                                   series.keyframe),
             **{f"plain_{k}": v for k, v in p.items()}, **{f"comp_{k}": v for k, v in c.items()},
             **strain}
+
+
+def _drift(lag: CompressionLag) -> float:
+    """The drift level the pipeline took out (mean over the measured keyframe intervals), NaN
+    if none."""
+    return float(np.mean(lag.drift.offset[lag.drift.measured])) if lag.drift is not None else np.nan
+
+
+def _codec_own_drift(tracked: np.ndarray, reference: np.ndarray, keyframe: np.ndarray) -> float:
+    """The codec's drift: the mean of the tracked series minus a reference of the same frames
+    (the truth, or a lossless track) at inter frames, less that at keyframes past the first."""
+    miss = tracked - reference
+    key = np.asarray(keyframe, dtype=bool).copy()
+    key[0] = False  # the reference frame: 0 by construction
+    return float(np.nanmean(miss[~np.asarray(keyframe, dtype=bool)])
+                 - (np.nanmean(miss[key]) if key.any() else 0.0))
+
+
+def codec_drift(quick: bool = False) -> pd.DataFrame:
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        (folder / "strip6.toml").write_text(DRIFT_STRIP)
+        scene = load_scene(folder / "strip6.toml")
+        clip = prepare(scene)
+        frames = np.stack([clip.frame(k) for k in range(clip.n_frames)]).astype(np.uint8)
+        truth_t = np.array([e["t_snap_s"] for e in clip.truth["events"]], dtype=float)
+        truth = clip.tracks.pivot(index="frame", columns="cell", values="strain").to_numpy(float)
+        chain = clip.truth["chain"]
+        for name in QUICK_DRIFT_ENCODES if quick else tuple(DRIFT_ENCODES):
+            crf, extra = DRIFT_ENCODES[name]
+            video = write_h264(frames, folder / "clip.mp4", crf=crf, fps=clip.fps,
+                               preset="medium", extra=extra)
+            out = folder / "out"
+            pipeline.track(video, scene, out)
+            pipeline.events(out, scene)
+            report = pipeline.fit(out, scene)
+            series = pipeline.read_tracks(out, scene)
+            raw, stderr = series.values, series.stderr
+            if series.lag_correction is not None:
+                raw = raw - series.lag_correction
+                stderr = np.sqrt(np.maximum(stderr**2 - series.lag_stderr**2, 0.0))
+            lag = measure_lag(series.t_s, raw, series.keyframe,
+                              sigma=pipeline._noise_level(series))
+            events = pd.read_csv(out / "events.csv")
+            late = (events["t_snap_s"].to_numpy(float) - truth_t) * clip.fps
+            z = late / (events["t_snap_stderr_s"].to_numpy(float) * clip.fps)
+            row = {"encode": name, "keyframes": int(np.count_nonzero(series.keyframe)),
+                   "drift": _drift(lag),
+                   "codec_drift": _codec_own_drift(raw, truth[series.frames], series.keyframe)}
+            later = series.frames > 0
+            for part, values, err in (("plain", raw, stderr), ("comp", series.values,
+                                                                series.stderr)):
+                miss = (values - truth[series.frames])[later]
+                ok = np.isfinite(miss)
+                row[f"{part}_rms"] = float(np.sqrt(np.mean(miss[ok] ** 2)))
+                row[f"{part}_cover95"] = float(np.mean(np.abs(miss[ok]) < 1.96 * err[later][ok]))
+            row.update({"snap_late": float(np.nanmean(late)),
+                        "snap_rms_z": float(np.sqrt(np.nanmean(z**2))),
+                        "snap_within_2se": float(np.mean(np.abs(z[np.isfinite(z)]) < 2))})
+            fitted = report.get("chain", {})
+            for key in ("tau_s", "L", "beta"):
+                row[f"{key}_err_pct"] = (100.0 * (fitted[key]["value"] / chain[key] - 1.0)
+                                         if key in fitted else np.nan)
+            row["tau_z"] = ((fitted["tau_s"]["value"] - chain["tau_s"])
+                            / fitted["tau_s"]["stderr"] if "tau_s" in fitted else np.nan)
+            rows.append(row)
+    table = pd.DataFrame(rows)
+    table.attrs["problem"] = (
+        f"team renderer's 6-cell strip, {clip.size[0]} x {clip.size[1]}, {clip.n_frames} frames "
+        f"at {clip.fps:g} fps, preset medium unless stated; strain RMS in strain, snaps in "
+        "frames (positive = late), chain errors in %")
+    return table
 
 
 # the team renderer's strip for snap_stderr: {seed}, {touched}, {rotation} filled per clip
@@ -463,7 +580,7 @@ def tables(quick: bool = False, only: str | None = None) -> dict[str, pd.DataFra
     or quick (small strips), and the snap stderr's honesty (``snap_stderr``); ``only``: one
     table by name."""
     makers = {"codec_lag": codec_lag, "codec_lag_lab": codec_lag_lab,
-              "snap_stderr": snap_stderr}
+              "codec_drift": codec_drift, "snap_stderr": snap_stderr}
     return {name: make(quick) for name, make in makers.items() if only in (None, name)}
 
 
@@ -472,7 +589,8 @@ def main(argv: list[str] | None = None) -> int:
     return run_main(argv, name="compression", doc=__doc__, tables=tables,
                     packages=("opencv", "ffmpeg"),
                     configure=lambda parser: parser.add_argument(
-                        "--only", choices=("codec_lag", "codec_lag_lab", "snap_stderr"),
+                        "--only", choices=("codec_lag", "codec_lag_lab", "codec_drift",
+                                           "snap_stderr"),
                         help="one table"),
                     options=lambda args: {"only": args.only})
 
