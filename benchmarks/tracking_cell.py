@@ -594,9 +594,11 @@ def cell_stress(*, quick: bool) -> pd.DataFrame:
     """The long-lens corner stress case (:func:`long_lens_corners`) per seed: psi's RMS and max
     error, sign errors where |psi| > 2 deg and coverage of the 95 % interval, beside the
     oracle's (each marker's IPPE solution nearest the truth, per frame). Measured over seeds 0
-    to 29 with the ambiguity spread in psi's variance: sign errors in 5 seeds, 9 frames, every
-    one at |psi| 2.2 to 3.0 deg and within 2.1 stated sd of the truth (the crossing 6 to 8
-    frames off); without it 10 seeds, 160 frames (seed 27 the mirrored path)."""
+    to 29 with the ambiguity spread in psi's variance and the locally linear trend: sign errors
+    in 5 seeds, 9 frames, every one at |psi| 2.2 to 3.0 deg and within 2.1 stated sd of the
+    truth (the crossing 6 to 8 frames off); without the spread 10 seeds, 160 frames (seed 27
+    the mirrored path). With the locally quadratic trend (the default since session 9): 3
+    frames in 2 seeds (8 and 9), RMS 0.28 to 1.52 deg, mean 0.69."""
     rows = []
     for seed in range(2 if quick else 30):
         k, (frame, marker, corners), truth, oracle = long_lens_corners(seed, 60 if quick else 240)
@@ -615,8 +617,9 @@ ORDER_VIEWS = {"face-on, f 6000, 90 px": dict(f=6000.0, px=90, tilt=0.0),
 
 
 def cell_order(*, quick: bool) -> pd.DataFrame:
-    """psi smoothed by a locally linear (order 2, the default) and a locally quadratic (order
-    3) trend on the same poses (``pair_psi(..., order=)``): the corner stress case over seeds
+    """psi smoothed by a locally linear (order 2) and a locally quadratic (order 3, the
+    default since session 9, restarted at the fast changes tracking.pose.trend_breaks finds)
+    trend on the same poses (``pair_psi(..., order=)``): the corner stress case over seeds
     (:func:`long_lens_corners`) and rendered clips (psi 24 cos through zero, 48 frames,
     960x540) lossless and through H.264 crf 18 / 23 over views and seeds: per group the mean
     and max RMS error, sign errors where |psi| > 2 deg, pooled coverage of the 95 % interval
@@ -625,21 +628,17 @@ def cell_order(*, quick: bool) -> pd.DataFrame:
     Measured (session 8, load 13 to 16, 418 s): order 3 has the lower RMS in every group
     (stress 0.99 -> 0.69 deg mean, sign errors 9 frames in 5 seeds -> 3 in 2; face-on lossless
     0.167 -> 0.098; frontal crf 23 0.90 -> 0.77, max 1.09 -> 1.00; 40 deg 8 to 24 % lower),
-    coverage within 0.01 to 0.03 of order 2's. Through H.264 its stiffer trend leaves a
-    scatter about it that the stated-variance share in ``_pair_series`` reads as independent
-    (face-on crf 18 seed 14: per-frame z^2 4.3, scatter 0.92 of the stated variance against
-    0.62 with order 2: coverage 0.69 -> 0.27); tracking.pose.persistent_variance (from the
-    residuals' autocorrelation) now catches it (0.27 -> 1.00 there; face-on crf 18 over seeds
-    11 to 16 pooled 0.82 -> 0.96, worst clip 0.27 -> 0.88, order 2 0.90 and 0.69), with the
-    same poses replayed. Still not the default: over the clips of this table, cell_coverage
-    and cell_h264, order 3's RMS is higher in one group, frontal 50 px crf 23 (2.01 -> 2.06
-    deg mean, 2.40 -> 2.54 max; the codec's slow error, which either trend follows), and its
-    worst clip is lower in several (face-on lossless seeds 11 to 16: 0.94 -> 0.83; frontal crf
-    18: 0.96 -> 0.88). ``coverage95_min`` is the worst clip's coverage. The stress case's sign
-    errors are the estimator's statistical floor at the
-    crossing, not a bias: over seeds 0 to 29 the error there is 1.49 deg RMS (order 3: 1.19)
-    against a stated 1.42 (1.25), mean -0.08; the stated sd predicts 4.8 (3.3) seeds with a
-    crossing error over 2 deg (a sign error beyond |psi| 2 deg), and 5 (2) have sign errors."""
+    coverage within 0.01 to 0.03 of order 2's; through H.264 tracking.pose.persistent_variance
+    keeps its coverage (face-on crf 18 seed 14: 0.27 -> 1.00). The marginal likelihood cannot
+    choose the order (it prefers order 2 by 8 to 12 nats in every stress seed), nor can the
+    smoother's leave-one-out error (session 9: per clip it picks order 3 in 50 to 104 of 123
+    smooth clips and in 20 to 27 of 34 fast snaps, where order 2 is better); what order 3
+    lacked was a restart at snaps (:func:`cell_snaps`), and with it no clip here restarts
+    (smooth sweeps gain at most 1.8 nats from the best restart, the threshold is 10), so these
+    rows are the session 8 order 3 figures. The stress case's remaining sign errors are the
+    floor at the crossing: over seeds 0 to 29 the error where |psi| < 3 deg is 1.18 deg RMS
+    (mean -0.08) against a stated 1.26, and the stated sd predicts 4.9 sign-error frames where
+    |psi| > 2 deg (Phi(-|psi| / sd) summed); 3 are seen."""
     groups: dict[tuple, list] = {}
     for seed in range(2 if quick else 30):
         k, (frame, marker, corners), truth, _ = long_lens_corners(seed, 60 if quick else 240)
