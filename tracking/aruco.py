@@ -21,8 +21,9 @@ Then each pair's combinations are chosen again for the whole clip at once
 (even the right IPPE solution is degrees off, and a wrong combination is often the likelier),
 but psi and the pair's mean normal move smoothly along the clip, so a path that reflects psi
 at the snap pays for bending its trend, and a path that flips one tile alone pays for the jump
-of the mean normal. psi is then smoothed on that path (a local linear trend whose stiffness
-the data choose, tracking.pose.smooth_series); the per-frame values stay in the table as
+of the mean normal. psi is then smoothed on that path (a locally quadratic trend whose
+stiffness the data choose, tracking.pose.smooth_series, restarted at each fast change, a snap,
+that tracking.pose.trend_breaks finds); the per-frame values stay in the table as
 ``psi_frame_deg``.
 
 Corner refinement ``"edges"`` (the default, chosen by measurement: benchmarks/RESULTS.md) fits

@@ -1,6 +1,7 @@
 """Pose geometry of square markers: both IPPE solutions, their uncertainty, psi, and the
 choice between ambiguous solutions over a whole series (Viterbi with per-step costs, and
-trend_path against smooth trends of the chosen values).
+trend_path against smooth trends of the chosen values); the smoothing of a series by such a
+trend (smooth_series), and where it should restart at a fast change (trend_breaks).
 
 Conventions (OpenCV's): a marker's frame has x to the right, y up and z out of the printed face
 (towards a camera that sees it); its corners are ordered top-left, top-right, bottom-right,
