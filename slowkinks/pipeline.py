@@ -521,10 +521,13 @@ def _edge_hint(frames, ref: int, n_dots: int) -> str:
         return ""
     side = (("left", "right"), ("top", "bottom"))[axis][int(hi < lo)]
     return (f"; the {len(dots)} dots found reach to within a cell of the image's {side} edge: "
-            f"is the strip partly out of the frame? (every cell's two dots must be in view)")
+            f"is the strip partly out of the frame (every cell's two dots must be in view), "
+            f"or has it fewer cells than strip.cells = {n_dots // 2}?")
 
 
-_PROBE_FRAMES = 300  # frames after a failed reference searched for one that shows the strip
+_PROBE_FRAMES = 200  # frames after a failed reference searched for one that shows the strip
+_PROBE_STEP = 10  # of those, every this many frames are located first (a scene's wrong cell
+# count fails on all of them: 20 locator calls and one decode of the frames before the error)
 _BRIGHT = 0.8  # a frame this bright against the brightest of those is past a camera's start-up
 
 
@@ -532,18 +535,31 @@ def _first_clear_frame(frames, start: int, n_dots: int) -> int | None:
     """The first frame from ``start`` (within _PROBE_FRAMES) that is lit (its mean grey at
     least _BRIGHT of the brightest's: a frame of a camera's start-up can show the dots at a
     grey level or two, and a strain measured from it is noise) and whose dots the locator
-    finds, exactly ``n_dots`` of them; None when there is none."""
+    finds, exactly ``n_dots`` of them; None when there is none. Every _PROBE_STEP-th frame
+    is located, then the step before the first that shows the dots frame by frame."""
     from tracking.dots import locate_dots
 
-    stop = start + _PROBE_FRAMES
-    seen = [(f.index, f.image.mean()) for f in frames.iter_range(start, stop, grey=True)]
-    if not seen:
+    def clear(frame) -> bool:
+        return len(locate_dots(frame.image, n_expected=n_dots)) == n_dots
+
+    means, coarse, frame = [], [], None
+    for frame in frames.iter_range(start, start + _PROBE_FRAMES, grey=True):
+        means.append(frame.image.mean())
+        if (frame.index - start) % _PROBE_STEP == 0:
+            coarse.append((frame, means[-1]))
+    if frame is None:
         return None
-    index, means = np.array(seen).T
-    first = int(index[np.argmax(means >= _BRIGHT * means.max())])
-    for frame in frames.iter_range(first, stop, grey=True):
-        if len(locate_dots(frame.image, n_expected=n_dots)) == n_dots:
+    if not coarse or coarse[-1][0] is not frame:  # the frames after the last step's
+        coarse.append((frame, means[-1]))
+    lit = _BRIGHT * max(means)
+    previous = start - 1  # the last located frame that did not show the dots
+    for frame, mean in coarse:
+        if mean >= lit and clear(frame):
+            for earlier in frames.iter_range(previous + 1, frame.index, grey=True):
+                if earlier.image.mean() >= lit and clear(earlier):
+                    return earlier.index
             return frame.index
+        previous = frame.index
     return None
 
 

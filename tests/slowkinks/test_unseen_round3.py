@@ -158,4 +158,5 @@ def test_a_strip_partly_out_of_the_frame_is_named(tmp_path):
     with pytest.raises(InputError, match="frame 0: found 6 dots, expected 8") as info:
         pipeline.track(folder, load_scene(tmp_path / "strip.toml"), tmp_path)
     assert ("the 6 dots found reach to within a cell of the image's left edge: is the strip "
-            "partly out of the frame?") in str(info.value)
+            "partly out of the frame (every cell's two dots must be in view), or has it fewer "
+            "cells than strip.cells = 4?") in str(info.value)
