@@ -33,6 +33,7 @@ TRACKS, EVENTS, FIT = "tracks.csv", "events.csv", "fit.json"
 SHARED_STDERR = "t_snap_shared_stderr_s"  # events.csv: see fitting.events.SnapEvent
 ACCURACY = "accuracy.csv"  # written by slowkinks.accuracy from the report and a truth.json
 REF_STDERR = "strain_ref_stderr"  # optional tracks.csv column (strip): see Series.ref_stderr
+GAIN_STDERR = "strain_gain_stderr"  # optional tracks.csv column (strip): see Series.gain_stderr
 KEYFRAME = "keyframe"  # optional tracks.csv column: see Series.keyframe
 LAG_STDERR = "lag_stderr"  # optional tracks.csv column: see Series.lag_stderr
 LAG_CORRECTION = "lag_correction"  # optional tracks.csv column: see _undo_codec_lag
@@ -118,7 +119,10 @@ class Series:
     optional ``psi_frame_deg``, ``psi_frame_stderr_deg``), whose errors the smoothing has not
     spread over neighbouring frames (lossy video still correlates them: the truss fit measures
     that from its residuals); ``mirror_nats`` (n_t, n) or None: each frame's evidence for
-    psi's sign against the tiles' mirrored poses (tracks.csv's optional ``mirror_nats``).
+    psi's sign against the tiles' mirrored poses (tracks.csv's optional ``mirror_nats``);
+    ``gain_stderr`` (n_t, n) or None: the relative stderr of a strain's scale, one value for
+    the whole clip (tracks.csv's optional ``strain_gain_stderr``: a static pattern under the
+    moving dots reads each cell's strain 1 + kappa times the true one).
     """
 
     t_s: np.ndarray
@@ -133,6 +137,7 @@ class Series:
     frame_values: np.ndarray | None = None
     frame_stderr: np.ndarray | None = None
     mirror_nats: np.ndarray | None = None
+    gain_stderr: np.ndarray | None = None
 
 
 def read_tracks(out: Path, scene: Scene) -> Series:
@@ -169,8 +174,8 @@ def read_tracks(out: Path, scene: Scene) -> Series:
         stderr = tracks.pivot(index="frame", columns=label, values=err)
         stderr = stderr.reindex(index=wide.index, columns=expected).to_numpy(float)
     parts = {}
-    for column in (REF_STDERR, LAG_STDERR, LAG_CORRECTION, PSI_FRAME, PSI_FRAME_STDERR,
-                   MIRROR_NATS):
+    for column in (REF_STDERR, GAIN_STDERR, LAG_STDERR, LAG_CORRECTION, PSI_FRAME,
+                   PSI_FRAME_STDERR, MIRROR_NATS):
         if column in tracks.columns and pd.api.types.is_numeric_dtype(tracks[column]):
             part = tracks.pivot(index="frame", columns=label, values=column)
             parts[column] = part.reindex(index=wide.index, columns=expected).to_numpy(float)
@@ -182,7 +187,8 @@ def read_tracks(out: Path, scene: Scene) -> Series:
             keyframe = flags.to_numpy(bool)
     return Series(t_s, wide.index.to_numpy(int), expected, wide.to_numpy(float), stderr,
                   ref_stderr, keyframe, parts.get(LAG_STDERR), parts.get(LAG_CORRECTION),
-                  parts.get(PSI_FRAME), parts.get(PSI_FRAME_STDERR), parts.get(MIRROR_NATS))
+                  parts.get(PSI_FRAME), parts.get(PSI_FRAME_STDERR), parts.get(MIRROR_NATS),
+                  parts.get(GAIN_STDERR) if scene.kind == "strip" else None)
 
 
 def _noise_level(series: Series) -> np.ndarray | None:
@@ -208,15 +214,21 @@ def _frame_noise(stderr: np.ndarray, parts: Sequence[np.ndarray | None]) -> np.n
     return np.where(np.isfinite(level) & (level > 0), level, np.nan)
 
 
-def _reference_offset(series: Series) -> np.ndarray | float:
-    """Per-series stderr of the strain's zero (the reference frame's error, common to every
-    frame of a cell; median over frames), 0 where the tracks do not report it."""
-    if series.ref_stderr is None:
+def _per_series(part: np.ndarray | None) -> np.ndarray | float:
+    """Per-series median over frames of a tracks.csv part (n_t, n) common to every frame of a
+    series, 0 where the tracks do not report it (or it is not a positive number)."""
+    if part is None:
         return 0.0
     with np.errstate(all="ignore"), catch_warnings():
         simplefilter("ignore", RuntimeWarning)
-        level = np.nanmedian(series.ref_stderr, axis=0)
+        level = np.nanmedian(part, axis=0)
     return np.where(np.isfinite(level) & (level > 0), level, 0.0)
+
+
+def _reference_offset(series: Series) -> np.ndarray | float:
+    """Per-series stderr of the strain's zero (the reference frame's error, common to every
+    frame of a cell), 0 where the tracks do not report it."""
+    return _per_series(series.ref_stderr)
 
 
 # --- stage 1: track ---------------------------------------------------------------------------
@@ -640,6 +652,7 @@ def events(out: str | Path, scene: Scene) -> Path:
             series.t_s, _as_tracked(series), series.keyframe,
             threshold=scene.strip.snap_threshold,
             reference_index=int(ref[0]), sigma=sigma, offset_sigma=_reference_offset(series),
+            gain_sigma=_per_series(series.gain_stderr),
         )
     else:
         # psi per frame with each frame's own error: the smoothed psi's errors are correlated
