@@ -80,6 +80,8 @@ _CLEAR_NATS = 300.0
 # how far the frames' stated psi variance may overstate independent errors: their scatter
 # about the trend below (1 - this) of it is taken as errors that persist along the clip
 _STATED_SLACK = 0.2
+# clear samples a stretch between restarts needs for its own scatter to scale its variance
+_STRETCH_SAMPLES = 8
 
 
 class MarkerError(ValueError):
@@ -1214,9 +1216,10 @@ def _smoothed(frames: NDArray, state: NDArray, psi_all: NDArray, var_all: NDArra
     # (through H.264 both tiles' foreshortening comes out short together, so their
     # errors in psi share a sign)
     clear = (1.0 - weight[rows, state] < 0.05) & (own > sd**2)
+    scatter = np.where(clear, (frame_psi - psi) ** 2 / np.where(clear, own - sd**2, 1.0), 0.0)
     white = 1.0
     if np.count_nonzero(clear) >= 5:
-        ratio = float(np.mean((frame_psi - psi)[clear] ** 2 / (own - sd**2)[clear]))
+        ratio = float(np.sum(scatter) / np.count_nonzero(clear))
         # a chi-square mean: independent errors unless clearly below 1 (2 sigma), and
         # then the independent share is what the scatter shows, less what the stated
         # variance's own calibration allows (independent errors of known size scatter
@@ -1230,7 +1233,18 @@ def _smoothed(frames: NDArray, state: NDArray, psi_all: NDArray, var_all: NDArra
     persist = persistent_variance(
         frames, np.where(1.0 - weight[rows, state] < 0.05, frame_psi - psi, np.nan), own,
         sd_in, q, order=order, breaks=breaks)
-    return psi, sd**2 + np.maximum((1.0 - white) * coherent_all[rows, state], persist)
+    var = sd**2 + np.maximum((1.0 - white) * coherent_all[rows, state], persist)
+    if breaks is not None and breaks.any():
+        # a restart leaves each stretch's trend to its own samples alone, where frames that
+        # scatter more than their stated variance (face-on through a long lens, by 2 to 2.7
+        # after a snap) make the trend's posterior short in proportion: a stretch's own
+        # scatter scales its variance up (never down: the clip's check above does that)
+        stretch = np.cumsum(breaks)
+        count = np.bincount(stretch, weights=clear)
+        sums = np.bincount(stretch, weights=scatter)
+        scale = np.where(count >= _STRETCH_SAMPLES, sums / np.maximum(count, 1.0), 1.0)
+        var = var * np.maximum(scale, 1.0)[stretch]
+    return psi, var
 
 
 def _trend_states(frames: NDArray, cand_a: list[tuple], cand_b: list[tuple], states: NDArray,

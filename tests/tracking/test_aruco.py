@@ -406,6 +406,24 @@ def test_a_fast_snap_is_neither_bent_nor_smoothed_away_through_h264(tmp_path, fr
     assert np.abs(errors(pair_psi(poses, [(0, 1)], order=2), truth)[0][12:28]).max() > 0.8
 
 
+def test_the_stated_error_covers_the_truth_after_a_snap_through_a_long_lens():
+    """The package renderer face-on through a long lens (f 6000 px, 90 px), lossless, a snap
+    of one frame: after the restart the frames scatter up to 2.7 times their stated variance
+    and the trend's posterior alone is short. Seeds where it shows (a stretch's own scatter
+    now scales its variance: measured pooled coverage 0.944, 0.898 before); psi itself is
+    not changed by it."""
+    inside = []
+    for seed in (0, 4, 6):
+        frames, truth, k = package_clip(snap_sweep(1), f=6000.0, px=90, tilt=0.0, seed=seed)
+        poses = track_markers(open_frames(frames, fps=30.0), dictionary=DICT, marker_mm=MM,
+                              camera_matrix=k, ids=[0, 1])
+        table = pair_psi(poses, [(0, 1)])
+        err, z = errors(table, truth)
+        assert rms(err) < 0.35 and sign_errors(table, truth) == 0
+        inside.append(np.abs(z) < 1.96)
+    assert np.mean(inside) >= 0.93
+
+
 def test_marker_missing_for_several_frames():
     psi = np.column_stack([np.linspace(20, -20, 24), np.linspace(-15, 15, 24)])
     frames, truth, k = package_clip(psi, f=1400.0, px=70, tilt=30.0, n_pairs=2, seed=7,
