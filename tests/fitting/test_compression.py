@@ -132,9 +132,11 @@ def test_dense_keyframes_time_the_snaps_from_keyframes_alone():
 def test_intra_only_video_is_left_alone():
     t, y, key = decoded(1, 0.0, 5)
     events, lag = compensated_snaps(t, y, key, threshold=THRESHOLD, sigma=SIGMA)
-    assert lag.lag_s == 0.0 and lag.gop_frames == 1.0
+    assert lag.lag_s == 0.0 and lag.gop_frames == 1.0 and lag.drift is None
     plain = detect_snaps(t, y, threshold=THRESHOLD, sigma=SIGMA)
     assert [e.t_snap for e in events] == [e.t_snap for e in plain]
+    correction, stderr = lag_correction(t, y, key, lag, sigma=SIGMA)
+    assert not correction.any() and not stderr.any()
 
 
 def test_no_keyframe_information_is_plain_detection():
