@@ -391,11 +391,13 @@ def _drift(lag: CompressionLag) -> float:
 def _codec_own_drift(tracked: np.ndarray, reference: np.ndarray, keyframe: np.ndarray) -> float:
     """The codec's drift: the mean of the tracked series minus a reference of the same frames
     (the truth, or a lossless track) at inter frames, less that at keyframes past the first."""
+    inter = ~np.asarray(keyframe, dtype=bool)
+    if not inter.any():
+        return np.nan
     miss = tracked - reference
-    key = np.asarray(keyframe, dtype=bool).copy()
+    key = ~inter
     key[0] = False  # the reference frame: 0 by construction
-    return float(np.nanmean(miss[~np.asarray(keyframe, dtype=bool)])
-                 - (np.nanmean(miss[key]) if key.any() else 0.0))
+    return float(np.nanmean(miss[inter]) - (np.nanmean(miss[key]) if key.any() else 0.0))
 
 
 def codec_drift(quick: bool = False) -> pd.DataFrame:
