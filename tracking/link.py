@@ -230,8 +230,9 @@ def _midline_residuals(p0: np.ndarray, w: np.ndarray, V: np.ndarray) -> np.ndarr
     a curve per frame (design V (n_cells, k)) and a fixed offset per cell."""
     # the per-frame curves and the per-cell offsets by alternating least squares (both
     # weighted; they converge to the joint fit: 20 passes leave a few 1e-3 of chi2)
-    k = V.shape[1]
-    G_inv = np.linalg.inv(np.einsum("tn,ni,nj->tij", w, V, V) + 1e-12 * np.eye(k))
+    # a pseudo-inverse: a frame with fewer usable cells than the curve has terms (two cells
+    # left of six) is rank-deficient, and precise dots (weights ~1e6) defeat any fixed ridge
+    G_inv = np.linalg.pinv(np.einsum("tn,ni,nj->tij", w, V, V), rtol=1e-10, hermitian=True)
     offset = np.zeros(p0.shape[1])
     for _ in range(20):
         rhs = np.einsum("tn,ni,tn->ti", w, V, p0 - offset)

@@ -288,3 +288,20 @@ def test_gain_error_measures_the_spread_of_the_cells_strain_scales():
     ratio = np.sqrt(np.mean(np.square(stated)) / np.mean(np.square(true)))
     assert 0.7 <= ratio <= 1.4, (stated, true)
     assert np.isnan(gain_error(xy[:, :4], err[:, :4], pairs[:2], d0[:, :2], 0))
+
+
+def test_a_frame_with_fewer_cells_than_the_curve_has_terms_is_no_crash():
+    """Precise dots (0.001 px: an all-intra H.264 clip's) and a frame where only two of
+    eight cells (the two ends) are seen: that frame's curve (three terms) is underdetermined,
+    which made midline_scale raise LinAlgError; the frame now adds nothing."""
+    pairs = np.arange(16).reshape(8, 2)
+    xy, err, truth, _ = _codec_like_strip(0, rho=0.0, sd=0.001)
+    err = np.full_like(xy, 0.001)
+    xy[12, 2:14] = np.nan
+    err[12, 2:14] = np.nan
+    d = np.linalg.norm(xy[:, 1::2] - xy[:, 0::2], axis=2)
+    var_d = np.full_like(d, 2 * 0.001**2)
+    inter, _ = midline_scale(xy, err, pairs, d, var_d)
+    assert 1.0 <= inter < 1.5
+    _, strain, se, _ = cell_strain(xy, err, pairs, 0)
+    assert np.isnan(strain[12, 1:7]).all() and np.isfinite(strain[12, [0, 7]]).all()
