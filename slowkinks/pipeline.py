@@ -990,6 +990,13 @@ def _codec_report(series: Series, report: dict, kind: str) -> None:
     removed = bool(series.lag_correction is not None and np.any(series.lag_correction))
     report["codec"] = {"lag_s": {"value": lag.lag_s, "stderr": lag.stderr_s},
                        "keyframes_every": lag.gop_frames, "removed": removed}
+    if lag.drift is not None and np.any(lag.drift.measured):
+        # the level (strain) every cell's inter-coded frames share above the keyframes (taken
+        # out of the strain with the lag): the mean over the keyframe intervals that measured it
+        measured = lag.drift.measured
+        report["codec"]["drift"] = {
+            "value": float(np.mean(lag.drift.offset[measured])),
+            "stderr": float(np.sqrt(np.mean(lag.drift.stderr[measured] ** 2)))}
 
 
 def _json_ready(obj):

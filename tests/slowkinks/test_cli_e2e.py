@@ -139,6 +139,9 @@ def test_strip_values_match_the_truth(demo):
     assert events["message"].str.contains("compression lag").all()
     assert fit["codec"]["removed"] and fit["codec"]["keyframes_every"] == 250
     assert 0.2 < fit["codec"]["lag_s"]["value"] < 0.45  # 2.7 frames in the truth
+    # the level the cells' inter frames share above the keyframes (the codec's own: 0.00028)
+    drift = fit["codec"]["drift"]
+    assert abs(drift["value"]) < 0.001 and 0 < drift["stderr"] < 0.001
 
 
 def test_strip_strain_stderr_covers_the_truth_on_h264(demo):
