@@ -232,7 +232,7 @@ def _midline_residuals(p0: np.ndarray, w: np.ndarray, V: np.ndarray) -> np.ndarr
     # weighted; they converge to the joint fit: 20 passes leave a few 1e-3 of chi2)
     # a pseudo-inverse: a frame with fewer usable cells than the curve has terms (two cells
     # left of six) is rank-deficient, and precise dots (weights ~1e6) defeat any fixed ridge
-    G_inv = np.linalg.pinv(np.einsum("tn,ni,nj->tij", w, V, V), rtol=1e-10, hermitian=True)
+    G_inv = np.linalg.pinv(np.einsum("tn,ni,nj->tij", w, V, V), rcond=1e-10, hermitian=True)
     offset = np.zeros(p0.shape[1])
     for _ in range(20):
         rhs = np.einsum("tn,ni,tn->ti", w, V, p0 - offset)
@@ -273,6 +273,10 @@ def _midline_fit(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray,
     # alone read 1.3 on lossless clips)
     k = 3 if n_cells >= 5 else 2
     V = np.vander(s, k, increasing=True)  # (n_cells, k)
+    # a frame with no more usable cells than the curve's terms fits them exactly: its zero
+    # residuals are no degrees of freedom (midline_scale) and no travel (gain_error)
+    ok &= (ok.sum(1) > k)[:, None]
+    w = np.where(ok, w, 0.0)
     r = _midline_residuals(p0, w, V)
     # A dot the tracker took but that is off (a probe's tip at its edge, a speck in a frame)
     # is no codec: beyond MIDLINE_CUT robust sd of all it is left out and the fit redone
@@ -280,9 +284,10 @@ def _midline_fit(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray,
     # cut at 5 sd took the codec's own tails too: the lab look's crf 28 covered 0.86, 0.90
     # at 6 as with no cut).
     z = np.abs(r) * np.sqrt(w)
-    off = ok & (z > MIDLINE_CUT * 1.4826 * np.median(z[ok]))
+    off = ok & (z > MIDLINE_CUT * 1.4826 * np.median(z[ok])) if ok.any() else ok
     if off.any():
         ok &= ~off
+        ok &= (ok.sum(1) > k)[:, None]
         w = np.where(ok, w, 0.0)
         r = _midline_residuals(p0, w, V)
     return r, w, ok, V, var
@@ -397,14 +402,20 @@ def gain_error(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray, d: np.ndarray
     sw = np.maximum(w.sum(0), 1e-300)
     xc = np.where(ok, x - (w * np.nan_to_num(x)).sum(0) / sw, 0.0)
     sxx = (w * xc**2).sum(0)
-    moved = sxx > 0
+    # travel resolved beyond d's own noise (about four times a mid-point's variance): noise
+    # alone on a still cell reads as a spread of slopes
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        noise_d = 4.0 * np.nanmedian(np.where(ok, 1.0 / np.where(ok, w, 1.0), np.nan), axis=0)
+    moved = sxx / sw > 100.0 * np.nan_to_num(noise_d, nan=np.inf)
     sxx = np.where(moved, sxx, 1.0)
     beta = (w * xc * r).sum(0) / sxx
     # the slope's error, cluster-robust over blocks of frames (a codec's errors are alike
     # over a group of pictures), and the white one it would have (the pooling's weights)
     e = r - beta * xc
     score = w * xc * e
-    blocks = np.add.reduceat(score, np.arange(0, n_t, block), axis=0)
+    # at least 8 clusters: over one block the scores sum to 0 by construction
+    blocks = np.add.reduceat(score, np.arange(0, n_t, max(1, min(block, n_t // 8))), axis=0)
     n_b = len(blocks)
     v = (blocks**2).sum(0) / sxx**2 * n_b / max(n_b - 1, 1)
     v_white = 1.0 / sxx

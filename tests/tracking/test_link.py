@@ -305,3 +305,31 @@ def test_a_frame_with_fewer_cells_than_the_curve_has_terms_is_no_crash():
     assert 1.0 <= inter < 1.5
     _, strain, se, _ = cell_strain(xy, err, pairs, 0)
     assert np.isnan(strain[12, 1:7]).all() and np.isfinite(strain[12, [0, 7]]).all()
+
+
+def test_cells_lost_for_most_of_the_clip_leave_the_codec_scale():
+    """Cells hidden from frame 60 on (a hand over part of the strip), two of four: the frames
+    left with two cells fit the per-frame line exactly, and counting their zero residuals
+    as degrees of freedom read the codec's scale as 1.0 (the stated error then 2.5 times
+    too small); those frames now add nothing (all cells seen: 2.4 to 3.2 over these seeds)."""
+    for seed in range(2):
+        xy, err, _, _ = _codec_like_strip(seed, n_cells=4)
+        xy[60:, :4] = np.nan
+        err[60:, :4] = np.nan
+        d = np.linalg.norm(xy[:, 1::2] - xy[:, 0::2], axis=2)
+        var_d = (err[:, 0::2] ** 2 + err[:, 1::2] ** 2).sum(2)
+        inter, _ = midline_scale(xy, err, np.arange(8).reshape(4, 2), d, var_d)
+        assert 1.6 <= inter <= 4.5, (seed, inter)  # truth: 4
+
+
+def test_gain_error_of_a_still_strip_is_not_measured():
+    """No strain, only the dots' noise: the cells' travel is noise and their slopes say
+    nothing about a gain (it read up to 0.045 in one seed of six): NaN."""
+    pairs = np.arange(16).reshape(8, 2)
+    rng = np.random.default_rng(3)
+    xy, cell_of_pair = strip_truth(8, np.zeros((240, 8)), centre=(300, 200), angle_deg=25,
+                                   pitch=40, width=45)
+    order = np.argsort(cell_of_pair)
+    xy = xy[:, np.stack([2 * order, 2 * order + 1], 1).ravel()] + rng.normal(0, 0.05, (240, 16, 2))
+    d = np.linalg.norm(xy[:, 1::2] - xy[:, 0::2], axis=2)
+    assert np.isnan(gain_error(xy, np.full_like(xy, 0.05), pairs, d, 0))
