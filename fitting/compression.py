@@ -115,7 +115,9 @@ def _rise(phase: np.ndarray, length: np.ndarray | float) -> np.ndarray:
     in an interval of ``length`` frames: log(1 + phase / a) / log(1 + length / a), a =
     _DRIFT_RISE_FRAMES (0 at the keyframe, 1 at the next)."""
     a = _DRIFT_RISE_FRAMES
-    return np.clip(np.log1p(np.asarray(phase, float) / a)
+    # rows before the first keyframe (a clip tracked from a later reference frame, a stream
+    # cut mid-GOP) have a negative phase: no drift reached, and no log of a negative
+    return np.clip(np.log1p(np.maximum(np.asarray(phase, float), 0.0) / a)
                    / np.log1p(np.maximum(np.asarray(length, float), 1.0) / a), 0.0, 1.0)
 
 

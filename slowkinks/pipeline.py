@@ -376,6 +376,10 @@ def _principal_point(k: np.ndarray, size: tuple[int, int]) -> tuple[str, bool] |
     off = _off_centre((cx, cy), size)
     if off <= _CENTRE_SHARE:
         return None
+    if max(cx, cy) < 1.0:
+        return (f"its principal point is ({cx:g}, {cy:g}), a placeholder, not a calibration "
+                f"({frame}): give cx, cy from calibrating this camera (`slowkinks calibrate`)",
+                True)
     sx, sy = width / (2 * cx + 1), height / (2 * cy + 1)
     if abs(sx / sy - 1) < _ASPECT_MATCH:
         return (f"its principal point ({cx:g}, {cy:g}) is the centre of a "
@@ -483,6 +487,9 @@ def _track_strip(frames, scene: Scene, path: Path) -> pd.DataFrame:
     from tracking.dots import DotError, track_strip
 
     ref = scene.strip.reference_frame
+    if ref >= len(frames):
+        raise DotError(f"strip.reference_frame = {ref} in {getattr(scene, 'path', 'the scene')}"
+                       f" is past the clip's last frame {len(frames) - 1}")
 
     def run(source):
         return track_strip(source, n_cells=scene.strip.cells, reference_frame=ref)
@@ -996,7 +1003,8 @@ def _codec_report(series: Series, report: dict, kind: str) -> None:
         measured = lag.drift.measured
         report["codec"]["drift"] = {
             "value": float(np.mean(lag.drift.offset[measured])),
-            "stderr": float(np.sqrt(np.mean(lag.drift.stderr[measured] ** 2)))}
+            "stderr": float(np.sqrt(np.sum(lag.drift.stderr[measured] ** 2))
+                            / np.count_nonzero(measured))}
 
 
 def _json_ready(obj):

@@ -339,3 +339,17 @@ def test_corrected_series_measure_no_lag_and_keep_their_snaps():
     compensated, _ = compensated_snaps(t, y, key, threshold=THRESHOLD, sigma=SIGMA)
     dt = np.array([a.t_snap - b.t_snap for a, b in zip(direct, compensated, strict=True)])
     assert np.sqrt(np.mean(dt**2)) * FPS < 0.5
+
+
+def test_rows_before_the_first_keyframe_have_no_drift_and_no_warning():
+    """Rows before the first keyframe (a clip tracked from a later reference frame, a stream
+    cut mid-GOP) have a negative phase: log1p warned 'divide by zero' / 'invalid value' on
+    the user's terminal (helper R's review); they take no drift."""
+    import warnings
+
+    from fitting.compression import _rise
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        share = _rise(np.array([-7.0, -5.0, -1.0, 0.0, 10.0]), 20.0)
+    assert np.array_equal(share[:4], np.zeros(4)) and 0.0 < share[4] < 1.0

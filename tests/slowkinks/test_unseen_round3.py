@@ -160,3 +160,27 @@ def test_a_strip_partly_out_of_the_frame_is_named(tmp_path):
     assert ("the 6 dots found reach to within a cell of the image's left edge: is the strip "
             "partly out of the frame (every cell's two dots must be in view), or has it fewer "
             "cells than strip.cells = 4?") in str(info.value)
+
+
+def test_a_reference_frame_past_the_clips_end_is_named(tmp_path):
+    """strip.reference_frame beyond a trimmed clip's last frame: the track stage said "no
+    frame to track: the source is empty" (helper R's review); it now names the key."""
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i in range(5):
+        cv2.imwrite(str(folder / f"img_{i:03d}.png"), np.full((120, 160), 200, np.uint8))
+    (tmp_path / "strip.toml").write_text(
+        'kind = "strip"\nfps = 10.0\n[strip]\ncells = 4\npitch_mm = 13.0\nreference_frame = 10\n')
+    with pytest.raises(InputError, match=r"strip.reference_frame = 10 in .*strip.toml is past "
+                                         r"the clip's last frame 4"):
+        pipeline.track(folder, load_scene(tmp_path / "strip.toml"), tmp_path)
+    assert not (tmp_path / "tracks.csv").exists()
+
+
+@pytest.mark.parametrize("size", [(640, 480), (480, 480)])
+def test_a_placeholder_principal_point_stops(size):
+    """A matrix with cx = cy = 0 (a placeholder, not a calibration) only warned on frames
+    that are not square once the 20 % stop became a warning; it stops again, saying why."""
+    k = np.array([[900.0, 0.0, 0.0], [0.0, 900.0, 0.0], [0.0, 0.0, 1.0]])
+    text, fatal = pipeline._principal_point(k, size)
+    assert fatal and "a placeholder, not a calibration" in text
