@@ -82,6 +82,12 @@ _CLEAR_NATS = 300.0
 _STATED_SLACK = 0.2
 # clear samples a stretch between restarts needs for its own scatter to scale its variance
 _STRETCH_SAMPLES = 8
+# nats a jump of psi's level costs in the trend search that looks for snaps the first path
+# has smoothed over (through a long lens face-on a symmetric snap is nearly the mirrored
+# path's continuation; the true branch after a 1-frame snap at crf 23 is some 48 nats
+# likelier from the frames' own costs, and below about 40 a 6-frame snap's ramp takes a
+# jump to the mirrored ramp instead: benchmarks/tracking_cell.py cell_snaps)
+_JUMP_NATS = 45.0
 
 
 class MarkerError(ValueError):
@@ -1145,7 +1151,7 @@ def _pair_series(ra: pd.DataFrame, rb: pd.DataFrame, frames: NDArray,
         # pair's mean normal (both tiles' solutions flipped together is the mirrored clip, a
         # smooth path of its own; one flipped alone moves the mean normal by the tile's tilt,
         # which a long lens measures better than psi); then psi smoothed on that path
-        state = _trend_states(frames, cand_a, cand_b, states, psi_all, var_all, data)
+        state, octave = _trend_states(frames, cand_a, cand_b, states, psi_all, var_all, data)
         own = var_all[rows, state]
         # a locally quadratic trend's curvature cannot be told from a fast change (a snap)
         # in fewer than 2 * order + 2 samples (tracking.pose.trend_breaks): a short clip
@@ -1156,6 +1162,20 @@ def _pair_series(ra: pd.DataFrame, rb: pd.DataFrame, frames: NDArray,
         # linear one bends little: it stays as it was)
         breaks = (trend_breaks(frames, psi_all[rows, state], np.sqrt(own), order=order)
                   if order > 2 else None)
+        # no snap on that path: the path that may jump psi's level (at a cost) shows where
+        # a snap was smoothed over by taking the mirrored branch after it (a long lens
+        # face-on); where trend_breaks finds one on it, the search again, psi's trend
+        # restarted there, chooses each stretch's branch by its own evidence
+        if breaks is not None and not breaks.any() and octave is not None:
+            jumped, _ = _trend_states(frames, cand_a, cand_b, states, psi_all, var_all, data,
+                                      jump_cost=_JUMP_NATS, octave=octave)
+            found = trend_breaks(frames, psi_all[rows, jumped], np.sqrt(var_all[rows, jumped]),
+                                 order=order)
+            if found.any():
+                state, _ = _trend_states(frames, cand_a, cand_b, states, psi_all, var_all,
+                                         data, restarts=found)
+                own = var_all[rows, state]
+                breaks = trend_breaks(frames, psi_all[rows, state], np.sqrt(own), order=order)
         frame_psi, frame_sd = psi_all[rows, state], np.sqrt(spread(state))
         psi, var = _smoothed(frames, state, psi_all, var_all, coherent_all, data, weight,
                              frame_sd, order, breaks)
@@ -1248,14 +1268,19 @@ def _smoothed(frames: NDArray, state: NDArray, psi_all: NDArray, var_all: NDArra
 
 
 def _trend_states(frames: NDArray, cand_a: list[tuple], cand_b: list[tuple], states: NDArray,
-                  psi_all: NDArray, var_all: NDArray, data: NDArray) -> NDArray[np.int64]:
+                  psi_all: NDArray, var_all: NDArray, data: NDArray, *,
+                  jump_cost: float = math.inf, restarts: NDArray | None = None,
+                  octave: float | None = None) -> tuple[NDArray[np.int64], float | None]:
     """The pair's solution combination per frame (T,) that makes the whole clip cheapest:
     the combinations' own costs ``data`` (T, S) plus the marginal likelihood of psi and of the
     pair's mean normal under local linear trends (tracking.pose.trend_path), one process noise
-    for both (deg^2 per frame^3), chosen by the same likelihood over a grid."""
+    for both (deg^2 per frame^3), chosen by the same likelihood over a grid (or given as
+    ``octave``, log2 of q over the median psi variance); psi's level may jump at
+    ``jump_cost`` nats, and its trend restarts at ``restarts`` (T,) bool. Returns the path
+    and the octave (None where the frames' own costs settle every frame)."""
     lead = np.sort(data, axis=1)
     if len(states) > 1 and np.all(lead[:, 1] - lead[:, 0] > _CLEAR_NATS):
-        return np.argmin(data, axis=1)
+        return np.argmin(data, axis=1), None
     y = np.empty(psi_all.shape + (3,))
     r = np.empty_like(y)
     y[..., 0], r[..., 0] = psi_all, var_all
@@ -1266,11 +1291,15 @@ def _trend_states(frames: NDArray, cand_a: list[tuple], cand_b: list[tuple], sta
         r[:, s, 1], r[:, s, 2] = cov[:, 0, 0], cov[:, 1, 1]
     r = np.where(np.isfinite(r) & (r > 0), r, np.nan)
     scale = float(np.nanmedian(r[..., 0]))
+    jump_var = float(np.nanmax(psi_all) - np.nanmin(psi_all)) ** 2
 
     def search(octaves, paths=False):
         q = np.repeat(scale * 2.0 ** np.asarray(octaves, dtype=float)[:, None], 3, axis=1)
-        return trend_path(frames, y, r, data, q, key_channels=(1, 2), paths=paths)
+        return trend_path(frames, y, r, data, q, key_channels=(1, 2), paths=paths,
+                          jump_var=jump_var, jump_cost=jump_cost, restarts=restarts)
 
+    if octave is not None:
+        return search([octave], paths=True)[0][0], octave
     # the costs every 4 octaves, then 2 either side of the best; the path at the best of all
     # (each search is independent of the others in a call)
     octaves = np.arange(-40.0, 16.5, 2 * _Q_STEP_OCTAVES)
@@ -1280,7 +1309,7 @@ def _trend_states(frames: NDArray, cand_a: list[tuple], cand_b: list[tuple], sta
     cost = search(near)[1]
     if cost.min() < best_cost:
         best = near[int(np.argmin(cost))]
-    return search([best], paths=True)[0][0]
+    return search([best], paths=True)[0][0], float(best)
 
 
 # A lens warning needs a residual k1 this far from zero and this many standard errors. The

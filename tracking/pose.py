@@ -564,7 +564,9 @@ def _ar1_kernel(x: NDArray, rho: float) -> NDArray[np.float64]:
 
 def trend_path(frame: NDArray, y: NDArray, r: NDArray, data: NDArray, q: NDArray, *,
                width: int = 128, merge: float = 2.0, key_channels: Sequence[int] | None = None,
-               paths: bool = True) -> tuple[NDArray[np.int64] | None, NDArray[np.float64]]:
+               paths: bool = True, jump_var: float = 0.0, jump_cost: float = math.inf,
+               restarts: NDArray | None = None
+               ) -> tuple[NDArray[np.int64] | None, NDArray[np.float64]]:
     """The cheapest sequence of discrete states under smooth trends, for each process noise.
 
     frame (T,) ascending frame numbers; y, r (T, S, C): the value and variance of each of C
@@ -577,7 +579,11 @@ def trend_path(frame: NDArray, y: NDArray, r: NDArray, data: NDArray, q: NDArray
     a per-step (first-order) transition cost cannot see. Searched by a beam of ``width``
     hypotheses, each a Kalman filter per channel; hypotheses ending in the same state whose
     levels (channels ``key_channels``, default all) and first key channel's rate agree within
-    ``merge`` posterior standard deviations are merged (the cheaper kept). Returns the path
+    ``merge`` posterior standard deviations are merged (the cheaper kept). With a finite
+    ``jump_cost`` (nats) each hypothesis may also, at any step, let the first channel's level
+    jump (its variance grown by ``jump_var``; the first channel's level then joins the merge
+    keys); ``restarts`` (T,) bool: the first channel's trend restarts, diffuse, before those
+    steps, its next two samples only setting the level and the rate. Returns the path
     (Q, T) (None without ``paths``: the costs alone need no memory per step) and its cost
     (Q,).
     """
@@ -600,8 +606,29 @@ def trend_path(frame: NDArray, y: NDArray, r: NDArray, data: NDArray, q: NDArray
     back, states = [], [np.broadcast_to(np.arange(n_s), (n_q, n_s)).copy()]
     qa = np.arange(n_q)[:, None]
     qc = q[:, None, :]
+    jumps = math.isfinite(jump_cost)
+    rate_key = keys[0]
+    if jumps and 0 not in keys:
+        # a jumped and a smooth hypothesis in one state differ in the first channel's level
+        keys = [0, *keys]
+    last = np.zeros(n_t, dtype=np.int64)  # the step each step's stretch starts at
+    if restarts is not None:
+        last = np.maximum.accumulate(np.where(np.asarray(restarts, dtype=bool), np.arange(n_t), 0))
+    first_channel = np.arange(n_c) == 0
     for t in range(1, n_t):
         g = frame[t] - frame[t - 1]
+        n_par = x0.shape[1]
+        if last[t] == t:
+            p00 = p00 + np.where(first_channel, diffuse, 0.0)
+            p11 = p11 + np.where(first_channel, diffuse, 0.0)
+        # the first two samples of a stretch only set its level and rate
+        charged = np.where(first_channel, t >= last[t] + 2, True)
+        if jumps and t >= 2:
+            # each hypothesis also as its copy whose first channel's level jumps
+            x0, x1, p01, p11 = (np.concatenate([v, v], axis=1) for v in (x0, x1, p01, p11))
+            p00 = np.concatenate([p00, p00 + np.where(first_channel, jump_var, 0.0)],
+                                 axis=1)
+            cost = np.concatenate([cost, cost + jump_cost], axis=1)
         a00 = p00 + 2 * g * p01 + g * g * p11 + qc * g**3 / 3.0
         a01 = p01 + g * p11 + qc * g**2 / 2.0
         a11 = p11 + qc * g
@@ -615,10 +642,10 @@ def trend_path(frame: NDArray, y: NDArray, r: NDArray, data: NDArray, q: NDArray
         if t >= 2:  # the first two samples only set the level and the rate
             # a sample beyond _OUTLIER_Z of its prediction costs no more than there and
             # leaves the trend alone: a step or a glitch is not followed by a wrong state
-            step = step + np.sum(np.where(ok, 0.5 * (np.log(s / np.where(ok, rt, 1.0))
-                                                     + np.minimum(z2, _OUTLIER_Z**2)), 0.0),
-                                 axis=-1)
-            ok &= z2 <= _OUTLIER_Z**2
+            step = step + np.sum(np.where(ok & charged, 0.5 * (
+                np.log(s / np.where(ok, rt, 1.0)) + np.minimum(z2, _OUTLIER_Z**2)), 0.0),
+                axis=-1)
+            ok &= (z2 <= _OUTLIER_Z**2) | ~charged
         total = (cost[..., None] + step).reshape(n_q, -1)
         g0 = np.where(ok, a00[:, :, None] / s, 0.0)
         g1 = np.where(ok, a01[:, :, None] / s, 0.0)
@@ -633,7 +660,7 @@ def trend_path(frame: NDArray, y: NDArray, r: NDArray, data: NDArray, q: NDArray
         key = np.broadcast_to(np.arange(n_child) % n_s, (n_q, n_child)).astype(np.int64)
         for c in keys:
             key = key * 1_000_003 + _bins(lev[..., c], n00[..., c], merge)
-        key = key * 1_000_003 + _bins(rate[..., keys[0]], n11[..., keys[0]], merge)
+        key = key * 1_000_003 + _bins(rate[..., rate_key], n11[..., rate_key], merge)
         order = np.lexsort((total.ravel(), key.ravel(), np.repeat(np.arange(n_q), n_child)))
         qs, ks = order // n_child, key.ravel()[order]
         first = np.ones(len(order), dtype=bool)
@@ -656,7 +683,7 @@ def trend_path(frame: NDArray, y: NDArray, r: NDArray, data: NDArray, q: NDArray
         p00, p01, p11 = n00[qa, keep], n01[qa, keep], n11[qa, keep]
         cost = total[qa, keep]
         if paths:
-            back.append((keep // n_s).astype(np.int32))
+            back.append((keep // n_s % n_par).astype(np.int32))
             states.append((keep % n_s).astype(np.int32))
     best = np.argmin(cost, axis=1)
     h, qv = best, np.arange(n_q)

@@ -406,6 +406,19 @@ def test_a_fast_snap_is_neither_bent_nor_smoothed_away_through_h264(tmp_path, fr
     assert np.abs(errors(pair_psi(poses, [(0, 1)], order=2), truth)[0][12:28]).max() > 0.8
 
 
+def test_a_snap_through_a_long_lens_face_on_keeps_its_branch_after_it():
+    """The package renderer face-on through a long lens (f 6000 px, 90 px), a snap of two
+    frames: psi after it is nearly the mirrored path's smooth continuation, which the trend
+    search took (RMS 4.6 deg, 2 sign errors); the search that may jump psi's level finds the
+    snap, and restarted there it keeps the true branch (measured RMS 0.37 deg)."""
+    frames, truth, k = package_clip(snap_sweep(2), f=6000.0, px=90, tilt=0.0, seed=5)
+    poses = track_markers(open_frames(frames, fps=30.0), dictionary=DICT, marker_mm=MM,
+                          camera_matrix=k, ids=[0, 1])
+    table = pair_psi(poses, [(0, 1)])
+    assert sign_errors(table, truth) == 0
+    assert rms(errors(table, truth)[0]) < 1.0
+
+
 def test_the_stated_error_covers_the_truth_after_a_snap_through_a_long_lens():
     """The package renderer face-on through a long lens (f 6000 px, 90 px), lossless, a snap
     of one frame: after the restart the frames scatter up to 2.7 times their stated variance
