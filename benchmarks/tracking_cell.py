@@ -701,7 +701,12 @@ def cell_snaps(*, quick: bool) -> pd.DataFrame:
     frames) smoothed by the locally linear trend (order 2) and the default (order 3, restarted
     at the snaps tracking.pose.trend_breaks finds), lossless and crf 23 over views and seeds:
     per row the mean RMS error, the largest error in the 16 frames about the snap, sign
-    errors and coverage of the 95 % interval."""
+    errors and coverage of the 95 % interval. Session 9 (helper A2), the default: face-on
+    lossless 1- and 2-frame snaps' coverage 0.75 / 0.82 -> 0.94 / 0.92 (a stretch between
+    restarts scales its variance by its own scatter); face-on crf 23 1- and 2-frame snaps
+    22.9 / 22.1 deg RMS and 38 / 38 sign errors -> 1.9 / 1.8 deg and 0 / 1 (the search
+    that may jump psi's level finds the snap the mirrored path smoothed over); the 4-frame
+    one is still broken (seed 12: 21 deg, 18 sign errors) and order 2 is unchanged."""
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for view, kw in (list(SNAP_VIEWS.items())[:1] if quick else SNAP_VIEWS.items()):
