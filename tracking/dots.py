@@ -210,17 +210,43 @@ def _candidates(c: np.ndarray, thr: float, open_px: int = 0,
                        np.sqrt(l1[sel] / l2[sel]), fill[sel])
 
 
+# Dots of one strip share a shape: round face-on, ellipses of one aspect when the strip is
+# filmed obliquely (aspect 0.5, 60 deg off the normal, is an axis ratio of 2). The scale vote
+# takes solid candidates up to this axis ratio, each voting for those of its own size and shape.
+_VOTE_AXIS_RATIO = 2.2
+_VOTE_SHAPE = np.log(1.15)  # shapes alike: axis ratios within 15 %
+
+
+def _shape_group(cand: _Candidates, idx: np.ndarray) -> np.ndarray:
+    """Of candidates ``idx``, those of the size and shape most share, the solid ones voting.
+
+    Each candidate votes, by its squared signal-to-noise ratio (darkness times diameter), for
+    the sizes within 20 % and axis ratios within 15 % of its own: the printed dots share one
+    size and shape, specks of texture and pieces of slits do not, and a few small dark screw
+    sockets do not outweigh them.
+    """
+    solid = idx[(cand.axis_ratio[idx] <= _VOTE_AXIS_RATIO) & (cand.fill[idx] >= 0.9)]
+    solid = solid if solid.size else idx
+    ls, la = np.log(cand.size[solid]), np.log(cand.axis_ratio[solid])
+    near = ((np.abs(ls[:, None] - ls[None, :]) < np.log(1.2))
+            & (np.abs(la[:, None] - la[None, :]) < _VOTE_SHAPE))
+    centre = int(np.argmax(near @ (cand.peak[solid] * cand.size[solid]) ** 2))
+    return solid[near[centre]]
+
+
 def _common_size(cand: _Candidates, idx: np.ndarray) -> float:
-    """The dots' diameter: the size most candidates share, the roundest ones voting."""
-    rnd = idx[(cand.axis_ratio[idx] <= 1.3) & (cand.fill[idx] >= 0.9)]
-    rnd = rnd if rnd.size else idx
-    ls = np.log(cand.size[rnd])
-    # Each candidate votes, by its squared signal-to-noise ratio (darkness times diameter), for
-    # the sizes within 20 % of its own: the printed dots share one size, specks of texture and
-    # pieces of slits do not, and a few small dark screw sockets do not outweigh them.
-    near = np.abs(ls[:, None] - ls[None, :]) < np.log(1.2)
-    centre = ls[np.argmax(near @ (cand.peak[rnd] * cand.size[rnd]) ** 2)]
-    return float(np.exp(np.median(ls[np.abs(ls - centre) < np.log(1.2)])))
+    """The dots' diameter: the median size of the group of one size and shape."""
+    return float(np.exp(np.median(np.log(cand.size[_shape_group(cand, idx)]))))
+
+
+# A dot's half-darkness diameter against the common one. Printed dots vary (sd 15 % leaves the
+# smallest of 20 at 0.62 and the largest at 1.4, and blur shrinks a small dot's half-darkness
+# region further): where the dots' count is known, the wide range, whose extra candidates
+# (slits' ends, specks) the ranking by likeness drops; else the narrow one. A tracker's
+# full-frame search keeps to its strip's own sizes, within the narrow range at least: pieces
+# of a hand sweeping over the strip are as dark and as round as the dots, often 0.55 d.
+_SIZE_RANGE = (0.7, 1.45)
+_SIZE_RANGE_COUNTED = (0.5, 1.6)
 
 
 def _population(peak: np.ndarray) -> float:
@@ -232,13 +258,15 @@ def _population(peak: np.ndarray) -> float:
 
 
 def _select(cand: _Candidates, d: float | None, max_axis_ratio: float,
-            min_fill: float, n_expected: int | None = None) -> tuple[np.ndarray, float]:
+            min_fill: float, n_expected: int | None = None,
+            size_range: tuple[float, float] | None = None) -> tuple[np.ndarray, float]:
     """Indices of the candidates that are dots, and the dots' common diameter (``d`` if given).
 
     A dot is round and solid, off the image border, of the common size, and about as round
-    and as dark as the others (the dots of a strip are printed alike). With ``n_expected``
-    (the strip's dot count) and more candidates than that, the ones least like the dots'
-    darkness and size go first.
+    and as dark as the others (the dots of a strip are printed alike; sizes within
+    ``size_range`` times the common one, by default _SIZE_RANGE_COUNTED with ``n_expected``
+    and _SIZE_RANGE without). With ``n_expected`` (the strip's dot count) and more
+    candidates than that, the ones least like the dots' darkness, size and shape go first.
     """
     shape_ok = (cand.axis_ratio <= max_axis_ratio) & (cand.fill >= min_fill)
     shape_ok &= cand.size >= 2.5
@@ -246,14 +274,20 @@ def _select(cand: _Candidates, d: float | None, max_axis_ratio: float,
     if idx.size == 0:
         return idx, float(np.nan if d is None else d)
     d = _common_size(cand, idx) if d is None else float(d)
-    idx = idx[(cand.size[idx] > 0.7 * d) & (cand.size[idx] < 1.45 * d)]
+    if size_range is None:
+        size_range = _SIZE_RANGE if n_expected is None else _SIZE_RANGE_COUNTED
+    idx = idx[(cand.size[idx] > size_range[0] * d) & (cand.size[idx] < size_range[1] * d)]
     if idx.size == 0:
         return idx, d
     many = n_expected is not None and idx.size > n_expected
     if many:
+        # Likeness of shape is to the dots' own: round, or ellipses of one aspect on a strip
+        # seen obliquely (where the round pieces a slit breaks into are the unlike ones).
+        shape = float(np.median(np.log(cand.axis_ratio[_shape_group(cand, idx)])))
+        shape = shape if shape > np.log(1.3) else 0.0
         # The darkest of the roundest n_expected set the dots' darkness and size: clutter of
         # the dots' size (bench texture, screw sockets) may be as dark, but is rarely as round.
-        roundness = np.log(cand.axis_ratio[idx]) + (1.0 - cand.fill[idx])
+        roundness = np.abs(np.log(cand.axis_ratio[idx]) - shape) + (1.0 - cand.fill[idx])
         seed = idx[np.argsort(roundness, kind="stable")[:n_expected]]
         ref = _population(cand.peak[seed])
         size = float(np.median(cand.size[seed][cand.peak[seed] >= 0.8 * ref]))
@@ -267,7 +301,7 @@ def _select(cand: _Candidates, d: float | None, max_axis_ratio: float,
         idx = idx[ar <= min(max_axis_ratio, max(1.3, 1.25 * typical))]
     if many and idx.size > n_expected:
         unlike = (np.abs(np.log(cand.peak[idx] / ref)) + np.abs(np.log(cand.size[idx] / size))
-                  + 3.0 * (np.log(cand.axis_ratio[idx]) + 1.0 - cand.fill[idx]))
+                  + 3.0 * (np.abs(np.log(cand.axis_ratio[idx]) - shape) + 1.0 - cand.fill[idx]))
         idx = _gathered(cand, idx[np.argsort(unlike, kind="stable")], n_expected)
     return idx, d
 
@@ -299,8 +333,9 @@ def _gathered(cand: _Candidates, ranked: np.ndarray, n: int) -> np.ndarray:
 
 
 def _dot_scale(gray: np.ndarray, min_contrast: float, d: float | None = None,
-               n_expected: int | None = None) -> tuple[float, float]:
-    """The dots' diameter (px; ``d`` if given) and darkness, NaN if no dot is seen.
+               n_expected: int | None = None) -> tuple[float, float, float]:
+    """The dots' diameter (px; ``d`` if given), darkness and axis ratio (major / minor), NaN
+    if no dot is seen.
 
     Works at a generous background scale. Thresholds double from the noise floor: at too low
     a level dots merge with shadows, texture and slits, at too high a level faint dots vanish.
@@ -321,14 +356,18 @@ def _dot_scale(gray: np.ndarray, min_contrast: float, d: float | None = None,
     c, noise = _contrast(gray, kernel, 1.0)
     level = max(min_contrast, 5.0 * noise)
     top = float(c.max())
-    best, out = 0.0, (np.nan, np.nan)
+    best, out = 0.0, (np.nan, np.nan, np.nan)
     while level < 0.9 * top:
         # The opening cuts lines up to 2 px wide (slits) away from the dots they touch.
         cand = _candidates(c, level, open_px=3, max_area=kernel**2)
-        rnd = np.flatnonzero((cand.axis_ratio <= 1.3) & (cand.fill >= 0.9) & (cand.size >= 2.5))
+        rnd = np.flatnonzero((cand.axis_ratio <= _VOTE_AXIS_RATIO) & (cand.fill >= 0.9)
+                             & (cand.size >= 2.5))
         if rnd.size:
-            size = _common_size(cand, rnd) if d is None else float(d)
-            member = rnd[np.abs(np.log(cand.size[rnd] / size)) < np.log(1.25)]
+            group = _shape_group(cand, rnd)
+            size = float(np.exp(np.median(np.log(cand.size[group])))) if d is None else float(d)
+            shape = np.median(np.log(cand.axis_ratio[group]))
+            member = rnd[(np.abs(np.log(cand.size[rnd] / size)) < np.log(1.25))
+                         & (np.abs(np.log(cand.axis_ratio[rnd]) - shape) < _VOTE_SHAPE)]
             pk = cand.peak[member]
             # each by its squared signal-to-noise ratio (darkness times diameter): specks of
             # texture at a low level outnumber the dots but weigh less
@@ -340,22 +379,24 @@ def _dot_scale(gray: np.ndarray, min_contrast: float, d: float | None = None,
             weight = float(w.sum())
             if weight > best:
                 # the darkness of the dots, not of the texture blobs of their size
-                best, out = weight, (size * f, _population(pk))
+                best, out = weight, (size * f, _population(pk), float(np.exp(shape)))
         level *= 2.0
     return out
 
 
 def _detect(gray: np.ndarray, diameter_px: float | None, *, min_contrast: float,
             max_axis_ratio: float, min_fill: float, darkness: float | None = None,
-            n_expected: int | None = None) -> tuple[_Candidates, np.ndarray, float]:
+            axis_ratio: float | None = None,
+            n_expected: int | None = None, size_range: tuple[float, float] | None = None
+            ) -> tuple[_Candidates, np.ndarray, float]:
     """Candidates, the indices of the dots among them, and the dots' diameter.
 
-    darkness: the dots' peak relative darkness when known (a tracker's reference), else it is
-    measured with the scale.
+    darkness, axis_ratio: the dots' peak relative darkness and their axis ratio when known (a
+    tracker's reference), else they are measured with the scale.
     """
     d = diameter_px
     if d is None or darkness is None:
-        d, darkness = _dot_scale(gray, min_contrast, d, n_expected)
+        d, darkness, axis_ratio = _dot_scale(gray, min_contrast, d, n_expected)
         if not np.isfinite(d):
             return _candidates(np.zeros((3, 3), np.float32), 1.0), np.zeros(0, int), d
     # A kernel just wider than a blurred dot: the background follows soft shadows. The level,
@@ -363,8 +404,11 @@ def _detect(gray: np.ndarray, diameter_px: float | None, *, min_contrast: float,
     kernel = 2.0 * d + 6.0
     c, noise = _contrast(gray, kernel, max(0.8, d / 10))
     thr = max(min_contrast, 5.0 * noise, 0.4 * darkness)
-    cand = _candidates(c, thr, open_px=int(round(0.5 * d)), max_area=kernel**2)
-    idx, _ = _select(cand, d, max_axis_ratio, min_fill, n_expected)
+    # The opening, half the dots' width, cuts slits away; across an oblique strip's ellipses
+    # that width is their minor axis.
+    ar = axis_ratio if axis_ratio is not None and axis_ratio > 1.3 else 1.0
+    cand = _candidates(c, thr, open_px=int(round(0.5 * d / ar)), max_area=kernel**2)
+    idx, _ = _select(cand, d, max_axis_ratio, min_fill, n_expected, size_range)
     # A dot split in two by noise or a crossing line: keep its stronger half.
     if idx.size > 1:
         xy = np.column_stack([cand.x[idx], cand.y[idx]])
@@ -1100,11 +1144,14 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
                 raise DotError(f"frame {fr.index}: {exc}") from None
             d = float(det.attrs["diameter_px"])
             ref_peak = float(det["contrast"].median())
+            rel = det["size"].to_numpy() / d
+            sizes = (min(_SIZE_RANGE[0], 0.9 * rel.min()), max(_SIZE_RANGE[1], 1.1 * rel.max()))
             cen = refine_centres(g_luma, xy0[pairs.ravel()], d, method=method, levels=levels)
             ref_c, ref_r = cen.contrast.copy(), cen.radius.copy()
             linker = DotLinker(np.column_stack([cen.x, cen.y]), fr.index, memory=memory)
             follow = _Follower(d, method, ref_c, ref_r, ref_peak, min_relative_contrast,
-                               linker.gate, window_search, _SelfLikeness(cen.asymmetry))
+                               linker.gate, window_search, _SelfLikeness(cen.asymmetry), sizes,
+                               float(det["axis_ratio"].median()))
             full = True
         else:
             pred = linker.predict(fr.index)
@@ -1184,8 +1231,9 @@ class _Follower:
     """How the strip tracker finds its dots in a frame after the first: the dots' size (d,
     px), estimator, first-frame darkness and radius per dot (ref_c, ref_r), the darkness of
     the dot population (ref_peak), the least relative darkness of a dot that counts as found,
-    the linker's gate (px), whether windows are searched, and each dot's history of its
-    own look (``_SelfLikeness``: a dot unlike itself is lost in that frame)."""
+    the linker's gate (px), whether windows are searched, each dot's history of its own look
+    (``_SelfLikeness``: a dot unlike itself is lost in that frame), and the sizes a full-frame
+    search takes (relative to d: the strip's own dots') and the dots' axis ratio."""
 
     d: float
     method: str
@@ -1196,6 +1244,8 @@ class _Follower:
     gate: float
     window_search: bool
     likeness: _SelfLikeness
+    size_range: tuple[float, float]
+    axis_ratio: float
 
     def _ok(self, cen: Centres, idx: np.ndarray | slice = slice(None)) -> np.ndarray:
         return _plausible(cen, self.ref_c[idx], self.ref_r[idx], self.d,
@@ -1246,7 +1296,8 @@ class _Follower:
                 getattr(cen, f.name)[~found] = np.nan
             return cen, found, moved, False
         cand, sel, _ = _detect(Frame(0, 0.0, g, levels).grey(), self.d, min_contrast=0.04,
-                               max_axis_ratio=2.2, min_fill=0.8, darkness=self.ref_peak)
+                               max_axis_ratio=2.2, min_fill=0.8, darkness=self.ref_peak,
+                               axis_ratio=self.axis_ratio, size_range=self.size_range)
         cxy = np.column_stack([cand.x[sel], cand.y[sel]])
         # The whole pattern says where the strip is: windows that each caught the next dot
         # over (after a jump of about a pair's spacing) agree with one another, but lay only

@@ -2,10 +2,18 @@
 
 import numpy as np
 import pytest
-from test_dots_synth import LabScene, Look, lab_clip, make_texture, render, strip_truth
+from test_dots_synth import (
+    LabScene,
+    Look,
+    ellipse_coverage,
+    lab_clip,
+    make_texture,
+    render,
+    strip_truth,
+)
 
 from tracking import dots
-from tracking.dots import locate_dots, refine_centres
+from tracking.dots import locate_dots, refine_centres, track_strip
 
 SHAPE = (240, 320)
 
@@ -40,6 +48,63 @@ def test_finds_every_dot_at_its_scale_and_nothing_else(d, angle, seed):
     assert abs(det.attrs["diameter_px"] / d - 1) < 0.08
     err = np.linalg.norm(det[["x", "y"]].to_numpy()[:, None] - xy[None], axis=2).min(1)
     assert err.max() < 0.3  # a found dot (accuracy under texture: test_subpixel_*)
+
+
+# Printed dots of varied size (sd 15 %: the smallest of 20 is 0.65 times the mean), seen at
+# aspect 0.5 to 0.7 (a strip filmed 45 to 60 deg off its normal, along its axis).
+VARIED = np.array([1.0, 0.65, 1.1, 0.9, 1.3, 1.05, 0.85, 1.15, 0.95, 1.2])
+
+
+def _oblique(aspect: float, seed: int, strain: np.ndarray):
+    """Frames (n_t, h, w) of a 5-cell strip of elliptical dots of sizes VARIED x 16 px, with
+    slits, clamps and texture, and the dots' true centres (n_t, 10, 2)."""
+    rng = np.random.default_rng(seed)
+    angle, d = 8.0, 16.0
+    xy, look = _strip_scene(rng, d, angle, look=Look(texture=0.03, gradient=0.3))
+    a = np.radians(angle)
+    u, v = np.array([np.cos(a), -np.sin(a)]), np.array([np.sin(a), np.cos(a)])
+    mid = 0.5 * (xy[0::2] + xy[1::2])
+    # a pitch of 5.4 d face-on (as printed: _strip_scene's is 3 d), foreshortened with the dots
+    mid = mid.mean(0) + ((mid - mid.mean(0)) @ u)[:, None] * 1.8 * aspect * u
+    half = 0.5 * np.linalg.norm(xy[1::2] - xy[0::2], axis=1)
+    cuts = 0.5 * (mid[1:] + mid[:-1])  # the slits foreshortened with the cells
+    look.slits = [(*(c - 1.4 * half[0] * v), *(c + 1.4 * half[0] * v), 2) for c in cuts]
+    tex = make_texture(SHAPE, 0.03, rng)
+    frames, truth = [], []
+    for s in strain:
+        h = (half * (1 + s))[:, None] * v
+        p = np.empty_like(xy)
+        p[0::2], p[1::2] = mid - h, mid + h
+        cov = ellipse_coverage(SHAPE, p, d * VARIED, aspect, angle)
+        frames.append(render(SHAPE, p, d, look, rng, texture=tex, coverage=cov))
+        truth.append(p)
+    return np.array(frames), np.array(truth)
+
+
+@pytest.mark.parametrize("aspect,seed", [(0.5, 0), (0.6, 1), (0.72, 2)])
+def test_oblique_dots_of_varied_sizes_are_all_found(aspect, seed):
+    """Elliptical dots (aspect 0.72 and below) and a 15 % spread of sizes, the strip's dot
+    count known: every dot is found and nothing else (slits, clamps, texture). Before the
+    scale vote took ellipses, these frames gave no dot at all; before the size limits
+    widened, the 0.65 dot was lost."""
+    frames, truth = _oblique(aspect, seed, np.zeros((1, 5)))
+    det = locate_dots(frames[0], n_expected=10)
+    assert len(det) == 10
+    err = np.linalg.norm(det[["x", "y"]].to_numpy()[:, None] - truth[0][None], axis=2).min(1)
+    assert err.max() < 0.5  # each a dot (the smallest, 0.65 d beside a slit: 0.31 px off)
+
+
+def test_oblique_dots_of_varied_sizes_are_tracked():
+    """The same strip (aspect 0.55) stretched over four frames: every cell's strain within
+    0.002 of the truth (cells of 20 to 28 px at 0.1 px centres)."""
+    strain = np.outer(np.arange(4) / 3, np.linspace(0.0, 0.04, 5))
+    frames, truth = _oblique(0.55, 3, strain)
+    df = track_strip(frames, n_cells=5, fps=30.0)
+    assert df["found"].all()
+    s = df.pivot(index="frame", columns="cell", values="strain").to_numpy()
+    d = np.linalg.norm(truth[:, 1::2] - truth[:, 0::2], axis=2)
+    true = d / d[0] - 1  # pairs in geometric order: cell k is pair k for this left-to-right strip
+    assert np.abs(s - true).max() < 0.002
 
 
 def test_diameter_hint_and_bgr_input_agree_with_estimate():

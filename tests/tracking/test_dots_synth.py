@@ -35,6 +35,20 @@ def disc_coverage(shape: tuple[int, int], xy: np.ndarray, radius: float, ss: int
     return cov
 
 
+def ellipse_coverage(shape: tuple[int, int], xy: np.ndarray, diameters: np.ndarray,
+                     aspect: float, angle_deg: float, ss: int = 8) -> np.ndarray:
+    """Fraction of each pixel covered by ellipses at centres ``xy`` (n, 2): major axes
+    ``diameters`` (n,) px across the strip, minor ones ``aspect`` times that along its axis
+    (angle_deg counter-clockwise from +x on screen): a strip seen off-normal along its axis."""
+    h, w = shape
+    m = np.zeros((h * ss, w * ss), np.uint8)
+    for (x, y), dm in zip(np.asarray(xy, float), np.asarray(diameters, float), strict=True):
+        axes = (int(round(dm / 2 * aspect * ss * 16)), int(round(dm / 2 * ss * 16)))
+        cv2.ellipse(m, (int(round((x + 0.5) * ss * 16)), int(round((y + 0.5) * ss * 16))),
+                    axes, -angle_deg, 0, 360, 255, -1, lineType=cv2.LINE_8, shift=4)
+    return cv2.resize(m.astype(np.float32) / 255, (w, h), interpolation=cv2.INTER_AREA)
+
+
 @dataclass
 class Look:
     """How a synthetic frame looks (grey levels, px)."""
@@ -53,10 +67,13 @@ class Look:
 
 
 def render(shape, xy: np.ndarray, diameter: float, look: Look, rng: np.random.Generator,
-           texture: np.ndarray | None = None) -> np.ndarray:
-    """One uint8 grey frame with dark dots of ``diameter`` px at ``xy`` (n, 2)."""
+           texture: np.ndarray | None = None, coverage: np.ndarray | None = None) -> np.ndarray:
+    """One uint8 grey frame with dark dots of ``diameter`` px at ``xy`` (n, 2), or of
+    ``coverage`` (h, w) when given (``ellipse_coverage``)."""
     h, w = shape
-    alb = 1.0 - (1.0 - look.dot_albedo) * disc_coverage(shape, xy, diameter / 2)
+    if coverage is None:
+        coverage = disc_coverage(shape, xy, diameter / 2)
+    alb = 1.0 - (1.0 - look.dot_albedo) * coverage
     for x0, y0, x1, y1, t in look.slits:
         m = np.zeros(shape, np.float32)
         cv2.line(m, (int(x0 * 16), int(y0 * 16)), (int(x1 * 16), int(y1 * 16)), 1.0,
