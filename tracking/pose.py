@@ -735,8 +735,9 @@ def _rts(frame: NDArray, y: NDArray, r: NDArray, q: NDArray, *, smooth: bool = T
     B series under one process noise (Q = 1): the means are then (B, T)."""
     n, nq, m = len(y), len(q), order
     nb = y.shape[1] if y.ndim == 2 else nq
-    xs, ps = np.zeros((n, nb, m)), np.zeros((n, nq, m, m))
-    xp_all, pp_all = np.zeros((n, nb, m)), np.zeros((n, nq, m, m))
+    if smooth:  # the filter's states, kept for the backward pass only (T x Q x m x m)
+        xs, ps = np.zeros((n, nb, m)), np.zeros((n, nq, m, m))
+        xp_all, pp_all = np.zeros((n, nb, m)), np.zeros((n, nq, m, m))
     first = int(np.argmax(np.isfinite(r)))
     x = np.zeros((nb, m))
     x[:, 0] = y[first]
@@ -760,7 +761,8 @@ def _rts(frame: NDArray, y: NDArray, r: NDArray, q: NDArray, *, smooth: bool = T
             p = step @ p @ step.T + qm1 * noise
             if anew[t]:
                 p = p + restart[:, t, None, None] * diffuse
-        xp_all[t], pp_all[t] = x, p
+        if smooth:
+            xp_all[t], pp_all[t] = x, p
         if np.isfinite(r[t]):
             s = p[:, 0, 0] + r[t]
             innov = y[t] - x[:, 0]
@@ -770,7 +772,8 @@ def _rts(frame: NDArray, y: NDArray, r: NDArray, q: NDArray, *, smooth: bool = T
             gain = p[:, :, 0] / s[:, None]
             x = x + gain * innov[:, None]
             p = p - gain[:, :, None] * p[:, None, 0, :]
-        xs[t], ps[t] = x, p
+        if smooth:
+            xs[t], ps[t] = x, p
     if not smooth:
         return loglike if terms else loglike.sum(axis=1)
     for t in range(n - 2, -1, -1):
