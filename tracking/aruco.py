@@ -59,7 +59,7 @@ from tracking.pose import (
 __all__ = ["MarkerError", "REFINEMENTS", "Detection", "Found", "FaceEdges", "MarkerDetector",
            "edge_corners", "marker_bits", "get_dictionary", "track_markers",
            "poses_from_corners", "pair_psi", "LensBow", "lens_bow", "lens_warning",
-           "LENS_K1_MIN", "LENS_Z", "SHAPE_SD_PX", "BOW_FLOOR_PX"]
+           "LENS_K1_MIN", "LENS_Z", "SHAPE_SD_PX", "BOW_FLOOR_PX", "LENS_EDGE_RATIO"]
 
 REFINEMENTS = ("edges", "subpix", "contour", "apriltag", "none")
 _OPENCV_REFINE = {"edges": cv2.aruco.CORNER_REFINE_NONE, "none": cv2.aruco.CORNER_REFINE_NONE,
@@ -348,13 +348,16 @@ class FaceEdges:
     """Sub-pixel edge points of one marker on known lines of its face: ``points`` (M, 2)
     undistorted px, each on the line ``axis`` (M,) (0: u = ``value``, 1: v = ``value``, in
     cells from the marker's top-left corner, u to the right, v down), ``weight`` (M,) 0 or 1,
-    ``cluster`` (M,) the cell-long segment it was sampled on."""
+    ``cluster`` (M,) the cell-long segment it was sampled on; ``edge_ratio`` the outer sides'
+    contrast over the cell boundaries' (about 1 with a white border; a marker printed
+    without one on a dark sheet has barely an outer edge: 0.13 on helper D's clip)."""
 
     points: NDArray
     axis: NDArray
     value: NDArray
     weight: NDArray
     cluster: NDArray
+    edge_ratio: float = 1.0
 
     def lines_mm(self, marker_mm: float) -> NDArray[np.float64]:
         """The lines (M, 3) ``a x + b y + c = 0`` in the marker's frame (mm, y up)."""
@@ -419,8 +422,17 @@ def _face_edges(grey: NDArray, origin: tuple[int, int], raw: NDArray, fit: _Edge
             np.concatenate([side_axis, np.repeat(a[mine], n_p)]),
             np.concatenate([side_value, np.repeat(v[mine], n_p)]),
             np.concatenate([fit.weight[i].ravel(), good[mine].ravel().astype(float)]),
-            np.concatenate([side_cell, 4 * bits + np.repeat(np.arange(mine.sum()), n_p)])))
+            np.concatenate([side_cell, 4 * bits + np.repeat(np.arange(mine.sum()), n_p)]),
+            _ratio(fit.contrast[i], contrast[mine])))
     return out
+
+
+def _ratio(outer: float, inner: NDArray) -> float:
+    """A marker's outer-edge contrast ``outer`` over the median of its cell boundaries'
+    ``inner`` (grey levels); 1.0 where it has no measured boundary."""
+    inner = inner[np.isfinite(inner)]
+    level = float(np.median(inner)) if inner.size else math.nan
+    return float(outer) / level if level > 0 else 1.0
 
 
 _BOW_COLUMNS = ("bow_gg", "bow_gh", "bow_hh", "bow_gr", "bow_hr", "bow_s2", "bow_m")
@@ -497,7 +509,11 @@ class _SideBows:
     def add(self, edges: FaceEdges) -> int:
         n_side = 4 * _N_ALONG  # the outer sides lead each marker's face edges
         self._points.append(edges.points[:n_side])
-        self._weights.append(edges.weight[:n_side])
+        # a faint outer edge (no white border, a dark sheet) is pulled along the side by the
+        # marker's own cells next to it, a bow the same in every frame: no lens evidence
+        # (helper D's clip, edge ratio 0.13: k1 +1.64 +- 0.13 read with no distortion)
+        faint = not edges.edge_ratio >= LENS_EDGE_RATIO
+        self._weights.append(edges.weight[:n_side] * (0.0 if faint else 1.0))
         if len(self._points) >= self._BLOCK:
             self._flush()
         self.n += 1
@@ -1318,6 +1334,9 @@ def _trend_states(frames: NDArray, cand_a: list[tuple], cand_b: list[tuple], sta
 # corners: SHAPE_SD_PX its standard deviation, px of the shape regressor, fitted on clips of
 # both renderers with the right distortion given) and any other bow up to BOW_FLOOR_PX.
 LENS_K1_MIN = 0.1
+# the outer edge's contrast over the cell boundaries' below which a marker is left out of the
+# lens check (white border 1.0, no border on a grey sheet 0.49 and right, on a dark one 0.13)
+LENS_EDGE_RATIO = 0.3
 LENS_Z = 4.0
 SHAPE_SD_PX = 0.04
 BOW_FLOOR_PX = 0.003

@@ -707,3 +707,25 @@ def test_lens_bow_names_a_missing_distortion_and_stays_quiet_with_it(tmp_path, n
     assert lens_warning(missing.k1, missing.stderr) == missing.warning  # as a later stage reads
     # first order in k1: it may overstate the lens's by up to about 20 % this far off-axis
     assert abs(missing.k1 - k1) < 3.0 * missing.stderr + 0.2 * abs(k1), missing
+
+
+def test_markers_without_a_white_border_on_a_dark_sheet_raise_no_lens_alarm():
+    """Markers printed without their white border on a dark sheet (helper D's clip read k1
+    +1.64 +- 0.13 with no distortion rendered; this one +0.45 +- 0.06): their faint outer edge
+    is pulled along each side by the marker's own cells, a bow alike in every frame. They
+    are left out of the lens check (not measured); on a white-bordered sheet it stays."""
+    k = camera(600.0, SIZE, None)
+    results = {}
+    for sheet, black in ((60.0, 25.0), (215.0, 30.0)):
+        rng = np.random.default_rng(8)
+        pose = dict(offset_mm=0.8 * MM, view_deg=(20.0, 15.0, 10.0),
+                    distance_mm=600.0 * MM / 80, shift_mm=(17.0, 10.0))
+        frames = [draw_tiles(SIZE, k, hinge_pair(p, **pose), MM, tile_scale=1.0,
+                             background=sheet, black=black, blur=0.7, noise=2.0, rng=rng)
+                  for p in np.linspace(20.0, -20.0, 12)]
+        poses = track_markers(open_frames(np.array(frames), fps=10.0), dictionary=DICT,
+                              marker_mm=MM, camera_matrix=k, ids=[0, 1])
+        assert poses["found"].all()
+        results[sheet] = lens_bow(poses)
+    assert results[60.0].warning is None and np.isnan(results[60.0].k1)
+    assert results[215.0].warning is None and abs(results[215.0].k1) < 3 * results[215.0].stderr
