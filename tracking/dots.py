@@ -1102,7 +1102,15 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
     missing in the reference frame.
     """
     from tracking.frames import Frame, FrameSource, open_frames
-    from tracking.link import DotLinker, PairingError, assign_cells, cell_strain, gain_error
+    from tracking.link import (
+        DotLinker,
+        PairingError,
+        assign_cells,
+        cell_strain,
+        gain_error,
+        rolling_corrected,
+        rolling_readout,
+    )
 
     _check_method(method)
     if isinstance(frames, FrameSource) or not (
@@ -1143,6 +1151,7 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
                                    f"({n_cells} cells x 2); {exc}") from None
                 raise DotError(f"frame {fr.index}: {exc}") from None
             d = float(det.attrs["diameter_px"])
+            height = g.shape[0]
             ref_peak = float(det["contrast"].median())
             rel = det["size"].to_numpy() / d
             sizes = (min(_SIZE_RANGE[0], 0.9 * rel.min()), max(_SIZE_RANGE[1], 1.1 * rel.max()))
@@ -1201,6 +1210,14 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
         keyframe = np.asarray(keyframe, bool)
         keyframe = (idx_f < len(keyframe)) & keyframe[np.minimum(idx_f, len(keyframe) - 1)]
     dots = np.arange(n_dots).reshape(n_cells, 2)  # the rows of xy are in cell order
+    # A rolling shutter sees each row later than the one above: moving dots (a vibrating
+    # camera) at different rows are seen at different times, and a cell's distance is off by
+    # the same in every cell of a frame. Fitted to the clip, and applied where it shows.
+    readout = rolling_readout(xy, dots, idx_f, height)
+    xy = rolling_corrected(xy, dots, idx_f, height, readout.frames)
+    t_arr = np.asarray(t_f, float)
+    steps = np.diff(t_arr) / np.diff(idx_f) if n_dots and len(idx_f) > 1 else np.zeros(0)
+    interval = float(np.nanmedian(steps)) if np.isfinite(steps).any() else np.nan
     d_px, strain, stderr, scale, ref_err = cell_strain(xy, err, dots, ref,
                                                        reference_part=True, keyframe=keyframe)
     gain = gain_error(xy, err, dots, d_px, ref)
@@ -1213,6 +1230,9 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
         "cell": np.tile(np.arange(1, n_cells + 1), n_t),
         "strain": strain.ravel(), "strain_stderr": stderr.ravel(),
         "strain_ref_stderr": ref_err.ravel(), "strain_gain_stderr": gain,
+        "readout_s": readout.frames * interval,
+        "readout_fit_s": readout.estimate * interval,
+        "readout_stderr_s": readout.stderr * interval,
         "d_px": d_px.ravel(),
         "found": np.isfinite(d_px).ravel(),
         "full_search": np.repeat(np.asarray(rows_full), n_cells),
@@ -1222,7 +1242,8 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
         "xa": a[..., 0].ravel(), "ya": a[..., 1].ravel(),
         "xb": b[..., 0].ravel(), "yb": b[..., 1].ravel(),
     })
-    out.attrs.update(diameter_px=d * k, stderr_scale=scale, gain_stderr=gain, method=method)
+    out.attrs.update(diameter_px=d * k, stderr_scale=scale, gain_stderr=gain, method=method,
+                     readout_frames=readout.frames, readout_z=readout.z)
     return out
 
 

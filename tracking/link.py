@@ -30,13 +30,15 @@ from __future__ import annotations
 
 import math
 import warnings
+from dataclasses import dataclass
 
 import numpy as np
+from scipy.ndimage import maximum_filter1d
 from scipy.signal import savgol_coeffs, savgol_filter
 
 __all__ = ["PairingError", "VELOCITY_GAIN", "MIDLINE_SCALE", "DotLinker", "assign_cells",
            "strip_axis", "cell_strain", "match_nearest", "jitter_scale", "midline_scale",
-           "gain_error"]
+           "gain_error", "Readout", "READOUT_Z", "rolling_readout", "rolling_corrected"]
 
 
 class PairingError(ValueError):
@@ -434,6 +436,119 @@ def gain_error(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray, d: np.ndarray
     a = 1.0 / v_white[use]  # weights the sandwich's own noise does not enter
     tau2 = float(np.sum(a * (beta[use] ** 2 - v[use])) / np.sum(a * f[use]))
     return 2.0 * math.sqrt(max(tau2, 0.0))
+
+
+# A rolling shutter's readout is kept only beyond this many standard errors of its estimate
+# (else 0: a global shutter, or a camera too still for the readout to matter or to show).
+READOUT_Z = 5.0
+READOUT_CUT = 5.0  # robust sd beyond which a frame step is left out of the fit (a snap)
+
+
+@dataclass(frozen=True)
+class Readout:
+    """A rolling shutter's readout as a clip shows it, in frame intervals (top row to bottom
+    row): ``frames`` the one applied (``estimate`` where beyond READOUT_Z ``stderr``, else 0),
+    ``estimate`` and ``stderr`` as fitted, ``z`` their ratio."""
+
+    frames: float
+    estimate: float
+    stderr: float
+    z: float
+
+
+def _velocity(xy: np.ndarray, frame: np.ndarray) -> np.ndarray:
+    """(n_t, n_dots, 2) px per frame interval, NaN next to a lost dot: the five-point
+    derivative (the quartic through five frames; at the ends the quartic through the first or
+    last five). A camera's vibration is fast: at 5 Hz filmed at 30 fps central differences
+    read 0.83 of its velocity, five points 0.97."""
+    f = np.asarray(frame, float)
+    if len(f) < 5 or np.any(np.diff(f) != 1):
+        return (np.gradient(xy, f, axis=0) if len(f) >= 2 else np.full_like(xy, np.nan))
+    bad = ~np.isfinite(xy)
+    v = savgol_filter(np.where(bad, 0.0, xy), 5, 4, deriv=1, axis=0, mode="interp")
+    # NaN where the five frames used hold a lost dot (the ends use the first or last five)
+    near = maximum_filter1d(bad, 5, axis=0, mode="nearest")
+    near[:2] |= bad[:5].any(0)
+    near[-2:] |= bad[-5:].any(0)
+    return np.where(near, np.nan, v)
+
+
+def _pair_velocity(xy: np.ndarray, pairs: np.ndarray, frame: np.ndarray) -> np.ndarray:
+    """(n_t, n_cells, 2) each cell's common velocity (its two dots' mean), px per interval.
+    Not each dot's own: their difference is the cell's strain rate, which the shutter's own
+    error of d swamps on a vibrating camera (its rate of 0.3 px amplitude at 5 Hz is as large
+    as the error it would correct)."""
+    v = _velocity(xy, frame)
+    return 0.5 * (v[:, pairs[:, 0]] + v[:, pairs[:, 1]])
+
+
+def _readout_lever(xy: np.ndarray, vc: np.ndarray, pairs: np.ndarray, height: float
+                   ) -> np.ndarray:
+    """(n_t, n_cells): what a readout of one frame interval adds to each pair's distance, px
+    (to first order: each dot is seen y / height of an interval after the top row, displaced
+    by its cell's velocity ``vc`` times that)."""
+    a, b = xy[:, pairs[:, 0]], xy[:, pairs[:, 1]]
+    sep = b - a
+    e = sep / np.linalg.norm(sep, axis=2)[..., None]
+    return (vc * e).sum(2) * (b[..., 1] - a[..., 1]) / height
+
+
+def rolling_readout(xy: np.ndarray, pairs: np.ndarray, frame: np.ndarray, height: float, *,
+                    z_min: float = READOUT_Z) -> Readout:
+    """A rolling shutter's readout (frame intervals, top to bottom) fitted to the clip.
+
+    xy: (n_t, n_dots, 2) positions (px, NaN where lost); pairs: (n_cells, 2);
+    frame: (n_t,) frame numbers; height: the image's height, px. A row y is exposed
+    readout * y / height after the top one, so a moving dot is seen displaced by its
+    velocity times that; a cell's two dots, at different rows, read a distance off by the
+    difference (``_readout_lever`` times the readout), mostly the same in every cell of a
+    frame (a camera's vibration). The readout is the least-squares slope of each cell's
+    frame-to-frame change of distance on the change of its lever (the slow strain drops out
+    of the steps; steps beyond READOUT_CUT robust sd, snaps, are left out), its error from
+    the frames' sums (cells of a frame share their errors). Applied (``frames``) only beyond
+    ``z_min`` stderr: on a still camera or a global shutter it is 0 and nothing changes.
+    """
+    none = Readout(0.0, np.nan, np.nan, 0.0)
+    if len(xy) < 4 or len(pairs) == 0:
+        return none
+    lever = _readout_lever(xy, _pair_velocity(xy, pairs, frame), pairs, height)
+    d = np.linalg.norm(xy[:, pairs[:, 1]] - xy[:, pairs[:, 0]], axis=2)
+    step = np.diff(np.asarray(frame, float))[:, None]
+    dd, dx = np.diff(d, axis=0) / step, np.diff(lever, axis=0)
+    ok = np.isfinite(dd) & np.isfinite(dx) & (step == 1)
+    dd, dx = np.where(ok, dd, 0.0), np.where(ok, dx, 0.0)
+    use = ok
+    for _ in range(3):
+        sxx = float((dx * dx)[use].sum())
+        if sxx <= 0:
+            return none
+        r = float((dx * dd)[use].sum()) / sxx
+        res = dd - r * dx
+        spread = 1.4826 * float(np.median(np.abs(res[use])))
+        use = ok & (np.abs(res) <= READOUT_CUT * spread) if spread > 0 else ok
+    # cells of one frame share errors (a codec, the camera's blur): the frame is the unit
+    g = np.where(use, dx * res, 0.0).sum(1)
+    n = int(use.any(1).sum())
+    sxx = float((dx * dx)[use].sum())
+    if n < 3 or sxx <= 0:
+        return none
+    se = math.sqrt(float((g**2).sum()) * n / (n - 1)) / sxx
+    z = abs(r) / se if se > 0 else 0.0
+    return Readout(r if z > z_min else 0.0, r, se, z)
+
+
+def rolling_corrected(xy: np.ndarray, pairs: np.ndarray, frame: np.ndarray, height: float,
+                      readout: float) -> np.ndarray:
+    """Positions (n_t, n_dots, 2) moved to the time of each frame's top row: less their
+    cell's velocity times readout (frame intervals) times y / height. A cell without a
+    velocity (a dot lost next to the frame) keeps its positions; ``readout`` 0 returns
+    ``xy`` itself."""
+    if readout == 0:
+        return xy
+    vc = np.nan_to_num(_pair_velocity(xy, pairs, frame), nan=0.0)
+    v = np.empty_like(xy)
+    v[:, pairs[:, 0]], v[:, pairs[:, 1]] = vc, vc
+    return xy - v * (readout * xy[..., 1:] / height)
 
 
 def cell_strain(xy: np.ndarray, err: np.ndarray, pairs: np.ndarray, ref: int, *,

@@ -327,3 +327,59 @@ def test_static_texture_strain_gain_is_stated():
     assert 0.5 * true <= stated <= 2.0 * true, (stated, true)
     plain, _ = clip(0, n_t=60)
     assert track_strip(plain, n_cells=N).attrs["gain_stderr"] <= 0.15 * stated
+
+
+def _vibrating(seed, readout, *, angle, n_t=48, fps=30.0, amp_px=3.0, hz=5.0, d=12):
+    """A strip (N cells snapping) filmed by a camera vibrating ``amp_px`` at ``hz`` through a
+    rolling shutter of ``readout`` frame intervals (top row to bottom): each dot is drawn where
+    it is when its row is exposed. Returns frames and the truth at each frame's top row."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n_t)[:, None]
+    onset = 0.2 * n_t + 0.12 * n_t * np.arange(N)[None, :]
+    strain = -0.04 * (1 + np.tanh((t - onset) / 8.0))
+    strain -= strain[0]
+    centre = np.array([160.0, 120.0]) + rng.uniform(-2, 2, 2)
+    xy, cell_of_pair = strip_truth(N, strain, centre=centre, angle_deg=angle, pitch=3.2 * d,
+                                   width=4 * d)
+    w = 2 * np.pi * hz / fps
+
+    def camera(tt):  # px; tt in frame intervals
+        return amp_px * np.stack([np.sin(1.3 * w * tt + 1.0), np.sin(w * tt)], -1)
+
+    frames = []
+    for i in range(n_t):
+        # the strain moves too while the rows are read: interpolated to each row's time
+        late = readout * xy[i, :, 1] / SHAPE[0]
+        j = np.minimum(i + 1, n_t - 1)
+        pts = xy[i] + (xy[j] - xy[i]) * late[:, None] + camera(i + late)
+        frames.append(render(SHAPE, pts, d, Look(), rng))
+    a, b = xy[:, 0::2], xy[:, 1::2]
+    dist = np.linalg.norm(b - a, axis=2)
+    truth = np.empty_like(strain)
+    truth[:, cell_of_pair - 1] = dist / dist[0] - 1
+    return np.stack(frames), truth
+
+
+@pytest.mark.parametrize("angle,seed", [(10.0, 0), (50.0, 1)])
+def test_a_rolling_shutter_on_a_vibrating_camera_is_measured_and_undone(angle, seed):
+    """A 30 ms readout at 30 fps (0.9 frame intervals) and a 3 px 5 Hz vibration: the cells'
+    distances are off by the camera's velocity times their dots' row difference (strain RMS
+    0.013 at 10 deg, 0.0077 at 50 deg uncorrected). The readout is fitted (30.9 and 31.5 ms)
+    and undone: RMS 0.0022 and 0.0033, most of it one offset of every frame, the reference
+    frame's: at the clip's first frame the velocity is the one-sided quartic's, which a
+    vibration of 6 frames a period defeats. The stated errors do not cover that offset."""
+    frames, truth = _vibrating(seed, 0.9, angle=angle)
+    df = track_strip(frames, n_cells=N, fps=30.0)
+    assert abs(df["readout_s"].iloc[0] / 0.030 - 1) < 0.08, df["readout_s"].iloc[0]
+    assert df["readout_stderr_s"].iloc[0] < 0.003
+    _check(df, truth, 0.004, coverage=0.0)
+
+
+def test_a_global_shutter_on_a_vibrating_camera_changes_nothing():
+    """The same vibration through a global shutter: no readout is applied (it is not
+    significant), so the strain is the tracker's without the correction."""
+    frames, truth = _vibrating(2, 0.0, angle=10.0)
+    df = track_strip(frames, n_cells=N, fps=30.0)
+    assert df["readout_s"].iloc[0] == 0.0
+    assert abs(df["readout_fit_s"].iloc[0]) < 5 * df["readout_stderr_s"].iloc[0]
+    _check(df, truth, 0.0006)
