@@ -1108,6 +1108,7 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
         assign_cells,
         cell_strain,
         gain_error,
+        readout_ref_error,
         rolling_corrected,
         rolling_readout,
     )
@@ -1214,12 +1215,18 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
     # camera) at different rows are seen at different times, and a cell's distance is off by
     # the same in every cell of a frame. Fitted to the clip, and applied where it shows.
     readout = rolling_readout(xy, dots, idx_f, height)
+    ref_fix = readout_ref_error(xy, dots, idx_f, height, readout.frames, ref)
     xy = rolling_corrected(xy, dots, idx_f, height, readout.frames)
     t_arr = np.asarray(t_f, float)
     steps = np.diff(t_arr) / np.diff(idx_f) if n_dots and len(idx_f) > 1 else np.zeros(0)
     interval = float(np.nanmedian(steps)) if np.isfinite(steps).any() else np.nan
     d_px, strain, stderr, scale, ref_err = cell_strain(xy, err, dots, ref,
                                                        reference_part=True, keyframe=keyframe)
+    if ref_fix.any():  # the reference frame's correction: one more offset of every frame
+        fix = (d_px / d_px[ref]) * (ref_fix / d_px[ref])
+        ref_err = np.hypot(ref_err, fix)
+        fix[ref] = 0.0  # the reference frame's strain is 0 by definition
+        stderr = np.hypot(stderr, fix)
     gain = gain_error(xy, err, dots, d_px, ref)
     n_t = len(idx_f)
     con = np.stack(rows_c).reshape(n_t, n_cells, 2)

@@ -38,7 +38,8 @@ from scipy.signal import savgol_coeffs, savgol_filter
 
 __all__ = ["PairingError", "VELOCITY_GAIN", "MIDLINE_SCALE", "DotLinker", "assign_cells",
            "strip_axis", "cell_strain", "match_nearest", "jitter_scale", "midline_scale",
-           "gain_error", "Readout", "READOUT_Z", "rolling_readout", "rolling_corrected"]
+           "gain_error", "Readout", "READOUT_Z", "rolling_readout", "rolling_corrected",
+           "readout_ref_error"]
 
 
 class PairingError(ValueError):
@@ -456,16 +457,16 @@ class Readout:
     z: float
 
 
-def _velocity(xy: np.ndarray, frame: np.ndarray) -> np.ndarray:
+def _velocity(xy: np.ndarray, frame: np.ndarray, order: int = 4) -> np.ndarray:
     """(n_t, n_dots, 2) px per frame interval, NaN next to a lost dot: the five-point
     derivative (the quartic through five frames; at the ends the quartic through the first or
-    last five). A camera's vibration is fast: at 5 Hz filmed at 30 fps central differences
-    read 0.83 of its velocity, five points 0.97."""
+    last five; ``order`` a lower one fitted to them). A camera's vibration is fast: at 5 Hz
+    filmed at 30 fps central differences read 0.83 of its velocity, five points 0.97."""
     f = np.asarray(frame, float)
     if len(f) < 5 or np.any(np.diff(f) != 1):
         return (np.gradient(xy, f, axis=0) if len(f) >= 2 else np.full_like(xy, np.nan))
     bad = ~np.isfinite(xy)
-    v = savgol_filter(np.where(bad, 0.0, xy), 5, 4, deriv=1, axis=0, mode="interp")
+    v = savgol_filter(np.where(bad, 0.0, xy), 5, order, deriv=1, axis=0, mode="interp")
     # NaN where the five frames used hold a lost dot (the ends use the first or last five)
     near = maximum_filter1d(bad, 5, axis=0, mode="nearest")
     near[:2] |= bad[:5].any(0)
@@ -473,12 +474,13 @@ def _velocity(xy: np.ndarray, frame: np.ndarray) -> np.ndarray:
     return np.where(near, np.nan, v)
 
 
-def _pair_velocity(xy: np.ndarray, pairs: np.ndarray, frame: np.ndarray) -> np.ndarray:
+def _pair_velocity(xy: np.ndarray, pairs: np.ndarray, frame: np.ndarray, order: int = 4
+                   ) -> np.ndarray:
     """(n_t, n_cells, 2) each cell's common velocity (its two dots' mean), px per interval.
     Not each dot's own: their difference is the cell's strain rate, which the shutter's own
     error of d swamps on a vibrating camera (its rate of 0.3 px amplitude at 5 Hz is as large
     as the error it would correct)."""
-    v = _velocity(xy, frame)
+    v = _velocity(xy, frame, order)
     return 0.5 * (v[:, pairs[:, 0]] + v[:, pairs[:, 1]])
 
 
@@ -535,6 +537,23 @@ def rolling_readout(xy: np.ndarray, pairs: np.ndarray, frame: np.ndarray, height
     se = math.sqrt(float((g**2).sum()) * n / (n - 1)) / sxx
     z = abs(r) / se if se > 0 else 0.0
     return Readout(r if z > z_min else 0.0, r, se, z)
+
+
+def readout_ref_error(xy: np.ndarray, pairs: np.ndarray, frame: np.ndarray, height: float,
+                      readout: float, ref: int) -> np.ndarray:
+    """(n_cells,) px: the uncertainty of the correction of each pair's distance in the
+    reference frame (row ``ref``), the quartic's velocity against the cubic's through the
+    same five frames. Every frame's strain shares it; at a clip's first frame the one-sided
+    derivative is far from exact on a fast vibration (helper D's 5 Hz at 30 fps: 0.045 px
+    off, this 0.06)."""
+    if readout == 0:
+        return np.zeros(len(pairs))
+    sl = slice(max(ref - 4, 0), ref + 5)
+    part, f = xy[sl], np.asarray(frame)[sl]
+    at = ref - sl.start
+    levers = [_readout_lever(part, _pair_velocity(part, pairs, f, o), pairs, height)[at]
+              for o in (4, 3)]
+    return np.nan_to_num(abs(readout) * np.abs(levers[0] - levers[1]))
 
 
 def rolling_corrected(xy: np.ndarray, pairs: np.ndarray, frame: np.ndarray, height: float,

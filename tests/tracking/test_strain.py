@@ -367,12 +367,13 @@ def test_a_rolling_shutter_on_a_vibrating_camera_is_measured_and_undone(angle, s
     0.013 at 10 deg, 0.0077 at 50 deg uncorrected). The readout is fitted (30.9 and 31.5 ms)
     and undone: RMS 0.0022 and 0.0033, most of it one offset of every frame, the reference
     frame's: at the clip's first frame the velocity is the one-sided quartic's, which a
-    vibration of 6 frames a period defeats. The stated errors do not cover that offset."""
+    vibration of 6 frames a period defeats. Its stated part (the quartic against the cubic,
+    tracking.link.readout_ref_error) is rough: the 95 % interval covers 0.70 and 1.0."""
     frames, truth = _vibrating(seed, 0.9, angle=angle)
     df = track_strip(frames, n_cells=N, fps=30.0)
     assert abs(df["readout_s"].iloc[0] / 0.030 - 1) < 0.08, df["readout_s"].iloc[0]
     assert df["readout_stderr_s"].iloc[0] < 0.003
-    _check(df, truth, 0.004, coverage=0.0)
+    _check(df, truth, 0.004, coverage=0.6)
 
 
 def test_a_global_shutter_on_a_vibrating_camera_changes_nothing():
