@@ -266,6 +266,10 @@ def track(
     try:
         if scene.kind == "strip":
             tracks = _track_strip(frames, scene, path)
+            readout = float(tracks["readout_s"].max()) if "readout_s" in tracks else 0.0
+            if readout > 0:  # a rolling shutter on a moving camera: said, as it moves strain
+                log.warning("%s: a rolling shutter's readout of %.1f ms measured and undone "
+                            "(tracks.csv readout_s)", path, 1e3 * readout)
         else:
             ids = sorted({i for pair in scene.cell.pairs for i in pair})
             poses = track_markers(
