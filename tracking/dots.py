@@ -1152,7 +1152,7 @@ def track_strip(frames, *, n_cells: int, reference_frame: int = 0,
                                    f"({n_cells} cells x 2); {exc}") from None
                 raise DotError(f"frame {fr.index}: {exc}") from None
             d = float(det.attrs["diameter_px"])
-            height = g.shape[0]
+            height = g.shape[0] * k  # the positions' rows are the full frame's
             ref_peak = float(det["contrast"].median())
             rel = det["size"].to_numpy() / d
             sizes = (min(_SIZE_RANGE[0], 0.9 * rel.min()), max(_SIZE_RANGE[1], 1.1 * rel.max()))
