@@ -194,7 +194,7 @@ def read_tracks(out: Path, scene: Scene) -> Series:
 def _noise_level(series: Series) -> np.ndarray | None:
     """Per-series frame-to-frame noise from the tracker's own stderr (median over frames), or
     None. The reference frame's part (``ref_stderr``, inside ``strain_stderr``) is taken out:
-    it is an offset common to every frame, passed on separately by ``_reference_offset``; so is
+    it is an offset common to every frame, passed on separately (``_per_series(ref_stderr)``); so is
     the codec lag's part (``lag_stderr``), which the events take out themselves."""
     if series.stderr is None:
         return None
@@ -223,12 +223,6 @@ def _per_series(part: np.ndarray | None) -> np.ndarray | float:
         simplefilter("ignore", RuntimeWarning)
         level = np.nanmedian(part, axis=0)
     return np.where(np.isfinite(level) & (level > 0), level, 0.0)
-
-
-def _reference_offset(series: Series) -> np.ndarray | float:
-    """Per-series stderr of the strain's zero (the reference frame's error, common to every
-    frame of a cell), 0 where the tracks do not report it."""
-    return _per_series(series.ref_stderr)
 
 
 # --- stage 1: track ---------------------------------------------------------------------------
@@ -662,7 +656,7 @@ def events(out: str | Path, scene: Scene) -> Path:
         found, lag = compensated_snaps(
             series.t_s, _as_tracked(series), series.keyframe,
             threshold=scene.strip.snap_threshold,
-            reference_index=int(ref[0]), sigma=sigma, offset_sigma=_reference_offset(series),
+            reference_index=int(ref[0]), sigma=sigma, offset_sigma=_per_series(series.ref_stderr),
             gain_sigma=_per_series(series.gain_stderr),
         )
     else:
@@ -782,7 +776,7 @@ def _reference_warnings(series: Series, table: pd.DataFrame, scene: Scene) -> li
     if series.ref_stderr is not None and series.stderr is not None:
         with np.errstate(all="ignore"), catch_warnings():
             simplefilter("ignore", RuntimeWarning)
-            ratio = float(np.nanmedian(_reference_offset(series) / _noise_level(series)))
+            ratio = float(np.nanmedian(_per_series(series.ref_stderr) / _noise_level(series)))
         if np.isfinite(ratio) and ratio > REF_PRECISION_RATIO:
             warnings.append(
                 f"reference: frame {ref} measures the dots {ratio:.1f} times less precisely "

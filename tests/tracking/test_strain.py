@@ -376,6 +376,14 @@ def test_a_rolling_shutter_on_a_vibrating_camera_is_measured_and_undone(angle, s
     _check(df, truth, 0.004, coverage=0.6)
 
 
+def test_the_readout_is_the_same_when_frames_are_downscaled():
+    """With downscale the positions are the full frame's, so the readout's rows must be too:
+    the reported readout_s was off by the factor (halved at downscale 2)."""
+    frames, _ = _vibrating(0, 0.9, angle=10.0)
+    df = track_strip(frames, n_cells=N, fps=30.0, downscale=2.0)
+    assert abs(df["readout_s"].iloc[0] / 0.030 - 1) < 0.15, df["readout_s"].iloc[0]
+
+
 def test_a_global_shutter_on_a_vibrating_camera_changes_nothing():
     """The same vibration through a global shutter: no readout is applied (it is not
     significant), so the strain is the tracker's without the correction."""
