@@ -187,7 +187,7 @@ def test_noise_level_leaves_the_reference_part_to_the_offset():
     series = pipeline.Series(np.arange(n_t) / 10.0, np.arange(n_t), np.array([1, 2]),
                              np.zeros((n_t, 2)), stderr, ref)
     assert np.allclose(pipeline._noise_level(series), [0.0005, 0.0007])
-    assert np.allclose(pipeline._reference_offset(series), [0.002, 0.0])
+    assert np.allclose(pipeline._per_series(series.ref_stderr), [0.002, 0.0])
 
 
 def _lagged_strip(tmp_path, gop: int):
