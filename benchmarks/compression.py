@@ -221,7 +221,7 @@ def codec_lag(quick: bool = False) -> pd.DataFrame:
             lag_correction(series.t_s, raw, key, lag)
             cost_s = time.perf_counter() - start
             plain = detect_snaps(series.t_s, raw, threshold=scene.strip.snap_threshold,
-                                 sigma=sigma, offset_sigma=pipeline._reference_offset(series))
+                                 sigma=sigma, offset_sigma=pipeline._per_series(series.ref_stderr))
             p = _snap_errors(np.array([e.t_snap for e in plain]),
                              np.array([e.stderr for e in plain]), truth_t, clip.fps)
             c = _snap_errors(events["t_snap_s"].to_numpy(float),
@@ -358,7 +358,7 @@ def _lab_row(out: Path, scene, lossless, truth: np.ndarray, t_true: np.ndarray, 
     sigma = pipeline._noise_level(series)
     lag = measure_lag(series.t_s, raw, series.keyframe, sigma=sigma)
     plain = detect_snaps(series.t_s, raw, threshold=scene.strip.snap_threshold, sigma=sigma,
-                         offset_sigma=pipeline._reference_offset(series))
+                         offset_sigma=pipeline._per_series(series.ref_stderr))
     p = _snap_errors(np.array([e.t_snap for e in plain]), np.array([e.stderr for e in plain]),
                      t_true, fps)
     events = pd.read_csv(out / "events.csv")
